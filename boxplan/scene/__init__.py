@@ -1,0 +1,1 @@
+"""The scene stage: readers -> Scenario -> ego-frame samples -> features, batches and the cache."""
