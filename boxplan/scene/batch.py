@@ -78,15 +78,15 @@ class Batch:
     def __len__(self) -> int:
         return int(self.ego_history.shape[0])
 
-    def to(self, device: torch.device | str) -> "Batch":
+    def to(self, device: torch.device | str) -> Batch:
         """A copy with every tensor on `device`."""
         return Batch(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
 
-    def index(self, idx: slice | torch.Tensor) -> "Batch":
+    def index(self, idx: slice | torch.Tensor) -> Batch:
         """The samples selected by `idx` along the batch dimension."""
         return Batch(**{f.name: getattr(self, f.name)[idx] for f in fields(self)})
 
     @staticmethod
-    def concat(batches: list["Batch"]) -> "Batch":
+    def concat(batches: list[Batch]) -> Batch:
         """Concatenate batches with equal padding along the batch dimension."""
         return Batch(**{f.name: torch.cat([getattr(b, f.name) for b in batches]) for f in fields(Batch)})

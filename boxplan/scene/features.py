@@ -1,0 +1,194 @@
+"""PlanningSample -> padded feature arrays -> Batch.
+
+Two agent representations:
+- `bev`: x, y, cos yaw, sin yaw, vx, vy, length, width, type one-hot (ego frame at t0).
+- `image_boxes`: the paper's class + 2D mosaic box (class, x_tl, y_tl, w, h), each history step seen
+  from the ego's own pose at that step through the 8-camera rig (boxplan.perception).
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+from boxplan.kinematics.derivatives import trajectory_derivatives
+from boxplan.scene.batch import Batch
+from boxplan.scene.samples import PlanningSample, SampleConfig
+from boxplan.scene.scenario import NUM_AGENT_TYPES
+
+AGENT_REPRS = ("bev", "image_boxes")
+BEV_FEATURES = 8 + NUM_AGENT_TYPES
+IMAGE_BOX_FEATURES = 5
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    """Sample geometry plus the agent representation: together, the identity of a feature cache."""
+
+    sample: SampleConfig = field(default_factory=SampleConfig)
+    agent_repr: str = "bev"
+
+    def __post_init__(self) -> None:
+        if self.agent_repr not in AGENT_REPRS:
+            raise ValueError(f"FeatureConfig.agent_repr must be one of {AGENT_REPRS}, got {self.agent_repr!r}")
+
+    @property
+    def agent_features(self) -> int:
+        """Fa, the size of the last axis of Batch.agents."""
+        return BEV_FEATURES if self.agent_repr == "bev" else IMAGE_BOX_FEATURES
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["sample"]["map_types"] = [int(t) for t in self.sample.map_types]
+        return d
+
+    @staticmethod
+    def from_dict(d: dict[str, Any], where: str = "feature config") -> FeatureConfig:
+        """From `to_dict`'s layout ({"sample": {...}, "agent_repr": ...}); unknown keys are refused."""
+        unknown = sorted(set(d) - {"sample", "agent_repr"})
+        sample = dict(d.get("sample", {}))
+        unknown += [f"sample.{k}" for k in sorted(set(sample) - {f.name for f in fields(SampleConfig)})]
+        if unknown:
+            raise ValueError(f"{where}: unknown field(s) {unknown}")
+        if "map_types" in sample:
+            sample["map_types"] = tuple(int(t) for t in sample["map_types"])
+        return FeatureConfig(sample=SampleConfig(**sample), agent_repr=d.get("agent_repr", "bev"))
+
+    @staticmethod
+    def from_toml(path: str | Path) -> FeatureConfig:
+        """From the `[features]` table of a TOML file (`agent_repr`, and a `[features.sample]` table)."""
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+        return FeatureConfig.from_dict(data.get("features", {}), f"{path} [features]")
+
+
+def ego_features(sample: PlanningSample) -> np.ndarray:
+    """[H, 6] x, y, cos yaw, sin yaw, vx, vy; zero where invalid."""
+    s = sample.ego_history
+    out = np.stack([s[:, 0], s[:, 1], np.cos(s[:, 2]), np.sin(s[:, 2]), s[:, 3], s[:, 4]], axis=-1)
+    return np.where(sample.ego_history_valid[:, None], out, 0.0)
+
+
+def ego_state(sample: PlanningSample, dt: float) -> np.ndarray:
+    """[4] speed, longitudinal acceleration, yaw rate and curvature at t0, from the valid history tail."""
+    valid = sample.ego_history_valid
+    run = int(np.argmin(valid[::-1])) if not valid.all() else len(valid)
+    poses = sample.ego_history[len(valid) - run :, :3]
+    if len(poses) < 3:
+        speed = float(np.hypot(*sample.ego_history[-1, 3:5]))
+        return np.array([speed, 0.0, 0.0, 0.0])
+    d = trajectory_derivatives(poses, dt)
+    return np.array([d.speed[-1], d.accel_lon[-1], d.yaw_rate[-1], d.curvature[-1]], dtype=np.float64)
+
+
+def bev_agent_features(sample: PlanningSample) -> np.ndarray:
+    """[N, H, 8 + NUM_AGENT_TYPES]; zero where invalid."""
+    s = sample.agents_history
+    n, h = s.shape[:2]
+    size = np.broadcast_to(sample.agents_size[:, None, :], (n, h, 2))
+    onehot = np.zeros((n, h, NUM_AGENT_TYPES))
+    onehot[np.arange(n), :, sample.agents_type] = 1.0
+    out = np.concatenate(
+        [s[..., :2], np.cos(s[..., 2:3]), np.sin(s[..., 2:3]), s[..., 3:5], size, onehot], axis=-1
+    )
+    return np.where(sample.agents_history_valid[..., None], out, 0.0)
+
+
+def image_box_agent_features(sample: PlanningSample) -> tuple[np.ndarray, np.ndarray]:
+    """[N, H, 5] mosaic boxes and [N, H] visibility (see boxplan.scene.image_boxes)."""
+    from boxplan.scene.image_boxes import image_box_features
+
+    return image_box_features(sample)
+
+
+def map_features(sample: PlanningSample) -> np.ndarray:
+    """[M, P, 4] x, y and the unit tangent along the element; zero where invalid."""
+    pts = sample.map_polylines
+    if pts.shape[1] > 1:
+        tangent = np.gradient(pts, axis=1)
+    else:
+        tangent = np.zeros_like(pts)
+    norm = np.linalg.norm(tangent, axis=-1, keepdims=True)
+    tangent = np.divide(tangent, norm, out=np.zeros_like(tangent), where=norm > 1e-9)
+    return np.where(sample.map_valid[..., None], np.concatenate([pts, tangent], axis=-1), 0.0)
+
+
+def sample_arrays(sample: PlanningSample, config: FeatureConfig) -> dict[str, np.ndarray]:
+    """The Batch fields of one sample, unpadded (leading N and M are the sample's own counts)."""
+    if config.agent_repr == "bev":
+        agents, agents_mask = bev_agent_features(sample), sample.agents_history_valid
+    else:
+        agents, agents_mask = image_box_agent_features(sample)
+    fut = sample.agents_future
+    size = np.broadcast_to(sample.agents_size[:, None, :], fut.shape[:2] + (2,))
+    agents_future = np.where(sample.agents_future_valid[..., None], np.concatenate([fut[..., :3], size], -1), 0.0)
+    return {
+        "ego_history": ego_features(sample),
+        "ego_history_mask": sample.ego_history_valid,
+        "ego_state": ego_state(sample, config.sample.dt),
+        "agents": agents,
+        "agents_mask": agents_mask,
+        "agents_type": sample.agents_type,
+        "agents_future": agents_future,
+        "agents_future_mask": sample.agents_future_valid,
+        "map_points": map_features(sample),
+        "map_mask": sample.map_valid,
+        "map_type": sample.map_types,
+        "target": sample.expert_future,
+        "target_mask": sample.expert_future_valid,
+    }
+
+
+# Fields padded along the agent axis (axis 0 of a sample) and along the map axis.
+AGENT_FIELDS = ("agents", "agents_mask", "agents_type", "agents_future", "agents_future_mask")
+MAP_FIELDS = ("map_points", "map_mask", "map_type")
+
+
+def stack_arrays(items: list[dict[str, np.ndarray]], num_agents: int | None = None, num_map: int | None = None):
+    """Stack per-sample arrays into [B, ...] arrays, zero-padding agents to `num_agents` and map elements
+    to `num_map` (default: the largest in `items`, at least 1 so every tensor has a real axis)."""
+    n = num_agents or max(1, max(len(it["agents_type"]) for it in items))
+    m = num_map or max(1, max(len(it["map_type"]) for it in items))
+    out: dict[str, np.ndarray] = {}
+    for name in items[0]:
+        pad_to = n if name in AGENT_FIELDS else m if name in MAP_FIELDS else None
+        out[name] = np.stack([_pad(it[name], pad_to) for it in items])
+    return out
+
+
+def _pad(a: np.ndarray, size: int | None) -> np.ndarray:
+    if size is None or len(a) == size:
+        return a
+    if len(a) > size:
+        raise ValueError(f"cannot pad an axis of {len(a)} down to {size}")
+    return np.concatenate([a, np.zeros((size - len(a),) + a.shape[1:], dtype=a.dtype)])
+
+
+def batch_from_arrays(arrays: dict[str, np.ndarray]) -> Batch:
+    """A Batch from stacked arrays: masks bool, types int64, everything else float32."""
+    tensors = {}
+    for name, a in arrays.items():
+        if name.endswith("_mask"):
+            tensors[name] = torch.from_numpy(np.ascontiguousarray(a, dtype=bool))
+        elif name.endswith("_type"):
+            tensors[name] = torch.from_numpy(np.ascontiguousarray(a, dtype=np.int64))
+        else:
+            tensors[name] = torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))
+    return Batch(**tensors)
+
+
+def collate(samples: list[PlanningSample], config: FeatureConfig = FeatureConfig()) -> Batch:
+    """Samples -> one padded Batch."""
+    if not samples:
+        raise ValueError("collate needs at least one sample")
+    return batch_from_arrays(stack_arrays([sample_arrays(s, config) for s in samples]))

@@ -1,0 +1,263 @@
+"""(Scenario, t0) -> PlanningSample: one planning problem in the ego frame at t0 (numpy)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from boxplan.scene.frames import ego_from_world, transform_points, transform_states
+from boxplan.scene.scenario import MapType, Scenario, ScenarioError
+
+
+@dataclass(frozen=True)
+class SampleConfig:
+    """What one sample holds. Every field is part of the feature cache's identity."""
+
+    history_steps: int = 20
+    """Past steps before t0 (t0 itself is added: H = history_steps + 1)."""
+    future_steps: int = 80
+    dt: float = 0.1
+    agent_radius: float = 50.0
+    max_agents: int = 64
+    map_radius: float = 60.0
+    max_map_elements: int = 128
+    map_points: int = 20
+    window_stride: int = 1
+    """Steps between consecutive t0 of the sliding windows."""
+    map_types: tuple[int, ...] = (
+        MapType.LANE,
+        MapType.LANE_BOUNDARY,
+        MapType.ROAD_LINE,
+        MapType.ROAD_EDGE,
+        MapType.CROSSWALK,
+        MapType.STOP_LINE,
+        MapType.SPEED_BUMP,
+    )
+
+    @property
+    def window(self) -> int:
+        return self.history_steps + 1 + self.future_steps
+
+
+@dataclass(frozen=True)
+class PlanningSample:
+    """One scenario at t0 in the ego frame at t0 (ego centre at the origin, facing +x).
+
+    H = history_steps + 1 (the last is t0), T = future_steps, N agents (nearest first), M map elements,
+    P points per element.
+    """
+
+    scenario_id: str
+    t0_index: int
+    t0: float
+    ego_from_world: np.ndarray
+    """[3, 3] float64."""
+    ego_history: np.ndarray
+    """[H, 5] float64 (x, y, yaw, vx, vy)."""
+    ego_history_valid: np.ndarray
+    """[H] bool."""
+    ego_size: np.ndarray
+    """[2] float64 (length, width)."""
+    agents_history: np.ndarray
+    """[N, H, 5] float64."""
+    agents_history_valid: np.ndarray
+    """[N, H] bool."""
+    agents_future: np.ndarray
+    """[N, T, 5] float64: the agents' logged futures."""
+    agents_future_valid: np.ndarray
+    """[N, T] bool."""
+    agents_size: np.ndarray
+    """[N, 2] float64."""
+    agents_type: np.ndarray
+    """[N] int64 of AgentType."""
+    agent_ids: tuple[str, ...]
+    map_polylines: np.ndarray
+    """[M, P, 2] float64, resampled by arc length."""
+    map_valid: np.ndarray
+    """[M, P] bool."""
+    map_types: np.ndarray
+    """[M] int64 of MapType."""
+    expert_future: np.ndarray
+    """[T, 3] float64 (x, y, yaw): the imitation target."""
+    expert_future_valid: np.ndarray
+    """[T] bool."""
+
+
+@dataclass(frozen=True)
+class MapIndex:
+    """A scenario's map elements flattened once, densified to at most `spacing` metres between points.
+
+    points: [K, 2]; element: [K] element index of each point; starts: [E] first point of each element;
+    types: [E] MapType.
+    """
+
+    points: np.ndarray
+    element: np.ndarray
+    starts: np.ndarray
+    types: np.ndarray
+
+    @staticmethod
+    def build(scenario: Scenario, types: tuple[int, ...], spacing: float = 2.0) -> MapIndex:
+        polylines, kinds = [], []
+        wanted = set(int(t) for t in types)
+        for feature in scenario.map_features:
+            if int(feature.type) in wanted:
+                line = feature.polyline
+                if feature.type == MapType.CROSSWALK and feature.polygon is not None:
+                    line = np.vstack([feature.polygon, feature.polygon[:1]])
+                polylines.append(densify(line, spacing))
+                kinds.append(int(feature.type))
+        if not polylines:
+            empty = np.zeros(0, dtype=np.int64)
+            return MapIndex(np.zeros((0, 2)), empty, empty, empty)
+        counts = np.array([len(p) for p in polylines])
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        element = np.repeat(np.arange(len(polylines)), counts)
+        return MapIndex(np.vstack(polylines), element, starts, np.array(kinds, dtype=np.int64))
+
+
+def densify(line: np.ndarray, spacing: float) -> np.ndarray:
+    """Insert points so consecutive points of `line` [P, 2] are at most `spacing` apart."""
+    if len(line) < 2:
+        return line.astype(np.float64)
+    seg = np.diff(line, axis=0)
+    pieces = np.maximum(1, np.ceil(np.hypot(seg[:, 0], seg[:, 1]) / spacing).astype(np.int64))
+    frac = np.concatenate([np.arange(k) / k for k in pieces])
+    idx = np.repeat(np.arange(len(seg)), pieces)
+    return np.vstack([line[idx] + seg[idx] * frac[:, None], line[-1:]])
+
+
+def resample(line: np.ndarray, n: int) -> np.ndarray:
+    """`line` [P, 2] resampled to `n` points equally spaced by arc length ([n, 2]); P == 1 repeats it."""
+    if len(line) == 1:
+        return np.repeat(line, n, axis=0)
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(line, axis=0).T))])
+    if s[-1] <= 0:
+        return np.repeat(line[:1], n, axis=0)
+    q = np.linspace(0.0, s[-1], n)
+    return np.stack([np.interp(q, s, line[:, 0]), np.interp(q, s, line[:, 1])], axis=-1)
+
+
+def valid_t0_indices(scenario: Scenario, config: SampleConfig) -> np.ndarray:
+    """Every t0 whose whole window (history, t0, future) has a valid ego, every `window_stride` steps."""
+    h, f = config.history_steps, config.future_steps
+    if scenario.num_steps < config.window:
+        return np.zeros(0, dtype=np.int64)
+    valid = scenario.ego_valid.astype(np.int64)
+    run = np.convolve(valid, np.ones(config.window, dtype=np.int64), mode="valid")
+    t0 = np.nonzero(run == config.window)[0] + h
+    t0 = t0[t0 + f < scenario.num_steps]
+    return t0[:: config.window_stride] if len(t0) else t0
+
+
+def check_dt(scenario: Scenario, config: SampleConfig) -> None:
+    if abs(scenario.dt - config.dt) > 1e-3:
+        raise ScenarioError(
+            f"scenario {scenario.scenario_id!r} (from {scenario.source}): step {scenario.dt:.4f} s, "
+            f"but the sample config expects dt = {config.dt} s; resample the log first"
+        )
+
+
+def build_sample(
+    scenario: Scenario, t0_index: int, config: SampleConfig = SampleConfig(), map_index: MapIndex | None = None
+) -> PlanningSample:
+    """The planning sample of `scenario` at step `t0_index` (needs a valid ego there)."""
+    check_dt(scenario, config)
+    h, f = config.history_steps, config.future_steps
+    if not (0 <= t0_index < scenario.num_steps) or not scenario.ego_valid[t0_index]:
+        raise ScenarioError(
+            f"scenario {scenario.scenario_id!r}: t0 index {t0_index} is outside [0, {scenario.num_steps}) "
+            "or has no valid ego state"
+        )
+    x, y, yaw = scenario.ego[t0_index, :3]
+    e_from_w = ego_from_world(x, y, yaw)
+    hist = _window(t0_index - h, t0_index + 1, scenario.num_steps)
+    fut = _window(t0_index + 1, t0_index + 1 + f, scenario.num_steps)
+
+    ego_hist, ego_hist_valid = _take(scenario.ego[None], scenario.ego_valid[None], hist)
+    ego_fut, ego_fut_valid = _take(scenario.ego[None], scenario.ego_valid[None], fut)
+    ego_hist = transform_states(e_from_w, ego_hist[0])
+    ego_fut = transform_states(e_from_w, ego_fut[0])
+
+    chosen = _nearest_agents(scenario, t0_index, config)
+    ag_hist, ag_hist_valid = _take(scenario.agents[chosen], scenario.agents_valid[chosen], hist)
+    ag_fut, ag_fut_valid = _take(scenario.agents[chosen], scenario.agents_valid[chosen], fut)
+
+    if map_index is None:
+        map_index = MapIndex.build(scenario, config.map_types)
+    polylines, map_valid, map_types = _nearest_map(map_index, e_from_w, config)
+    return PlanningSample(
+        scenario_id=scenario.scenario_id,
+        t0_index=int(t0_index),
+        t0=float(scenario.timestamps[t0_index]),
+        ego_from_world=e_from_w,
+        ego_history=np.where(ego_hist_valid[0, :, None], ego_hist, 0.0),
+        ego_history_valid=ego_hist_valid[0],
+        ego_size=scenario.ego_size.copy(),
+        agents_history=np.where(ag_hist_valid[..., None], transform_states(e_from_w, ag_hist), 0.0),
+        agents_history_valid=ag_hist_valid,
+        agents_future=np.where(ag_fut_valid[..., None], transform_states(e_from_w, ag_fut), 0.0),
+        agents_future_valid=ag_fut_valid,
+        agents_size=scenario.agents_size[chosen],
+        agents_type=scenario.agents_type[chosen].astype(np.int64),
+        agent_ids=tuple(scenario.agent_ids[i] for i in chosen),
+        map_polylines=polylines,
+        map_valid=map_valid,
+        map_types=map_types,
+        expert_future=np.where(ego_fut_valid[0, :, None], ego_fut[:, :3], 0.0),
+        expert_future_valid=ego_fut_valid[0],
+    )
+
+
+def iter_samples(scenario: Scenario, config: SampleConfig = SampleConfig()) -> Iterator[PlanningSample]:
+    """Sliding-window samples over every valid t0 of `scenario` (the map is indexed once)."""
+    check_dt(scenario, config)
+    map_index = MapIndex.build(scenario, config.map_types)
+    for t0 in valid_t0_indices(scenario, config):
+        yield build_sample(scenario, int(t0), config, map_index)
+
+
+def _window(start: int, stop: int, num_steps: int) -> np.ndarray:
+    """Step indices [start, stop) and -1 where they fall outside the scenario."""
+    idx = np.arange(start, stop)
+    return np.where((idx >= 0) & (idx < num_steps), idx, -1)
+
+
+def _take(states: np.ndarray, valid: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """states [N, S, 5], valid [N, S] at step indices idx [W] (-1 = outside) -> [N, W, 5], [N, W]."""
+    safe = np.maximum(idx, 0)
+    return states[:, safe], valid[:, safe] & (idx >= 0)[None]
+
+
+def _nearest_agents(scenario: Scenario, t0: int, config: SampleConfig) -> np.ndarray:
+    """Indices of the agents valid at t0 within agent_radius of the ego, nearest first, at most max_agents."""
+    if scenario.num_agents == 0:
+        return np.zeros(0, dtype=np.int64)
+    d = np.hypot(*(scenario.agents[:, t0, :2] - scenario.ego[t0, :2]).T)
+    ok = np.nonzero(scenario.agents_valid[:, t0] & (d <= config.agent_radius))[0]
+    return ok[np.argsort(d[ok], kind="stable")][: config.max_agents]
+
+
+def _nearest_map(
+    index: MapIndex, e_from_w: np.ndarray, config: SampleConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The nearest map elements within map_radius, cropped to it and resampled: [M, P, 2], [M, P], [M]."""
+    p = config.map_points
+    if len(index.points) == 0:
+        return np.zeros((0, p, 2)), np.zeros((0, p), dtype=bool), np.zeros(0, dtype=np.int64)
+    local = transform_points(e_from_w, index.points)
+    d = np.hypot(local[:, 0], local[:, 1])
+    nearest = np.minimum.reduceat(d, index.starts)
+    ok = np.nonzero(nearest <= config.map_radius)[0]
+    chosen = ok[np.argsort(nearest[ok], kind="stable")][: config.max_map_elements]
+    ends = np.append(index.starts[1:], len(index.points))
+    polylines = np.zeros((len(chosen), p, 2))
+    valid = np.zeros((len(chosen), p), dtype=bool)
+    for row, e in enumerate(chosen):
+        inside = np.nonzero(d[index.starts[e] : ends[e]] <= config.map_radius)[0]
+        segment = local[index.starts[e] + inside[0] : index.starts[e] + inside[-1] + 1]
+        polylines[row] = resample(segment, p)
+        valid[row] = True if len(segment) > 1 else np.arange(p) == 0
+    return polylines, valid, index.types[chosen]

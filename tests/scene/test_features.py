@@ -1,0 +1,118 @@
+import numpy as np
+import pytest
+import torch
+
+from boxplan.scene.features import FeatureConfig, collate
+from boxplan.scene.samples import SampleConfig, build_sample, densify, iter_samples, resample, valid_t0_indices
+from boxplan.scene.scenario import MapType
+from tests.conftest import straight_scenario
+
+
+def one_batch():
+    s = straight_scenario()
+    return collate([build_sample(s, 20), build_sample(s, 30)])
+
+
+def test_sliding_windows_cover_every_valid_t0():
+    s = straight_scenario(steps=120)
+    t0 = valid_t0_indices(s, SampleConfig())
+    assert t0.tolist() == list(range(20, 40))  # 20 history steps before, 80 after
+    assert valid_t0_indices(s, SampleConfig(window_stride=7)).tolist() == [20, 27, 34]
+    assert len(valid_t0_indices(straight_scenario(steps=100), SampleConfig())) == 0
+
+
+def test_invalid_ego_step_removes_windows_through_it():
+    from dataclasses import replace
+
+    s = straight_scenario(steps=120)
+    valid = s.ego_valid.copy()
+    valid[60] = False
+    t0 = valid_t0_indices(replace(s, ego_valid=valid), SampleConfig())
+    assert len(t0) == 0  # every window of 101 steps in 120 covers step 60
+
+
+def test_sample_in_ego_frame_known_answers():
+    s = straight_scenario(speed=10.0, yaw=0.3)
+    smp = build_sample(s, 25)
+    # ego at the origin facing +x; history behind, future ahead, at 1 m per 0.1 s
+    np.testing.assert_allclose(smp.ego_history[-1, :3], 0.0, atol=1e-9)
+    np.testing.assert_allclose(smp.ego_history[:, 0], -np.arange(20, -1, -1) * 1.0, atol=1e-9)
+    np.testing.assert_allclose(smp.expert_future[:, 0], np.arange(1, 81) * 1.0, atol=1e-9)
+    np.testing.assert_allclose(smp.expert_future[:, 1:], 0.0, atol=1e-9)
+    np.testing.assert_allclose(smp.ego_history[-1, 3:], [10.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(smp.agents_history[:, -1, 0], [12.0, 24.0, 36.0], atol=1e-9)
+    assert smp.agents_future.shape == (3, 80, 5) and smp.agents_future_valid.all()
+
+
+def test_agents_limited_by_radius_and_count():
+    s = straight_scenario(agents=6)  # agents at 12, 24, ..., 72 m
+    assert build_sample(s, 20).agents_history.shape[0] == 4  # within 50 m
+    smp = build_sample(s, 20, SampleConfig(max_agents=2))
+    np.testing.assert_allclose(smp.agents_history[:, -1, 0], [12.0, 24.0], atol=1e-9)
+
+
+def test_map_cropped_to_radius_and_resampled_evenly():
+    smp = build_sample(straight_scenario(), 30, SampleConfig(map_radius=30.0, map_points=11))
+    assert smp.map_types.tolist()[0] == MapType.LANE  # the centre line is nearest
+    lane = smp.map_polylines[0]
+    assert np.abs(lane[:, 0]).max() <= 30.0 + 1e-9
+    steps = np.hypot(*np.diff(lane, axis=0).T)
+    np.testing.assert_allclose(steps, steps[0], rtol=1e-6)
+    np.testing.assert_allclose(smp.map_polylines[1:, :, 1].__abs__(), 2.0, atol=1e-9)  # the two edges
+
+
+def test_densify_and_resample():
+    line = np.array([[0.0, 0.0], [10.0, 0.0]])
+    d = densify(line, 2.0)
+    assert len(d) == 6 and np.hypot(*np.diff(d, axis=0).T).max() <= 2.0 + 1e-12
+    r = resample(np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 3.0]]), 5)
+    np.testing.assert_allclose(r, [[0, 0], [1, 0], [1, 1], [1, 2], [1, 3]], atol=1e-12)
+
+
+def test_features_and_ego_state():
+    b = one_batch()
+    assert b.agents.shape == (2, 3, 21, FeatureConfig().agent_features)
+    torch.testing.assert_close(b.ego_state[:, 0], torch.tensor([10.0, 10.0]))
+    assert b.ego_state[:, 1:].abs().max() < 1e-4  # no acceleration, no turning
+    # bev: cos/sin of the agents' relative yaw (0) and their one-hot type sum to 1
+    torch.testing.assert_close(b.agents[..., 2], torch.ones(2, 3, 21))
+    torch.testing.assert_close(b.agents[..., 8:].sum(-1), torch.ones(2, 3, 21))
+    # map tangents are unit vectors along the road
+    torch.testing.assert_close(b.map_points[..., 2], torch.ones_like(b.map_points[..., 2]))
+
+
+def test_collate_pads_and_masks():
+    from dataclasses import replace
+
+    s = straight_scenario(agents=3)
+    few = replace(s, agents=s.agents[:1], agents_valid=s.agents_valid[:1], agents_size=s.agents_size[:1],
+                  agents_type=s.agents_type[:1], agent_ids=s.agent_ids[:1])
+    b = collate([build_sample(s, 20), build_sample(few, 20)])
+    assert b.agents.shape[1] == 3
+    assert b.agents_mask[1, 1:].any().item() is False and b.agents_mask[1, 0].all()
+    assert (b.agents[1, 1:] == 0).all()
+
+
+def test_no_agents_and_empty_map_still_collate():
+    from dataclasses import replace
+
+    s = straight_scenario(agents=0)
+    s = replace(s, map_features=(), drivable_areas=())
+    b = collate(list(iter_samples(s))[:2])
+    assert b.agents.shape[1] == 1 and not b.agents_mask.any()
+    assert b.map_points.shape[1] == 1 and not b.map_mask.any()
+
+
+def test_wrong_step_size_is_refused():
+    from boxplan.scene.scenario import ScenarioError
+
+    s = straight_scenario(dt=0.2)
+    with pytest.raises(ScenarioError, match="dt = 0.1"):
+        build_sample(s, 20)
+
+
+def test_image_boxes_until_perception_says_so_or_works():
+    config = FeatureConfig(agent_repr="image_boxes")
+    assert config.agent_features == 5
+    with pytest.raises(ValueError, match="agent_repr"):
+        FeatureConfig(agent_repr="lidar")
