@@ -89,12 +89,13 @@ class PlanningSample:
 class MapIndex:
     """A scenario's map elements flattened once, densified to at most `spacing` metres between points.
 
-    points: [K, 2]; element: [K] element index of each point; starts: [E] first point of each element;
-    types: [E] MapType.
+    points: [K, 2]; element: [K] element index of each point; arc: [K] arc length from the element's
+    first point; starts: [E] first point of each element; types: [E] MapType.
     """
 
     points: np.ndarray
     element: np.ndarray
+    arc: np.ndarray
     starts: np.ndarray
     types: np.ndarray
 
@@ -111,11 +112,16 @@ class MapIndex:
                 kinds.append(int(feature.type))
         if not polylines:
             empty = np.zeros(0, dtype=np.int64)
-            return MapIndex(np.zeros((0, 2)), empty, empty, empty)
+            return MapIndex(np.zeros((0, 2)), empty, np.zeros(0), empty, empty)
         counts = np.array([len(p) for p in polylines])
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
         element = np.repeat(np.arange(len(polylines)), counts)
-        return MapIndex(np.vstack(polylines), element, starts, np.array(kinds, dtype=np.int64))
+        points = np.vstack(polylines)
+        step = np.concatenate([[0.0], np.hypot(*np.diff(points, axis=0).T)])
+        step[starts] = 0.0
+        arc = np.cumsum(step)
+        arc -= np.repeat(arc[starts], counts)
+        return MapIndex(points, element, arc, starts, np.array(kinds, dtype=np.int64))
 
 
 def densify(line: np.ndarray, spacing: float) -> np.ndarray:
@@ -243,7 +249,8 @@ def _nearest_agents(scenario: Scenario, t0: int, config: SampleConfig) -> np.nda
 def _nearest_map(
     index: MapIndex, e_from_w: np.ndarray, config: SampleConfig
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The nearest map elements within map_radius, cropped to it and resampled: [M, P, 2], [M, P], [M]."""
+    """The nearest map elements within map_radius, each cropped to the stretch from its first to its last
+    point inside the radius and resampled by arc length: [M, P, 2], [M, P], [M]."""
     p = config.map_points
     if len(index.points) == 0:
         return np.zeros((0, p, 2)), np.zeros((0, p), dtype=bool), np.zeros(0, dtype=np.int64)
@@ -252,12 +259,23 @@ def _nearest_map(
     nearest = np.minimum.reduceat(d, index.starts)
     ok = np.nonzero(nearest <= config.map_radius)[0]
     chosen = ok[np.argsort(nearest[ok], kind="stable")][: config.max_map_elements]
-    ends = np.append(index.starts[1:], len(index.points))
-    polylines = np.zeros((len(chosen), p, 2))
-    valid = np.zeros((len(chosen), p), dtype=bool)
-    for row, e in enumerate(chosen):
-        inside = np.nonzero(d[index.starts[e] : ends[e]] <= config.map_radius)[0]
-        segment = local[index.starts[e] + inside[0] : index.starts[e] + inside[-1] + 1]
-        polylines[row] = resample(segment, p)
-        valid[row] = True if len(segment) > 1 else np.arange(p) == 0
+    if len(chosen) == 0:
+        return np.zeros((0, p, 2)), np.zeros((0, p), dtype=bool), np.zeros(0, dtype=np.int64)
+    k = np.arange(len(d))
+    inside = d <= config.map_radius
+    first = np.minimum.reduceat(np.where(inside, k, len(d)), index.starts)[chosen]
+    last = np.maximum.reduceat(np.where(inside, k, -1), index.starts)[chosen]
+    # Query arc lengths along each cropped stretch; locate them on the flat, per-element arc axis.
+    frac = np.linspace(0.0, 1.0, p)
+    q = index.arc[first, None] + frac[None, :] * (index.arc[last] - index.arc[first])[:, None]
+    offset = index.arc.max() + 1.0  # elements one after another on one increasing key
+    key = index.arc + index.element * offset
+    seg = np.searchsorted(key, q + (chosen * offset)[:, None], side="right") - 1
+    seg = np.clip(seg, first[:, None], np.maximum(last - 1, first)[:, None])
+    nxt = np.minimum(seg + 1, last[:, None])
+    span = index.arc[nxt] - index.arc[seg]
+    t = np.divide(q - index.arc[seg], span, out=np.zeros_like(q), where=span > 1e-12)
+    polylines = local[seg] + (local[nxt] - local[seg]) * t[..., None]
+    valid = np.ones((len(chosen), p), dtype=bool)
+    valid[last == first, 1:] = False  # a single point (a stop sign) is one valid point
     return polylines, valid, index.types[chosen]
