@@ -7,6 +7,8 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+import numpy as np
+
 COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {}
 
 
@@ -49,6 +51,42 @@ def data_cache(args: argparse.Namespace) -> int:
     return 0
 
 
+@command("perception render")
+def perception_render(args: argparse.Namespace) -> int:
+    import cv2
+
+    from boxplan.perception import default_mosaic, draw_boxes, draw_grid
+    from boxplan.scene.cache import write_bytes_atomic
+    from boxplan.scene.image_boxes import image_box_features
+    from boxplan.scene.readers import read_scenarios
+    from boxplan.scene.samples import SampleConfig, build_sample
+
+    scenarios = read_scenarios(args.scenario)
+    if args.scenario_id:
+        scenarios = [s for s in scenarios if s.scenario_id == args.scenario_id]
+        if not scenarios:
+            raise ValueError(f"{args.scenario}: no scenario with id {args.scenario_id!r}")
+    scenario = scenarios[0]
+    index = scenario.index_at(scenario.timestamps[0] + args.t0)
+    if not scenario.ego_valid[index]:
+        raise ValueError(f"{args.scenario}: the ego is not valid at t0 = {args.t0} s")
+    sample = build_sample(scenario, index, SampleConfig(agent_radius=args.radius, max_agents=256))
+    features, visible = image_box_features(sample)
+    mosaic = default_mosaic()
+    image = draw_grid(mosaic.blank(), mosaic)
+    ids = np.arange(len(sample.agent_ids))[:, None].repeat(features.shape[1], axis=1)
+    image = draw_boxes(image, features[:, -1], visible[:, -1], ids[:, -1])
+    ok, png = cv2.imencode(".png", image)
+    if not ok:
+        raise OSError(f"could not encode {args.out}")
+    write_bytes_atomic(Path(args.out), png.tobytes())
+    print(
+        f"{args.out}: {scenario.scenario_id} at t0 = {sample.t0 - scenario.timestamps[0]:.1f} s, "
+        f"{int(visible[:, -1].sum())} of {len(sample.agent_ids)} agents within {args.radius:.0f} m visible"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="boxplan", description=__doc__)
     parser.add_argument("--version", action="store_true", help="print the version and exit")
@@ -64,6 +102,15 @@ def build_parser() -> argparse.ArgumentParser:
     cache.add_argument("--stride", type=int, help="steps between sliding-window t0s")
     cache.add_argument("--shard-size", type=int, default=512)
     cache.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    perception = sub.add_parser("perception", help="the 8-camera mosaic and its 2D boxes")
+    perception_sub = perception.add_subparsers(dest="perception_command", required=True)
+    render = perception_sub.add_parser("render", help="draw the projected boxes on the blank mosaic")
+    render.add_argument("--scenario", required=True, help="a log file or folder (its first scenario is used)")
+    render.add_argument("--scenario-id", help="which scenario of the file or folder")
+    render.add_argument("--t0", type=float, required=True, help="seconds from the scenario's start")
+    render.add_argument("--out", required=True, type=Path, help="PNG to write")
+    render.add_argument("--radius", type=float, default=80.0, help="agents within this many metres")
     return parser
 
 
@@ -78,7 +125,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
-    name = " ".join(x for x in (args.command, getattr(args, "data_command", None)) if x)
+    sub_command = getattr(args, f"{args.command}_command", None)
+    name = " ".join(x for x in (args.command, sub_command) if x)
     try:
         return COMMANDS[name](args)
     except (ValueError, FileNotFoundError, OSError) as e:

@@ -3,7 +3,14 @@ import pytest
 import torch
 
 from boxplan.scene.features import FeatureConfig, collate
-from boxplan.scene.samples import SampleConfig, build_sample, densify, iter_samples, resample, valid_t0_indices
+from boxplan.scene.samples import (
+    SampleConfig,
+    build_sample,
+    densify,
+    iter_samples,
+    resample,
+    valid_t0_indices,
+)
 from boxplan.scene.scenario import MapType
 from tests.conftest import straight_scenario
 
@@ -111,7 +118,7 @@ def test_wrong_step_size_is_refused():
         build_sample(s, 20)
 
 
-def test_image_boxes_until_perception_says_so_or_works():
+def test_agent_repr_is_checked():
     config = FeatureConfig(agent_repr="image_boxes")
     assert config.agent_features == 5
     with pytest.raises(ValueError, match="agent_repr"):

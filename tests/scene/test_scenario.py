@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from boxplan.scene.batch import Batch
-from boxplan.scene.frames import ego_from_world, transform_poses, wrap_angle, world_from_pose
+from boxplan.scene.frames import ego_from_world, transform_poses, world_from_pose, wrap_angle
 from boxplan.scene.scenario import ScenarioError
 from tests.conftest import straight_scenario
 

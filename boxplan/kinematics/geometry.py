@@ -1,0 +1,94 @@
+"""Small pose helpers shared by the kinematics modules: angle wrapping and the centre/rear-axle shift.
+
+Every formula is written once in torch; numpy callers pass arrays and get arrays back (zero-copy
+through `torch.from_numpy` on CPU).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TypeVar, cast, overload
+
+import numpy as np
+import torch
+
+from boxplan.kinematics.params import VehicleParams
+
+ArrayT = TypeVar("ArrayT", np.ndarray, torch.Tensor)
+
+
+def as_tensor(x: np.ndarray | torch.Tensor, name: str) -> tuple[torch.Tensor, bool]:
+    """Return (`x` as a floating torch tensor, whether it came in as numpy).
+
+    Integer numpy input is promoted to float64; float numpy arrays are shared, not copied.
+    """
+    if isinstance(x, torch.Tensor):
+        if not x.is_floating_point():
+            x = x.to(torch.get_default_dtype())
+        return x, False
+    if isinstance(x, np.ndarray):
+        if not np.issubdtype(x.dtype, np.floating):
+            x = x.astype(np.float64)
+        if not x.flags.c_contiguous:  # e.g. negative strides, which torch.from_numpy refuses
+            x = np.ascontiguousarray(x)
+        return torch.from_numpy(x), True
+    raise TypeError(f"{name} must be a numpy array or a torch tensor, got {type(x).__name__}")
+
+
+def to_numpy(x: torch.Tensor) -> np.ndarray:
+    """Detach a torch result and hand it back as numpy (the inverse of `as_tensor` for numpy callers)."""
+    return x.detach().cpu().numpy()
+
+
+def _wrap_torch(angle: torch.Tensor) -> torch.Tensor:
+    wrapped = torch.remainder(angle + math.pi, 2.0 * math.pi) - math.pi  # [-pi, pi)
+    return torch.where(wrapped <= -math.pi, wrapped + 2.0 * math.pi, wrapped)
+
+
+@overload
+def wrap_angle(angle: torch.Tensor) -> torch.Tensor: ...
+@overload
+def wrap_angle(angle: np.ndarray | float) -> np.ndarray: ...
+def wrap_angle(angle: np.ndarray | torch.Tensor | float) -> np.ndarray | torch.Tensor:
+    """Wrap angles to (-pi, pi]; gradient 1 everywhere except on the cut itself.
+
+    angle: any shape, torch or numpy (a Python float comes back as a 0-d numpy array).
+    """
+    if isinstance(angle, torch.Tensor):
+        return _wrap_torch(angle)
+    t, _ = as_tensor(np.asarray(angle, dtype=np.float64), "angle")
+    return to_numpy(_wrap_torch(t))
+
+
+def _check_poses(poses: torch.Tensor, name: str) -> None:
+    if poses.ndim < 1 or poses.shape[-1] != 3:
+        raise ValueError(f"{name} must have shape [..., 3] (x, y, yaw), got {tuple(poses.shape)}")
+
+
+def _shift_along_heading(poses: ArrayT, distance: float, name: str) -> ArrayT:
+    """Move (x, y) by `distance` along each pose's heading; yaw unchanged.  [..., 3] -> [..., 3]."""
+    t, was_numpy = as_tensor(poses, name)
+    _check_poses(t, name)
+    yaw = t[..., 2]
+    out = torch.stack(
+        (t[..., 0] + distance * torch.cos(yaw), t[..., 1] + distance * torch.sin(yaw), yaw), dim=-1
+    )
+    return cast(ArrayT, to_numpy(out) if was_numpy else out)
+
+
+def rear_axle_from_center(poses: ArrayT, params: VehicleParams | None = None) -> ArrayT:
+    """Rear-axle poses from geometric-centre poses: shift back by `params.rear_axle_to_center`.
+
+    poses: [..., 3] (x, y, yaw), torch or numpy (numpy in -> numpy out).
+    """
+    params = params or VehicleParams()
+    return _shift_along_heading(poses, -params.rear_axle_to_center, "poses")
+
+
+def center_from_rear_axle(poses: ArrayT, params: VehicleParams | None = None) -> ArrayT:
+    """Geometric-centre poses from rear-axle poses: shift forward by `params.rear_axle_to_center`.
+
+    poses: [..., 3] (x, y, yaw), torch or numpy (numpy in -> numpy out).
+    """
+    params = params or VehicleParams()
+    return _shift_along_heading(poses, params.rear_axle_to_center, "poses")

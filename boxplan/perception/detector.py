@@ -1,0 +1,150 @@
+"""YOLOv8 from an ONNX file through OpenCV's DNN module: letterbox, decode, class-wise NMS.
+
+The weights are the user's file (e.g. a YOLOv8 trained on nuImages' 10 classes and exported with
+`yolo export format=onnx`); nothing is downloaded. YOLOv8's detection head gives one output
+[1, 4 + C, N]: for each of N anchors, the box centre, width and height (cx, cy, w, h) in the network's
+input pixels followed by C class scores (already sigmoid-activated, no objectness). Decoding takes each
+anchor's best class, keeps scores >= conf_threshold, undoes the letterbox and runs NMS per class
+(cv2.dnn.NMSBoxesBatched).
+
+Images are OpenCV's BGR uint8; the network is fed RGB in [0, 1], NCHW, as ultralytics trains it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from boxplan.perception.classes import NUM_CLASSES
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """input_size: network input (width, height). class_map: model output class index -> DetClass id
+    (default: the model was trained with DetClass's order)."""
+
+    input_size: tuple[int, int] = (640, 640)
+    conf_threshold: float = 0.25
+    nms_iou: float = 0.45
+    max_detections: int = 300
+    pad_value: int = 114
+    swap_rb: bool = True
+    class_map: tuple[int, ...] = tuple(range(NUM_CLASSES))
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.conf_threshold <= 1.0 or not 0.0 < self.nms_iou <= 1.0:
+            raise ValueError(f"DetectorConfig: conf_threshold in [0, 1] and nms_iou in (0, 1] expected, got {self.conf_threshold}, {self.nms_iou}")
+        if any(c < 0 or c >= NUM_CLASSES for c in self.class_map):
+            raise ValueError(f"DetectorConfig.class_map entries must be DetClass ids in [0, {NUM_CLASSES}), got {self.class_map}")
+
+
+@dataclass(frozen=True)
+class Letterbox:
+    """How an image was fitted into the network input: input = image * scale + (pad_x, pad_y)."""
+
+    scale: float
+    pad_x: int
+    pad_y: int
+    image_size: tuple[int, int]
+    """(width, height) of the original image."""
+
+
+@dataclass(frozen=True)
+class Detections:
+    """boxes [D, 4] float32 (x_tl, y_tl, w, h) in image pixels; scores [D] float32; classes [D] int64
+    DetClass ids; sorted by score, highest first."""
+
+    boxes: np.ndarray
+    scores: np.ndarray
+    classes: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.scores.shape[0])
+
+
+def letterbox(image: np.ndarray, size: tuple[int, int], pad_value: int = 114) -> tuple[np.ndarray, Letterbox]:
+    """Resize `image` [H, W, 3] keeping its aspect ratio and pad it, centred, to size (width, height)."""
+    h, w = image.shape[:2]
+    sw, sh = size
+    scale = min(sw / w, sh / h)
+    nw, nh = max(1, round(w * scale)), max(1, round(h * scale))
+    pad_x, pad_y = (sw - nw) // 2, (sh - nh) // 2
+    out = np.full((sh, sw, 3), pad_value, dtype=np.uint8)
+    resized = image if (nw, nh) == (w, h) else cv2.resize(image, (nw, nh), interpolation=cv2.INTER_LINEAR)
+    out[pad_y : pad_y + nh, pad_x : pad_x + nw] = resized
+    return out, Letterbox(scale=scale, pad_x=pad_x, pad_y=pad_y, image_size=(w, h))
+
+
+def decode_yolov8(output: np.ndarray, lb: Letterbox, config: DetectorConfig | None = None) -> Detections:
+    """Decode YOLOv8's raw output into image-space detections.
+
+    output: [1, 4 + C, N] or [4 + C, N] float (cx, cy, w, h in input pixels, then C class scores).
+    lb: the letterbox the input was made with. C must equal len(config.class_map).
+    """
+    config = config or DetectorConfig()
+    out = np.asarray(output, dtype=np.float32)
+    if out.ndim == 3 and out.shape[0] == 1:
+        out = out[0]
+    n_cls = len(config.class_map)
+    if out.ndim != 2 or out.shape[0] != 4 + n_cls:
+        raise ValueError(f"decode_yolov8: output must be [1, {4 + n_cls}, N] (4 box numbers + {n_cls} classes), got {list(np.shape(output))}")
+    pred = out.T  # [N, 4 + C]
+    cls_idx = pred[:, 4:].argmax(axis=1)
+    score = pred[np.arange(pred.shape[0]), 4 + cls_idx]
+    keep = score >= config.conf_threshold
+    pred, cls_idx, score = pred[keep], cls_idx[keep], score[keep]
+    # Centre boxes in input pixels -> top-left boxes in image pixels, clipped to the image.
+    w_img, h_img = lb.image_size
+    x0 = np.clip((pred[:, 0] - 0.5 * pred[:, 2] - lb.pad_x) / lb.scale, 0, w_img)
+    y0 = np.clip((pred[:, 1] - 0.5 * pred[:, 3] - lb.pad_y) / lb.scale, 0, h_img)
+    x1 = np.clip((pred[:, 0] + 0.5 * pred[:, 2] - lb.pad_x) / lb.scale, 0, w_img)
+    y1 = np.clip((pred[:, 1] + 0.5 * pred[:, 3] - lb.pad_y) / lb.scale, 0, h_img)
+    boxes = np.stack([x0, y0, x1 - x0, y1 - y0], axis=1).astype(np.float32)
+    classes = np.asarray(config.class_map, dtype=np.int64)[cls_idx]
+    if score.size:
+        idx = np.asarray(
+            cv2.dnn.NMSBoxesBatched(
+                boxes.tolist(), score.tolist(), classes.astype(np.int32).tolist(), config.conf_threshold, config.nms_iou
+            ),
+            dtype=np.int64,
+        ).reshape(-1)
+    else:
+        idx = np.zeros(0, dtype=np.int64)
+    idx = idx[np.argsort(-score[idx], kind="stable")][: config.max_detections]
+    return Detections(boxes=boxes[idx], scores=score[idx].astype(np.float32), classes=classes[idx])
+
+
+class YoloV8Detector:
+    """A YOLOv8 ONNX model run by cv2.dnn. `detector(image_bgr)` -> Detections in image pixels."""
+
+    def __init__(self, onnx_path: str | Path, config: DetectorConfig | None = None) -> None:
+        path = Path(onnx_path)
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"YOLOv8 ONNX weights not found at {path}: pass your own exported model "
+                "(e.g. `yolo export model=best.pt format=onnx`); boxplan downloads nothing"
+            )
+        self.config = config or DetectorConfig()
+        self.net = cv2.dnn.readNetFromONNX(str(path))
+
+    def preprocess(self, image: np.ndarray) -> tuple[np.ndarray, Letterbox]:
+        """[H, W, 3] uint8 BGR -> ([1, 3, h_in, w_in] float32 blob, letterbox)."""
+        image = np.asarray(image)
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise ValueError(f"YoloV8Detector: image must be [H, W, 3] uint8 (BGR), got {list(image.shape)} {image.dtype}")
+        boxed, lb = letterbox(image, self.config.input_size, self.config.pad_value)
+        blob = cv2.dnn.blobFromImage(boxed, scalefactor=1.0 / 255.0, swapRB=self.config.swap_rb)
+        return blob, lb
+
+    def raw(self, image: np.ndarray) -> tuple[np.ndarray, Letterbox]:
+        """The network's raw output [1, 4 + C, N] for `image`, and the letterbox used."""
+        blob, lb = self.preprocess(image)
+        self.net.setInput(blob)
+        return np.asarray(self.net.forward()), lb
+
+    def __call__(self, image: np.ndarray) -> Detections:
+        out, lb = self.raw(image)
+        return decode_yolov8(out, lb, self.config)
