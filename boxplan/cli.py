@@ -51,6 +51,49 @@ def data_cache(args: argparse.Namespace) -> int:
     return 0
 
 
+@command("train")
+def train_command(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from boxplan.model import TrainConfig, describe, train
+    from boxplan.model.network import PlannerNet
+    from boxplan.scene.cache import FeatureCache
+
+    config = TrainConfig.from_toml(args.config) if args.config else TrainConfig()
+    cache = FeatureCache(args.data)
+    features = cache.config
+    model = replace(config.model, agent_features=features.agent_features, agent_repr=features.agent_repr)
+    config = replace(config, model=model)
+    if args.epochs:
+        config = replace(config, epochs=args.epochs)
+    print(describe(PlannerNet(config.model)))
+    print(f"data: {args.data} ({len(cache)} samples, agents as {features.agent_repr})")
+    result = train(config, cache, args.out, resume=args.resume, progress=not args.quiet, features=features.to_dict())
+    last = result.history[-1] if result.history else {}
+    print(f"checkpoint: {result.checkpoint}")
+    if last:
+        print("last epoch: " + ", ".join(f"{k} {v:.4g}" for k, v in last.items() if isinstance(v, float)))
+    return 0
+
+
+@command("simulate")
+def simulate_command(args: argparse.Namespace) -> int:
+    from boxplan.eval.runner import PolicySpec, run_simulations
+    from boxplan.eval.simulate import SimConfig
+
+    spec = PolicySpec(args.planner, refine=not args.no_refine)
+    if spec.is_planner and not Path(args.planner).exists():
+        raise FileNotFoundError(f"--planner {args.planner}: no such checkpoint (or use expert, constant-velocity, idm)")
+    config = SimConfig(duration_s=args.duration, reactive=args.reactive)
+    rows, summary = run_simulations(spec, args.scenarios, args.out, config, progress=not args.quiet)
+    print(f"simulate: {summary['policy']} on {args.scenarios}: {summary['ok']} ok, {summary['failed']} failed")
+    for key, value in summary.items():
+        if isinstance(value, float):
+            print(f"  {key:<34}{value:8.3f}")
+    print(f"results: {Path(args.out) / 'results.csv'}")
+    return 0 if summary["ok"] else 1
+
+
 @command("perception render")
 def perception_render(args: argparse.Namespace) -> int:
     import cv2
@@ -102,6 +145,23 @@ def build_parser() -> argparse.ArgumentParser:
     cache.add_argument("--stride", type=int, help="steps between sliding-window t0s")
     cache.add_argument("--shard-size", type=int, default=512)
     cache.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    tr = sub.add_parser("train", help="train the planner network on a feature cache")
+    tr.add_argument("--config", type=Path, help="TOML with [model], [train] and [loss] tables")
+    tr.add_argument("--data", required=True, type=Path, help="a feature cache (boxplan data cache)")
+    tr.add_argument("--out", required=True, type=Path, help="the run folder (checkpoints, history)")
+    tr.add_argument("--resume", action="store_true", help="continue from the run folder's last checkpoint")
+    tr.add_argument("--epochs", type=int, help="override [train] epochs")
+    tr.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    sim = sub.add_parser("simulate", help="closed-loop runs: log replay or highway-env")
+    sim.add_argument("--planner", required=True, help="a checkpoint, or expert | constant-velocity | idm")
+    sim.add_argument("--no-refine", action="store_true", help="drive the raw network plan (no QP)")
+    sim.add_argument("--scenarios", required=True, help="a log file or folder, or highway-env:<env>:<episodes>")
+    sim.add_argument("--out", required=True, type=Path, help="folder for results.csv / results.json")
+    sim.add_argument("--duration", type=float, default=15.0, help="simulated seconds per scenario")
+    sim.add_argument("--reactive", action="store_true", help="IDM agents along their logged paths")
+    sim.add_argument("--quiet", action="store_true", help="no progress bar")
 
     perception = sub.add_parser("perception", help="the 8-camera mosaic and its 2D boxes")
     perception_sub = perception.add_subparsers(dest="perception_command", required=True)

@@ -1,0 +1,189 @@
+"""Closed-loop log replay (nuPlan's non-reactive setting, optionally reactive).
+
+Every 0.1 s the policy plans from the simulated past; the plan (ego-frame centre poses) goes to the rear
+axle, the LQR tracker turns it into (acceleration, steering rate), and the kinematic bicycle model with
+nuPlan's actuator lags moves the ego one step. Agents are replayed from the log, or, in the reactive
+setting, vehicles follow their logged paths at IDM speeds.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from boxplan.eval.policies import IDMParams, Policy, idm_accel
+from boxplan.kinematics import VehicleParams, center_from_rear_axle, rear_axle_from_center
+from boxplan.kinematics.bicycle import step as bicycle_step
+from boxplan.kinematics.control import LQRTracker
+from boxplan.scene.frames import transform_poses, world_from_pose
+from boxplan.scene.scenario import STATIC_AGENT_TYPES, AgentType, Scenario, ScenarioError
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    duration_s: float = 15.0
+    """Simulated time (shorter when the log ends first)."""
+    start_s: float = 2.0
+    """When the ego takes over: the history before it is the log's."""
+    dt: float = 0.1
+    reactive: bool = False
+    tracker: str = "lqr"
+    """'lqr' (two-stage controller) or 'perfect' (the ego moves to the plan's first pose)."""
+    lags: bool = True
+
+
+@dataclass
+class Rollout:
+    """A closed-loop run. ego: [S, 5] (x, y, yaw, vx, vy) centre in the world at each simulated step,
+    steps: [S] indices into the log, plans: [S, T, 3] world-frame plans tracked, raw: [S, T, 3]."""
+
+    scenario_id: str
+    policy: str
+    steps: np.ndarray
+    ego: np.ndarray
+    plans: np.ndarray
+    raw: np.ndarray
+    statuses: list[str]
+    plan_seconds: np.ndarray
+    scene: Scenario
+    wall_seconds: float
+
+
+def simulate(log: Scenario, policy: Policy, config: SimConfig = SimConfig(), params: VehicleParams = VehicleParams()) -> Rollout:
+    """Run `policy` closed loop on `log` from `config.start_s` for `config.duration_s`."""
+    start = log.index_at(log.timestamps[0] + config.start_s)
+    stop = min(log.num_steps - 1, start + int(round(config.duration_s / config.dt)))
+    if stop <= start or not log.ego_valid[start]:
+        raise ScenarioError(f"scenario {log.scenario_id!r}: too short for closed loop from {config.start_s} s")
+    wall = time.perf_counter()
+    ego = _filled_ego(log)
+    valid = log.ego_valid.copy()
+    valid[start + 1 :] = False
+    scene = replace(log, ego=ego, ego_valid=valid)
+    agents = _ReactiveAgents(log, start) if config.reactive else None
+    tracker = LQRTracker(params, config.dt)
+    state = _initial_state(log, start, params)
+    plans, raws, statuses, seconds = [], [], [], []
+    for k in range(start, stop):
+        out = policy.plan(scene, k)
+        world_from_ego = world_from_pose(*ego[k, :3])
+        plan_world = transform_poses(world_from_ego, out.trajectory)
+        plans.append(plan_world)
+        raws.append(transform_poses(world_from_ego, out.raw))
+        statuses.append(out.status)
+        seconds.append(out.seconds)
+        state = _advance(state, plan_world, tracker, config, params)
+        centre = center_from_rear_axle(state[None, :3], params)[0]
+        ego[k + 1] = [centre[0], centre[1], centre[2], state[3] * math.cos(centre[2]), state[3] * math.sin(centre[2])]
+        valid = scene.ego_valid.copy()
+        valid[k + 1] = True
+        new_agents, new_valid = scene.agents, scene.agents_valid
+        if agents is not None:
+            new_agents, new_valid = agents.step(k, ego[k + 1], config.dt)
+        scene = replace(scene, ego=ego.copy(), ego_valid=valid, agents=new_agents, agents_valid=new_valid)
+    steps = np.arange(start, stop + 1)
+    return Rollout(
+        scenario_id=log.scenario_id,
+        policy=policy.name,
+        steps=steps,
+        ego=ego[steps],
+        plans=np.stack(plans),
+        raw=np.stack(raws),
+        statuses=statuses,
+        plan_seconds=np.array(seconds),
+        scene=scene,
+        wall_seconds=time.perf_counter() - wall,
+    )
+
+
+def _filled_ego(log: Scenario) -> np.ndarray:
+    ego = log.ego.copy()
+    ego[~log.ego_valid] = 0.0
+    return ego
+
+
+def _initial_state(log: Scenario, k: int, params: VehicleParams) -> np.ndarray:
+    """Rear-axle bicycle state (x, y, yaw, speed, steering, accel) from the log at step k."""
+    rear = rear_axle_from_center(log.ego[max(k - 1, 0) : k + 2, :3], params)
+    speed = float(np.hypot(*log.ego[k, 3:5]))
+    yaw_rate = 0.0
+    if len(rear) == 3:
+        dyaw = math.remainder(rear[2, 2] - rear[0, 2], 2 * math.pi)
+        yaw_rate = dyaw / (2 * log.dt)
+    steering = math.atan(params.wheelbase * yaw_rate / speed) if speed > 0.5 else 0.0
+    current = rear_axle_from_center(log.ego[k : k + 1, :3], params)[0]
+    return np.array([current[0], current[1], current[2], speed, steering, 0.0])
+
+
+def _advance(state: np.ndarray, plan_world: np.ndarray, tracker: LQRTracker, config: SimConfig, params: VehicleParams) -> np.ndarray:
+    """The bicycle state one step later, tracking `plan_world` [T, 3] (centre poses from the next step)."""
+    reference = rear_axle_from_center(plan_world, params)
+    if config.tracker == "perfect":
+        nxt = reference[0]
+        speed = math.hypot(nxt[0] - state[0], nxt[1] - state[1]) / config.dt
+        return np.array([nxt[0], nxt[1], nxt[2], speed, state[4], (speed - state[3]) / config.dt])
+    reference = np.vstack([state[None, :3], reference])
+    control = tracker.control(state, reference)
+    return bicycle_step(state, control, config.dt, params, lags=config.lags)
+
+
+class _ReactiveAgents:
+    """Vehicles follow their logged paths at IDM speeds (ego and other vehicles ahead as leaders);
+    everything else is replayed from the log."""
+
+    def __init__(self, log: Scenario, start: int, params: IDMParams = IDMParams()):
+        self.log, self.params = log, params
+        self.agents = log.agents.copy()
+        self.valid = log.agents_valid.copy()
+        vehicle_types = {AgentType.CAR, AgentType.TRUCK, AgentType.BUS, AgentType.TRAILER, AgentType.CONSTRUCTION_VEHICLE}
+        self.reactive = np.array([t in vehicle_types for t in log.agents_type]) & log.agents_valid[:, start]
+        self.reactive &= np.array([t not in STATIC_AGENT_TYPES for t in log.agents_type])
+        self.paths = [self._path(i) for i in range(log.num_agents)]
+        self.s = np.zeros(log.num_agents)
+        self.v = np.hypot(log.agents[:, start, 3], log.agents[:, start, 4])
+        for i in np.nonzero(self.reactive)[0]:
+            self.s[i] = self._station(i, log.agents[i, start, :2])
+
+    def _path(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        pts = self.log.agents[i, self.log.agents_valid[i], :2]
+        if len(pts) < 2:
+            return pts, np.zeros(len(pts))
+        keep = np.concatenate([[True], np.hypot(*np.diff(pts, axis=0).T) > 0.05])
+        pts = pts[keep]
+        return pts, np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
+
+    def _station(self, i: int, xy: np.ndarray) -> float:
+        pts, s = self.paths[i]
+        return float(s[np.argmin(np.hypot(*(pts - xy).T))]) if len(pts) else 0.0
+
+    def step(self, k: int, ego: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        idx = np.nonzero(self.reactive)[0]
+        if len(idx) == 0:
+            return self.agents, self.valid
+        pos = self.agents[idx, k, :2]
+        heading = np.stack([np.cos(self.agents[idx, k, 2]), np.sin(self.agents[idx, k, 2])], -1)
+        others = np.vstack([pos, ego[None, :2]])
+        other_v = np.concatenate([self.v[idx], [math.hypot(ego[3], ego[4])]])
+        rel = others[None, :, :] - pos[:, None, :]
+        ahead = np.einsum("nmk,nk->nm", rel, heading)
+        lateral = np.abs(rel[..., 0] * heading[:, None, 1] - rel[..., 1] * heading[:, None, 0])
+        in_lane = (ahead > 0.1) & (lateral < 1.75)
+        gap = np.where(in_lane, ahead - 5.0, np.inf).min(axis=1)
+        lead = np.where(in_lane, ahead, np.inf).argmin(axis=1)
+        a = idm_accel(self.v[idx], gap, other_v[lead], self.params)
+        self.v[idx] = np.maximum(0.0, self.v[idx] + a * dt)
+        self.s[idx] += self.v[idx] * dt
+        for i in idx:
+            pts, s = self.paths[i]
+            if len(pts) < 2:
+                continue
+            x = np.interp(self.s[i], s, pts[:, 0])
+            y = np.interp(self.s[i], s, pts[:, 1])
+            seg = min(np.searchsorted(s, self.s[i]), len(s) - 1)
+            yaw = math.atan2(pts[seg, 1] - pts[seg - 1, 1], pts[seg, 0] - pts[seg - 1, 0]) if seg > 0 else self.agents[i, k, 2]
+            self.agents[i, k + 1] = [x, y, yaw, self.v[i] * math.cos(yaw), self.v[i] * math.sin(yaw)]
+            self.valid[i, k + 1] = True
+        return self.agents, self.valid

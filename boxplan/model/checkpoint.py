@@ -1,0 +1,180 @@
+"""Checkpoints: written atomically, read with torch.load(weights_only=True) only.
+
+A checkpoint is a dict of tensors and plain containers (dict, list, tuple, str, int, float, bool, None):
+
+    format        "boxplan-checkpoint"      format_version  1
+    version       boxplan.__version__ that wrote it
+    config        {"model": ModelConfig.to_dict(), and for training runs "train": {...}, "loss": {...}}
+    model_state   the network's state_dict
+    epoch         epochs completed (0 for a bare model)
+    metrics       {name: float} of the last epoch
+    history       [{...}, ...] one record per epoch (training runs)
+    optimizer_state, scheduler_state   present for training runs (resume)
+
+Nothing in it is unpickled as an arbitrary object, so loading a checkpoint from elsewhere cannot run
+code; a file that holds anything else is refused.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import tempfile
+import warnings
+from pathlib import Path
+from typing import Any
+
+import torch
+
+import boxplan
+from boxplan.model.config import ModelConfig
+from boxplan.model.network import PlannerNet
+
+FORMAT = "boxplan-checkpoint"
+FORMAT_VERSION = 1
+REQUIRED_KEYS = ("format", "format_version", "version", "config", "model_state", "epoch")
+_PLAIN = (str, int, float, bool, type(None))
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is missing, unreadable, refused (not weights-only) or does not fit the model."""
+
+
+def _check_plain(value: Any, where: str) -> None:
+    """Raise TypeError naming the key when `value` holds anything weights_only loading would refuse."""
+    if isinstance(value, _PLAIN) or isinstance(value, torch.Tensor):
+        return
+    if isinstance(value, dict):
+        for k, v in value.items():
+            if not isinstance(k, (str, int)):
+                raise TypeError(f"{where}: key {k!r} must be a str or int")
+            _check_plain(v, f"{where}.{k}")
+        return
+    if isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            _check_plain(v, f"{where}[{i}]")
+        return
+    raise TypeError(f"{where}: {type(value).__name__} is not a plain type (str, int, float, bool, None, tensor, "
+                    "dict, list, tuple); checkpoints are loaded with weights_only=True")
+
+
+def config_dict(config: Any, model: PlannerNet) -> dict[str, Any]:
+    """The checkpoint's `config`: from a TrainConfig or ModelConfig (anything with to_dict) or a dict;
+    None takes the model's own config. Its "model" entry must describe `model`."""
+    if config is None:
+        config = model.config
+    if isinstance(config, ModelConfig):
+        out: dict[str, Any] = {"model": config.to_dict()}
+    elif hasattr(config, "to_dict"):
+        out = dict(config.to_dict())
+    elif isinstance(config, dict):
+        out = dict(config)
+    else:
+        raise TypeError(f"config must be a ModelConfig, TrainConfig, dict or None, got {type(config).__name__}")
+    out.setdefault("model", model.config.to_dict())
+    if ModelConfig.from_dict(out["model"]) != model.config:
+        raise ValueError("config['model'] does not describe the model being saved")
+    return out
+
+
+def write_atomic(path: Path, obj: Any) -> None:
+    """torch.save `obj` to a temporary file beside `path`, flush it to disk, then os.replace."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def save_checkpoint(
+    path: str | Path,
+    model: PlannerNet,
+    config: Any = None,
+    *,
+    epoch: int = 0,
+    metrics: dict[str, float] | None = None,
+    history: list[dict[str, Any]] | None = None,
+    optimizer: torch.optim.Optimizer | None = None,
+    scheduler: Any = None,
+) -> Path:
+    """Write a checkpoint of `model` (and, for training runs, its optimizer and scheduler) atomically.
+
+    config: TrainConfig, ModelConfig, a dict with at least "model", or None (the model's config).
+    Raises TypeError naming the field when anything in it is not a plain type.
+    """
+    model = getattr(model, "module", model)  # unwrap DistributedDataParallel
+    state: dict[str, Any] = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "version": boxplan.__version__,
+        "config": config_dict(config, model),
+        "model_state": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "epoch": int(epoch),
+        "metrics": {k: float(v) for k, v in (metrics or {}).items()},
+        "history": list(history or []),
+    }
+    if optimizer is not None:
+        state["optimizer_state"] = optimizer.state_dict()
+    if scheduler is not None:
+        state["scheduler_state"] = scheduler.state_dict()
+    for key in ("config", "metrics", "history", "optimizer_state", "scheduler_state"):
+        if key in state:
+            _check_plain(state[key], key)
+    path = Path(path)
+    write_atomic(path, state)
+    return path
+
+
+def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """The checkpoint dict, loaded with weights_only=True; CheckpointError when it is refused."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as e:
+        raise CheckpointError(
+            f"{path}: refused: it holds objects other than tensors and plain containers "
+            f"(checkpoints are loaded with weights_only=True): {e}"
+        ) from e
+    except (RuntimeError, EOFError, OSError) as e:
+        raise CheckpointError(f"{path}: unreadable checkpoint ({e})") from e
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not a boxplan checkpoint (no format={FORMAT!r})")
+    missing = [k for k in REQUIRED_KEYS if k not in state]
+    if missing:
+        raise CheckpointError(f"{path}: checkpoint lacks {missing}")
+    if state["format_version"] != FORMAT_VERSION:
+        raise CheckpointError(f"{path}: checkpoint format_version {state['format_version']}, expected {FORMAT_VERSION}")
+    if state["version"] != boxplan.__version__:
+        warnings.warn(
+            f"{path}: written by boxplan {state['version']}, loading with {boxplan.__version__}", stacklevel=2
+        )
+    return state
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> tuple[PlannerNet, dict[str, Any]]:
+    """Rebuild the network a checkpoint describes, with its weights, in eval mode.
+
+    Returns (model, config dict) where config["model"] is the ModelConfig as a dict (and, for training
+    runs, "train" and "loss" the rest of the TrainConfig).
+    """
+    state = read_checkpoint(path, map_location)
+    config = state["config"]
+    try:
+        model = PlannerNet(ModelConfig.from_dict(config["model"], where=f"{path} config.model"))
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{path}: bad model config in checkpoint ({e})") from e
+    try:
+        model.load_state_dict(state["model_state"])
+    except RuntimeError as e:
+        raise CheckpointError(f"{path}: weights do not fit the model config ({e})") from e
+    model.to(map_location).eval()
+    return model, config

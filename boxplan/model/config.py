@@ -1,0 +1,109 @@
+"""ModelConfig: the planner network's hyper-parameters, and the fixed scales of its inputs and outputs.
+
+Input scales are constants, not statistics of a data set, so a checkpoint needs nothing but its config
+to rebuild exactly the model that was trained:
+
+- positions (ego, agents, map points):  divided by POSITION_SCALE = 50 m
+- velocities (ego and `bev` agents):    divided by SPEED_SCALE = 10 m/s
+- agent length and width (`bev`):       divided by SIZE_SCALE = 5 m
+- mosaic box pixels (`image_boxes`):    divided by PIXEL_SCALE = 640 px (the paper's 640 x 640 mosaic)
+- cos / sin of yaw, unit tangents and one-hot types are used as they are.
+
+The network's raw outputs are multiplied by OUTPUT_SCALE = (50 m, 50 m, 1 rad) to give the plan.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+from boxplan.scene.features import AGENT_REPRS, BEV_FEATURES, IMAGE_BOX_FEATURES
+
+POSITION_SCALE = 50.0
+SPEED_SCALE = 10.0
+SIZE_SCALE = 5.0
+PIXEL_SCALE = 640.0
+OUTPUT_SCALE = (POSITION_SCALE, POSITION_SCALE, 1.0)
+
+# The `bev` agent features that are scaled (x, y, cos, sin, vx, vy, length, width); the type one-hot
+# that follows them is used as it is.
+BEV_SCALES = (POSITION_SCALE, POSITION_SCALE, 1.0, 1.0, SPEED_SCALE, SPEED_SCALE, SIZE_SCALE, SIZE_SCALE)
+# Ego history features (x, y, cos, sin, vx, vy) and map point features (x, y, tangent dx, dy).
+EGO_SCALES = (POSITION_SCALE, POSITION_SCALE, 1.0, 1.0, SPEED_SCALE, SPEED_SCALE)
+MAP_SCALES = (POSITION_SCALE, POSITION_SCALE, 1.0, 1.0)
+
+READOUTS = ("sum", "max", "mean")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Hyper-parameters of PlannerNet (defaults: the paper's network).
+
+    hidden:         width of the per-point features and of each element's descriptor (the paper: 256).
+    gnn_layers:     local GNN layers over each element's points (the paper: 3).
+    readout:        how each layer aggregates an element's valid points, and the element readout:
+                    `sum` (the paper), `max` (Urban Driver, VectorNet) or `mean`.
+    heads:          attention heads; must divide `context`.
+    context:        width of the attention output, the context vector (the paper: 128).
+    horizon:        T, planned steps (80 = 8 s at 0.1 s).
+    agent_repr:     `bev` or `image_boxes` (see boxplan.scene.features).
+    agent_features: Fa, the last axis of Batch.agents; must match `agent_repr`.
+    box_classes:    number of detector classes in `image_boxes` features (the paper's 10).
+    dropout:        dropout on the attention weights and in the head (0 = none, deterministic).
+    """
+
+    hidden: int = 256
+    gnn_layers: int = 3
+    readout: str = "sum"
+    heads: int = 8
+    context: int = 128
+    horizon: int = 80
+    agent_repr: str = "bev"
+    agent_features: int = BEV_FEATURES
+    box_classes: int = 10
+    dropout: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("hidden", "gnn_layers", "heads", "context", "horizon", "agent_features", "box_classes"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"ModelConfig.{name} must be a positive integer, got {value!r}")
+        if self.hidden % 2:
+            raise ValueError(f"ModelConfig.hidden must be even (node and aggregate halves), got {self.hidden}")
+        if self.readout not in READOUTS:
+            raise ValueError(f"ModelConfig.readout must be one of {READOUTS}, got {self.readout!r}")
+        if self.context % self.heads:
+            raise ValueError(
+                f"ModelConfig.heads ({self.heads}) must divide ModelConfig.context ({self.context})"
+            )
+        if self.agent_repr not in AGENT_REPRS:
+            raise ValueError(f"ModelConfig.agent_repr must be one of {AGENT_REPRS}, got {self.agent_repr!r}")
+        if self.agent_repr == "bev" and self.agent_features < len(BEV_SCALES):
+            raise ValueError(
+                f"ModelConfig.agent_features must be at least {len(BEV_SCALES)} for `bev` agents "
+                f"(x, y, cos, sin, vx, vy, length, width, type one-hot; {BEV_FEATURES} by default), "
+                f"got {self.agent_features}"
+            )
+        if self.agent_repr == "image_boxes" and self.agent_features != IMAGE_BOX_FEATURES:
+            raise ValueError(
+                f"ModelConfig.agent_features must be {IMAGE_BOX_FEATURES} for `image_boxes` agents "
+                f"(class, x_tl, y_tl, w, h), got {self.agent_features}"
+            )
+        if not 0.0 <= float(self.dropout) < 1.0:
+            raise ValueError(f"ModelConfig.dropout must be in [0, 1), got {self.dropout!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain types only (safe for torch.load(weights_only=True) and JSON)."""
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict[str, Any], where: str = "model config") -> ModelConfig:
+        """From `to_dict`'s layout; unknown keys are refused by name."""
+        known = {f.name for f in fields(ModelConfig)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"{where}: unknown field(s) {unknown}; known: {sorted(known)}")
+        d = dict(d)
+        if d.get("agent_repr") == "image_boxes" and "agent_features" not in d:
+            d["agent_features"] = IMAGE_BOX_FEATURES
+        return ModelConfig(**d)

@@ -1,0 +1,312 @@
+"""PlannerNet: the paper's element-GNN + ego-query attention planner on a Batch.
+
+Elements: the ego (its H history steps are one element of H points), every agent (H points) and every
+map element (P points). Data flow, with E = 1 + N + M elements and L = max(H, P) points per element:
+
+1. drop padding (`_compact`): valid elements of each kind are moved to the front in their original
+   order and the batch is cut to the largest valid count; trailing all-invalid points are cut. Every
+   later tensor then has the same shape and content whatever padding the Batch carried, so adding
+   padded points or elements leaves the output bit-for-bit unchanged (same shapes, same reduction
+   order), and invalid entries are replaced with `where` (never multiplied by zero), so NaN or huge
+   garbage there cannot leak.
+2. per-kind point encoder: fixed input scales (see config.py), Linear -> ReLU to `hidden`
+   ([B, K, L, F] -> [B, K, L, D]); one encoder per kind because feature sizes differ.
+3. all kinds as one padded tensor [B, E, L, .] plus a sinusoidal embedding of each point's index.
+4. local GNN, `gnn_layers` layers over each element's points (VectorNet's polyline subgraph; Urban
+   Driver's local subgraph is the same with a max readout). Each layer: node MLP (Linear -> LayerNorm
+   -> ReLU) to D/2; aggregate over the element's valid points with the readout; the next layer's input
+   is the node feature concatenated with its element's aggregate (D/2 + D/2 = D), projected by the
+   next node MLP. That projection is computed as W_node h_i + (W_agg a + b), the same linear map on the
+   concatenation, so the aggregate half costs one matmul per element, not per point; likewise the
+   first layer runs per kind before the kinds are joined (at width D/2), and the positional embedding
+   passes through it once per point index. The last layer's aggregate is the element readout, lifted
+   to a D-d descriptor by a linear map: [B, E, D].
+5. attention: the ego descriptor is the query; all valid element descriptors are values, and keys
+   after adding a type embedding (ego / agent type / map type); multi-head; context = LayerNorm(query
+   projection + attention output), [B, C].
+6. head: MLP to T x 3 (its last layer initialised to zero), scaled by OUTPUT_SCALE: the plan
+   [B, T, 3] (x, y, yaw) in the ego frame at t0.
+
+`forward` returns the plan only; losses live in boxplan.losses.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from boxplan.model.config import (
+    BEV_SCALES,
+    EGO_SCALES,
+    MAP_SCALES,
+    OUTPUT_SCALE,
+    PIXEL_SCALE,
+    ModelConfig,
+)
+from boxplan.scene.batch import EGO_FEATURES, MAP_FEATURES, Batch
+from boxplan.scene.scenario import NUM_AGENT_TYPES, NUM_MAP_TYPES
+
+# Type ids for the key embedding: 0 the ego, then the agent types, then the map types.
+AGENT_TYPE_OFFSET = 1
+MAP_TYPE_OFFSET = 1 + NUM_AGENT_TYPES
+NUM_ELEMENT_TYPES = 1 + NUM_AGENT_TYPES + NUM_MAP_TYPES
+
+
+class PointEncoder(nn.Module):
+    """Per-point input layer of one element kind: fixed scales, Linear, ReLU.
+
+    `scales` divides the leading features (the rest are used as they are). With `one_hot_classes` > 0
+    the first feature is a class index, replaced by its one-hot code before the linear layer.
+    """
+
+    def __init__(self, in_features: int, hidden: int, scales: tuple[float, ...], one_hot_classes: int = 0):
+        super().__init__()
+        inv = torch.ones(in_features)
+        inv[: len(scales)] = 1.0 / torch.tensor(scales)
+        self.register_buffer("inv_scale", inv, persistent=False)
+        self.one_hot_classes = one_hot_classes
+        width = in_features - 1 + one_hot_classes if one_hot_classes else in_features
+        self.linear = nn.Linear(width, hidden)
+
+    def forward(self, x: Tensor) -> Tensor:
+        """[..., F] -> [..., D]."""
+        x = x * self.inv_scale
+        if self.one_hot_classes:
+            cls = x[..., 0].round().long().clamp(0, self.one_hot_classes - 1)
+            x = torch.cat([F.one_hot(cls, self.one_hot_classes).to(x.dtype), x[..., 1:]], dim=-1)
+        # The bias as a weight on a constant-1 feature: a bias-free matmul writes its output once, where
+        # addmm first fills the D-wide output with the broadcast bias.
+        ones = torch.ones(x.shape[:-1] + (1,), dtype=x.dtype, device=x.device)
+        weight = torch.cat([self.linear.weight, self.linear.bias.unsqueeze(1)], dim=1)
+        return F.relu(F.linear(torch.cat([x, ones], dim=-1), weight), inplace=True)
+
+
+class GNNLayer(nn.Module):
+    """One local GNN layer: node MLP on [node, aggregate], then aggregate over valid points.
+
+    The node MLP's linear map on the concatenation [h_i, a] is W_node h_i + W_agg a + b; the second and
+    third terms are the same for every point of an element and are added as one [B, E, W] term.
+    """
+
+    def __init__(self, in_features: int, width: int, takes_aggregate: bool):
+        super().__init__()
+        self.node = nn.Linear(in_features, width)
+        self.aggregate = nn.Linear(width, width, bias=False) if takes_aggregate else None
+        self.norm = nn.LayerNorm(width)
+
+    def forward(self, x: Tensor, agg: Tensor | None, mask: Tensor, readout: str) -> tuple[Tensor, Tensor]:
+        """x [B, E, L, Fin], agg [B, E, W] or None, mask [B, E, L] -> nodes [B, E, L, W], agg [B, E, W]."""
+        z = F.linear(x, self.node.weight)  # no bias: it rides on the per-element term
+        if self.aggregate is not None and agg is not None:
+            z = z.add_(F.linear(agg, self.aggregate.weight, self.node.bias).unsqueeze(-2))
+        else:
+            z = z.add_(self.node.bias)
+        return self.finish(z, mask, readout)
+
+    def finish(self, z: Tensor, mask: Tensor, readout: str) -> tuple[Tensor, Tensor]:
+        """The layer after its linear map z [B, E, L, W] (bias included): normalise, ReLU, pool."""
+        h = F.relu(self.norm(z), inplace=True)
+        return h, pool_points(h, mask, readout)
+
+
+def pool_points(h: Tensor, mask: Tensor, readout: str) -> Tensor:
+    """Aggregate [B, E, L, W] over each element's valid points (mask [B, E, L]) -> [B, E, W].
+
+    `h` is the network's own finite output (garbage in the Batch was replaced with `where` before the
+    encoders), so weighting by the 0/1 mask in a batched matmul is exact (x * 0 == 0 for finite x) and
+    several times faster than a where + sum. `max` uses where; it is exact because h comes out of a
+    ReLU (h >= 0). An element without valid points gets 0 in every mode.
+    """
+    if readout == "max":
+        return torch.where(mask.unsqueeze(-1), h, torch.zeros((), dtype=h.dtype, device=h.device)).amax(dim=-2)
+    weights = mask.to(h.dtype)
+    total = torch.matmul(weights.unsqueeze(-2), h).squeeze(-2)
+    if readout == "mean":
+        return total / weights.sum(dim=-1, keepdim=True).clamp(min=1.0)
+    return total
+
+
+def sinusoidal_embedding(length: int, dim: int, device: torch.device, dtype: torch.dtype) -> Tensor:
+    """[length, dim] sin / cos of the point index at geometric frequencies (Transformer style)."""
+    pos = torch.arange(length, device=device, dtype=torch.float32).unsqueeze(1)
+    freq = torch.exp(torch.arange(0, dim, 2, device=device, dtype=torch.float32) * (-math.log(10000.0) / dim))
+    pe = torch.zeros(length, dim, device=device, dtype=torch.float32)
+    pe[:, 0::2] = torch.sin(pos * freq)
+    pe[:, 1::2] = torch.cos(pos * freq)
+    return pe.to(dtype)
+
+
+def _compact(points: Tensor, mask: Tensor, types: Tensor | None) -> tuple[Tensor, Tensor, Tensor | None]:
+    """Drop padding of one element kind.
+
+    points [B, N, L, F], mask [B, N, L], types [B, N] -> the same with N cut to K (the largest number of
+    valid elements in the batch, valid ones first in their original order) and L cut to one past the
+    last valid point index in the batch. Invalid points are set to 0 and invalid elements' types to 0.
+    An element is valid if any of its points is.
+    """
+    b, n, length = mask.shape
+    valid = mask.any(dim=-1)
+    if n and length and not bool(valid.all()):
+        k = int(valid.sum(dim=-1).max())
+        order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)[:, :k]
+        rows = torch.arange(b, device=mask.device).unsqueeze(1)
+        points, mask, valid = points[rows, order], mask[rows, order], valid[rows, order]
+        types = types[rows, order] if types is not None else None
+    last = 0
+    if mask.numel():
+        used = mask.any(dim=0).any(dim=0)
+        last = int((used * torch.arange(1, length + 1, device=mask.device)).max())
+    if last < length:
+        points, mask = points[:, :, :last], mask[:, :, :last]
+    points = torch.where(mask.unsqueeze(-1), points, torch.zeros((), dtype=points.dtype, device=points.device))
+    if types is not None:
+        types = torch.where(valid, types, torch.zeros((), dtype=types.dtype, device=types.device))
+    return points, mask, types
+
+
+def _pad_points(x: Tensor, length: int) -> Tensor:
+    """Zero-pad axis 2 (points) of [B, K, L, ...] to `length`."""
+    extra = length - x.shape[2]
+    if extra == 0:
+        return x
+    pad = [0, 0] * (x.dim() - 3) + [0, extra]
+    return F.pad(x, pad)
+
+
+class PlannerNet(nn.Module):
+    """The paper's planner: element encoders, local GNN, ego-query attention, MLP head.
+
+    forward(batch) -> plan [B, T, 3]: x, y (m) and yaw (rad) at steps dt..T*dt, ego frame at t0.
+    """
+
+    def __init__(self, config: ModelConfig = ModelConfig()):
+        super().__init__()
+        self.config = config
+        d, half, c = config.hidden, config.hidden // 2, config.context
+        self.ego_encoder = PointEncoder(EGO_FEATURES, d, EGO_SCALES)
+        if config.agent_repr == "bev":
+            self.agent_encoder = PointEncoder(config.agent_features, d, BEV_SCALES)
+        else:
+            self.agent_encoder = PointEncoder(
+                config.agent_features, d, (1.0,) + (PIXEL_SCALE,) * 4, one_hot_classes=config.box_classes
+            )
+        self.map_encoder = PointEncoder(MAP_FEATURES, d, MAP_SCALES)
+        self.gnn = nn.ModuleList(
+            [GNNLayer(d if i == 0 else half, half, takes_aggregate=i > 0) for i in range(config.gnn_layers)]
+        )
+        self.descriptor = nn.Linear(half, d)
+        self.type_embedding = nn.Embedding(NUM_ELEMENT_TYPES, d)
+        self.query = nn.Linear(d, c)
+        self.key = nn.Linear(d, c, bias=False)  # a key bias only shifts all scores alike: no gradient
+        self.value = nn.Linear(d, c)
+        self.attn_out = nn.Linear(c, c)
+        self.context_norm = nn.LayerNorm(c)
+        self.head = nn.Sequential(
+            nn.Linear(c, d), nn.ReLU(), nn.Dropout(config.dropout), nn.Linear(d, config.horizon * 3)
+        )
+        # The last layer starts at zero: an untrained network plans to stay at the origin instead of
+        # a random +-50 m offset, which makes the early L1 gradients far more useful.
+        nn.init.zeros_(self.head[-1].weight)
+        nn.init.zeros_(self.head[-1].bias)
+        self.register_buffer("output_scale", torch.tensor(OUTPUT_SCALE), persistent=False)
+
+    def check_batch(self, batch: Batch) -> None:
+        """Raise ValueError naming the field when `batch` does not fit this network."""
+        fa = batch.agents.shape[-1]
+        if fa != self.config.agent_features:
+            raise ValueError(
+                f"Batch field 'agents' has {fa} features per step, the model expects "
+                f"{self.config.agent_features} ({self.config.agent_repr!r} agents): shape [B, N, H, Fa]"
+            )
+        for name, types, mask, count in (
+            ("agents_type", batch.agents_type, batch.agents_mask, NUM_AGENT_TYPES),
+            ("map_type", batch.map_type, batch.map_mask, NUM_MAP_TYPES),
+        ):
+            bad = mask.any(dim=-1) & ((types < 0) | (types >= count))
+            if bool(bad.any()):
+                raise ValueError(f"Batch field '{name}' holds values outside [0, {count}) at valid elements")
+
+    def forward(self, batch: Batch) -> Tensor:
+        """Batch -> plan [B, T, 3]."""
+        self.check_batch(batch)
+        desc, types, valid = self.encode_elements(batch)
+        context = self.attend(desc, types, valid)
+        plan = self.head(context).view(-1, self.config.horizon, 3)
+        return plan * self.output_scale
+
+    def encode_elements(self, batch: Batch) -> tuple[Tensor, Tensor, Tensor]:
+        """Element descriptors [B, E, D], type ids [B, E] and validity [B, E] (the ego always valid)."""
+        ego, ego_mask, _ = _compact(batch.ego_history.unsqueeze(1), batch.ego_history_mask.unsqueeze(1), None)
+        agents, agents_mask, agents_type = _compact(batch.agents, batch.agents_mask, batch.agents_type)
+        map_pts, map_mask, map_type = _compact(batch.map_points, batch.map_mask, batch.map_type)
+        length = max(ego.shape[2], agents.shape[2], map_pts.shape[2])
+        # The first GNN layer's matmul runs per kind, so the kinds are joined at width D/2, and the
+        # positional embedding (and the bias) goes through it once per point index:
+        # node(x + pe) = W x + (W pe + b).
+        first = self.gnn[0]
+        z = torch.cat(
+            [
+                _pad_points(F.linear(self.ego_encoder(ego), first.node.weight), length),
+                _pad_points(F.linear(self.agent_encoder(agents), first.node.weight), length),
+                _pad_points(F.linear(self.map_encoder(map_pts), first.node.weight), length),
+            ],
+            dim=1,
+        )
+        mask = torch.cat(
+            [_pad_points(ego_mask, length), _pad_points(agents_mask, length), _pad_points(map_mask, length)],
+            dim=1,
+        )
+        pe = sinusoidal_embedding(length, self.config.hidden, z.device, z.dtype)
+        h, agg = first.finish(z.add_(F.linear(pe, first.node.weight, first.node.bias)), mask, self.config.readout)
+        for layer in self.gnn[1:]:
+            h, agg = layer(h, agg, mask, self.config.readout)
+        valid = mask.any(dim=-1)
+        valid[:, 0] = True  # the ego is the query: always a valid key, so no row is fully masked
+        zero = torch.zeros((), dtype=z.dtype, device=z.device)
+        desc = torch.where(valid.unsqueeze(-1), self.descriptor(agg), zero)
+        ego_type = torch.zeros(z.shape[0], 1, dtype=torch.long, device=z.device)
+        types = torch.cat([ego_type, agents_type + AGENT_TYPE_OFFSET, map_type + MAP_TYPE_OFFSET], dim=1)
+        types = torch.where(valid, types, torch.zeros((), dtype=types.dtype, device=types.device))
+        return desc, types, valid
+
+    def attend(self, desc: Tensor, types: Tensor, valid: Tensor) -> Tensor:
+        """Ego-query multi-head attention over elements: desc [B, E, D] -> context [B, C]."""
+        b, e, _ = desc.shape
+        heads, c = self.config.heads, self.config.context
+        q = self.query(desc[:, 0])
+        k = self.key(desc + self.type_embedding(types))
+        v = self.value(desc)
+        qh = q.view(b, heads, 1, c // heads)
+        kh = k.view(b, e, heads, c // heads).transpose(1, 2)
+        vh = v.view(b, e, heads, c // heads).transpose(1, 2)
+        out = F.scaled_dot_product_attention(
+            qh, kh, vh, attn_mask=valid[:, None, None, :], dropout_p=self.config.dropout if self.training else 0.0
+        )
+        return self.context_norm(q + self.attn_out(out.reshape(b, c)))
+
+
+def count_parameters(model: nn.Module) -> int:
+    """Number of trainable parameters."""
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)
+
+
+def describe(model: PlannerNet) -> str:
+    """A few lines for people: the config and the parameter count, total and per part."""
+    cfg = model.config
+    parts = {
+        "encoders": [model.ego_encoder, model.agent_encoder, model.map_encoder],
+        "gnn": [model.gnn, model.descriptor],
+        "attention": [model.type_embedding, model.query, model.key, model.value, model.attn_out, model.context_norm],
+        "head": [model.head],
+    }
+    lines = [
+        f"PlannerNet: {count_parameters(model):,} trainable parameters",
+        "  "
+        + " ".join(f"{k}={v}" for k, v in cfg.to_dict().items()),
+    ]
+    for name, modules in parts.items():
+        lines.append(f"  {name:<10} {sum(count_parameters(m) for m in modules):>10,}")
+    return "\n".join(lines)

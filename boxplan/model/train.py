@@ -1,0 +1,467 @@
+"""Training: TrainConfig from TOML, and `train(config, dataset, out_dir)`.
+
+AdamW with a cosine learning-rate schedule stepped per optimiser step; a validation split with ADE and
+FDE after every epoch; an atomic checkpoint per epoch (`epoch_0001.pt`, ... and `last.pt`) and
+`history.json`; `resume=True` continues from `last.pt`.
+
+Determinism: for a seed, the split, every epoch's shuffle and the model's initial weights are fixed
+(numpy generators seeded by (seed, epoch), torch seeded before the model is built), so two CPU runs
+give identical losses, and a resumed run continues exactly where the uninterrupted one would be.
+
+Distributed data parallel: run under `torchrun --nproc_per_node N` (gloo on CPU, nccl on CUDA). The
+global batch is `batch_size` samples for any N: the same global batches in the same order as a single
+process, each rank taking an equal contiguous share (batch_size must be a multiple of N). DDP averages
+per-rank gradients, which equals the single-process gradient of the global-batch mean loss when every
+rank's loss is a mean over an equal share. Partial global batches at the end of an epoch are dropped
+(for every N alike). Two caveats where the match is not exact: the imitation term is a mean over the
+share's available target steps (equal per-rank counts are needed, as when targets are fully
+available), and dropout draws different masks per rank. Only rank 0 writes files and shows progress.
+Validation is sharded over ranks and summed.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from torch.nn.parallel import DistributedDataParallel
+from tqdm import tqdm
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+from boxplan.losses import LossWeights, PlanningLoss
+from boxplan.model.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
+from boxplan.model.config import ModelConfig
+from boxplan.model.distributed import (
+    DistContext,
+    all_reduce_sum,
+    barrier,
+    rank_share,
+    setup_distributed,
+    teardown_distributed,
+)
+from boxplan.model.network import PlannerNet, describe
+from boxplan.scene.batch import Batch
+
+LAST = "last.pt"
+HISTORY = "history.json"
+
+
+class Dataset(Protocol):
+    """What training reads: boxplan.scene.cache.FeatureCache, boxplan.model.data.BatchDataset."""
+
+    def __len__(self) -> int: ...
+
+    def get_batch(self, indices: np.ndarray) -> Batch: ...
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run depends on. TOML tables: [model], [train] (the fields below), [loss].
+
+    epochs, batch_size:  passes over the training split; the global batch (split over DDP ranks).
+    lr, weight_decay:    AdamW; the learning rate follows a cosine from lr to 0 over all steps.
+    grad_clip:           max global gradient norm (0 = no clipping).
+    seed:                split, shuffles and initial weights.
+    val_fraction:        share of the data held out for validation (the paper: 8:2). When the data set
+                         has `sample_keys()` ([S, 2] scenario index, t0 index), whole scenarios are
+                         held out, so overlapping windows of one drive never straddle the split.
+    num_workers:         DataLoader worker processes reading batches (0 = in the training process).
+    device:              'auto' (CUDA when available), 'cpu' or 'cuda'.
+    dt:                  plan step in seconds (for the jerk and curvature losses).
+    """
+
+    epochs: int = 10
+    batch_size: int = 64
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    grad_clip: float = 1.0
+    seed: int = 0
+    val_fraction: float = 0.2
+    num_workers: int = 0
+    device: str = "auto"
+    dt: float = 0.1
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossWeights = field(default_factory=LossWeights)
+
+    def __post_init__(self) -> None:
+        for name in ("epochs", "batch_size"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"TrainConfig.{name} must be a positive integer, got {value!r}")
+        for name in ("seed", "num_workers"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                raise ValueError(f"TrainConfig.{name} must be an integer >= 0, got {value!r}")
+        for name in ("lr", "dt"):
+            if not float(getattr(self, name)) > 0:
+                raise ValueError(f"TrainConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        for name in ("weight_decay", "grad_clip"):
+            if not float(getattr(self, name)) >= 0:
+                raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+        if not 0.0 <= float(self.val_fraction) < 1.0:
+            raise ValueError(f"TrainConfig.val_fraction must be in [0, 1), got {self.val_fraction!r}")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ValueError(f"TrainConfig.device must be 'auto', 'cpu' or 'cuda', got {self.device!r}")
+
+    def train_dict(self) -> dict[str, Any]:
+        """The [train] table: every field but model and loss."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name not in ("model", "loss")}
+
+    def to_dict(self) -> dict[str, Any]:
+        """{"model": {...}, "train": {...}, "loss": {...}}, plain types only."""
+        return {"model": self.model.to_dict(), "train": self.train_dict(), "loss": asdict(self.loss)}
+
+    @staticmethod
+    def from_dict(d: dict[str, Any], where: str = "train config") -> TrainConfig:
+        """From `to_dict`'s layout (all tables optional); unknown tables and keys are refused by name."""
+        unknown = sorted(set(d) - {"model", "train", "loss"})
+        if unknown:
+            raise ValueError(f"{where}: unknown table(s) {unknown}; known: ['loss', 'model', 'train']")
+        train = dict(d.get("train", {}))
+        known = {f.name for f in fields(TrainConfig)} - {"model", "loss"}
+        bad = sorted(set(train) - known)
+        if bad:
+            raise ValueError(f"{where} [train]: unknown field(s) {bad}; known: {sorted(known)}")
+        return TrainConfig(
+            model=ModelConfig.from_dict(d.get("model", {}), where=f"{where} [model]"),
+            loss=LossWeights.from_dict(d.get("loss", {}), where=f"{where} [loss]"),
+            **train,
+        )
+
+    @staticmethod
+    def from_toml(path: str | Path) -> TrainConfig:
+        """From a TOML file with tables [model], [train], [loss]."""
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+        return TrainConfig.from_dict(data, where=str(path))
+
+
+@dataclass
+class TrainResult:
+    """What a run produced. history: one record per epoch (train loss and parts, val ADE / FDE / loss,
+    lr, steps); step_losses: the global-batch loss of every optimiser step of every epoch so far."""
+
+    out_dir: Path
+    checkpoint: Path
+    history: list[dict[str, Any]]
+    step_losses: list[float]
+    model: PlannerNet
+
+
+def split_indices(dataset: Dataset, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(train, val) sample indices, sorted, deterministic for a seed.
+
+    With `dataset.sample_keys()` available, whole scenarios (column 0) go to one side.
+    """
+    n = len(dataset)
+    rng = np.random.default_rng([seed, 0x5EED])
+    keys = dataset.sample_keys() if hasattr(dataset, "sample_keys") else None
+    groups = np.asarray(keys)[:, 0] if keys is not None else np.arange(n)
+    unique = np.unique(groups)
+    n_val_groups = int(round(val_fraction * len(unique)))
+    if val_fraction > 0 and len(unique) > 1:
+        n_val_groups = min(max(n_val_groups, 1), len(unique) - 1)
+    val_groups = rng.permutation(unique)[:n_val_groups]
+    is_val = np.isin(groups, val_groups)
+    return np.flatnonzero(~is_val), np.flatnonzero(is_val)
+
+
+def epoch_batches(train_idx: np.ndarray, batch_size: int, seed: int, epoch: int) -> list[np.ndarray]:
+    """The global batches of one epoch: a permutation seeded by (seed, epoch), partial batch dropped."""
+    order = np.random.default_rng([seed, epoch]).permutation(train_idx)
+    steps = len(order) // batch_size
+    return [order[i * batch_size : (i + 1) * batch_size] for i in range(steps)]
+
+
+class _Steps(torch.utils.data.Dataset):
+    """Batches by step for a DataLoader: item i is dataset.get_batch(index_lists[i])."""
+
+    def __init__(self, dataset: Dataset, index_lists: list[np.ndarray]):
+        self.dataset, self.index_lists = dataset, index_lists
+
+    def __len__(self) -> int:
+        return len(self.index_lists)
+
+    def __getitem__(self, i: int) -> Batch:
+        return self.dataset.get_batch(self.index_lists[i])
+
+
+def _identity(x: Batch) -> Batch:
+    return x
+
+
+def iter_batches(dataset: Dataset, index_lists: list[np.ndarray], num_workers: int) -> Iterator[Batch]:
+    """Yield get_batch(indices) for each list, in order (in worker processes when num_workers > 0)."""
+    if num_workers == 0:
+        for idx in index_lists:
+            yield dataset.get_batch(idx)
+        return
+    loader = torch.utils.data.DataLoader(
+        _Steps(dataset, index_lists), batch_size=None, shuffle=False, num_workers=num_workers,
+        collate_fn=_identity,
+    )
+    yield from loader
+
+
+@torch.no_grad()
+def displacement_errors(plan: torch.Tensor, target: torch.Tensor, mask: torch.Tensor):
+    """Per-sample ADE and FDE (m) over available target steps.
+
+    plan, target [B, T, 3]; mask [B, T] -> ade [B], fde [B] (at each sample's last available step),
+    has [B] bool (samples with at least one available step; the others hold 0).
+    """
+    dist = torch.hypot(plan[..., 0] - target[..., 0], plan[..., 1] - target[..., 1])
+    m = mask.to(dist.dtype)
+    count = m.sum(dim=1)
+    has = count > 0
+    ade = (dist * m).sum(dim=1) / count.clamp(min=1.0)
+    steps = torch.arange(mask.shape[1], device=mask.device)
+    last = torch.where(mask, steps, -1).amax(dim=1)
+    fde = torch.where(has, dist.gather(1, last.clamp(min=0)[:, None])[:, 0], torch.zeros_like(ade))
+    return ade, fde, has
+
+
+@torch.no_grad()
+def evaluate(
+    model: PlannerNet, loss_fn: PlanningLoss, dataset: Dataset, indices: np.ndarray, batch_size: int,
+    ctx: DistContext, num_workers: int = 0,
+) -> dict[str, float]:
+    """Mean val loss, ADE and FDE over `indices`, sharded over ranks (rank r takes indices[r::N])."""
+    was_training = model.training
+    model.eval()
+    mine = indices[ctx.rank :: ctx.world_size]
+    lists = [mine[i : i + batch_size] for i in range(0, len(mine), batch_size)]
+    sums = torch.zeros(4, dtype=torch.float64, device=ctx.device)  # loss * n, ade, fde, samples with a target
+    samples = torch.zeros(1, dtype=torch.float64, device=ctx.device)
+    for batch in iter_batches(dataset, lists, num_workers):
+        batch = batch.to(ctx.device)
+        plan = model(batch)
+        out = loss_fn(plan, batch)
+        ade, fde, has = displacement_errors(plan, batch.target, batch.target_mask)
+        sums += torch.stack([out.total.double() * len(batch), ade.double().sum(), fde.double().sum(),
+                             has.double().sum()])
+        samples += len(batch)
+    all_reduce_sum(sums, ctx)
+    all_reduce_sum(samples, ctx)
+    model.train(was_training)
+    n, k = float(samples), max(float(sums[3]), 1.0)
+    if n == 0:
+        return {}
+    return {"val_loss": float(sums[0]) / n, "val_ade": float(sums[1]) / k, "val_fde": float(sums[2]) / k}
+
+
+def _check_dataset(dataset: Dataset, config: TrainConfig) -> None:
+    """Refuse a feature cache built for another agent representation, horizon or time step."""
+    feature_config = getattr(dataset, "config", None)
+    sample = getattr(feature_config, "sample", None)
+    fa = getattr(feature_config, "agent_features", None)
+    if isinstance(fa, int) and fa != config.model.agent_features:
+        raise ValueError(
+            f"the data set has {fa} agent features ({getattr(feature_config, 'agent_repr', '?')!r}), "
+            f"[model] agent_features is {config.model.agent_features} ({config.model.agent_repr!r})"
+        )
+    steps = getattr(sample, "future_steps", None)
+    if isinstance(steps, int) and steps != config.model.horizon:
+        raise ValueError(f"the data set has {steps} future steps, [model] horizon is {config.model.horizon}")
+    dt = getattr(sample, "dt", None)
+    if isinstance(dt, float) and abs(dt - config.dt) > 1e-9:
+        raise ValueError(f"the data set's step is {dt} s, [train] dt is {config.dt} s")
+
+
+# Fields a resumed run may change: they do not change what is computed.
+RESUME_MAY_DIFFER = frozenset({"train.num_workers", "train.device"})
+
+
+def _config_differences(a: Any, b: Any, prefix: str = "") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += _config_differences(a.get(k), b.get(k), f"{prefix}{k}.")
+        return out
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        a, b = list(a), list(b)
+    return [] if a == b else [f"{prefix[:-1]}: checkpoint {a!r}, now {b!r}"]
+
+
+def _reduce_parts(parts: dict[str, torch.Tensor], ctx: DistContext) -> dict[str, float]:
+    """Mean over ranks of each logged loss part (each already a mean over the rank's share)."""
+    names = sorted(parts)
+    values = torch.stack([parts[k].detach().to(torch.float64) for k in names])
+    all_reduce_sum(values, ctx)
+    values = values / ctx.world_size
+    return dict(zip(names, values.tolist(), strict=True))
+
+
+def train(
+    config: TrainConfig,
+    dataset: Dataset,
+    out_dir: str | Path,
+    resume: bool = False,
+    progress: bool = True,
+    features: dict[str, Any] | None = None,
+) -> TrainResult:
+    """Train PlannerNet on `dataset`, writing checkpoints to `out_dir`; see the module docstring.
+
+    features: the dataset's feature config (FeatureConfig.to_dict()), stored in every checkpoint under
+    "features" so a Planner rebuilds the same inputs from raw observations."""
+    ctx = setup_distributed(config.device)
+    try:
+        return _train(config, dataset, Path(out_dir), resume, progress, ctx, features)
+    finally:
+        teardown_distributed(ctx)
+
+
+def _train(
+    config: TrainConfig, dataset: Dataset, out: Path, resume: bool, progress: bool, ctx: DistContext,
+    features: dict[str, Any] | None = None,
+) -> TrainResult:
+    _check_dataset(dataset, config)
+    if config.batch_size % ctx.world_size:
+        raise ValueError(
+            f"TrainConfig.batch_size ({config.batch_size}) must be a multiple of the number of processes "
+            f"({ctx.world_size}): each takes an equal share of every global batch"
+        )
+    train_idx, val_idx = split_indices(dataset, config.val_fraction, config.seed)
+    steps_per_epoch = len(train_idx) // config.batch_size
+    if steps_per_epoch == 0:
+        raise ValueError(
+            f"TrainConfig.batch_size ({config.batch_size}) exceeds the {len(train_idx)} training samples"
+        )
+    torch.manual_seed(config.seed)
+    model = PlannerNet(config.model).to(ctx.device)
+    loss_fn = PlanningLoss(config.loss, dt=config.dt).to(ctx.device)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=config.epochs * steps_per_epoch)
+    history: list[dict[str, Any]] = []
+    start_epoch = 0
+    if resume:
+        start_epoch, history = _restore(out / LAST, config, model, optimizer, scheduler, ctx, features)
+    elif ctx.is_main:
+        out.mkdir(parents=True, exist_ok=True)
+    if progress and ctx.is_main:
+        tqdm.write(describe(model))
+    net: torch.nn.Module = model
+    if ctx.distributed:
+        net = DistributedDataParallel(model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None)
+    for epoch in range(start_epoch, config.epochs):
+        torch.manual_seed(config.seed * 1_000_003 + epoch * 7919 + ctx.rank)  # dropout draws, per rank
+        record = _train_epoch(net, model, loss_fn, optimizer, scheduler, dataset, train_idx, epoch, config,
+                              ctx, progress)
+        record.update(evaluate(model, loss_fn, dataset, val_idx, config.batch_size, ctx, config.num_workers))
+        history.append(record)
+        if ctx.is_main:
+            _write_epoch(out, model, config, optimizer, scheduler, epoch + 1, history, features)
+            if progress:
+                tqdm.write(epoch_summary(record, config.epochs))
+        barrier(ctx)
+    steps = [loss for r in history for loss in r["step_losses"]]
+    return TrainResult(out_dir=out, checkpoint=out / LAST, history=history, step_losses=steps, model=model)
+
+
+def epoch_summary(record: dict[str, Any], epochs: int) -> str:
+    """One line per epoch: the training loss and its terms, validation ADE / FDE, learning rate."""
+    parts = record["train_parts"]
+    terms = ", ".join(f"{k} {v:.4g}" for k, v in parts.items() if "/" not in k and k != "total")
+    line = f"epoch {record['epoch']}/{epochs}: loss {record['train_loss']:.4g} ({terms})"
+    if "val_ade" in record:
+        line += f"; val ADE {record['val_ade']:.3f} m, FDE {record['val_fde']:.3f} m"
+    return line + f"; lr {record['lr']:.3g}"
+
+
+def _train_epoch(
+    net: torch.nn.Module, model: PlannerNet, loss_fn: PlanningLoss, optimizer: torch.optim.Optimizer,
+    scheduler: Any, dataset: Dataset, train_idx: np.ndarray, epoch: int, config: TrainConfig,
+    ctx: DistContext, progress: bool,
+) -> dict[str, Any]:
+    """One pass over the training split -> the epoch's record (mean loss parts, step losses, lr)."""
+    net.train()
+    batches = [rank_share(g, ctx) for g in epoch_batches(train_idx, config.batch_size, config.seed, epoch)]
+    bar = tqdm(
+        iter_batches(dataset, batches, config.num_workers), total=len(batches),
+        desc=f"epoch {epoch + 1}/{config.epochs}", disable=not (progress and ctx.is_main), leave=False,
+    )
+    sums: dict[str, float] = {}
+    step_losses: list[float] = []
+    for batch in bar:
+        batch = batch.to(ctx.device)
+        out = loss_fn(net(batch), batch)
+        optimizer.zero_grad(set_to_none=True)
+        out.total.backward()
+        if config.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+        optimizer.step()
+        scheduler.step()
+        parts = _reduce_parts(out.parts, ctx)
+        if not math.isfinite(parts["total"]):
+            raise FloatingPointError(f"epoch {epoch + 1}: the training loss became {parts['total']}")
+        step_losses.append(parts["total"])
+        for k, v in parts.items():
+            sums[k] = sums.get(k, 0.0) + v
+        shown = {k: f"{v:.3g}" for k, v in parts.items() if "/" not in k}
+        if "imitation/ade" in parts:
+            shown["ade"] = f"{parts['imitation/ade']:.3g}"
+        bar.set_postfix(shown, refresh=False)
+    bar.close()
+    means = {k: v / len(batches) for k, v in sums.items()}
+    return {
+        "epoch": epoch + 1,
+        "train_loss": means.get("total", float("nan")),
+        "train_parts": means,
+        "lr": float(scheduler.get_last_lr()[0]),
+        "steps": len(batches),
+        "step_losses": step_losses,
+    }
+
+
+def _write_epoch(
+    out: Path, model: PlannerNet, config: TrainConfig, optimizer: torch.optim.Optimizer, scheduler: Any,
+    epoch: int, history: list[dict[str, Any]], features: dict[str, Any] | None = None,
+) -> None:
+    """Checkpoint `epoch_XXXX.pt`, then `last.pt` and `history.json`, each written atomically."""
+    metrics = {k: v for k, v in history[-1].items() if isinstance(v, float)}
+    for name in (f"epoch_{epoch:04d}.pt", LAST):
+        save_checkpoint(out / name, model, _checkpoint_config(config, features), epoch=epoch, metrics=metrics, history=history,
+                        optimizer=optimizer, scheduler=scheduler)
+    tmp = out / f".{HISTORY}.tmp"
+    tmp.write_text(json.dumps(history, indent=2))
+    tmp.replace(out / HISTORY)
+
+
+def _checkpoint_config(config: TrainConfig, features: dict[str, Any] | None) -> dict[str, Any]:
+    out = config.to_dict()
+    if features is not None:
+        out["features"] = features
+    return out
+
+
+def _restore(
+    path: Path, config: TrainConfig, model: PlannerNet, optimizer: torch.optim.Optimizer, scheduler: Any,
+    ctx: DistContext, features: dict[str, Any] | None = None,
+) -> tuple[int, list[dict[str, Any]]]:
+    """Load `last.pt` into model, optimizer and scheduler -> (epochs done, history)."""
+    state = read_checkpoint(path, map_location=ctx.device)
+    diff = [d for d in _config_differences(state["config"], _checkpoint_config(config, features))
+            if d.split(":")[0] not in RESUME_MAY_DIFFER]
+    if diff:
+        raise CheckpointError(f"{path}: cannot resume with another config: " + "; ".join(diff))
+    for key in ("optimizer_state", "scheduler_state", "history"):
+        if key not in state:
+            raise CheckpointError(f"{path}: not a training checkpoint (no {key}), cannot resume")
+    model.load_state_dict(state["model_state"])
+    optimizer.load_state_dict(state["optimizer_state"])
+    scheduler.load_state_dict(state["scheduler_state"])
+    return int(state["epoch"]), list(state["history"])
+
+
+__all__ = ["TrainConfig", "TrainResult", "displacement_errors", "evaluate", "split_indices", "train"]
