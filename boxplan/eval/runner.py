@@ -114,8 +114,16 @@ def highway_row(run: HighwayRun) -> dict[str, Any]:
     return row
 
 
-def save_rollout(path: Path, log: Scenario, steps: np.ndarray, ego: np.ndarray, plans: np.ndarray, raw: np.ndarray, statuses: list[str], params: VehicleParams) -> None:
-    """Everything the report draws for one run, as plain arrays (no pickles)."""
+def save_rollout(
+    path: Path, log: Scenario, steps: np.ndarray, ego: np.ndarray, plans: np.ndarray, raw: np.ndarray,
+    statuses: list[str], params: VehicleParams, expert: Scenario | None,
+) -> None:
+    """Everything the report draws for one run, as plain arrays (no pickles).
+
+    steps [S]: scene steps of the run; ego [S, 5] the driven ego; plans / raw [S-1, T, 3] world-frame plans
+    (tracked / before refinement); expert_track [L, 5] with expert_valid [L]: the logged ego over the whole
+    log (has_expert False in highway-env, where nobody logged one); agents [N, S, 5] over the run's steps.
+    """
     lanes = [f.polyline for f in log.map_features if f.type in (MapType.LANE, MapType.ROAD_EDGE, MapType.ROAD_LINE, MapType.LANE_BOUNDARY)]
     lane_points = np.concatenate(lanes) if lanes else np.zeros((0, 2))
     lane_splits = np.cumsum([len(x) for x in lanes])[:-1] if lanes else np.zeros(0, dtype=np.int64)
@@ -125,8 +133,9 @@ def save_rollout(path: Path, log: Scenario, steps: np.ndarray, ego: np.ndarray, 
         steps=steps,
         timestamps=log.timestamps[steps],
         ego=ego,
-        expert=log.ego[steps],
-        expert_valid=log.ego_valid[steps],
+        has_expert=np.array(expert is not None),
+        expert_track=(expert.ego if expert is not None else np.zeros((0, 5))),
+        expert_valid=(expert.ego_valid if expert is not None else np.zeros(0, dtype=bool)),
         plans=plans.astype(np.float32),
         raw=raw.astype(np.float32),
         statuses=np.array(statuses, dtype=np.str_),
@@ -164,7 +173,7 @@ def run_one(index: int, spec: PolicySpec, scenario_source: Callable[[], tuple[st
             row.update(log_replay_row(log, rollout, params))
             row["steps"] = len(rollout.steps) - 1
             plans, raw, statuses, seconds = rollout.plans, rollout.raw, rollout.statuses, rollout.plan_seconds
-            save_rollout(out / "rollouts" / f"{index:04d}_{_safe_name(log.scenario_id)}.npz", rollout.scene, rollout.steps, rollout.ego, plans, raw, statuses, params)
+            save_rollout(out / "rollouts" / f"{index:04d}_{_safe_name(log.scenario_id)}.npz", rollout.scene, rollout.steps, rollout.ego, plans, raw, statuses, params, log)
         else:
             env, seed = item
             policy = make_policy(spec, None, planner_cache)
@@ -175,7 +184,7 @@ def run_one(index: int, spec: PolicySpec, scenario_source: Callable[[], tuple[st
             plans, raw, statuses, seconds = run.plans, run.raw, run.statuses, run.plan_seconds
             steps = np.arange(run.scene.num_steps)
             if len(plans):
-                save_rollout(out / "rollouts" / f"{index:04d}_{_safe_name(run.scenario_id)}.npz", run.scene, steps[:-1], run.scene.ego[:-1], plans, raw, statuses, HIGHWAY_VEHICLE)
+                save_rollout(out / "rollouts" / f"{index:04d}_{_safe_name(run.scenario_id)}.npz", run.scene, steps, run.scene.ego, plans, raw, statuses, HIGHWAY_VEHICLE, None)
         row["plan_status"] = _status_counts(statuses)
         row["plan_ms_mean"] = float(np.mean(seconds) * 1e3) if len(seconds) else None
         row["status"] = "ok"
