@@ -94,6 +94,14 @@ def simulate_command(args: argparse.Namespace) -> int:
     return 0 if summary["ok"] else 1
 
 
+@command("demo")
+def demo_command(args: argparse.Namespace) -> int:
+    from boxplan.eval.demo import run_demo
+
+    run_demo(args.out, quick=args.quick, data=args.data, progress=not args.quiet)
+    return 0
+
+
 @command("perception render")
 def perception_render(args: argparse.Namespace) -> int:
     import cv2
@@ -162,6 +170,12 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--duration", type=float, default=15.0, help="simulated seconds per scenario")
     sim.add_argument("--reactive", action="store_true", help="IDM agents along their logged paths")
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    demo = sub.add_parser("demo", help="record, train, evaluate and report, on highway-env (nothing to download)")
+    demo.add_argument("--quick", action="store_true", help="a run of about a minute")
+    demo.add_argument("--data", type=Path, help="real logs for log replay (default ../shared/data)")
+    demo.add_argument("--out", type=Path, default=Path("runs/demo"), help="where everything goes")
+    demo.add_argument("--quiet", action="store_true", help="no progress bars")
 
     perception = sub.add_parser("perception", help="the 8-camera mosaic and its 2D boxes")
     perception_sub = perception.add_subparsers(dest="perception_command", required=True)

@@ -1,0 +1,161 @@
+"""Planner network, losses and the whole planning cycle on CPU.
+
+    python bench/model.py [--repeats 50] [--threads 2]
+
+1. batch-1 inference: 1 ego + 64 agents x 21 steps + 128 map elements x 20 points, every element valid;
+2. training throughput: batch 64, forward and backward with all four losses;
+3. collision loss forward and backward at B = 64, T = 80, 64 agents (its screened path against the dense
+   evaluation of every circle-box pair, the baseline);
+4. the whole Planner.plan cycle on a real log (features, network, refiner, controls), against nuPlan's
+   1 s planning budget per step.
+Last line: `plan cycle: <ms> ms median (network <ms>, refine <ms>)`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from boxplan.kinematics import VehicleParams
+from boxplan.losses import LossWeights, PlanningLoss, collision_loss
+from boxplan.model import ModelConfig, PlannerNet, describe, save_checkpoint
+from boxplan.model.data import random_batch
+from boxplan.model.perf import keep_freed_memory
+from boxplan.planner import Planner
+from boxplan.refine import QPRefiner
+from boxplan.scene.features import FeatureConfig
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "scenarionet"
+
+
+def timed(fn, repeats: int, warmup: int = 3) -> list[float]:
+    for _ in range(warmup):
+        fn()
+    out = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t)
+    return out
+
+
+def ms(values: list[float]) -> tuple[float, float]:
+    """(median, p90) in milliseconds."""
+    v = sorted(values)
+    return statistics.median(v) * 1e3, v[min(len(v) - 1, int(0.9 * len(v)))] * 1e3
+
+
+def full_batch(batch_size: int) -> torch.Tensor:
+    b = random_batch(batch_size=batch_size, agents=64, map_elements=128, seed=1)
+    b.agents_mask[:] = True
+    b.map_mask[:] = True
+    b.ego_history_mask[:] = True
+    return b
+
+
+def bench_inference(model: PlannerNet, repeats: int) -> tuple[float, float]:
+    batch = full_batch(1)
+    with torch.inference_mode():
+        return ms(timed(lambda: model(batch), repeats))
+
+
+def bench_training(model: PlannerNet, repeats: int) -> float:
+    batch = full_batch(64)
+    loss_fn = PlanningLoss(LossWeights(imitation=1.0, jerk=1e-5, curvature=1e-3, collision=1.0))
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+
+    def step():
+        opt.zero_grad(set_to_none=True)
+        loss_fn(model(batch), batch).total.backward()
+        opt.step()
+
+    times = timed(step, max(3, repeats // 10), warmup=1)
+    return 64 / statistics.median(times)
+
+
+def bench_collision(repeats: int) -> dict[str, tuple[float, float]]:
+    rng = np.random.default_rng(0)
+    b, t, n = 64, 80, 64
+    s = torch.linspace(0.5, 40.0, t)
+    plan = torch.stack([s.expand(b, t), torch.zeros(b, t), torch.zeros(b, t)], -1).clone().requires_grad_(True)
+    agents = torch.zeros(b, n, t, 5)
+    agents[..., 0] = torch.from_numpy(rng.uniform(-40, 40, (b, n, 1))).float() + s
+    agents[..., 1] = torch.from_numpy(rng.uniform(-10, 10, (b, n, 1))).float()
+    agents[..., 2] = torch.from_numpy(rng.uniform(-np.pi, np.pi, (b, n, 1))).float()
+    agents[..., 3], agents[..., 4] = 4.5, 1.9
+    mask = torch.ones(b, n, t, dtype=torch.bool)
+    params = VehicleParams()
+    out = {}
+    for strategy in ("auto", "dense"):
+        def run(strategy=strategy):
+            plan.grad = None
+            value, _ = collision_loss(plan, agents, mask, params, strategy=strategy)
+            value.backward()
+
+        out[strategy] = ms(timed(run, repeats))
+    return out
+
+
+def bench_plan_cycle(model: PlannerNet, repeats: int) -> tuple[dict[str, float], str]:
+    from boxplan.scene.readers import read_scenarios
+    from boxplan.scene.sources import load_scenarios
+
+    if SHARED.exists():
+        scenario = read_scenarios(SHARED / "nuscenes_0")[0]
+        where = f"{scenario.scenario_id} (nuScenes, {scenario.num_agents} agents)"
+    else:
+        scenario = load_scenarios("highway-env:highway-v0:1", progress=False)[0]
+        where = f"{scenario.scenario_id} (highway-env)"
+    features = FeatureConfig()
+    with tempfile.TemporaryDirectory() as tmp:
+        path = save_checkpoint(Path(tmp) / "bench.pt", model, {"model": model.config.to_dict(), "features": features.to_dict()})
+        planner = Planner.from_checkpoint(path, refiner=QPRefiner())
+    times = np.arange(2.0, min(scenario.timestamps[-1] - scenario.timestamps[0] - 8.0, 12.0), 0.1) + scenario.timestamps[0]
+    stages: dict[str, list[float]] = {"features": [], "network": [], "refine": [], "control": [], "total": []}
+    statuses: dict[str, int] = {}
+    for k in range(repeats + 3):
+        t = float(times[k % len(times)])
+        plan = planner.plan((scenario, t))
+        if k >= 3:
+            for key in stages:
+                stages[key].append(plan.timings[key])
+            statuses[plan.status] = statuses.get(plan.status, 0) + 1
+    return {k: statistics.median(v) * 1e3 for k, v in stages.items()}, f"{where}; refiner status {statuses}"
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=50)
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    keep_freed_memory()
+    torch.manual_seed(0)
+    model = PlannerNet(ModelConfig()).eval()
+    print(describe(model))
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, CPU")
+    inf = bench_inference(model, args.repeats)
+    print(f"{'batch-1 inference':<44}{inf[0]:8.2f} ms median, p90 {inf[1]:.2f} ms   (target <= 5 ms)")
+    throughput = bench_training(PlannerNet(ModelConfig()).train(), args.repeats)
+    print(f"{'training, batch 64, all losses':<44}{throughput:8.0f} samples/s")
+    col = bench_collision(args.repeats)
+    print(f"{'collision loss fwd+bwd B64 T80 N64':<44}{col['auto'][0]:8.2f} ms median, p90 {col['auto'][1]:.2f} ms   (target <= 20 ms)")
+    print(f"{'  baseline: dense, every pair':<44}{col['dense'][0]:8.2f} ms median   ({col['dense'][0] / col['auto'][0]:.1f}x slower)")
+    cycle, where = bench_plan_cycle(model, args.repeats)
+    print(f"plan cycle on {where}")
+    for key in ("features", "network", "refine", "control"):
+        print(f"  {key:<42}{cycle[key]:8.2f} ms median")
+    print(f"{'  total':<44}{cycle['total']:8.2f} ms median   ({1000.0 / cycle['total']:.0f}x inside nuPlan's 1 s step)")
+    print(f"plan cycle: {cycle['total']:.2f} ms median (network {cycle['network']:.2f}, refine {cycle['refine']:.2f})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
