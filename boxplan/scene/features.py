@@ -22,6 +22,7 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 from boxplan.kinematics.derivatives import trajectory_derivatives
+from boxplan.perception.noise import NoiseConfig
 from boxplan.scene.batch import Batch
 from boxplan.scene.samples import PlanningSample, SampleConfig
 from boxplan.scene.scenario import NUM_AGENT_TYPES
@@ -37,10 +38,15 @@ class FeatureConfig:
 
     sample: SampleConfig = field(default_factory=SampleConfig)
     agent_repr: str = "bev"
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
+    """Perception ablation knobs for `image_boxes` (box jitter, missed detections, id switches)."""
+    noise_seed: int = 0
 
     def __post_init__(self) -> None:
         if self.agent_repr not in AGENT_REPRS:
             raise ValueError(f"FeatureConfig.agent_repr must be one of {AGENT_REPRS}, got {self.agent_repr!r}")
+        if self.noise != NoiseConfig() and self.agent_repr != "image_boxes":
+            raise ValueError("FeatureConfig.noise applies to agent_repr 'image_boxes' only")
 
     @property
     def agent_features(self) -> int:
@@ -55,14 +61,20 @@ class FeatureConfig:
     @staticmethod
     def from_dict(d: dict[str, Any], where: str = "feature config") -> FeatureConfig:
         """From `to_dict`'s layout ({"sample": {...}, "agent_repr": ...}); unknown keys are refused."""
-        unknown = sorted(set(d) - {"sample", "agent_repr"})
-        sample = dict(d.get("sample", {}))
+        unknown = sorted(set(d) - {"sample", "agent_repr", "noise", "noise_seed"})
+        sample, noise = dict(d.get("sample", {})), dict(d.get("noise", {}))
         unknown += [f"sample.{k}" for k in sorted(set(sample) - {f.name for f in fields(SampleConfig)})]
+        unknown += [f"noise.{k}" for k in sorted(set(noise) - {f.name for f in fields(NoiseConfig)})]
         if unknown:
             raise ValueError(f"{where}: unknown field(s) {unknown}")
         if "map_types" in sample:
             sample["map_types"] = tuple(int(t) for t in sample["map_types"])
-        return FeatureConfig(sample=SampleConfig(**sample), agent_repr=d.get("agent_repr", "bev"))
+        return FeatureConfig(
+            sample=SampleConfig(**sample),
+            agent_repr=d.get("agent_repr", "bev"),
+            noise=NoiseConfig(**noise),
+            noise_seed=int(d.get("noise_seed", 0)),
+        )
 
     @staticmethod
     def from_toml(path: str | Path) -> FeatureConfig:
@@ -104,11 +116,11 @@ def bev_agent_features(sample: PlanningSample) -> np.ndarray:
     return np.where(sample.agents_history_valid[..., None], out, 0.0)
 
 
-def image_box_agent_features(sample: PlanningSample) -> tuple[np.ndarray, np.ndarray]:
+def image_box_agent_features(sample: PlanningSample, config: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
     """[N, H, 5] mosaic boxes and [N, H] visibility (see boxplan.scene.image_boxes)."""
     from boxplan.scene.image_boxes import image_box_features
 
-    return image_box_features(sample)
+    return image_box_features(sample, config.noise, config.noise_seed)
 
 
 def map_features(sample: PlanningSample) -> np.ndarray:
@@ -128,7 +140,7 @@ def sample_arrays(sample: PlanningSample, config: FeatureConfig) -> dict[str, np
     if config.agent_repr == "bev":
         agents, agents_mask = bev_agent_features(sample), sample.agents_history_valid
     else:
-        agents, agents_mask = image_box_agent_features(sample)
+        agents, agents_mask = image_box_agent_features(sample, config)
     fut = sample.agents_future
     size = np.broadcast_to(sample.agents_size[:, None, :], fut.shape[:2] + (2,))
     agents_future = np.where(sample.agents_future_valid[..., None], np.concatenate([fut[..., :3], size], -1), 0.0)

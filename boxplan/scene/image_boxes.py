@@ -4,8 +4,11 @@ the other way round."""
 
 from __future__ import annotations
 
+import zlib
+
 import numpy as np
 
+from boxplan.perception.noise import NoiseConfig, apply_noise
 from boxplan.perception.projection import project_boxes
 from boxplan.scene.frames import wrap_angle
 from boxplan.scene.samples import PlanningSample
@@ -50,13 +53,30 @@ def boxes_in_step_frames(sample: PlanningSample) -> np.ndarray:
     return out
 
 
-def image_box_features(sample: PlanningSample) -> tuple[np.ndarray, np.ndarray]:
+def image_box_features(
+    sample: PlanningSample, noise: NoiseConfig = NoiseConfig(), seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
     """[N, H, 5] float (class, x_tl, y_tl, w, h) in mosaic pixels and [N, H] bool: seen by a camera.
 
-    A step counts only where both the agent and the ego are valid (the ego's pose places the cameras)."""
+    A step counts only where both the agent and the ego are valid (the ego's pose places the cameras).
+    With `noise`, boxes look like a detector's and tracker's: jittered corners, missed detections, and
+    identity switches; after a switch the object's current track starts there, so the steps before the
+    latest switch leave its row (the lost track is not an object tracked at t0). The noise is drawn
+    from a generator seeded by (seed, scenario id, t0), so a cache is reproducible."""
     valid = sample.agents_history_valid & sample.ego_history_valid[None, :]
     if valid.size == 0:
         return np.zeros(valid.shape + (5,)), valid
     features, visible = project_boxes(boxes_in_step_frames(sample), valid)
     visible = visible & valid
+    if noise != NoiseConfig():
+        rng = np.random.default_rng([seed, zlib.crc32(sample.scenario_id.encode()), sample.t0_index])
+        noisy = apply_noise(features, visible, noise, rng)
+        current = noisy.track_ids == noisy.track_ids[np.arange(len(visible)), _last_visible(noisy.visible)][:, None]
+        features, visible = noisy.features, noisy.visible & current
     return np.where(visible[..., None], features, 0.0).astype(np.float64), visible
+
+
+def _last_visible(visible: np.ndarray) -> np.ndarray:
+    """[N] index of each row's last visible step (0 for rows never visible)."""
+    h = visible.shape[1]
+    return np.where(visible.any(axis=1), h - 1 - np.argmax(visible[:, ::-1], axis=1), 0)

@@ -29,3 +29,38 @@ def test_image_boxes_batch_puts_the_lead_car_in_the_front_cell():
     assert float(lead[2] + lead[4]) <= 640 / 3
     # the two cars behind it in the same lane are hidden by it
     assert not b.agents_mask[0, 1:, -1].any()
+
+
+def _boxes(noise, seed=0):
+    from boxplan.scene.image_boxes import image_box_features
+
+    return image_box_features(build_sample(straight_scenario(agents=1), 30), noise, seed)
+
+
+def test_perception_noise_knobs():
+    from boxplan.perception.noise import NoiseConfig
+
+    clean, seen = _boxes(NoiseConfig())
+    assert seen[0].all()
+    # missed detections: all dropped
+    assert not _boxes(NoiseConfig(drop_rate=1.0))[1].any()
+    # jitter: reproducible for a seed, different for another, class kept, size about the same
+    a, va = _boxes(NoiseConfig(box_sigma_px=2.0), seed=1)
+    b, _ = _boxes(NoiseConfig(box_sigma_px=2.0), seed=1)
+    c, _ = _boxes(NoiseConfig(box_sigma_px=2.0), seed=2)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c) and va.all()
+    np.testing.assert_array_equal(a[..., 0], clean[..., 0])
+    assert 0.5 < np.abs(a[..., 1:] - clean[..., 1:]).mean() < 4.0
+    # an identity switch at every step: the current track is only the last step old
+    _, vs = _boxes(NoiseConfig(id_switch_rate=1.0))
+    assert vs[0].tolist() == [False] * 20 + [True]
+
+
+def test_noise_needs_image_boxes():
+    from boxplan.perception.noise import NoiseConfig
+
+    with pytest.raises(ValueError, match="image_boxes. only"):
+        FeatureConfig(noise=NoiseConfig(drop_rate=0.1))
+    config = FeatureConfig(agent_repr="image_boxes", noise=NoiseConfig(drop_rate=0.1), noise_seed=3)
+    assert FeatureConfig.from_dict(config.to_dict()) == config
