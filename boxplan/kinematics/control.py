@@ -17,7 +17,11 @@ stops past the point if it must, and stays stopped; it never reverses.
 
 These are small per-vehicle problems solved in numpy/scipy; the plant is `boxplan.kinematics.bicycle`.
 References are [T, 3] (x, y, yaw) rear-axle poses at the controller's dt, reference[0] at the current
-time (so `track` passes reference[k:] at step k).
+time: either the reference's own pose then (`track` passes reference[k:] at step k) or the ego's
+(a re-planner's plan starts at the ego, as in nuPlan: [ego pose, plan at t + dt, t + 2 dt, ...]).
+Both trackers read the plan from reference[1] on and take it back one step to find where it wants
+the ego now, so the two conventions track alike; reading speed and errors off reference[0] instead
+made every re-planning loop unstable (an ego ahead of the plan saw a faster plan and no error).
 """
 
 from __future__ import annotations
@@ -108,7 +112,7 @@ CURVATURE_RIDGE = 1e-9
 
 def fit_speed_curvature_profiles(
     poses: np.ndarray, dt: float, jerk_penalty: float = 1e-4, curvature_rate_penalty: float = 1e-2,
-    *, forward_only: bool = False,
+    *, forward_only: bool = False, free_first_step: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Smooth speed and curvature profiles explaining a pose sequence (nuPlan's tracker reference).
 
@@ -121,13 +125,22 @@ def fit_speed_curvature_profiles(
     Both are banded linear systems (penta- and tridiagonal), solved in O(N).
     forward_only: read steps that go backwards as standing still (progress clamped at 0 before the
       fit, the fitted speed at 0 after it), as a tracker that never reverses must.
+    free_first_step: leave step 0 -> 1 out of both data terms (N >= 4): the profiles are fitted to
+      poses[1:] and step 0 is their smooth continuation back (speed extrapolated linearly, curvature
+      held). For a reference whose first pose is a measurement (the ego's own pose, as a re-planning
+      caller passes it) rather than the plan's: the ego's offset from the plan must not be read as a
+      speed or a turn the plan asks for.
     Returns (speed [N-1], accel [N-1], curvature [N-1], curvature_rate [N-1]), value k on step k -> k+1
     (the rate profiles repeat their last value).
     """
     poses = _check_reference(poses)
-    if len(poses) < 3:
-        raise ValueError(f"poses must have at least 3 steps to fit profiles, got {len(poses)}")
+    fewest = 4 if free_first_step else 3
+    if len(poses) < fewest:
+        raise ValueError(f"poses must have at least {fewest} steps to fit profiles, got {len(poses)}")
     m = len(poses) - 1
+    fitted = np.ones(m)
+    if free_first_step:
+        fitted[0] = 0.0
     dyaw = wrap_angle(np.diff(poses[:, 2]))
     mid_yaw = poses[:-1, 2] + 0.5 * dyaw
     dxy = np.diff(poses[:, :2], axis=0)
@@ -135,12 +148,12 @@ def fit_speed_curvature_profiles(
     if forward_only:
         along = np.maximum(along, 0.0)
 
-    speed = _smooth_fit(np.full(m, dt * dt), along * dt, 2, jerk_penalty / dt**2)
+    speed = _smooth_fit(fitted * dt * dt, fitted * along * dt, 2, jerk_penalty / dt**2)
     if forward_only:
         speed = np.maximum(speed, 0.0)  # the smoother may ring a little below a sudden stop
     accel = np.diff(speed) / dt
     curvature = _smooth_fit(
-        (speed * dt) ** 2 + CURVATURE_RIDGE, speed * dt * dyaw, 1, curvature_rate_penalty / dt**2
+        fitted * (speed * dt) ** 2 + CURVATURE_RIDGE, fitted * speed * dt * dyaw, 1, curvature_rate_penalty / dt**2
     )
     curvature_rate = np.diff(curvature) / dt
     return speed, np.append(accel, accel[-1]), curvature, np.append(curvature_rate, curvature_rate[-1])
@@ -158,12 +171,28 @@ def _one_step_lqr(
 class ReferenceProfiles:
     """The fitted reference over the tracker's horizon H, step k at k * dt from now."""
 
+    pose: np.ndarray
+    """[3] (x, y, yaw), where the reference says the rear axle is now: reference[1] taken one step
+    back along the fitted profile (`step_back`), not reference[0] (which a re-planner sets to the
+    ego's own pose)."""
     speed: np.ndarray
     """[H + 1] m/s."""
     accel: np.ndarray
     """[H] m/s^2, speed[k + 1] = speed[k] + accel[k] * dt."""
     curvature: np.ndarray
     """[H + 1] 1/m."""
+
+
+def step_back(pose: np.ndarray, speed: float, curvature: float, dt: float) -> np.ndarray:
+    """The pose one step of dt before `pose` [3] on the fitted profile: [3] (x, y, yaw).
+
+    The inverse of the fit's step model: the displacement, projected on the mid-step heading, is
+    speed * dt and the heading turns by speed * curvature * dt (the lateral part of the chord is 0).
+    """
+    turn = speed * curvature * dt
+    mid = pose[2] - 0.5 * turn
+    return np.array([pose[0] - speed * dt * math.cos(mid), pose[1] - speed * dt * math.sin(mid),
+                     float(wrap_angle(pose[2] - turn))])
 
 
 def riccati_gain(a: list[np.ndarray], b: list[np.ndarray], q: np.ndarray, r: np.ndarray) -> np.ndarray:
@@ -216,11 +245,14 @@ class _TrackerBase:
         once the braking already in the actuator (the state's applied acceleration a, decaying with
         the actuator lag) has died away. A forward-only law that brakes for a point behind it (the
         station error of an ego past a stop) or under a lag would otherwise drive the speed negative
-        and, with the reference then "ahead" again, oscillate or run away. With stop_time 0.2 s the
-        floor stops the car from 10 m/s without crossing zero both with and without nuPlan's 0.2 s
-        lag; it binds only in the last few tenths of a m/s of a stop. At v <= 0 it asks for >= 0.
+        and, with the reference then "ahead" again, oscillate or run away. With stop_time 0.2 s a
+        full stop from 10 m/s dips at most about 0.01 m/s below zero under nuPlan's 0.2 s lag and not
+        at all without it; the floor binds only at the end of a stop (below about 3 m/s when braking
+        at 8 m/s^2, below about 0.4 m/s at 1 m/s^2). At v <= 0 it asks for >= 0.
       clips the acceleration to [-max_braking, max_accel] and the steering rate to
-        +-max_steering_rate (None: no cap; the steering angle is clipped by the plant).
+        +-max_steering_rate. The rate cap defaults to None (nuPlan has none; the plant clips the
+        angle): the lateral gains shrink to zero with the speed, so no cap is needed for stability,
+        and a tight one (0.7 rad/s) makes the LQR oscillate after large initial errors.
     """
 
     def __init__(
@@ -257,10 +289,10 @@ class _TrackerBase:
     def _stopping(self, speed: float, reference_speed: float) -> np.ndarray | None:
         """nuPlan's stopping rule: both speeds at or below stopping_speed -> P control, no steering.
 
-        The reference speed is taken as >= 0 (a forward-only tracker creeps toward a stop, never back).
+        Callers pass the forward-only reference speed (>= 0), so the rule creeps toward rest, never back.
         """
         if reference_speed <= self.stopping_speed and speed <= self.stopping_speed:
-            return np.array([self._clip_accel(-self.stopping_gain * (speed - max(reference_speed, 0.0))), 0.0])
+            return np.array([self._clip_accel(-self.stopping_gain * (speed - reference_speed)), 0.0])
         return None
 
     def floor_braking(self, accel: float, state: np.ndarray) -> float:
@@ -295,9 +327,12 @@ class _TrackerBase:
 class LQRTracker(_TrackerBase):
     """Two-stage LQR tracker at the rear axle, in the manner of nuPlan's.
 
-    Each call fits smooth speed and curvature profiles to the whole reference (regularised least
-    squares, `fit_speed_curvature_profiles`), then solves a longitudinal and a lateral LQR separately
-    over `horizon` steps of dt; near standstill nuPlan's stopping rule takes over.
+    Each call fits smooth speed and curvature profiles to the reference from reference[1] on
+    (regularised least squares, `fit_speed_curvature_profiles` with free_first_step), takes the
+    reference one step back along them to where it wants the ego now (`ReferenceProfiles.pose`;
+    reference[0] itself may be the ego's pose), then solves a longitudinal and a lateral LQR on the
+    errors to that pose separately over `horizon` steps of dt; near standstill nuPlan's stopping
+    rule takes over.
 
     method="riccati" (default): finite-horizon LQR by Riccati recursion on the error to the fitted
         reference, with feed-forward of its acceleration and steering rate; receding horizon (the first
@@ -361,13 +396,22 @@ class LQRTracker(_TrackerBase):
         )[0]
 
     def reference_profiles(self, reference: np.ndarray) -> ReferenceProfiles:
-        """The fitted reference over the next `horizon` steps.  reference [T, 3] -> ReferenceProfiles."""
-        reference = extend_reference(reference, self.horizon + 3 - len(reference))
+        """The fitted reference over the next `horizon` steps.  reference [T, 3] -> ReferenceProfiles.
+
+        Fitted to reference[1:] (free_first_step): whether reference[0] is the reference's own pose
+        now (`track`) or the ego's (a re-planner), the plan is what it asks from the next step on.
+        Read from reference[0], an ego ahead of the plan by e sees a first step e shorter, a speed
+        profile that accelerates and no station error: positive feedback (the speed ran away from 10
+        to 17.5 m/s). Read from the plan, the same ego sees a station error e and the plan's speed.
+        """
+        reference = extend_reference(reference, self.horizon + 4 - len(reference))
         speed, accel, curvature, _ = fit_speed_curvature_profiles(
-            reference, self.dt, self.jerk_penalty, self.curvature_rate_penalty, forward_only=True
+            reference, self.dt, self.jerk_penalty, self.curvature_rate_penalty, forward_only=True,
+            free_first_step=True,
         )
         h = self.horizon
-        return ReferenceProfiles(speed=speed[: h + 1], accel=accel[:h], curvature=curvature[: h + 1])
+        pose = step_back(reference[1], float(speed[0]), float(curvature[0]), self.dt)
+        return ReferenceProfiles(pose=pose, speed=speed[: h + 1], accel=accel[:h], curvature=curvature[: h + 1])
 
     def _errors(self, state: np.ndarray, pose: np.ndarray) -> tuple[float, float, float]:
         """(station, lateral, heading) error of the state against a reference pose, in its frame."""
@@ -383,7 +427,7 @@ class LQRTracker(_TrackerBase):
         stop = self._stopping(v, float(ref.speed[self.horizon]))
         if stop is not None:
             return stop
-        station, lateral, heading = self._errors(state, reference[0])
+        station, lateral, heading = self._errors(state, ref.pose)
         if self.method == "nuplan":
             accel = self._nuplan_longitudinal(v, ref)
             speeds = v + accel * self.dt * np.arange(self.horizon)
@@ -444,9 +488,10 @@ class PurePursuit(_TrackerBase):
     Look-ahead distance max(min_lookahead, lookahead_time * speed) along the reference from its point
     nearest the rear axle; the steering angle that drives the arc through that point is reached with
     a proportional steering-rate loop (gain steering_gain, 1/s). Speed: accel = reference accel +
-    speed_gain * (reference speed - speed), both from the reference's signed speed
-    (`trajectory_derivatives`) clamped at zero: forward driving only, a reference that steps back is
-    one that stands. A look-ahead point behind the rear axle (an ego past the end of the reference)
+    speed_gain * (reference speed - speed), both from the signed speed (`trajectory_derivatives`)
+    of the reference from reference[1] on, clamped at zero and taken back one step (reference[0] may
+    be the ego's own pose): forward driving only, a reference that steps back is one that stands.
+    There is no station feedback (an ego re-planned 1 m behind its log stays 1 m behind). A look-ahead point behind the rear axle (an ego past the end of the reference)
     is not pursued (that would be a U-turn): the steering returns to straight while the ego stops.
     Commands are bounded and the braking floored as in `_TrackerBase`.
     """
@@ -491,14 +536,27 @@ class PurePursuit(_TrackerBase):
         # long enough to hold the look-ahead point and the reference's speed at the next step
         reach = self.horizon + 2 + int(lookahead / max(abs(v), 1.0) / self.dt)
         reference = extend_reference(reference, reach - len(reference))
-        speed = np.maximum(trajectory_derivatives(reference, self.dt, self.params.wheelbase).speed, 0.0)
-        v_ref, a_ref = float(speed[0]), float(time_derivative(torch.from_numpy(speed), self.dt)[0])
-        stop = self._stopping(v, float(speed[min(self.horizon, len(reference) - 1)]))
+        v_ref, a_ref, v_end = self._reference_speed(reference)
+        stop = self._stopping(v, v_end)
         if stop is not None:
             return stop
         accel = a_ref + self.speed_gain * (v_ref - v)
         steer_target = self._steer_target(state, self._target(state, reference, lookahead))
         return self._finish(accel, self.steering_gain * (steer_target - state[STEER]), state)
+
+    def _reference_speed(self, reference: np.ndarray) -> tuple[float, float, float]:
+        """(speed now, acceleration now, speed `horizon` steps on) of the plan, forward only.
+
+        From reference[1:], the plan from the next step on, with its speed taken back one step at its
+        acceleration: reference[0] may be the ego's own pose (a re-planner's). Read as the plan, an
+        ego ahead by e shortened the first step, and the end-point acceleration of that (+125 e m/s^2
+        per m at 0.1 s) outweighed the speed loop (-30 e): positive feedback, the ego braked to a stop.
+        """
+        plan = reference[1:]
+        speed = np.maximum(trajectory_derivatives(plan, self.dt, self.params.wheelbase).speed, 0.0)
+        accel = float(time_derivative(torch.from_numpy(speed), self.dt)[0])
+        v_ref = max(float(speed[0]) - accel * self.dt, 0.0)
+        return v_ref, accel, float(speed[min(self.horizon, len(plan)) - 1])
 
     def _steer_target(self, state: np.ndarray, target: np.ndarray) -> float:
         """The steering angle whose arc runs through `target`; 0 when the target is behind the rear axle."""
@@ -547,5 +605,6 @@ __all__ = [
     "extend_reference",
     "fit_speed_curvature_profiles",
     "riccati_gain",
+    "step_back",
     "track",
 ]

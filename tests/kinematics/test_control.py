@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 import pytest
 import scipy.linalg
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from boxplan.kinematics import LQRTracker, PurePursuit, VehicleParams, fit_speed_curvature_profiles, track
-from boxplan.kinematics.bicycle import SPEED, STEER
-from boxplan.kinematics.control import extend_reference, riccati_gain
+from boxplan.kinematics.bicycle import ACCEL, SPEED, STEER, YAW, step
+from boxplan.kinematics.control import extend_reference, riccati_gain, step_back
 
 P = VehicleParams()
 DT = 0.1
@@ -251,3 +254,340 @@ def test_bad_input_raises() -> None:
         LQRTracker(P, method="mpc")
     with pytest.raises(ValueError, match=r"states must be \[B, 6\]"):
         tracker.control_batch(np.zeros((2, 6)), np.zeros((3, 10, 3)))
+
+
+# --- physical commands: bounds, braking floor, forward only -------------------------------------
+
+TRACKERS = [LQRTracker, PurePursuit]
+MAX_ACCEL, MAX_BRAKING = 4.0, 8.0  # the documented defaults
+
+
+Feed = Callable[[np.ndarray], np.ndarray]
+"""The reference a tracker sees at one step, given the state then: [6] -> [T, 3]."""
+
+
+def closed_loop(
+    tracker: LQRTracker | PurePursuit, state: np.ndarray, references: list[Feed], lags: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """Step by step with references[k](state) at step k; returns states [K+1, 6] and commands [K, 2]."""
+    states, commands = [state], []
+    for k in range(len(references)):
+        command = tracker.control(state, references[k](state))
+        state = step(state, command, DT, P, lags)
+        states.append(state)
+        commands.append(command)
+    return np.stack(states), np.stack(commands)
+
+
+# a logged future clipped at the end of the log: 10 m/s for 4 s, then the last pose over and over
+CLIPPED_LOG = np.stack([np.minimum(np.arange(T + 40), 40) * 1.0, np.zeros(T + 40), np.zeros(T + 40)], axis=-1)
+STOP_X = 40.0
+
+
+def clipped_future(k: int) -> Feed:
+    return lambda state: CLIPPED_LOG[k : k + T]
+
+
+def ego_then_clipped_future(k: int) -> Feed:
+    """As the simulator passes it: the ego's own pose first, then the log from the next step on.
+    Past the stop point the reference's first step goes back to the stop point."""
+    return lambda state: np.vstack([state[None, :3], CLIPPED_LOG[k + 1 : k + 1 + T]])
+
+
+@pytest.mark.parametrize("tracker_cls", TRACKERS)
+@pytest.mark.parametrize("lags", [False, True])
+@pytest.mark.parametrize("feed", ["track", "clipped", "ego_first"])
+def test_overshooting_a_reference_that_stops_brakes_and_stays_stopped(tracker_cls: type, lags: bool, feed: str) -> None:
+    """Regression: the ego overshot the stop and then reversed (to -2.5 m/s with lags), or, fed its own
+    pose first, ran away forwards (LQR +235 m/s, pure pursuit +365 m/s within 8 s); single commands
+    reached -50 m/s^2 (LQR) and +-1800 m/s^2 (pure pursuit)."""
+    tracker = tracker_cls(P)
+    state0 = np.array([0.0, 0.0, 0.0, 10.0, 0.0, 0.0])
+    if feed == "track":
+        states = track(tracker, state0, CLIPPED_LOG[:T], P, DT, lags=lags)
+        commands = states[1:, ACCEL]  # the commands themselves without lags, a running mix of them with
+    else:
+        feeds = [(clipped_future if feed == "clipped" else ego_then_clipped_future)(k) for k in range(T)]
+        states, full = closed_loop(tracker, state0, feeds, lags)
+        commands = full[:, 0]
+        assert np.all(full[:, 1] == 0.0)  # a straight stop needs no steering
+        # nuPlan's stopping rule takes over once both speeds are <= 0.2 m/s, and holds the ego there
+        slow = np.nonzero(states[:-1, SPEED] <= tracker.stopping_speed)[0]
+        assert len(slow) and slow[0] < 70
+        np.testing.assert_allclose(commands[slow[0] :], -0.5 * states[slow[0] : -1, SPEED], atol=1e-12)
+    speed = states[:, SPEED]
+    assert speed.min() >= -0.1 and speed.max() <= 10.5, (speed.min(), speed.max())
+    assert abs(speed[-1]) < 0.2
+    assert commands.min() >= -MAX_BRAKING and commands.max() <= MAX_ACCEL
+    assert np.all(states[:, 1] == 0.0) and np.all(states[:, 2] == 0.0)
+    # it stops past the point, within the shortest braking distance from 10 m/s (6.25 m) plus 3 m
+    error = states[: T, 0] - CLIPPED_LOG[:T, 0]
+    assert error.max() < 10.0**2 / (2 * MAX_BRAKING) + 3.0
+    assert states[-1, 0] >= STOP_X - 0.5
+
+
+@pytest.mark.parametrize("tracker_cls", TRACKERS)
+def test_acceleration_commands_are_clipped_to_the_bounds(tracker_cls: type) -> None:
+    reference = straight_reference(10.0, 0.0)
+    behind = np.array([-30.0, 0.0, 0.0, 2.0, 0.0, 0.0])  # far behind and slow: full throttle
+    ahead = np.array([0.0, 0.0, 0.0, 25.0, 0.0, 0.0])  # far too fast: full braking
+    assert tracker_cls(P).control(behind, reference)[0] == MAX_ACCEL
+    assert tracker_cls(P).control(ahead, reference)[0] == -MAX_BRAKING
+    custom = tracker_cls(P, max_accel=1.5, max_braking=3.0)
+    assert custom.control(behind, reference)[0] == 1.5
+    assert custom.control(ahead, reference)[0] == -3.0
+
+
+def test_braking_floor_known_answers() -> None:
+    tracker = LQRTracker(P)  # stop_time 0.2 s, accel_time_constant 0.2 s
+
+    def floor(accel: float, speed: float, applied: float) -> float:
+        return tracker.floor_braking(accel, np.array([0.0, 0.0, 0.0, speed, 0.0, applied]))
+    assert floor(-8.0, 1.0, 0.0) == pytest.approx(-5.0)  # -1 / 0.2
+    assert floor(-8.0, 1.0, -4.0) == pytest.approx(-1.0)  # 0.8 m/s of braking still in the actuator
+    assert floor(-8.0, 0.5, -4.0) == 0.0  # the lag alone stops it: release the brake
+    assert floor(-8.0, -0.5, 0.0) == 0.0  # rolling backwards: never brake further back
+    assert floor(-2.0, 20.0, 0.0) == -2.0  # far from a stop the floor does not bind
+    assert floor(1.0, 0.0, 0.0) == 1.0
+    no_lag = LQRTracker(P, accel_time_constant=0.0, stop_time=0.5)
+    assert no_lag.floor_braking(-8.0, np.array([0, 0, 0, 1.0, 0, -4.0])) == pytest.approx(-2.0)
+
+
+@pytest.mark.parametrize("tracker_cls", TRACKERS)
+@pytest.mark.parametrize("lags", [False, True])
+def test_a_reference_standing_behind_the_ego_stops_it_without_reversing(tracker_cls: type, lags: bool) -> None:
+    behind = np.tile([[-3.0, 0.0, 0.0]], (T, 1))
+    tracker = tracker_cls(P)
+    at_rest = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    np.testing.assert_array_equal(tracker.control(at_rest, behind), [0.0, 0.0])
+    states = track(tracker, np.array([0.0, 0.2, 0.0, 3.0, 0.0, 0.0]), behind, P, DT, lags=lags)
+    assert states[:, SPEED].min() >= -0.05
+    assert abs(states[-1, SPEED]) < 0.05
+    assert np.isfinite(states).all() and abs(states[:, 1]).max() < 1.0
+
+
+@pytest.mark.parametrize("tracker_cls", TRACKERS)
+def test_a_reversing_reference_is_not_followed_backwards(tracker_cls: type) -> None:
+    """Forward only: a reference going backwards at 2 m/s is read as one that stands; the ego stays put."""
+    reversing = straight_reference(-2.0, 0.0)
+    states = track(tracker_cls(P), np.zeros(6), reversing, P, DT, lags=True)
+    assert abs(states[:, SPEED]).max() < 1e-9
+    assert abs(states[:, :2]).max() < 1e-9
+
+
+def test_forward_only_fit() -> None:
+    # a step back then standing: no motion at all, not a reverse speed
+    poses = np.zeros((12, 3))
+    poses[0, 0] = 1.0
+    for profile in fit_speed_curvature_profiles(poses, DT, forward_only=True):
+        np.testing.assert_allclose(profile, 0.0, atol=1e-12)
+    assert fit_speed_curvature_profiles(poses, DT)[0][0] < -5.0  # the plain fit reads it as reversing
+    # forward references are unchanged
+    for reference, _, _ in REFERENCES.values():
+        for plain, forward in zip(fit_speed_curvature_profiles(reference, DT),
+                                  fit_speed_curvature_profiles(reference, DT, forward_only=True), strict=True):
+            np.testing.assert_array_equal(plain, forward)
+
+
+@pytest.mark.parametrize("tracker_cls", TRACKERS)
+@pytest.mark.parametrize("lags", [False, True])
+def test_rolling_backwards_with_an_offset_recovers(tracker_cls: type, lags: bool) -> None:
+    """Low and negative speed: the lateral law stays stable while the speed loop turns the ego forward."""
+    reference = straight_reference(3.0, 0.0)
+    state0 = np.array([0.0, 0.5, 0.1, -1.0, 0.1, 0.0])
+    states = track(tracker_cls(P), state0, reference, P, DT, lags=lags)
+    assert np.isfinite(states).all()
+    assert states[:, SPEED].min() >= -1.0 - 1e-9
+    # converging (slowly at 3 m/s with nuPlan's weights, as from a forward start) and never blowing up
+    assert abs(states[:, 1]).max() < 1.0 and abs(states[-20:, 1]).max() < 0.2 and abs(states[-1, 1]) < 0.15
+    assert abs(states[-20:, 2]).max() < 0.05
+    assert abs(states[-1, SPEED] - 3.0) < 0.1
+
+
+def test_pure_pursuit_does_not_pursue_a_point_behind() -> None:
+    tracker = PurePursuit(P)
+    assert tracker._steer_target(np.array([0.0, 0.0, 0.0, 2.0, 0.0, 0.0]), np.array([-3.0, 1.0, 0.0])) == 0.0
+    # ahead and to the left: the arc through it, kappa = 2 y / d^2
+    target = tracker._steer_target(np.array([0.0, 0.0, 0.0, 2.0, 0.0, 0.0]), np.array([4.0, 1.0, 0.0]))
+    assert target == pytest.approx(math.atan(P.wheelbase * 2.0 / 17.0))
+
+
+def test_bad_bounds_raise() -> None:
+    for kwargs, field in [({"max_accel": 0.0}, "max_accel"), ({"max_braking": -8.0}, "max_braking"),
+                          ({"stop_time": 0.0}, "stop_time"), ({"max_steering_rate": 0.0}, "max_steering_rate"),
+                          ({"accel_time_constant": -0.1}, "accel_time_constant")]:
+        for tracker_cls in TRACKERS:
+            with pytest.raises(ValueError, match=field):
+                tracker_cls(P, **kwargs)
+
+
+PROPERTY_STEPS = 60
+
+
+def smooth_reference(v0: float, amp: float, period: float, phase: float, stop_s: float | None,
+                     kappa0: float, kappa1: float, kappa_period: float, yaw0: float) -> tuple[np.ndarray, np.ndarray]:
+    """A smooth speed (v0 + amp sin, >= 0, optionally cut to 0 at stop_s as a clipped log would) on a
+    path of smoothly varying curvature (|kappa| <= 0.1), integrated finely.  ([N, 3] poses, [N] speed)."""
+    fine = 10
+    tt = np.arange(PROPERTY_STEPS * fine) * DT / fine
+    speed = np.maximum(v0 + amp * np.sin(2 * math.pi * tt / period + phase), 0.0)
+    if stop_s is not None:
+        speed[tt >= stop_s] = 0.0
+    s = np.cumsum(speed) * DT / fine
+    yaw = yaw0 + np.cumsum((kappa0 + kappa1 * np.sin(2 * math.pi * s / kappa_period)) * speed) * DT / fine
+    x, y = np.cumsum(speed * np.cos(yaw)) * DT / fine, np.cumsum(speed * np.sin(yaw)) * DT / fine
+    return np.stack([x, y, yaw], axis=-1)[::fine], speed[::fine]
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    v0=st.floats(0.0, 15.0), amp=st.floats(0.0, 3.0), period=st.floats(3.0, 12.0), phase=st.floats(0.0, 6.3),
+    stop_s=st.one_of(st.none(), st.floats(0.0, 6.0)), kappa0=st.floats(-0.05, 0.05), kappa1=st.floats(-0.05, 0.05),
+    kappa_period=st.floats(20.0, 100.0), yaw0=st.floats(-3.1, 3.1),
+    lateral=st.floats(-2.0, 2.0), heading=st.floats(-0.3, 0.3), speed_offset=st.floats(-3.0, 3.0),
+    steer0=st.floats(-0.3, 0.3), lags=st.booleans(), pure_pursuit=st.booleans(), replan=st.booleans(),
+)
+def test_closed_loop_stays_finite_and_bounded(
+    v0: float, amp: float, period: float, phase: float, stop_s: float | None, kappa0: float, kappa1: float,
+    kappa_period: float, yaw0: float, lateral: float, heading: float, speed_offset: float, steer0: float,
+    lags: bool, pure_pursuit: bool, replan: bool,
+) -> None:
+    """Fed the reference from step k on (as `track` does), or re-planned: the ego's pose, then the
+    reference from step k + 1 on."""
+    reference, ref_speed = smooth_reference(v0, amp, period, phase, stop_s, kappa0, kappa1, kappa_period, yaw0)
+    c, s = math.cos(reference[0, 2]), math.sin(reference[0, 2])
+    state0 = np.array([reference[0, 0] - s * lateral, reference[0, 1] + c * lateral, reference[0, 2] + heading,
+                       max(ref_speed[0] + speed_offset, -1.0), steer0, 0.0])
+    extended = extend_reference(reference, 12)
+    if replan:
+        feeds = [lambda state, k=k: np.vstack([state[None, :3], extended[k + 1 :]]) for k in range(PROPERTY_STEPS)]
+    else:
+        feeds = [lambda state, k=k: extended[k:] for k in range(PROPERTY_STEPS)]
+    states, commands = closed_loop((PurePursuit if pure_pursuit else LQRTracker)(P), state0, feeds, lags)
+
+    assert np.isfinite(states).all() and np.isfinite(commands).all()
+    assert commands[:, 0].min() >= -MAX_BRAKING and commands[:, 0].max() <= MAX_ACCEL
+    v_max = max(state0[SPEED], ref_speed.max())
+    assert states[:, SPEED].min() >= min(state0[SPEED], 0.0) - 0.1
+    assert states[:, SPEED].max() <= v_max + 3.0
+    # off by at most the initial offset plus the shortest braking distance from the top speed, plus 3 m
+    error = np.hypot(*(states[:PROPERTY_STEPS, :2] - reference[:, :2]).T)
+    assert error.max() <= abs(lateral) + v_max**2 / (2 * MAX_BRAKING) + 3.0
+    # a reference that comes to rest early enough to brake from the top speed: the ego ends at rest
+    standing = PROPERTY_STEPS - int(np.nonzero(ref_speed > 0)[0].max(initial=-1)) - 1
+    if standing * DT >= v_max / MAX_BRAKING + 1.5:
+        assert -0.1 <= states[-1, SPEED] < 0.2
+
+
+# --- re-planning: reference[0] is the ego's own pose ----------------------------------------------
+
+REPLAN_STEPS = 150  # 15 s
+REPLAN_HORIZON = 80
+REPLAN_T = np.arange(REPLAN_STEPS + REPLAN_HORIZON + 2) * DT
+
+
+def replanned(nominal: np.ndarray) -> list[Feed]:
+    """As a re-planning caller passes it (nuPlan's planner, the simulator): the ego's pose first, then
+    the nominal trajectory from the ego's nominal time index on (step k sees nominal[k + 1 : k + 81])."""
+    return [lambda state, k=k: np.vstack([state[None, :3], nominal[k + 1 : k + 1 + REPLAN_HORIZON]])
+            for k in range(REPLAN_STEPS)]
+
+
+def replan_line(heading: float, v: float = 10.0) -> np.ndarray:
+    return np.stack([v * REPLAN_T * math.cos(heading), v * REPLAN_T * math.sin(heading),
+                     np.full_like(REPLAN_T, heading)], axis=-1)
+
+
+def replan_circle(radius: float = 40.0, v: float = 10.0) -> np.ndarray:
+    yaw = v / radius * REPLAN_T
+    return np.stack([radius * np.sin(yaw), radius * (1 - np.cos(yaw)), np.angle(np.exp(1j * yaw))], axis=-1)
+
+
+@pytest.mark.parametrize("tracker_cls", TRACKERS)
+@pytest.mark.parametrize("lags", [False, True])
+@pytest.mark.parametrize("heading", [0.0, 0.3, 2.5])
+def test_replanned_constant_speed_holds_its_speed(tracker_cls: type, lags: bool, heading: float) -> None:
+    """Regression: fed the ego's pose first, an ego ahead by e read a first step e shorter as an
+    acceleration and no station error; the LQR's speed ran away from 10 to 17.5 m/s and pure pursuit
+    (whose reference speed came from the same first step) braked to a stop."""
+    states, _ = closed_loop(tracker_cls(P), np.array([0.0, 0.0, heading, 10.0, 0.0, 1e-6]),
+                            replanned(replan_line(heading)), lags)
+    assert abs(states[:, SPEED] - 10.0).max() < 0.05
+    assert abs(states[:, YAW] - heading).max() < 1e-6
+
+
+@pytest.mark.parametrize(("tracker_cls", "bound"), [(LQRTracker, 0.3), (PurePursuit, 1.0)])
+@pytest.mark.parametrize("name", ["line", "circle"])
+def test_replanned_reference_is_tracked_over_15_s(tracker_cls: type, bound: float, name: str) -> None:
+    nominal, curvature = (replan_line(0.3), 0.0) if name == "line" else (replan_circle(40.0), 1 / 40.0)
+    state0 = np.array([*nominal[0], 10.0, math.atan(P.wheelbase * curvature), 0.0])
+    states, _ = closed_loop(tracker_cls(P), state0, replanned(nominal), lags=True)
+    error = np.hypot(*(states[:, :2] - nominal[: REPLAN_STEPS + 1, :2]).T)
+    assert error.max() < bound, f"{name}: max error {error.max():.3f} m"
+    assert abs(states[:, SPEED] - 10.0).max() < 0.1
+
+
+@pytest.mark.parametrize("lags", [False, True])
+@pytest.mark.parametrize("offset", [-1.0, 1.0])
+def test_lqr_converges_onto_a_replanned_log_from_a_station_offset(lags: bool, offset: float) -> None:
+    """An ego 1 m behind (-1) or ahead (+1) of the log it re-plans along closes the gap: the station
+    error is measured against where the plan says the ego should be now, not against its own pose."""
+    heading = 0.3
+    log = replan_line(heading)
+    state0 = np.array([offset * math.cos(heading), offset * math.sin(heading), heading, 10.0, 0.0, 0.0])
+    states, _ = closed_loop(LQRTracker(P), state0, replanned(log), lags)
+    station = (states[:, :2] - log[: REPLAN_STEPS + 1, :2]) @ np.array([math.cos(heading), math.sin(heading)])
+    assert np.all(np.sign(station) * offset >= -0.02)  # no overshoot to speak of
+    assert abs(station[50]) < 0.1 and abs(station[100:]).max() < 0.01  # ~6 cm after 5 s (measured)
+    # it closes the gap by a speed change of at most about half a m/s, in the right direction
+    assert abs(states[:, SPEED] - 10.0).max() < 0.6
+    assert offset * (states[:, SPEED].mean() - 10.0) < 0.0
+
+
+@pytest.mark.parametrize("tracker_cls", TRACKERS)
+@pytest.mark.parametrize("lags", [False, True])
+def test_replanned_lateral_offset_converges(tracker_cls: type, lags: bool) -> None:
+    """Laterally too the error is to the plan: reference[0] (the ego) shows no lateral error at all."""
+    heading = 3.1  # near the wrap at pi
+    log = replan_line(heading)
+    state0 = np.array([-math.sin(heading), math.cos(heading), heading, 10.0, 0.0, 0.0])  # 1 m to the left
+    states, _ = closed_loop(tracker_cls(P), state0, replanned(log), lags)
+    lateral = (states[:, :2] - log[: REPLAN_STEPS + 1, :2]) @ np.array([-math.sin(heading), math.cos(heading)])
+    assert abs(lateral[50:]).max() < 0.05 and abs(lateral[-1]) < 1e-3
+    assert abs(lateral).max() <= 1.0 + 1e-9
+
+
+def test_fit_with_a_free_first_step_ignores_the_first_pose() -> None:
+    """Constant acceleration from step 1 on, the first pose anywhere: step 0 is the continuation."""
+    a, v0 = 1.2, 3.0
+    s = v0 * t + 0.5 * a * t**2
+    poses = np.stack([s, 0 * s, 0 * s], -1)
+    moved = poses.copy()
+    moved[0] = [-2.0, 0.7, 0.4]  # an ego 2 m behind, off to the side and turned
+    speed, accel, curvature, rate = fit_speed_curvature_profiles(moved, DT, free_first_step=True)
+    np.testing.assert_allclose(speed, v0 + a * (np.arange(T - 1) + 0.5) * DT, atol=1e-9)
+    np.testing.assert_allclose(accel, a, atol=1e-8)
+    np.testing.assert_allclose(curvature, 0.0, atol=1e-12)
+    np.testing.assert_allclose(rate, 0.0, atol=1e-12)
+    with pytest.raises(ValueError, match="at least 4 steps"):
+        fit_speed_curvature_profiles(poses[:3], DT, free_first_step=True)
+
+
+def test_reference_pose_now_is_the_plan_taken_one_step_back() -> None:
+    # on a circle the fitted step is exact (up to the 1e-9 curvature ridge): back from arc[1] is arc[0]
+    arc = arc_reference(25.0, 10.0)
+    speed, _, curvature, _ = fit_speed_curvature_profiles(arc, DT)
+    np.testing.assert_allclose(step_back(arc[1], speed[0], curvature[0], DT), arc[0], atol=1e-9)
+    # the tracker finds the same pose whatever stands in reference[0]
+    tracker = LQRTracker(P)
+    replaced = np.vstack([[[3.0, -1.0, 0.2]], arc[1:]])
+    np.testing.assert_allclose(tracker.reference_profiles(replaced).pose, arc[0], atol=1e-9)
+    np.testing.assert_allclose(tracker.reference_profiles(arc).pose, arc[0], atol=1e-9)
+    # an ego ahead of the plan by 0.4 m, pinned to reference[0]: braking, the plan's speed unchanged
+    straight = straight_reference(10.0, 0.0)
+    ego = np.array([0.4, 0.0, 0.0, 10.0, 0.0, 0.0])
+    profiles = tracker.reference_profiles(np.vstack([ego[None, :3], straight[1:]]))
+    np.testing.assert_allclose(profiles.speed, 10.0, atol=1e-9)
+    np.testing.assert_allclose(profiles.accel, 0.0, atol=1e-8)
+    gain = tracker._longitudinal_gain
+    assert tracker.control(ego, np.vstack([ego[None, :3], straight[1:]]))[0] == pytest.approx(-gain[0] * 0.4)
