@@ -21,6 +21,7 @@ import math
 import os
 import sys
 import time
+from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
@@ -140,9 +141,60 @@ def bench_metrics(trajectories: int = 10_000, steps: int = 80, loop_sample: int 
     return ratio
 
 
-def bench_log_replay() -> float:
-    """Closed-loop log replay (planner with refiner) in simulated steps per second, on one core."""
-    raise NotImplementedError("closed-loop log replay comes with the simulation (issue 4, section 2)")
+def _bench_planner(tmp: Path):
+    """A planner with the refiner around a randomly initialised default-size network (timing only)."""
+    from boxplan.model import ModelConfig, PlannerNet, save_checkpoint
+    from boxplan.planner import Planner
+    from boxplan.refine import QPRefiner
+    from boxplan.scene.features import FeatureConfig
+
+    torch.manual_seed(0)
+    model = PlannerNet(ModelConfig())
+    path = save_checkpoint(tmp / "bench.pt", model, {"model": model.config.to_dict(), "features": FeatureConfig().to_dict()})
+    return Planner.from_checkpoint(path, refiner=QPRefiner())
+
+
+def bench_log_replay(seconds: float = 15.0) -> float:
+    """Closed-loop log replay (planner with refiner, LQR tracker, bicycle model) in simulated steps per
+    second on one core, over the shared ScenarioNet logs (or a highway-env recording without them)."""
+    import tempfile
+
+    from boxplan.eval.policies import PlannerPolicy
+    from boxplan.eval.simulate import SimConfig, simulate
+    from boxplan.scene.readers import read_scenarios
+    from boxplan.scene.sources import load_scenarios
+
+    shared = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "scenarionet"
+    logs = read_scenarios(shared) if shared.exists() else load_scenarios("highway-env:highway-v0:2", progress=False)
+    with tempfile.TemporaryDirectory() as tmp:
+        policy = PlannerPolicy(_bench_planner(Path(tmp)))
+        steps, wall = 0, 0.0
+        for log in logs:
+            r = simulate(log, policy, SimConfig(duration_s=seconds))
+            steps += len(r.steps) - 1
+            wall += r.wall_seconds
+    rate = steps / wall
+    print(f"{'log replay, planner + refiner + LQR':<44}{rate:10.0f} steps/s   ({steps} steps, {len(logs)} logs)")
+    return rate
+
+
+def bench_highway(episodes: int = 2) -> float:
+    """Closed loop in highway-env (roundabout-v0) with the same planner, steps per second."""
+    import tempfile
+
+    from boxplan.eval.highway import run_highway
+    from boxplan.eval.policies import PlannerPolicy
+
+    with tempfile.TemporaryDirectory() as tmp:
+        policy = PlannerPolicy(_bench_planner(Path(tmp)))
+        steps, wall = 0, 0.0
+        for k in range(episodes):
+            run = run_highway("roundabout-v0", policy, seed=100 + k, duration_s=10.0)
+            steps += run.scene.num_steps - 1
+            wall += run.wall_seconds
+    rate = steps / wall
+    print(f"{'highway-env roundabout, planner + refiner':<44}{rate:10.0f} steps/s   ({steps} steps)")
+    return rate
 
 
 def main() -> int:
@@ -153,11 +205,9 @@ def main() -> int:
     args = parser.parse_args()
     torch.set_num_threads(1)
     ratio = bench_metrics(args.trajectories, args.steps, args.loop_sample)
-    try:
-        replay = f"{bench_log_replay():.0f}"
-    except NotImplementedError:
-        replay = "n/a"
-    print(f"eval: metrics {ratio:.0f}x faster than per-step loop, log replay {replay} steps/s")
+    replay = bench_log_replay()
+    bench_highway()
+    print(f"eval: metrics {ratio:.0f}x faster than per-step loop, log replay {replay:.0f} steps/s")
     return 0
 
 

@@ -70,7 +70,7 @@ class Planner:
         self.params = params
         self.dt = dt
         self.tracker = LQRTracker(params, dt)
-        self._map_index: tuple[int, MapIndex] | None = None
+        self._map_index: tuple[tuple, MapIndex] | None = None
 
     @staticmethod
     def from_checkpoint(
@@ -96,9 +96,11 @@ class Planner:
         )
 
     def _index(self, scenario: Scenario) -> MapIndex:
-        # Closed-loop runs ask about the same scenario every step: index its map once.
-        if self._map_index is None or self._map_index[0] != id(scenario):
-            self._map_index = (id(scenario), MapIndex.build(scenario, self.features.sample.map_types))
+        # Closed-loop runs ask about the same map every step (new track arrays, the same map features
+        # tuple): index it once. The tuple is kept, so its id cannot be reused while cached.
+        features = scenario.map_features
+        if self._map_index is None or self._map_index[0] is not features:
+            self._map_index = (features, MapIndex.build(scenario, self.features.sample.map_types))
         return self._map_index[1]
 
     def plan(self, observation: Observation) -> Plan:

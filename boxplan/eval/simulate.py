@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -62,7 +62,7 @@ def simulate(log: Scenario, policy: Policy, config: SimConfig = SimConfig(), par
     ego = _filled_ego(log)
     valid = log.ego_valid.copy()
     valid[start + 1 :] = False
-    scene = replace(log, ego=ego, ego_valid=valid)
+    scene = log.with_tracks(ego=ego, ego_valid=valid)
     agents = _ReactiveAgents(log, start) if config.reactive else None
     tracker = LQRTracker(params, config.dt)
     state = _initial_state(log, start, params)
@@ -83,7 +83,7 @@ def simulate(log: Scenario, policy: Policy, config: SimConfig = SimConfig(), par
         new_agents, new_valid = scene.agents, scene.agents_valid
         if agents is not None:
             new_agents, new_valid = agents.step(k, ego[k + 1], config.dt)
-        scene = replace(scene, ego=ego.copy(), ego_valid=valid, agents=new_agents, agents_valid=new_valid)
+        scene = scene.with_tracks(ego=ego.copy(), ego_valid=valid, agents=new_agents, agents_valid=new_valid)
     steps = np.arange(start, stop + 1)
     return Rollout(
         scenario_id=log.scenario_id,

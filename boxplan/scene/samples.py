@@ -130,8 +130,9 @@ def densify(line: np.ndarray, spacing: float) -> np.ndarray:
         return line.astype(np.float64)
     seg = np.diff(line, axis=0)
     pieces = np.maximum(1, np.ceil(np.hypot(seg[:, 0], seg[:, 1]) / spacing).astype(np.int64))
-    frac = np.concatenate([np.arange(k) / k for k in pieces])
     idx = np.repeat(np.arange(len(seg)), pieces)
+    first = np.repeat(np.cumsum(pieces) - pieces, pieces)
+    frac = (np.arange(len(idx)) - first) / pieces[idx]
     return np.vstack([line[idx] + seg[idx] * frac[:, None], line[-1:]])
 
 

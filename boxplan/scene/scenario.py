@@ -8,6 +8,7 @@ and the expected shape.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 from enum import IntEnum
 
@@ -129,7 +130,22 @@ class Scenario:
     metadata: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        _validate(self)
+        _validate_tracks(self)
+        _validate_map(self)
+
+    def with_tracks(self, **arrays: np.ndarray) -> Scenario:
+        """A copy with new track arrays (ego, ego_valid, agents, agents_valid, ...), validating only those:
+        the map, already validated, is shared. For simulators that update the tracks every step."""
+        allowed = {"timestamps", "ego", "ego_valid", "ego_size", "agents", "agents_valid", "agents_size",
+                   "agents_type", "agent_ids"}  # fmt: skip
+        unknown = sorted(set(arrays) - allowed)
+        if unknown:
+            raise ValueError(f"with_tracks: not track fields: {unknown}")
+        new = copy.copy(self)
+        for name, value in arrays.items():
+            object.__setattr__(new, name, value)
+        _validate_tracks(new)
+        return new
 
     @property
     def num_steps(self) -> int:
@@ -174,7 +190,7 @@ def _shape_text(shape: tuple) -> str:
     return "[" + ", ".join("?" if d is None else str(d) for d in shape) + "]"
 
 
-def _validate(s: Scenario) -> None:
+def _validate_tracks(s: Scenario) -> None:
     ts = _check_array(s, "timestamps", (None,), "f")
     t = ts.shape[0]
     if t < 1:
@@ -203,15 +219,18 @@ def _validate(s: Scenario) -> None:
         _fail(s, "agents_type", f"[{n}] values of AgentType (0..{NUM_AGENT_TYPES - 1})", "out-of-range values")
     if len(s.agent_ids) != n:
         _fail(s, "agent_ids", f"{n} ids", len(s.agent_ids))
+    for light in s.traffic_lights:
+        if light.state.shape != (t,):
+            _fail(s, f"traffic_lights[{light.lane_id}].state", f"[{t}]", light.state.shape)
+
+
+def _validate_map(s: Scenario) -> None:
     for feature in s.map_features:
         _validate_polyline(s, f"map_features[{feature.id}].polyline", feature.polyline)
         if feature.polygon is not None:
             _validate_polyline(s, f"map_features[{feature.id}].polygon", feature.polygon)
     for i, area in enumerate(s.drivable_areas):
         _validate_polyline(s, f"drivable_areas[{i}]", area, min_points=3)
-    for light in s.traffic_lights:
-        if light.state.shape != (t,):
-            _fail(s, f"traffic_lights[{light.lane_id}].state", f"[{t}]", light.state.shape)
 
 
 def _validate_polyline(s: Scenario, name: str, a: object, min_points: int = 1) -> None:

@@ -64,3 +64,15 @@ def test_batch_refuses_a_wrong_shape():
     with pytest.raises(ValueError, match=r"'target_mask' must have shape \[2, 80\], got \[2, 79\]"):
         replace(b, target_mask=torch.zeros(2, 79, dtype=torch.bool))
     assert isinstance(b.to("cpu"), Batch)
+
+
+def test_with_tracks_validates_the_new_arrays_and_shares_the_map():
+    s = straight_scenario()
+    ego = s.ego.copy()
+    ego[:, 0] += 1.0
+    moved = s.with_tracks(ego=ego)
+    assert moved.map_features is s.map_features and moved.ego[0, 0] == s.ego[0, 0] + 1.0
+    with pytest.raises(ScenarioError, match="'ego' must be an array of shape \\[120, 5\\]"):
+        s.with_tracks(ego=ego[:, :4])
+    with pytest.raises(ValueError, match="not track fields"):
+        s.with_tracks(map_features=())
