@@ -249,6 +249,11 @@ class _TrackerBase:
         full stop from 10 m/s dips at most about 0.01 m/s below zero under nuPlan's 0.2 s lag and not
         at all without it; the floor binds only at the end of a stop (below about 3 m/s when braking
         at 8 m/s^2, below about 0.4 m/s at 1 m/s^2). At v <= 0 it asks for >= 0.
+        Braking for a reference that stops at once is full from the first step; no command sequence
+        stops the plant in less than about v^2 / (2 max_braking) + v (tau + dt / 2) (the lag tau
+        delays the braking by tau, forward Euler moves each step at its start speed: 14.6 m from
+        13.5 m/s under nuPlan's lag, not 11.4). The floor's soft end adds about 0.3 m to that under
+        the lag, and 0.7 to 1.1 m on a lag-free plant, whose applied braking it reads as lagged.
       clips the acceleration to [-max_braking, max_accel] and the steering rate to
         +-max_steering_rate. The rate cap defaults to None (nuPlan has none; the plant clips the
         angle): the lateral gains shrink to zero with the speed, so no cap is needed for stability,

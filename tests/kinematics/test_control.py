@@ -8,11 +8,12 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 import scipy.linalg
-from hypothesis import given, settings
+import scipy.optimize
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from boxplan.kinematics import LQRTracker, PurePursuit, VehicleParams, fit_speed_curvature_profiles, track
-from boxplan.kinematics.bicycle import ACCEL, SPEED, STEER, YAW, step
+from boxplan.kinematics.bicycle import ACCEL, ACCEL_TIME_CONSTANT, SPEED, STEER, YAW, step
 from boxplan.kinematics.control import extend_reference, riccati_gain, step_back
 
 P = VehicleParams()
@@ -421,6 +422,78 @@ def test_bad_bounds_raise() -> None:
                 tracker_cls(P, **kwargs)
 
 
+def shortest_stop(v0: float, lags: bool, steps: int = 60) -> float:
+    """The least distance in which the plant can stop from v0 m/s without reversing, by any commands.
+
+    A linear program over the commands u_k in [-MAX_BRAKING, MAX_ACCEL]: nuPlan's lag a_{k+1} =
+    a_k + g (u_k - a_k), g = dt / (dt + tau) (g = 1 without lags), v_{k+1} = v_k + a_{k+1} dt,
+    forward-Euler positions x_{k+1} = x_k + v_k dt; v_k >= 0 throughout, at rest with no braking
+    left at the end.
+    """
+    gain = DT / (DT + ACCEL_TIME_CONSTANT) if lags else 1.0
+    applied, speed = np.zeros((steps + 1, steps)), np.zeros((steps + 1, steps))  # linear in u
+    for k in range(steps):
+        applied[k + 1] = (1 - gain) * applied[k]
+        applied[k + 1, k] += gain
+        speed[k + 1] = speed[k] + DT * applied[k + 1]
+    result = scipy.optimize.linprog(
+        DT * speed[:steps].sum(axis=0), A_ub=-speed[1:], b_ub=np.full(steps, v0),
+        A_eq=np.stack([speed[steps], applied[steps]]), b_eq=[-v0, 0.0], bounds=[(-MAX_BRAKING, MAX_ACCEL)] * steps,
+    )
+    assert result.status == 0, result.message
+    return DT * steps * v0 + float(result.fun)
+
+
+def stopping_distance_bound(v: float, lags: bool) -> float:
+    """v^2 / (2 MAX_BRAKING) + v (tau + dt / 2): the shortest stop of the plant, closed form.
+
+    Under a first-order lag tau the braking builds up as 1 - exp(-t / tau), so the speed trails the
+    lag-free one by MAX_BRAKING * tau (exactly, for nuPlan's discrete lag: the sum of B dt (1 - g)^j)
+    and the stop takes tau longer: v tau - MAX_BRAKING tau^2 / 2 more metres. Forward Euler moves
+    each step at its start speed: v dt / 2 more (plus at most MAX_BRAKING dt^2 / 8 for the last,
+    partial step).
+    """
+    tau = ACCEL_TIME_CONSTANT if lags else 0.0
+    return v**2 / (2 * MAX_BRAKING) + v * (tau + DT / 2)
+
+
+@pytest.mark.parametrize("lags", [False, True])
+@pytest.mark.parametrize("v0", [5.0, 13.5, 21.0])
+def test_shortest_stop_includes_the_lag_and_euler_distance(v0: float, lags: bool) -> None:
+    """The closed form bounds the exact optimum, and it is tight to the lag's -B tau^2 / 2 (and a few
+    cm that releasing the brake with up to +MAX_ACCEL at the end saves under the lag)."""
+    best = shortest_stop(v0, lags)
+    closed = stopping_distance_bound(v0, lags)
+    assert closed - (MAX_BRAKING * ACCEL_TIME_CONSTANT**2 / 2 + 0.06 if lags else 0.0) <= best
+    assert best <= closed + MAX_BRAKING * DT**2 / 8
+    if lags and v0 == 21.0:  # v^2 / (2 B) + 3 m, the bound the property test had, is out of reach
+        assert best > v0**2 / (2 * MAX_BRAKING) + 3.0
+
+
+# slack (without lags, with lags) in m over the shortest stop; measured 0.73-0.85 and 0.28-0.29 (LQR),
+# 1.06-1.08 and 0.32-0.36 (pure pursuit)
+@pytest.mark.parametrize(("tracker_cls", "slack"), [(LQRTracker, (0.9, 0.35)), (PurePursuit, (1.2, 0.4))])
+@pytest.mark.parametrize("lags", [False, True])
+@pytest.mark.parametrize("v0", [5.0, 13.5, 21.0])
+def test_a_reference_that_stops_at_once_is_braked_for_at_once(
+    tracker_cls: type, slack: tuple[float, float], lags: bool, v0: float
+) -> None:
+    """Regression (hypothesis: v0 13.5 m/s, reference at rest after its first step, lags): full braking
+    from the first step, and a stop within a few tenths of a metre of the shortest possible one (the
+    braking floor's soft end, longer on a lag-free plant, which the floor takes for a lagged one,
+    and nuPlan's stopping rule creeping the last 0.2 m/s)."""
+    tracker = tracker_cls(P)
+    at_rest = np.zeros((80, 3))
+    states, commands = closed_loop(tracker, np.array([0.0, 0.0, 0.0, v0, 0.0, 0.0]), [lambda state: at_rest] * 120, lags)
+    # full braking down to 4 m/s: below, the floor's soft end (from B (stop_time + tau) = 3.2 m/s) and
+    # pure pursuit's speed loop (speed_gain * v < B) ask for less
+    fast = states[:-1, SPEED] >= 4.0
+    assert fast[0] and np.all(commands[fast, 0] == -MAX_BRAKING)
+    best = shortest_stop(v0, lags)
+    assert best - 1e-6 <= states[:, 0].max() <= best + (slack[1] if lags else slack[0])
+    assert states[:, SPEED].min() >= -0.02 and abs(states[-1, SPEED]) < 0.01
+
+
 PROPERTY_STEPS = 60
 
 
@@ -440,6 +513,10 @@ def smooth_reference(v0: float, amp: float, period: float, phase: float, stop_s:
 
 
 @settings(max_examples=25, deadline=None)
+@example(  # a reference at rest after 0.03 s, from 13.5 m/s, under the lag: it needs the lag's v tau
+    v0=11.0, amp=3.0, period=3.0, phase=1.0, stop_s=0.03125, kappa0=0.0, kappa1=0.0, kappa_period=20.0,
+    yaw0=0.0, lateral=0.0, heading=0.0, speed_offset=0.0, steer0=0.0, lags=True, pure_pursuit=False, replan=False,
+)
 @given(
     v0=st.floats(0.0, 15.0), amp=st.floats(0.0, 3.0), period=st.floats(3.0, 12.0), phase=st.floats(0.0, 6.3),
     stop_s=st.one_of(st.none(), st.floats(0.0, 6.0)), kappa0=st.floats(-0.05, 0.05), kappa1=st.floats(-0.05, 0.05),
@@ -470,9 +547,10 @@ def test_closed_loop_stays_finite_and_bounded(
     v_max = max(state0[SPEED], ref_speed.max())
     assert states[:, SPEED].min() >= min(state0[SPEED], 0.0) - 0.1
     assert states[:, SPEED].max() <= v_max + 3.0
-    # off by at most the initial offset plus the shortest braking distance from the top speed, plus 3 m
+    # off by at most the initial offset plus the shortest stop from the top speed (with the lag's and
+    # forward Euler's share, `stopping_distance_bound`), plus 3 m
     error = np.hypot(*(states[:PROPERTY_STEPS, :2] - reference[:, :2]).T)
-    assert error.max() <= abs(lateral) + v_max**2 / (2 * MAX_BRAKING) + 3.0
+    assert error.max() <= abs(lateral) + stopping_distance_bound(v_max, lags) + 3.0
     # a reference that comes to rest early enough to brake from the top speed: the ego ends at rest
     standing = PROPERTY_STEPS - int(np.nonzero(ref_speed > 0)[0].max(initial=-1)) - 1
     if standing * DT >= v_max / MAX_BRAKING + 1.5:
