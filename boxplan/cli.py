@@ -94,6 +94,20 @@ def simulate_command(args: argparse.Namespace) -> int:
     return 0 if summary["ok"] else 1
 
 
+@command("ablate")
+def ablate_cmd(args: argparse.Namespace) -> int:
+    from boxplan.eval.ablation import ablate_command
+
+    return ablate_command(args.grid, args.data, args.seeds, args.out, args.jobs, progress=not args.quiet)
+
+
+@command("report")
+def report_cmd(args: argparse.Namespace) -> int:
+    from boxplan.eval.report import report_command
+
+    return report_command(args.run, args.out)
+
+
 @command("demo")
 def demo_command(args: argparse.Namespace) -> int:
     from boxplan.eval.demo import run_demo
@@ -170,6 +184,18 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--duration", type=float, default=15.0, help="simulated seconds per scenario")
     sim.add_argument("--reactive", action="store_true", help="IDM agents along their logged paths")
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    ab = sub.add_parser("ablate", help="train and compare the variants of a loss-ablation grid")
+    ab.add_argument("--grid", required=True, type=Path, help="TOML with [base] and [[variant]] tables")
+    ab.add_argument("--data", required=True, type=Path, help="a feature cache (boxplan data cache)")
+    ab.add_argument("--seeds", type=int, default=3, help="training seeds per variant")
+    ab.add_argument("--out", required=True, type=Path, help="runs, tables and the HTML page")
+    ab.add_argument("--jobs", type=int, default=1, help="runs in parallel processes")
+    ab.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    rep = sub.add_parser("report", help="the comfort and feasibility report of simulate runs")
+    rep.add_argument("--run", required=True, type=Path, action="append", help="a simulate output folder (repeatable)")
+    rep.add_argument("--out", required=True, type=Path, help="folder for report.html, report.csv, report.json")
 
     demo = sub.add_parser("demo", help="record, train, evaluate and report, on highway-env (nothing to download)")
     demo.add_argument("--quick", action="store_true", help="a run of about a minute")
