@@ -4,7 +4,14 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from boxplan.eval.policies import ConstantVelocityPolicy, ExpertPolicy, IDMPolicy, _along, idm_accel, IDMParams
+from boxplan.eval.policies import (
+    ConstantVelocityPolicy,
+    ExpertPolicy,
+    IDMParams,
+    IDMPolicy,
+    _along,
+    idm_accel,
+)
 from boxplan.eval.runner import PolicySpec, aggregate, run_simulations
 from boxplan.eval.simulate import SimConfig, simulate
 from boxplan.scene.readers import read_scenarios
