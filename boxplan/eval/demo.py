@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from boxplan.eval.open_loop import open_loop_scores
+from boxplan.eval.open_loop import open_loop_eval
 from boxplan.eval.runner import PolicySpec, run_simulations
 from boxplan.eval.simulate import SimConfig
 from boxplan.losses import LossWeights
@@ -93,8 +93,10 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False, data: str | Pat
 
     say("3/5 open loop on the held-out episodes")
     _, val = split_indices(cache, config.val_fraction, config.seed)
-    summary["open_loop"] = open_loop_scores(result.model, cache, val)
-    say("    " + ", ".join(f"{k} {v:.3f}" for k, v in summary["open_loop"].items() if isinstance(v, float)))
+    summary["open_loop"] = open_loop_eval(result.model, cache, val, batch_size=64, dt=config.dt)
+    ol = summary["open_loop"]
+    say(f"    {ol['ol_frames']:.0f} frames: ADE@8s {ol.get('ol_ade_8s', np.nan):.2f} m, "
+        f"FDE@8s {ol.get('ol_fde_8s', np.nan):.2f} m, OLS {ol.get('ol_ols', np.nan):.3f}")
 
     say(f"    closed loop in highway-env on fresh episodes: {', '.join(plan.eval_sources)}")
     sim = SimConfig(duration_s=plan.duration_s)
@@ -172,7 +174,8 @@ def _print_summary(summary: dict) -> None:
     print()
     print("boxplan demo summary")
     ol = summary["open_loop"]
-    print(f"  open loop (held-out): ADE {ol['ade']:.2f} m, FDE {ol['fde']:.2f} m, miss rate {ol['miss_rate']:.2f}, OLS {ol['ols']:.3f}")
+    print(f"  open loop (held-out, 8 s): ADE {ol.get('ol_ade_8s', np.nan):.2f} m, FDE {ol.get('ol_fde_8s', np.nan):.2f} m, "
+          f"miss rate {ol.get('ol_miss_rate_8s', np.nan):.2f}, OLS {ol.get('ol_ols', np.nan):.3f}")
     print(f"  {'highway-env closed loop':<34}{'crashed':>9}{'off road':>10}{'progress m':>12}{'comfort':>9}")
     for name, s in summary["highway"].items():
         print(f"  {name:<34}{s.get('crashed', np.nan):9.2f}{s.get('off_road', np.nan):10.2f}{s.get('progress_m', np.nan):12.1f}{s.get('ego_is_comfortable', np.nan):9.2f}")

@@ -20,9 +20,9 @@ from boxplan.eval.ablation.ablate import plan_runs
 from boxplan.eval.ablation.data import closed_loop_plan, source_specs
 from boxplan.eval.ablation.grid import DataConfig
 from boxplan.eval.ablation.page import to_html
-from boxplan.eval.ablation.runs import open_loop_summary
 from boxplan.eval.ablation.stats import paired_difference, t_interval
 from boxplan.eval.ablation.table import to_csv, to_markdown
+from boxplan.eval.open_loop import open_loop_summary
 from boxplan.model.train import split_indices
 from boxplan.scene.cache import CacheError, FeatureCache, build_cache
 from boxplan.scene.features import FeatureConfig
