@@ -1,0 +1,181 @@
+"""Benchmark of the QP refiner: OSQP hot path and piqp back end vs cvxpy (DPP and rebuilt) vs qpsolvers.
+
+Pinned to one core (os.sched_setaffinity to one CPU, and torch / BLAS threads = 1) so that the
+numbers are single-core. Plans come from `boxplan.refine.samples.random_plans(harsh=True)`, a set
+where many limits are active (active rows per plan at T = 80 are counted on the reference solution and
+printed; the issue's regime is >= 30). Every solver sees the same QPs (the first-pass linearisation
+of each plan). "max err" is the largest position difference against a tight-tolerance (1e-10)
+Clarabel solve of the same QP written the issue's way (cvxpy: p, v, a with integration rows).
+"refine()" rows time the whole call (validation, values, solve, outputs; the measured violations are
+computed when first read and are not included). The machine may be shared: compare rows of one run.
+
+Usage: .venv/bin/python bench/refine.py [--plans N] [--slow-plans N] [--batch 64]
+Last line: refine T=80: <ms> ms median, <X>x faster than cvxpy-DPP, max err <m> m   (the OSQP path)
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+
+import time  # noqa: E402
+import warnings  # noqa: E402
+from collections import Counter  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from boxplan.refine.backends import available_backends, solve_backend  # noqa: E402
+from boxplan.refine.qp import QPRefiner, initial_state  # noqa: E402
+from boxplan.refine.reference import CvxpyRefineQP, solve_rebuilt  # noqa: E402
+from boxplan.refine.samples import random_plans  # noqa: E402
+
+TIGHT = dict(tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10, tol_ktratio=1e-8)
+ACTIVE_TOL = 1e-5
+"""A row within this (compliance-scaled units) of its bound at the reference solution is active."""
+
+
+def pin_one_core() -> str:
+    torch.set_num_threads(1)
+    if hasattr(os, "sched_setaffinity"):
+        cpu = sorted(os.sched_getaffinity(0))[0]
+        os.sched_setaffinity(0, {cpu})
+        return f"pinned to CPU {cpu} (sched_setaffinity), torch/BLAS threads = 1"
+    return "torch/BLAS threads = 1 (no sched_setaffinity on this OS)"
+
+
+def stats(times: list[float]) -> tuple[float, float]:
+    a = np.asarray(times) * 1e3
+    return float(np.median(a)), float(np.percentile(a, 90))
+
+
+def positions_of(refiner: QPRefiner, vals, b: int, x: np.ndarray) -> np.ndarray:  # noqa: ANN001
+    pb = refiner.problem
+    return pb.knot_signals(pb.control_points(x[None], vals.points[b : b + 1]))["positions"][0]
+
+
+def active_rows(refiner: QPRefiner, sol, x0: np.ndarray, theta: np.ndarray, vref: np.ndarray) -> int:  # noqa: ANN001
+    """Limit rows at their bound in a reference solution (each two-sided row counted once)."""
+    pb = refiner.problem
+    bnd = pb.limits.bounds(vref[None])
+    r_up, r_lo = pb.limit_values(sol.velocity[None], sol.accel[None], x0[None], theta[None], bnd.beta)
+    at_hi = np.abs(r_up - bnd.hi) * pb.scale <= ACTIVE_TOL
+    at_lo = np.abs(r_lo - bnd.lo) * pb.scale <= ACTIVE_TOL
+    return int(np.sum(at_hi | at_lo))
+
+
+def time_refine(refiner: QPRefiner, raw: np.ndarray, ego: np.ndarray, tight: list, n: int) -> tuple[list[float], list[float], list]:
+    """refine() one plan per call: wall times, position errors against the reference, outputs."""
+    refiner.refine(raw[0], ego[0])  # warm the process
+    times, errs, outs = [], [], []
+    for b in range(n):
+        t0 = time.perf_counter()
+        out = refiner.refine(raw[b], ego[b])
+        times.append(time.perf_counter() - t0)
+        errs.append(float(np.abs(out.positions[0] - tight[b].positions).max()))
+        outs.append(out)
+    return times, errs, outs
+
+
+def bench_horizon(T: int, n_plans: int, n_slow: int, batch: int, seed: int) -> dict:
+    rng = np.random.default_rng(seed)
+    raw, ego = random_plans(rng, n_plans, T, 0.1, harsh=True)
+    refiner = QPRefiner(horizon=T)
+    piqp_refiner = QPRefiner(horizon=T, backend="piqp")
+    pb = refiner.problem
+    x0 = initial_state(ego)
+    theta, vref = refiner.reference(raw, ego)
+    vals = pb.values(raw[..., :2], x0, theta, vref)
+    ref_qp = CvxpyRefineQP(pb)
+    tight = [ref_qp.solve(raw[b, :, :2], x0[b], theta[b], vref[b], solver="CLARABEL", **TIGHT) for b in range(n_plans)]
+    active = np.asarray([active_rows(refiner, tight[b], x0[b], theta[b], vref[b]) for b in range(n_plans)])
+    rows: dict[str, tuple[float, float, float]] = {}
+
+    times, errs, outs = time_refine(refiner, raw, ego, tight, n_plans)
+    rows["osqp (ours, refine())"] = (*stats(times), max(errs))
+    solver_times = [o.solve_time_s[0] for o in outs]
+    rows["osqp (ours, solver only)"] = (*stats(solver_times), max(errs))
+    osqp_only = [o.solve_time_s[0] for o in outs if o.solver[0] == "osqp"]
+    info = dict(
+        statuses=Counter(o.status[0].value for o in outs),
+        solvers=Counter(o.solver[0] for o in outs),
+        iters=np.asarray([o.iterations[0] for o in outs if o.solver[0] == "osqp"]),
+        osqp_only=stats(osqp_only) if osqp_only else (float("nan"), float("nan")),
+    )
+    times, errs, pouts = time_refine(piqp_refiner, raw, ego, tight, n_plans)
+    rows["piqp back end (ours, refine())"] = (*stats(times), max(errs))
+    info["piqp_iters"] = np.asarray([o.iterations[0] for o in pouts if o.solver[0] == "piqp"])
+
+    def reference_rows(name: str, solve, n: int) -> None:  # noqa: ANN001
+        times, errs = [], []
+        for b in range(n):
+            t0 = time.perf_counter()
+            sol = solve(b)
+            times.append(time.perf_counter() - t0)
+            errs.append(float(np.abs(sol.positions - tight[b].positions).max()) if sol.positions is not None else float("inf"))
+        rows[name] = (*stats(times), max(errs))
+
+    reference_rows("cvxpy DPP re-solve (clarabel)", lambda b: ref_qp.solve(raw[b, :, :2], x0[b], theta[b], vref[b]), n_slow)
+    dpp_med = rows["cvxpy DPP re-solve (clarabel)"][0]
+    reference_rows("cvxpy rebuilt per call (clarabel)", lambda b: solve_rebuilt(pb, raw[b, :, :2], x0[b], theta[b], vref[b]), max(3, n_slow // 3))
+    for name in available_backends():
+        times, errs = [], []
+        for b in range(n_slow):
+            t0 = time.perf_counter()
+            x = solve_backend(pb, vals, b, name)
+            times.append(time.perf_counter() - t0)
+            errs.append(float(np.abs(positions_of(refiner, vals, b, x) - tight[b].positions).max()) if x is not None else float("inf"))
+        rows[f"qpsolvers -> {name} (new solver each call)"] = (*stats(times), max(errs))
+    # A batch of plans in one refine() call.
+    braw, bego = random_plans(np.random.default_rng(seed + 1), batch, T, 0.1, harsh=True)
+    batch_ms = {}
+    for name, r in (("osqp", refiner), ("piqp", piqp_refiner)):
+        r.refine(braw[:2], bego[:2])
+        t0 = time.perf_counter()
+        bout = r.refine(braw, bego)
+        batch_ms[name] = ((time.perf_counter() - t0) * 1e3, Counter(s.value for s in bout.status), Counter(bout.solver))
+    return dict(rows=rows, active=active, batch=batch_ms, dpp_med=dpp_med, **info)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--plans", type=int, default=60, help="plans per horizon for our paths")
+    parser.add_argument("--slow-plans", type=int, default=20, help="plans for the slower solvers")
+    parser.add_argument("--batch", type=int, default=64)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    warnings.simplefilter("ignore", UserWarning)
+    print(pin_one_core())
+    results = {}
+    for T in (16, 80):
+        r = bench_horizon(T, args.plans, min(args.slow_plans, args.plans), args.batch, args.seed)
+        results[T] = r
+        a, it = r["active"], r["iters"]
+        print(
+            f"\n== T = {T}: {args.plans} plans; active limit rows per plan median {np.median(a):.0f} "
+            f"(min {a.min()}, max {a.max()}; {np.mean(a >= 30):.0%} with >= 30)"
+        )
+        print(f"   statuses {dict(r['statuses'])}; produced by {dict(r['solvers'])}")
+        if len(it):
+            print(
+                f"   OSQP iterations median {np.median(it):.0f}, p90 {np.percentile(it, 90):.0f}; plans OSQP solved: "
+                f"median {r['osqp_only'][0]:.2f} ms, p90 {r['osqp_only'][1]:.2f} ms; piqp iterations median {np.median(r['piqp_iters']):.0f}"
+            )
+        print(f"{'solver':46s} {'median ms':>10s} {'p90 ms':>10s} {'max err m':>12s}")
+        for name, (med, p90, e) in r["rows"].items():
+            print(f"{name:46s} {med:10.2f} {p90:10.2f} {e:12.2e}")
+        for name, (ms, st, sv) in r["batch"].items():
+            print(f"batch of {args.batch} in one refine() ({name}): {ms:.1f} ms ({ms / args.batch:.2f} ms per plan); {dict(st)}; {dict(sv)}")
+    r = results[80]
+    med, _, e = r["rows"]["piqp back end (ours, refine())"]
+    print(f"refine T=80 (piqp back end): {med:.2f} ms median, {r['dpp_med'] / med:.1f}x faster than cvxpy-DPP, max err {e:.2e} m")
+    med, _, e = r["rows"]["osqp (ours, refine())"]
+    print(f"refine T=80: {med:.2f} ms median, {r['dpp_med'] / med:.1f}x faster than cvxpy-DPP, max err {e:.2e} m")
+
+
+if __name__ == "__main__":
+    main()

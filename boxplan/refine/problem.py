@@ -1,0 +1,556 @@
+"""The refiner's quadratic program: variables, limits, cost, a fixed sparsity pattern, per-plan values.
+
+Motion model: exact constant-jerk integration, written in its banded form
+---------------------------------------------------------------------------
+The issue's model is a state (p, v, a) per knot with the jerk constant on each step of dt and the
+exact integration as equality rows:
+    v_k = v_{k-1} + dt/2 (a_{k-1} + a_k)
+    p_k = p_{k-1} + dt v_{k-1} + dt^2/3 a_{k-1} + dt^2/6 a_k
+Every such trajectory (piecewise cubic, C^2, knots at the steps) is a uniform cubic B-spline and the
+other way round, so it has control points c_{-1} .. c_{T+1} (2D) with
+    p_k = (c_{k-1} + 4 c_k + c_{k+1}) / 6
+    v_k = (c_{k+1} - c_{k-1}) / (2 dt)
+    a_k = (c_{k+1} - 2 c_k + c_{k-1}) / dt^2
+    j_k = (a_k - a_{k-1}) / dt = (c_{k+1} - 3 c_k + 3 c_{k-1} - c_{k-2}) / dt^3     (step k-1 -> k)
+and these satisfy the two integration rows identically (substitute and expand). The measured initial
+state (p_0, v_0, a_0) fixes c_{-1}, c_0, c_1 (three equations, three points); c_2 .. c_{T+1} are free
+and map one-to-one onto the jerks j_1 .. j_T. So the QP below IS the issue's QP (same feasible
+trajectories, same cost, same limits; `reference.py` writes it with p, v, a and the integration rows,
+and the two agree to solver tolerance), with the equality rows solved once, by hand: 2T variables,
+every limit row touching four consecutive control points, and no dynamics rows at all.
+
+Decision variables: delta = c_{2..T+1} - c_bar, the control points' offsets from a warm start c_bar
+built from the raw plan (c_bar_j = raw_j, extrapolated at the end), interleaved (x, y) per point;
+then one L1 slack per limit family and knot.
+
+Limits (per knot k = 1..T, linearised around a reference heading theta_k, unit tangent t_k and normal
+n_k, and a reference speed vref_k: the raw plan's on the first pass, the previous solution's on a
+second, SQP, pass):
+    speed       t_k . v_k                                   in [0, v_max]
+    accel_lon   t_k . a_k                                   in [a_min, a_max]
+    jerk_lon    (t_k . a_k - t_{k-1} . a_{k-1}) / dt        in [-j_max, j_max]
+    accel_lat   |n_k . a_k| <= alpha + beta t_k . v_k       the smaller of a_lat_max and
+                                                            yaw_rate_max * v at vref (exact when linear)
+    curvature   |n_k . a_k| <= kappa_max vh (2 t_k . v_k - vh),  vh = clip(vref, 0, v_cross)
+    jerk_lat    n_k . (a_k - a_{k-1}) / dt                  in +-kappa_rate_max max(vref, floor)^2
+The curvature row is the tangent of kappa_max v^2 at vh: since v^2 >= vh (2 v - vh) for every v, it
+implies a_lat <= kappa_max v^2 at whatever speed the solution drives (a bound at the reference speed
+alone let the QP slow down and turn tighter). Its tangent point is capped at the speed v_cross =
+yaw_rate_max / kappa_max above which the yaw-rate line is the tighter one, so that it only binds at low
+speed. Where the reference speed is below `speed_floor` (a stop) both lateral bounds are constants, their
+values at that speed: lines through v = 0 meet speed >= 0 in a degenerate vertex. The lateral rows are pairs n.a - beta t.v <= alpha and n.a + beta t.v >= -alpha
+that share one slack; the others are two-sided rows.
+
+Longitudinal jerk differentiates the projected signal (t_k . a_k - t_{k-1} . a_{k-1}), as
+boxplan.kinematics measures it (a circle at constant speed has none); lateral jerk is the jerk vector's
+normal component, which is also zero on a circle and does not see the reference heading's jitter (the
+projected difference picks up omega_ref * a_lon, which at a stop is all noise).
+
+Soft limits: every limit row pair has a slack s >= 0: r_up - s <= hi, r_lo + s >= lo, with cost
+weights.slack * s + weights.slack_quadratic / 2 * s^2. The L1 part is an exact penalty: s = 0
+whenever the hard limits can be met and the weight exceeds their multipliers; the small quadratic part
+only matters when a slack is active, and keeps the slack columns of the KKT matrix non-singular.
+
+Row scaling: each limit row is divided by sqrt(g' P^-1 g), its compliance under the cost (straight
+headings; exact for single-heading rows because the cost is isotropic), so that the multipliers of all
+families are of one size and one slack weight serves them all. Slacks are measured in these units.
+
+Solver scaling: the QP handed to the solvers is the cost times `cost_scale` (the same minimiser).
+OSQP applies one absolute tolerance to its primal and dual residuals; the factor sets the dual one
+against the primal one (compliance-scaled rows), and 1e-3 measured fewest iterations for positions
+within a few millimetres.
+
+Cost (the issue's): sum_k w_pos(k) |p_k - raw_k|^2 (w_pos ramps up toward the end) + w_acc |a_k|^2
++ w_jerk |j_k|^2 + w_head |v_k - vref_k t_k|^2 (heading consistency: the velocity along the raw plan's
+heading at its speed, which penalises velocity across the heading and keeps P the same for every plan)
++ slack costs. P depends only on (T, dt, weights): it is built, and inverted, once.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from boxplan.kinematics.params import Limits, VehicleParams
+
+FAMILIES: tuple[str, ...] = ("speed", "accel_lon", "jerk_lon", "accel_lat", "curvature", "jerk_lat")
+"""Limit families, in the order of their rows and slacks."""
+
+LATERAL = (3, 4)
+"""Families whose bound is a line alpha + beta * (t . v) in the speed (a pair of one-sided rows)."""
+
+
+@dataclass(frozen=True)
+class RefineWeights:
+    """Cost weights of the refiner's QP (SI units; each multiplies a squared residual)."""
+
+    position: float = 1.0
+    """Per m^2 of distance to the raw plan at the first knot."""
+    position_end: float = 4.0
+    """Position weight at the last knot, as a multiple of `position` (linear ramp in between)."""
+    accel: float = 0.02
+    """Per (m/s^2)^2 of acceleration."""
+    jerk: float = 0.01
+    """Per (m/s^3)^2 of jerk."""
+    heading: float = 1.0
+    """Per (m/s)^2 of velocity away from the raw plan's heading at its speed."""
+    slack: float = 1000.0
+    """Per unit of limit violation, in compliance-scaled row units (L1: exact above the multipliers,
+    which are of order 1-30 in these units on hard plans)."""
+    slack_quadratic: float = 1.0
+    """Per unit^2 of violation (scaled units): keeps the slack columns well conditioned."""
+
+    def __post_init__(self) -> None:
+        for name in ("position", "position_end", "accel", "jerk", "heading", "slack", "slack_quadratic"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"RefineWeights.{name} must be finite and >= 0, got {value!r}")
+        if self.position <= 0.0:
+            raise ValueError(f"RefineWeights.position must be > 0 (the plan must be tracked), got {self.position}")
+        if self.slack_quadratic <= 0.0:
+            raise ValueError(f"RefineWeights.slack_quadratic must be > 0, got {self.slack_quadratic}")
+
+
+@dataclass
+class Bounds:
+    """Per family and knot: rows r_up - beta t.v <= hi and r_lo + beta t.v >= lo.  Each [B, F, T]."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+    beta: np.ndarray
+
+
+@dataclass(frozen=True)
+class LimitValues:
+    """The limits the QP enforces, as plain numbers (derived once from VehicleParams and Limits)."""
+
+    v_max: float
+    a_min: float
+    a_max: float
+    j_lon: float
+    a_lat: float
+    kappa_max: float
+    yaw_rate_max: float
+    kappa_rate_max: float
+    speed_floor: float = 0.5
+    """m/s. The lateral bounds use at least this speed; where the reference speed is below it (a stop)
+    they are constants, their values at this speed."""
+
+    @classmethod
+    def from_params(cls, params: VehicleParams, limits: Limits) -> LimitValues:
+        return cls(
+            v_max=limits.max_speed,
+            a_min=limits.min_lon_accel,
+            a_max=limits.max_lon_accel,
+            j_lon=limits.max_abs_lon_jerk,
+            a_lat=limits.max_abs_lat_accel,
+            kappa_max=params.kappa_max,
+            yaw_rate_max=limits.max_abs_yaw_rate,
+            kappa_rate_max=limits.max_steering_rate / params.wheelbase,
+        )
+
+    @property
+    def v_cross(self) -> float:
+        """Speed below which the curvature bound kappa_max v^2 is tighter than the yaw-rate bound."""
+        return self.yaw_rate_max / self.kappa_max
+
+    def bounds(self, vref: np.ndarray) -> Bounds:
+        """Bounds per family and knot at the reference speeds.  vref [B, T] -> Bounds of [B, F, T]."""
+        B, T = vref.shape
+        lo, hi, beta = (np.zeros((B, len(FAMILIES), T)) for _ in range(3))
+        hi[:, 0], hi[:, 1], hi[:, 2] = self.v_max, self.a_max, self.j_lon
+        lo[:, 1], lo[:, 2] = self.a_min, -self.j_lon
+        # Where the raw plan stops, both lateral bounds are constants (their values at the floor speed):
+        # lines through v = 0 would make a cone whose tip, with speed >= 0, is a degenerate vertex
+        # (three rows through one point), on which ADMM took thousands of iterations (measured).
+        v = np.maximum(vref, self.speed_floor)
+        stopped = vref < self.speed_floor
+        # accel_lat: the tighter of a_lat_max and yaw_rate_max * v at vref (the yaw-rate line is exact).
+        use_rate = (self.yaw_rate_max * v < self.a_lat) & ~stopped
+        hi[:, 3] = np.where(use_rate, 0.0, np.minimum(self.a_lat, self.yaw_rate_max * v))
+        beta[:, 3] = np.where(use_rate, self.yaw_rate_max, 0.0)
+        # curvature: tangent of kappa_max v^2 at vh.
+        vh = np.clip(vref, 0.0, self.v_cross)
+        floor2 = self.kappa_max * self.speed_floor**2
+        hi[:, 4] = np.where(stopped, floor2, -self.kappa_max * vh * vh)
+        beta[:, 4] = np.where(stopped, 0.0, 2.0 * self.kappa_max * vh)
+        hi[:, 5] = self.kappa_rate_max * v * v
+        lo[:, 5] = -hi[:, 5]
+        lo[:, 3], lo[:, 4] = -hi[:, 3], -hi[:, 4]
+        return Bounds(lo=lo, hi=hi, beta=beta)
+
+
+@dataclass(frozen=True)
+class Stencils:
+    """Weights over the control points (c_{k-2}, c_{k-1}, c_k, c_{k+1}) of knot k."""
+
+    pos: np.ndarray
+    vel: np.ndarray
+    acc: np.ndarray
+    acc_prev: np.ndarray
+    jerk: np.ndarray
+
+    @classmethod
+    def of(cls, dt: float) -> Stencils:
+        acc = np.array([0.0, 1.0, -2.0, 1.0]) / dt**2
+        acc_prev = np.array([1.0, -2.0, 1.0, 0.0]) / dt**2
+        return cls(
+            pos=np.array([0.0, 1.0, 4.0, 1.0]) / 6.0,
+            vel=np.array([0.0, -1.0, 0.0, 1.0]) / (2.0 * dt),
+            acc=acc,
+            acc_prev=acc_prev,
+            jerk=(acc - acc_prev) / dt,
+        )
+
+
+def knot_matrix(stencil: np.ndarray, knots: np.ndarray, n_points: int) -> np.ndarray:
+    """Rows `stencil` at each knot over all control points (array index j + 1 holds c_j).
+
+    stencil [4] over c_{k-2..k+1}; knots [K] -> [K, n_points]. A knot-0 stencil may not use c_{-2}.
+    """
+    out = np.zeros((len(knots), n_points))
+    for row, k in enumerate(knots):
+        for j, w in enumerate(stencil):
+            if w != 0.0:
+                out[row, k - 1 + j] = w
+    return out
+
+
+def initial_points(x0: np.ndarray, dt: float) -> np.ndarray:
+    """(p_0, v_0, a_0) [B, 6] -> the fixed control points c_{-1}, c_0, c_1 [B, 3, 2]."""
+    p0, v0, a0 = x0[:, 0:2], x0[:, 2:4], x0[:, 4:6]
+    c0 = p0 - a0 * (dt * dt / 6.0)
+    c1 = c0 + dt * v0 + a0 * (dt * dt / 2.0)
+    cm1 = c0 - dt * v0 + a0 * (dt * dt / 2.0)
+    return np.stack((cm1, c0, c1), axis=1)
+
+
+@dataclass
+class PlanValues:
+    """One batch of QP data in the fixed pattern: row b of every array is plan b's QP."""
+
+    q: np.ndarray
+    """[B, n]"""
+    Ax: np.ndarray
+    """[B, nnz(A)] CSC data."""
+    l: np.ndarray  # noqa: E741
+    """[B, m]"""
+    u: np.ndarray
+    """[B, m]"""
+    points: np.ndarray
+    """[B, T+3, 2] the warm-start control points c_bar (fixed ones included); x = 0 is this plan."""
+    H: np.ndarray
+    """[B, 2FT, 8] the scaled one-sided limit forms h . delta <= b over 8 variables (the fast exit)."""
+    b: np.ndarray
+    """[B, 2FT] their right-hand sides."""
+    bounds: Bounds
+    """the physical bounds the rows were built from"""
+
+
+class RefineProblem:
+    """The refiner's QP for one horizon: pattern, P and its inverse built once; values per plan (batched).
+
+    horizon: T knots after t0; dt: seconds per step.
+    """
+
+    def __init__(
+        self,
+        horizon: int,
+        dt: float,
+        params: VehicleParams = VehicleParams(),
+        limits: Limits = Limits(),
+        weights: RefineWeights = RefineWeights(),
+        cost_scale: float = 1e-3,
+    ) -> None:
+        if horizon < 3:
+            raise ValueError(f"horizon must be >= 3 steps, got {horizon}")
+        if not dt > 0:
+            raise ValueError(f"dt must be > 0 seconds, got {dt}")
+        if not (math.isfinite(cost_scale) and cost_scale > 0):
+            raise ValueError(f"cost_scale must be finite and > 0, got {cost_scale}")
+        self.horizon, self.dt, self.weights = int(horizon), float(dt), weights
+        self.cost_scale = float(cost_scale)
+        self.limits = LimitValues.from_params(params, limits)
+        self.stencils = Stencils.of(self.dt)
+        T = self.horizon
+        F = len(FAMILIES)
+        self.n_points = T + 3
+        self.n_x = 2 * T
+        self.n_slack = F * T
+        self.n = self.n_x + self.n_slack
+        self.m = 3 * F * T
+        self.upper_rows = slice(0, F * T)
+        self.lower_rows = slice(F * T, 2 * F * T)
+        self.slack_rows = slice(2 * F * T, 3 * F * T)
+        # knot k (1..T) uses points c_{k-2..k+1}, array indices k-1 .. k+2
+        self.point_index = np.arange(1, T + 1)[:, None] + np.arange(4)[None, :] - 1  # [T, 4]
+        self._build_cost()
+        self._build_scaling()
+        self._build_pattern()
+
+    # ----------------------------------------------------------------- cost (once)
+    def _knots(self, stencil: np.ndarray, knots: np.ndarray) -> np.ndarray:
+        return knot_matrix(stencil, knots, self.n_points)
+
+    def _build_cost(self) -> None:
+        T, w, st = self.horizon, self.weights, self.stencils
+        k1 = np.arange(1, T + 1)
+        ramp = 1.0 + (w.position_end - 1.0) * np.arange(T) / (T - 1)
+        self.G_pos = self._knots(st.pos, k1)
+        self.G_vel = self._knots(st.vel, k1)
+        self.G_acc = self._knots(st.acc, k1)
+        self.G_jerk = self._knots(st.jerk, k1)
+        w_pos = w.position * ramp
+        full = 2.0 * (
+            self.G_pos.T @ (w_pos[:, None] * self.G_pos)
+            + w.accel * self.G_acc.T @ self.G_acc
+            + w.jerk * self.G_jerk.T @ self.G_jerk
+            + w.heading * self.G_vel.T @ self.G_vel
+        )
+        free = slice(3, self.n_points)
+        self.P_scalar = full[free, free]  # [T, T], the same for x and y
+        self._q_points = full[free, :]  # q_x = this @ c_bar - targets
+        self._q_raw = 2.0 * (w_pos[:, None] * self.G_pos[:, free]).T  # [T, T] @ raw
+        self._q_vel = 2.0 * w.heading * self.G_vel[:, free].T  # [T, T] @ target velocity
+        self.Q_scalar = np.linalg.inv(self.P_scalar)
+        self.Q_scalar = 0.5 * (self.Q_scalar + self.Q_scalar.T)
+        # Interleaved (x, y) per point: P_x = kron(P_scalar, I2).
+        self.Q = np.kron(self.Q_scalar, np.eye(2))
+        self.P_x = np.kron(self.P_scalar, np.eye(2))
+
+    def _build_scaling(self) -> None:
+        """Row scales 1 / sqrt(g' P^-1 g) per family and knot (straight headings, beta = 0)."""
+        T, st = self.horizon, self.stencils
+        stencil_of = [st.vel, st.acc, st.jerk, st.acc, st.acc, st.jerk]
+        self.scale = np.zeros((len(FAMILIES), T))
+        for f, s in enumerate(stencil_of):
+            g = self._knots(s, np.arange(1, T + 1))[:, 3:]  # free points only
+            compliance = np.einsum("ij,jk,ik->i", g, self.Q_scalar, g)
+            self.scale[f] = 1.0 / np.sqrt(compliance)
+
+    # ----------------------------------------------------------------- pattern (once)
+    def _build_pattern(self) -> None:
+        """A's CSC pattern and the index map from the per-plan coefficient arrays into its data."""
+        T, F, st = self.horizon, len(FAMILIES), self.stencils
+        support = [
+            st.vel != 0,
+            st.acc != 0,
+            (st.acc != 0) | (st.acc_prev != 0),
+            (st.acc != 0) | (st.vel != 0),
+            (st.acc != 0) | (st.vel != 0),
+            (st.acc != 0) | (st.acc_prev != 0),
+        ]
+        rows, cols, src = [], [], []  # src >= 0: index into W.ravel(); < 0: constant -1 - src
+        consts = [-1.0, 1.0]
+        shape_w = (2, F, T, 4, 2)
+        for side in (0, 1):
+            for f in range(F):
+                for k in range(1, T + 1):
+                    row = side * F * T + f * T + (k - 1)
+                    for j in range(4):
+                        point = k - 2 + j  # c_point
+                        if point < 2 or not support[f][j]:
+                            continue
+                        for d in (0, 1):
+                            rows.append(row)
+                            cols.append(2 * (point - 2) + d)
+                            src.append(int(np.ravel_multi_index((side, f, k - 1, j, d), shape_w)))
+                    rows.append(row)
+                    cols.append(self.n_x + f * T + (k - 1))
+                    src.append(-1 - side)  # -1 in the upper row, +1 in the lower row
+        for i in range(F * T):
+            rows.append(2 * F * T + i)
+            cols.append(self.n_x + i)
+            src.append(-2)  # +1
+        rows, cols, src = np.asarray(rows), np.asarray(cols), np.asarray(src)
+        order = np.lexsort((rows, cols))
+        rows, cols, src = rows[order], cols[order], src[order]
+        key = cols * self.m + rows
+        if np.any(key[1:] == key[:-1]):
+            raise AssertionError("duplicate (row, col) entries in A's pattern: the index map must be one-to-one")
+        self.A_indices = rows.astype(np.int32)
+        indptr = np.zeros(self.n + 1, dtype=np.int64)
+        np.add.at(indptr, cols + 1, 1)
+        self.A_indptr = np.cumsum(indptr).astype(np.int32)
+        self._a_from_w = np.nonzero(src >= 0)[0]
+        self._a_w_src = src[src >= 0]
+        self._a_const = np.nonzero(src < 0)[0]
+        self._a_const_val = np.asarray(consts)[-1 - src[src < 0]]
+        # The limit rows alone (no slack-bound rows), for solvers that take variable bounds (piqp).
+        keep = rows < 2 * F * T
+        self._g_from_a = np.flatnonzero(keep)
+        self.G_indices = rows[keep].astype(np.int32)
+        g_ptr = np.zeros(self.n + 1, dtype=np.int64)
+        np.add.at(g_ptr, cols[keep] + 1, 1)
+        self.G_indptr = np.cumsum(g_ptr).astype(np.int32)
+        # P: upper triangle of cost_scale * blockdiag(P_x, slack_quadratic I), CSC.
+        Pfull = self.cost_scale * sp.block_diag(
+            (sp.csc_matrix(self.P_x), self.weights.slack_quadratic * sp.identity(self.n_slack)), format="csc"
+        )
+        Pu = sp.triu(Pfull, format="csc")
+        Pu.eliminate_zeros()
+        Pu.sort_indices()
+        self.P = Pu
+        # One-sided forms for the warm start: 8 variable columns per row (fixed points -> weight 0).
+        pts = self.point_index - 1  # c index per (knot, j): k-2+j
+        var = np.where(pts >= 2, pts - 2, 0)
+        self._form_free = np.broadcast_to((pts >= 2)[:, :, None], (T, 4, 2)).reshape(T, 8)
+        cols8 = (2 * var[:, :, None] + np.arange(2)[None, None, :]).reshape(T, 8)
+        self.form_cols = np.tile(cols8, (2 * F, 1))  # [2FT, 8]
+
+    # ----------------------------------------------------------------- values (per call)
+    def A_csc(self, Ax: np.ndarray) -> sp.csc_matrix:
+        """A with the fixed pattern and data `Ax` [nnz] (explicit zeros kept)."""
+        Ax = np.asarray(Ax, dtype=np.float64)
+        if Ax.shape != (len(self.A_indices),):
+            raise ValueError(f"Ax must have shape ({len(self.A_indices)},) for this pattern, got {Ax.shape}")
+        return sp.csc_matrix((Ax.copy(), self.A_indices.copy(), self.A_indptr.copy()), shape=(self.m, self.n))
+
+    @property
+    def A_nnz(self) -> int:
+        return len(self.A_indices)
+
+    def G_csc(self, Ax: np.ndarray) -> sp.csc_matrix:
+        """The limit rows of A (upper and lower rows, no slack-bound rows) from A's data `Ax` [nnz]."""
+        data = np.asarray(Ax, dtype=np.float64)[self._g_from_a]
+        return sp.csc_matrix((data, self.G_indices.copy(), self.G_indptr.copy()), shape=(2 * self.n_slack, self.n))
+
+    def unconstrained(self, q: np.ndarray) -> np.ndarray:
+        """The minimiser of the tracking cost alone, delta [B, 2T], for q [B, n] (P^-1 is cached)."""
+        return -(q[:, : self.n_x] @ self.Q.T) / self.cost_scale
+
+    def form_violations(self, vals: PlanValues, b: int, x: np.ndarray) -> np.ndarray:
+        """h . x - b for every one-sided limit form of plan b at delta x [2T] (scaled units)  -> [2FT]."""
+        return np.einsum("rm,rm->r", vals.H[b], x[self.form_cols]) - vals.b[b]
+
+    def base_points(self, raw_xy: np.ndarray, x0: np.ndarray) -> np.ndarray:
+        """Warm-start control points [B, T+3, 2]: fixed c_{-1..1} from x0, c_j = raw_j, c_{T+1} extrapolated."""
+        T = self.horizon
+        out = np.empty((raw_xy.shape[0], self.n_points, 2))
+        out[:, 0:3] = initial_points(x0, self.dt)
+        out[:, 3 : T + 2] = raw_xy[:, 1:T]
+        out[:, T + 2] = 2.0 * raw_xy[:, T - 1] - raw_xy[:, T - 2]
+        return out
+
+    def knot_velocity(self, points: np.ndarray) -> np.ndarray:
+        """Velocity [B, T, 2] at knots 1..T of control points [B, T+3, 2]."""
+        return (points[:, 3:] - points[:, 1:-2]) / (2.0 * self.dt)
+
+    def forms(self, theta: np.ndarray, beta: np.ndarray) -> np.ndarray:
+        """Unscaled limit-row coefficients W [B, 2, F, T, 4, 2] over (point j, xy) of each knot.
+
+        theta [B, T+1] headings at knots 0..T; beta [B, F, T] speed coefficients of the lateral lines.
+        Side 0 holds r_up (r - beta t.v), side 1 r_lo (r + beta t.v).
+        """
+        st = self.stencils
+        c, s = np.cos(theta), np.sin(theta)
+        t = np.stack((c, s), axis=-1)[:, :, None, :]  # [B, T+1, 1, 2]
+        nrm = np.stack((-s, c), axis=-1)[:, :, None, :]
+        tk, tp, nk = t[:, 1:], t[:, :-1], nrm[:, 1:]
+        vel, acc, accp = st.vel[:, None], st.acc[:, None], st.acc_prev[:, None]
+        B, T = theta.shape[0], self.horizon
+        W = np.empty((B, 2, len(FAMILIES), T, 4, 2))
+        along_v = vel * tk
+        W[:, 0, 0] = along_v
+        W[:, 0, 1] = acc * tk
+        W[:, 0, 2] = (acc * tk - accp * tp) / self.dt
+        across_a = acc * nk
+        W[:, 0, 5] = (across_a - accp * nk) / self.dt
+        W[:, 1, (0, 1, 2, 5)] = W[:, 0, (0, 1, 2, 5)]
+        for f in LATERAL:
+            shift = beta[:, f, :, None, None] * along_v
+            W[:, 0, f] = across_a - shift
+            W[:, 1, f] = across_a + shift
+        return W
+
+    def values(self, raw_xy: np.ndarray, x0: np.ndarray, theta: np.ndarray, vref: np.ndarray, soft: bool = True) -> PlanValues:
+        """QP data for a batch of plans.
+
+        raw_xy: [B, T, 2] raw positions (tracking targets); x0: [B, 6] (p0, v0, a0) at t0;
+        theta: [B, T+1] reference headings at knots 0..T (knot 0: the ego's yaw);
+        vref: [B, T] reference speeds (m/s) at knots 1..T. soft=False pins every slack at 0.
+        """
+        B, T, F = raw_xy.shape[0], self.horizon, len(FAMILIES)
+        w = self.weights
+        pts = self.base_points(raw_xy, x0)
+        bnd = self.limits.bounds(vref)
+        W = self.forms(theta, bnd.beta)
+        gathered = pts[:, self.point_index]  # [B, T, 4, 2]
+        r0 = np.einsum("bsftjd,btjd->bsft", W, gathered)  # row values at the warm start
+        Ws = W * self.scale[None, None, :, :, None, None]
+        Ax = np.empty((B, self.A_nnz))
+        Ax[:, self._a_from_w] = Ws.reshape(B, -1)[:, self._a_w_src]
+        Ax[:, self._a_const] = self._a_const_val
+        hi = (bnd.hi - r0[:, 0]) * self.scale  # [B, F, T]
+        lo = (bnd.lo - r0[:, 1]) * self.scale
+        l = np.empty((B, self.m))  # noqa: E741
+        u = np.empty((B, self.m))
+        l[:, self.upper_rows] = -np.inf
+        u[:, self.upper_rows] = hi.reshape(B, -1)
+        l[:, self.lower_rows] = lo.reshape(B, -1)
+        u[:, self.lower_rows] = np.inf
+        l[:, self.slack_rows] = 0.0
+        u[:, self.slack_rows] = np.inf if soft else 0.0
+        # q at delta = 0: gradient of the tracking cost at the warm start.
+        c, s = np.cos(theta[:, 1:]), np.sin(theta[:, 1:])
+        target_v = vref[..., None] * np.stack((c, s), axis=-1)  # [B, T, 2]
+        qx = (
+            np.einsum("ij,bjd->bid", self._q_points, pts)
+            - np.einsum("ij,bjd->bid", self._q_raw, raw_xy)
+            - np.einsum("ij,bjd->bid", self._q_vel, target_v)
+        )
+        q = np.empty((B, self.n))
+        q[:, : self.n_x] = qx.reshape(B, -1) * self.cost_scale
+        q[:, self.n_x :] = w.slack * self.cost_scale
+        # One-sided forms h . delta <= b for the fast exit's check (lower rows negated).
+        H = Ws.reshape(B, 2, F, T, 8) * self._form_free[None, None, None]
+        H[:, 1] *= -1.0
+        b = np.concatenate((hi, -lo), axis=1).reshape(B, -1)
+        return PlanValues(q=q, Ax=Ax, l=l, u=u, points=pts, H=H.reshape(B, 2 * F * T, 8), b=b, bounds=bnd)
+
+    # ----------------------------------------------------------------- reading a solution
+    def control_points(self, x: np.ndarray, base: np.ndarray) -> np.ndarray:
+        """Solution vectors [B, n] and warm-start points [B, T+3, 2] -> control points [B, T+3, 2]."""
+        out = base.copy()
+        out[:, 3:] += x[:, : self.n_x].reshape(x.shape[0], self.horizon, 2)
+        return out
+
+    def knot_signals(self, points: np.ndarray) -> dict[str, np.ndarray]:
+        """Control points [B, T+3, 2] -> positions, velocity, accel, jerk [B, T, 2] at knots 1..T."""
+        return {
+            "positions": np.einsum("kj,bjd->bkd", self.G_pos, points),
+            "velocity": np.einsum("kj,bjd->bkd", self.G_vel, points),
+            "accel": np.einsum("kj,bjd->bkd", self.G_acc, points),
+            "jerk": np.einsum("kj,bjd->bkd", self.G_jerk, points),
+        }
+
+    def slacks(self, x: np.ndarray) -> np.ndarray:
+        """[B, n] -> slacks [B, F, T] (scaled row units)."""
+        return x[:, self.n_x :].reshape(x.shape[0], len(FAMILIES), self.horizon)
+
+    def limit_values(
+        self, velocity: np.ndarray, accel: np.ndarray, x0: np.ndarray, theta: np.ndarray, beta: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The linearised limits' row values (r_up, r_lo) per family at knots 1..T, physical units.
+
+        velocity, accel [B, T, 2]; x0 [B, 6]; theta [B, T+1] (knot 0 first); beta [B, F, T].
+        """
+        t = np.stack((np.cos(theta), np.sin(theta)), axis=-1)
+        n = np.stack((-t[..., 1], t[..., 0]), axis=-1)
+        acc = np.concatenate((x0[:, None, 4:6], accel), axis=1)  # knots 0..T
+        a_lon, a_lat = (acc * t).sum(-1), (acc * n).sum(-1)
+        v_lon = (velocity * t[:, 1:]).sum(-1)
+        jerk_lat = ((acc[:, 1:] - acc[:, :-1]) * n[:, 1:]).sum(-1) / self.dt
+        r = np.stack((v_lon, a_lon[:, 1:], np.diff(a_lon, axis=1) / self.dt, a_lat[:, 1:], a_lat[:, 1:], jerk_lat), axis=1)
+        shift = beta * v_lon[:, None, :]
+        return r - shift, r + shift
+
+    def model_violations(
+        self, velocity: np.ndarray, accel: np.ndarray, x0: np.ndarray, theta: np.ndarray, bounds: Bounds
+    ) -> np.ndarray:
+        """How far each linearised limit is broken (0 when held), physical units.  -> [B, F, T]."""
+        r_up, r_lo = self.limit_values(velocity, accel, x0, theta, bounds.beta)
+        return np.maximum(np.maximum(r_up - bounds.hi, bounds.lo - r_lo), 0.0)

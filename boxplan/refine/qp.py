@@ -1,0 +1,511 @@
+"""QPRefiner: every raw plan made drivable by one small QP, solved by OSQP 1.x (the hot path).
+
+The QP (variables, limits, cost) is `problem.RefineProblem`; its readable twin is
+`reference.CvxpyRefineQP`. Here: OSQP set up ONCE per horizon with a fixed CSC pattern (P is the same
+for every plan; A's values, q, l and u change); every call writes new values through the precomputed
+index map (`update(q, l, u, Ax)`), resets rho when the last solve adapted it, and warm-starts from the
+raw plan (x = 0) with the slack-bound duals at their value for inactive limits; eps_abs 5e-5
+(compliance-scaled rows, cost scaled by `RefineProblem.cost_scale`; the jerk rows' scale is about 0.15,
+so this keeps them within 1e-3 m/s^3, for 11 % more iterations than 1e-4), no polishing, no Ruiz scaling,
+an iteration cap and a time limit. (On independent plans the last plan's solution is no better a
+start: 142 vs 135 median iterations over 40 harsh plans at T = 80.) When the unconstrained optimum (cached P^-1) already holds every limit it is the QP's
+solution and no solver is called (osqp_status 0). backend="piqp" solves the same QP with piqp's
+interior-point method instead (set up once, `update` per plan).
+
+A failed solve (anything but status 1) gets one restart with the other method on the same QP (piqp
+after OSQP: a cold OSQP restart rescued none of the plans whose warm solve ran out of iterations),
+except when OSQP stopped on its time limit (status 8: the control loop's budget is spent); a second
+failure hands back the raw plan through `fallback.kinematic_clamp`. The control
+path never raises on a bad solve; bad input (wrong shape, non-finite) raises ValueError before any solve.
+
+Guards against OSQP 1.x traps:
+- status codes: 1 solved, 2 solved inaccurate, 3 primal infeasible, ... (0.6's "negative is failure"
+  is wrong on 1.x): only `OSQP_SOLVED` with a finite x counts as success (`osqp_succeeded`).
+- values written in another pattern are accepted silently by OSQP: `write` checks lengths, and
+  `check_pattern` checks a matrix against the pattern the solver was set up with (`PatternMismatch`).
+- P must be upper-triangular (a lower-only P silently loses terms): built upper and checked at setup.
+
+Output convention: `refine` always returns batch-shaped arrays; a single plan [T, 3] comes back as
+B = 1 (`item(0)` or index [0]).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, fields
+from enum import Enum
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from boxplan.kinematics import trajectory_derivatives
+from boxplan.kinematics.params import Limits, VehicleParams
+from boxplan.refine.backends import PiqpSolver
+from boxplan.refine.fallback import kinematic_clamp
+from boxplan.refine.problem import FAMILIES, PlanValues, RefineProblem, RefineWeights
+from boxplan.refine.violations import measured_violations
+
+OSQP_SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)  # 1
+OSQP_SOLVED_INACCURATE = int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE)  # 2
+OSQP_PRIMAL_INFEASIBLE = int(osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE)  # 3 on 1.x (negative on 0.6)
+OSQP_TIME_LIMIT = int(osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED)  # 8
+NOT_CALLED = 0
+"""osqp_status of a plan whose unconstrained optimum held every limit (no solver call needed)."""
+PIQP_FAILED = 11
+"""osqp_status of a plan that piqp (as the primary back end) did not solve (OSQP's "unsolved")."""
+
+RELAXED_TOLERANCE = 1e-3
+"""A linearised limit broken by more than this at the solution (compliance-scaled row units, about the
+limit's own unit): the QP relaxed it."""
+
+SPEED_FOR_HEADING = 0.3
+"""m/s. Below about this speed the output heading blends back to the reference heading."""
+
+
+class RefineStatus(str, Enum):
+    """What a refined plan is."""
+
+    SOLVED = "solved"
+    """The QP solved and held every (linearised) limit."""
+    SOLVED_RELAXED = "solved_relaxed"
+    """The QP solved with some slacks active: the limits could not all be met (e.g. from the initial
+    state); the violations left are as small as the L1 penalty makes them."""
+    FALLBACK_CLAMP = "fallback_clamp"
+    """The QP failed twice (OSQP, then piqp): the raw plan passed through the kinematic clamp."""
+
+
+def osqp_succeeded(status_val: int, x: np.ndarray | None, accept_inaccurate: bool = False) -> bool:
+    """True for OSQP 1.x's SOLVED (1) with a finite solution (and SOLVED_INACCURATE (2) if asked).
+
+    3 (primal infeasible; its x is junk of order 1e9), 4-6 (infeasible, inaccurate), 7 (max
+    iterations), 8 (time limit), 9 (non-convex), 10, 11 all count as failures.
+    """
+    ok = {OSQP_SOLVED, OSQP_SOLVED_INACCURATE} if accept_inaccurate else {OSQP_SOLVED}
+    return int(status_val) in ok and x is not None and bool(np.all(np.isfinite(x)))
+
+
+class PatternMismatch(AssertionError):
+    """Matrix values in another sparsity pattern than the solver was set up with."""
+
+
+@dataclass
+class RefinedTrajectory:
+    """Refined plans, one row per plan (B = 1 for a single [T, 3] input).
+
+    Signals at the T steps dt..T*dt (geometric centre, ego frame). `violations` are measured from
+    (positions, yaw) with boxplan.kinematics.trajectory_derivatives (start = ego state), the way every
+    metric measures a plan: family -> [B] largest excess over the limit (0 when held). They are
+    computed when first read (the measurement costs about as much as the solve).
+    """
+
+    positions: np.ndarray
+    """[B, T, 2] m"""
+    yaw: np.ndarray
+    """[B, T] rad, heading of the velocity (the reference heading near standstill)"""
+    speed: np.ndarray
+    """[B, T] m/s (>= 0)"""
+    acceleration: np.ndarray
+    """[B, T] m/s^2 along the heading"""
+    curvature: np.ndarray
+    """[B, T] 1/m (positive to the left)"""
+    velocity: np.ndarray
+    """[B, T, 2] m/s, the QP's velocity vectors"""
+    accel_xy: np.ndarray
+    """[B, T, 2] m/s^2, the QP's acceleration vectors"""
+    status: list[RefineStatus]
+    """[B]"""
+    model_violations: dict[str, np.ndarray]
+    """QP family -> [B], largest excess of the QP's own linearised limits at its solution (NaN for a clamp)"""
+    solve_time_s: np.ndarray
+    """[B] wall time of the fast-exit check and solver calls for each plan (all passes and restarts)"""
+    iterations: np.ndarray
+    """[B] solver iterations for each plan (all passes and restarts)"""
+    osqp_status: np.ndarray
+    """[B] OSQP status of the last solve of each plan (1 solved; 0 no solver call needed; for the piqp
+    back end 1 means piqp solved and 11 that it did not)"""
+    solver: list[str]
+    """[B] what produced each plan: "osqp", "piqp", "none" (the unconstrained optimum held every
+    limit) or "clamp" (the fallback)"""
+    ego_state: np.ndarray
+    """[B, 5] the ego states the plans start from (for the measured violations)"""
+    dt: float
+    params: VehicleParams
+    limits: Limits
+    _violations: dict[str, np.ndarray] | None = field(default=None, repr=False)
+
+    @property
+    def violations(self) -> dict[str, np.ndarray]:
+        """Measured family -> [B] (see the class docstring); computed on first use."""
+        if self._violations is None:
+            self._violations = measured_violations(self.poses(), self.ego_state, self.dt, self.params, self.limits)
+        return self._violations
+
+    def poses(self) -> np.ndarray:
+        """[B, T, 3] (x, y, yaw)."""
+        return np.concatenate((self.positions, self.yaw[..., None]), axis=-1)
+
+    def __len__(self) -> int:
+        return self.positions.shape[0]
+
+    def item(self, i: int) -> RefinedTrajectory:
+        """Plan i as a RefinedTrajectory with B = 1."""
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"plan index {i} out of range for a batch of {len(self)}")
+        i = i % len(self)
+        picked = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name in ("dt", "params", "limits"):
+                picked[f.name] = value
+            elif f.name in ("status", "solver"):
+                picked[f.name] = [value[i]]
+            elif isinstance(value, dict):
+                picked[f.name] = {k: v[i : i + 1] for k, v in value.items()}
+            elif isinstance(value, np.ndarray):
+                picked[f.name] = value[i : i + 1]
+            else:
+                picked[f.name] = value
+        return RefinedTrajectory(**picked)
+
+
+def _check_input(raw: np.ndarray, ego_state: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """Validate and batch the inputs: raw [T, 3] or [B, T, 3], ego_state [5] or [B, 5]."""
+    raw = np.asarray(raw, dtype=np.float64)
+    ego = np.asarray(ego_state, dtype=np.float64)
+    if raw.ndim == 2:
+        raw = raw[None]
+    if raw.ndim != 3 or raw.shape[1:] != (horizon, 3):
+        raise ValueError(f"raw must have shape [T, 3] or [B, T, 3] with T = {horizon} (x, y, yaw), got {np.shape(raw)}")
+    if ego.ndim == 1:
+        ego = np.broadcast_to(ego, (raw.shape[0],) + ego.shape)
+    if ego.shape != (raw.shape[0], 5):
+        raise ValueError(
+            f"ego_state must have shape [5] or [B, 5] = [{raw.shape[0]}, 5] (x, y, yaw, speed, lon_accel), got {np.shape(ego_state)}"
+        )
+    if not np.all(np.isfinite(raw)):
+        raise ValueError("raw contains non-finite values (NaN or inf); expected finite [B, T, 3] poses")
+    if not np.all(np.isfinite(ego)):
+        raise ValueError("ego_state contains non-finite values (NaN or inf); expected finite [B, 5]")
+    return raw, np.array(ego)
+
+
+def initial_state(ego: np.ndarray) -> np.ndarray:
+    """Ego state [B, 5] (x, y, yaw, speed, lon_accel) -> QP knot 0 [B, 6] (p, v, a).
+
+    The ego state carries no lateral acceleration: a_0 points along the heading.
+    """
+    c, s = np.cos(ego[:, 2]), np.sin(ego[:, 2])
+    return np.stack((ego[:, 0], ego[:, 1], ego[:, 3] * c, ego[:, 3] * s, ego[:, 4] * c, ego[:, 4] * s), axis=-1)
+
+
+@dataclass
+class _Solve:
+    """One plan's solve: x [n] or None, iterations and status, seconds, which solver gave x."""
+
+    x: np.ndarray | None
+    iterations: int
+    status: int
+    seconds: float
+    solver: str
+
+
+class QPRefiner:
+    """Refine raw plans under kinematic-bicycle limits with an OSQP QP set up once.
+
+    params, limits: the vehicle and its limits; horizon: T steps of dt seconds; weights: the cost;
+    sqp_passes: 1 linearises the limits around the raw plan's heading and speed, 2 re-linearises
+    around the first solution and solves again; time_limit: seconds per OSQP solve; max_iter: OSQP
+    iterations before the plan goes to the restart (piqp): about 3x the median on the harsh benchmark
+    set (the stop-and-go tail needs thousands, which piqp does in 15-25 iterations); rho: OSQP's ADMM step in the scaled problem (reset before a solve when the last one
+    adapted it); eps: OSQP's absolute tolerance (scaled rows); backend: "osqp" (the hot path) or
+    "piqp"; soft: False makes every limit hard (diagnostics only: the QP can then be infeasible, and
+    the refiner falls back).
+    """
+
+    def __init__(
+        self,
+        params: VehicleParams = VehicleParams(),
+        limits: Limits = Limits(),
+        horizon: int = 80,
+        dt: float = 0.1,
+        weights: RefineWeights = RefineWeights(),
+        sqp_passes: int = 1,
+        time_limit: float = 0.1,
+        *,
+        rho: float = 1e-3,
+        eps: float = 5e-5,
+        max_iter: int = 500,
+        backend: str = "osqp",
+        soft: bool = True,
+    ) -> None:
+        if sqp_passes not in (1, 2):
+            raise ValueError(f"sqp_passes must be 1 or 2, got {sqp_passes}")
+        if not time_limit > 0:
+            raise ValueError(f"time_limit must be > 0 seconds, got {time_limit}")
+        if backend not in ("osqp", "piqp"):
+            raise ValueError(f"backend must be 'osqp' or 'piqp', got {backend!r}")
+        self.params, self.limits = params, limits
+        self.horizon, self.dt = int(horizon), float(dt)
+        self.sqp_passes, self.rho, self.soft = sqp_passes, float(rho), soft
+        self.backend, self.max_iter = backend, int(max_iter)
+        self.problem = RefineProblem(self.horizon, self.dt, params, limits, weights)
+        self.settings = dict(
+            verbose=False,
+            # Absolute only: a relative dual tolerance scales with |q|, which the raw plan's jitter
+            # makes large, and let solves stop early (measured).
+            eps_abs=eps,
+            eps_rel=0.0,
+            polishing=False,
+            warm_starting=True,
+            max_iter=self.max_iter,
+            time_limit=time_limit,
+            # Rows are compliance-scaled by hand (problem.py); Ruiz scaling on top took 10-20x more
+            # iterations (measured).
+            scaling=0,
+            check_termination=5,
+            check_dualgap=False,
+            adaptive_rho_interval=25,
+            rho=self.rho,
+        )
+        vals = self._setup_values()
+        if sp.tril(self.problem.P, -1).nnz:
+            raise PatternMismatch("P must be passed upper-triangular")
+        self._solver = osqp.OSQP()
+        self._solver.setup(self.problem.P, vals.q[0], self.problem.A_csc(vals.Ax[0]), vals.l[0], vals.u[0], **self.settings)
+        self._piqp = PiqpSolver(self.problem, vals, soft=soft)  # the primary solver or the restart
+        self._rho_dirty = False
+
+    # ----------------------------------------------------------------- solver plumbing
+    def _setup_values(self) -> PlanValues:
+        """A straight plan's values: what the solvers are set up with (the pattern is what matters)."""
+        T = self.horizon
+        raw = np.stack((np.arange(1, T + 1) * self.dt, np.zeros(T)), axis=-1)[None]
+        x0 = np.array([[0.0, 0.0, 1.0, 0.0, 0.0, 0.0]])
+        return self.problem.values(raw, x0, np.zeros((1, T + 1)), np.ones((1, T)), soft=self.soft)
+
+    def check_pattern(self, P: sp.spmatrix | None = None, A: sp.spmatrix | None = None) -> None:
+        """Raise PatternMismatch unless P / A have exactly the set-up pattern (OSQP would not notice)."""
+        pb = self.problem
+        for name, m, ptr, idx in (("P", P, pb.P.indptr, pb.P.indices), ("A", A, pb.A_indptr, pb.A_indices)):
+            if m is None:
+                continue
+            c = sp.csc_matrix(m)
+            if not c.has_sorted_indices:
+                c.sort_indices()
+            if not (np.array_equal(c.indptr, ptr) and np.array_equal(c.indices, idx)):
+                raise PatternMismatch(
+                    f"{name} has another sparsity pattern ({c.nnz} entries) than the solver was set up with "
+                    f"({len(idx)}); write values through the problem's index map instead"
+                )
+
+    def write(self, q: np.ndarray, Ax: np.ndarray, l: np.ndarray, u: np.ndarray) -> None:  # noqa: E741
+        """Write one plan's values into the solver (Ax in the fixed CSC order)."""
+        pb = self.problem
+        if Ax.shape != (pb.A_nnz,) or q.shape != (pb.n,) or l.shape != (pb.m,) or u.shape != (pb.m,):
+            raise PatternMismatch(
+                f"q, Ax, l, u must have {pb.n}, {pb.A_nnz}, {pb.m}, {pb.m} entries, got {q.shape}, {Ax.shape}, {l.shape}, {u.shape}"
+            )
+        self._solver.update(q=q, l=l, u=u, Ax=Ax)
+
+    def _start(self) -> tuple[np.ndarray, np.ndarray]:
+        """(x, y) of a solve from the raw plan: x = 0, and the duals of inactive soft limits."""
+        pb = self.problem
+        y = np.zeros(pb.m)
+        y[pb.slack_rows] = -pb.weights.slack * pb.cost_scale  # s = 0 held by s >= 0 alone
+        return np.zeros(pb.n), y
+
+    def _osqp(self, cold: bool) -> tuple[np.ndarray | None, int, int]:
+        """One OSQP solve of the written values. -> (x or None, iterations, status)."""
+        solver = self._solver
+        if self._rho_dirty:
+            solver.update_settings(rho=self.rho)  # the last solve adapted rho to another plan
+            self._rho_dirty = False
+        if cold:
+            solver.warm_start(x=np.zeros(self.problem.n), y=np.zeros(self.problem.m))
+        else:
+            solver.warm_start(*self._start())
+        res = solver.solve(raise_error=False)
+        self._rho_dirty = int(res.info.rho_updates) > 0
+        status = int(res.info.status_val)
+        ok = osqp_succeeded(status, res.x, accept_inaccurate=cold)
+        return (res.x.copy() if ok else None), int(res.info.iter), status
+
+    def _solve_one(self, vals: PlanValues, b: int) -> _Solve:
+        """Plan b: the unconstrained optimum when it holds every limit; else the solver, then a cold restart."""
+        t0 = time.perf_counter()
+        pb = self.problem
+        x_free = pb.unconstrained(vals.q[b : b + 1])[0]
+        if np.all(pb.form_violations(vals, b, x_free) <= 0.0):
+            x = np.concatenate((x_free, np.zeros(pb.n_slack)))
+            return _Solve(x, 0, NOT_CALLED, time.perf_counter() - t0, "none")
+        first, second = (self._try_osqp, self._try_piqp) if self.backend == "osqp" else (self._try_piqp, self._try_osqp)
+        x, iters, status, solver = first(vals, b, rescue=False)
+        if x is None and status != OSQP_TIME_LIMIT:  # out of time: no time for a restart either
+            # The one restart is the other method on the same QP: a cold OSQP restart rescued none of the
+            # plans whose warm solve ran out of iterations (stop-and-go plans, thousands of iterations);
+            # piqp's interior point solved all of them in 15-25 iterations (measured).
+            x, it2, status2, solver = second(vals, b, rescue=True)
+            iters += it2
+            status = status if self.backend == "osqp" else status2
+        return _Solve(x, iters, status, time.perf_counter() - t0, solver if x is not None else "clamp")
+
+    def _try_osqp(self, vals: PlanValues, b: int, rescue: bool) -> tuple[np.ndarray | None, int, int, str]:
+        self.write(vals.q[b], vals.Ax[b], vals.l[b], vals.u[b])
+        x, iters, status = self._osqp(cold=rescue)
+        return x, iters, status, "osqp"
+
+    def _try_piqp(self, vals: PlanValues, b: int, rescue: bool) -> tuple[np.ndarray | None, int, int, str]:
+        r = self._piqp.solve(vals, b)
+        return r.x, r.iterations, (OSQP_SOLVED if r.x is not None else PIQP_FAILED), "piqp"
+
+    # ----------------------------------------------------------------- the API
+    def reference(self, raw: np.ndarray, ego: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Linearisation point of the first pass: headings [B, T+1] (ego yaw, raw yaw) and speeds [B, T].
+
+        The speed is the QP's own knot velocity of the warm-start control points (central differences of
+        the raw positions, the ego's state at the start) along the raw heading. Where the raw plan is
+        stopped (speed below the limits' speed floor) its heading is noise: the reference holds the last
+        heading it moved with (the ego's yaw before it first moves).
+        """
+        x0 = initial_state(ego)
+        theta = np.concatenate((ego[:, 2:3], raw[..., 2]), axis=1)
+        vel = self.problem.knot_velocity(self.problem.base_points(raw[..., :2], x0))
+        speed = vel[..., 0] * np.cos(theta[:, 1:]) + vel[..., 1] * np.sin(theta[:, 1:])
+        moving = np.concatenate((np.ones((len(raw), 1), dtype=bool), speed >= self.problem.limits.speed_floor), axis=1)
+        last = np.maximum.accumulate(np.where(moving, np.arange(self.horizon + 1), 0), axis=1)
+        return np.take_along_axis(theta, last, axis=1), speed
+
+    def refine(self, raw: np.ndarray, ego_state: np.ndarray) -> RefinedTrajectory:
+        """Refine raw plans.
+
+        raw: [T, 3] or [B, T, 3] (x, y, yaw) at dt..T*dt, ego frame, geometric centre.
+        ego_state: [5] or [B, 5] (x, y, yaw, speed, lon_accel) at t0 (a [5] is shared by all plans).
+        Returns a RefinedTrajectory with batch dimension B (B = 1 for a [T, 3] input).
+        """
+        raw, ego = _check_input(raw, ego_state, self.horizon)
+        B = raw.shape[0]
+        x0 = initial_state(ego)
+        theta, vref = self.reference(raw, ego)
+        iters = np.zeros(B, dtype=np.int64)
+        seconds = np.zeros(B)
+        status = np.zeros(B, dtype=np.int64)
+        ok = np.zeros(B, dtype=bool)
+        xs = np.zeros((B, self.problem.n))
+        solver = ["clamp"] * B
+        vals = self.problem.values(raw[..., :2], x0, theta, vref, soft=self.soft)
+        for sqp_pass in range(self.sqp_passes):
+            if sqp_pass > 0:
+                # The warm-start points depend on (raw, x0) only: both passes share them, so a plan
+                # whose second pass fails keeps its first solution as is.
+                theta, vref = self._relinearise(xs, vals, theta, vref, ok)
+                vals = self.problem.values(raw[..., :2], x0, theta, vref, soft=self.soft)
+            for b in range(B):
+                r = self._solve_one(vals, b)
+                iters[b] += r.iterations
+                seconds[b] += r.seconds
+                if r.x is not None:
+                    xs[b], ok[b], status[b], solver[b] = r.x, True, r.status, r.solver
+                elif sqp_pass == 0:
+                    status[b] = r.status
+        return self._assemble(raw, ego, x0, xs, ok, theta, vref, vals, iters, seconds, status, solver)
+
+    def _relinearise(
+        self, x: np.ndarray, vals: PlanValues, theta: np.ndarray, vref: np.ndarray, ok: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Headings and speeds of the first solution where it moves; the old reference elsewhere."""
+        pb = self.problem
+        v = pb.knot_signals(pb.control_points(x, vals.points))["velocity"]
+        speed = np.hypot(v[..., 0], v[..., 1])
+        moving = (speed > 0.5) & ok[:, None]
+        new_theta = theta.copy()
+        new_theta[:, 1:] = np.where(moving, np.arctan2(v[..., 1], v[..., 0]), theta[:, 1:])
+        new_vref = np.where(ok[:, None], speed, vref)
+        return new_theta, new_vref
+
+    def _assemble(
+        self,
+        raw: np.ndarray,
+        ego: np.ndarray,
+        x0: np.ndarray,
+        x: np.ndarray,
+        ok: np.ndarray,
+        theta: np.ndarray,
+        vref: np.ndarray,
+        vals: PlanValues,
+        iters: np.ndarray,
+        seconds: np.ndarray,
+        osqp_status: np.ndarray,
+        solver: list[str],
+    ) -> RefinedTrajectory:
+        pb, dt = self.problem, self.dt
+        sig = pb.knot_signals(pb.control_points(x, vals.points))
+        pos, vel, acc = sig["positions"], sig["velocity"], sig["accel"]
+        yaw = _heading(vel, ego[:, 2])
+        speed = np.hypot(vel[..., 0], vel[..., 1])
+        bounds = self.problem.limits.bounds(vref)
+        excess = pb.model_violations(vel, acc, x0, theta, bounds)  # [B, F, T]
+        relaxed = np.any(excess * pb.scale > RELAXED_TOLERANCE, axis=(1, 2))
+        model = excess.max(axis=2)  # [B, F]
+        statuses = [RefineStatus.SOLVED_RELAXED if relaxed[b] else RefineStatus.SOLVED for b in range(len(ok))]
+        c, s = np.cos(yaw), np.sin(yaw)
+        accel_lon = acc[..., 0] * c + acc[..., 1] * s
+        cross = vel[..., 0] * acc[..., 1] - vel[..., 1] * acc[..., 0]
+        curvature = cross / (speed * speed + 0.1**2) ** 1.5  # regularised: 0 at standstill
+        bad = np.flatnonzero(~ok)
+        if len(bad):
+            self._clamp(raw, ego, bad, pos, yaw, speed, vel, acc, accel_lon, curvature)
+            model[bad] = np.nan  # the clamp is not the QP's solution
+            for b in bad:
+                statuses[b] = RefineStatus.FALLBACK_CLAMP
+        return RefinedTrajectory(
+            positions=pos,
+            yaw=yaw,
+            speed=speed,
+            acceleration=accel_lon,
+            curvature=curvature,
+            velocity=vel,
+            accel_xy=acc,
+            status=statuses,
+            model_violations={f: model[:, i] for i, f in enumerate(FAMILIES)},
+            solve_time_s=seconds,
+            iterations=iters,
+            osqp_status=osqp_status,
+            solver=solver,
+            ego_state=ego,
+            dt=dt,
+            params=self.params,
+            limits=self.limits,
+        )
+
+    def _clamp(self, raw, ego, bad, pos, yaw, speed, vel, acc, accel_lon, curvature) -> None:  # noqa: ANN001
+        """Overwrite the plans `bad` in place with the kinematic clamp of their raw plans."""
+        dt = self.dt
+        clamped = kinematic_clamp(raw[bad], ego[bad], dt, self.params, self.limits)
+        pos[bad], yaw[bad] = clamped[..., :2], clamped[..., 2]
+        d = trajectory_derivatives(clamped, dt, self.params.wheelbase, start=ego[bad])
+        speed[bad] = d.speed
+        heading = np.stack((np.cos(yaw[bad]), np.sin(yaw[bad])), axis=-1)
+        normal = np.stack((-heading[..., 1], heading[..., 0]), axis=-1)
+        vel[bad] = d.speed[..., None] * heading
+        acc[bad] = d.accel_lon[..., None] * heading + d.accel_lat[..., None] * normal
+        accel_lon[bad], curvature[bad] = d.accel_lon, d.curvature
+
+
+def _heading(velocity: np.ndarray, ego_yaw: np.ndarray) -> np.ndarray:
+    """Heading of the velocity; near standstill, the last heading driven with (or the ego's yaw).
+
+    velocity [B, T, 2], ego_yaw [B] -> [B, T] wrapped to (-pi, pi]. Below SPEED_FOR_HEADING the
+    heading is held at the last knot that moved faster, nudged toward the velocity's own direction by
+    v^2 / (v^2 + SPEED_FOR_HEADING^2), so a stop does not turn the car on the spot.
+    """
+    B, T, _ = velocity.shape
+    own = np.arctan2(velocity[..., 1], velocity[..., 0])
+    v2 = velocity[..., 0] ** 2 + velocity[..., 1] ** 2
+    moving = v2 >= SPEED_FOR_HEADING**2
+    headings = np.concatenate((ego_yaw[:, None], own), axis=1)  # index 0: the ego's yaw
+    last = np.where(moving, np.arange(1, T + 1), 0)
+    last = np.maximum.accumulate(last, axis=1)
+    held = np.take_along_axis(headings, last, axis=1)
+    nudge = np.angle(np.exp(1j * (own - held))) * v2 / (v2 + SPEED_FOR_HEADING**2)
+    return np.angle(np.exp(1j * np.where(moving, own, held + nudge)))

@@ -1,0 +1,183 @@
+"""The refiner's QP written plainly in cvxpy: the readable specification of `problem.RefineProblem`.
+
+Written the issue's way: position, velocity and acceleration per step as variables, jerk the input,
+exact constant-jerk integration as equality rows, the initial state pinned to the measured ego state.
+The fast path solves the same QP over B-spline control points (problem.py explains why the two are the
+same problem); here nothing is eliminated, so the two paths check each other. Same limits (rows
+scaled by the same compliance factors, so that the slacks and their weights mean the same), same cost
+up to the constant |raw|^2 terms and the solver-side `cost_scale`.
+
+Two ways to use it:
+    CvxpyRefineQP(problem).solve(...)   Parameters (DPP): compiled once, re-solved with new values
+    solve_rebuilt(problem, ...)         a fresh Problem from constants on every call
+Both return positions, velocities, accelerations and slacks, which the tests compare with the fast path.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import cvxpy as cp
+import numpy as np
+
+from boxplan.refine.problem import FAMILIES, LATERAL, RefineProblem
+
+
+@dataclass
+class ReferenceSolution:
+    """A cvxpy solve: positions, velocity, accel [T, 2] and slack [F, T] (None if it failed)."""
+
+    positions: np.ndarray | None
+    velocity: np.ndarray | None
+    accel: np.ndarray | None
+    slack: np.ndarray | None
+    status: str
+    objective: float
+
+
+class _Model:
+    """The QP's expressions over cvxpy variables; `data` holds Parameters or constants."""
+
+    def __init__(self, problem: RefineProblem, data: dict[str, Any], hard: bool = False) -> None:
+        T, dt, w = problem.horizon, problem.dt, problem.weights
+        self.p = cp.Variable((T, 2))
+        self.v = cp.Variable((T, 2))
+        self.a = cp.Variable((T, 2))
+        self.s = cp.Variable((len(FAMILIES), T), nonneg=True)
+        x0 = data["x0"]
+        p_prev = cp.vstack([cp.reshape(x0[0:2], (1, 2), order="C"), self.p[:-1]])
+        v_prev = cp.vstack([cp.reshape(x0[2:4], (1, 2), order="C"), self.v[:-1]])
+        # The initial acceleration as a variable pinned to x0, so that the heading Parameters only ever
+        # multiply variables (products of two Parameters are not DPP).
+        self.a0 = cp.Variable((1, 2))
+        a_prev = cp.vstack([self.a0, self.a[:-1]])
+        jerk = (self.a - a_prev) / dt
+        cos, sin = data["cos"], data["sin"]  # knots 0..T
+
+        def along(u: cp.Expression, knots: slice = slice(1, None)) -> cp.Expression:
+            return cp.multiply(cos[knots], u[:, 0]) + cp.multiply(sin[knots], u[:, 1])
+
+        def across(u: cp.Expression, knots: slice = slice(1, None)) -> cp.Expression:
+            return cp.multiply(-sin[knots], u[:, 0]) + cp.multiply(cos[knots], u[:, 1])
+
+        before = slice(0, T)
+        v_lon = along(self.v)
+        # beta * (t . v) with beta * cos and beta * sin given as Parameters (DPP).
+        beta_v = {f: cp.multiply(data["beta_cos"][f], self.v[:, 0]) + cp.multiply(data["beta_sin"][f], self.v[:, 1]) for f in LATERAL}
+        rows = [
+            v_lon,  # speed
+            along(self.a),  # accel_lon
+            (along(self.a) - along(a_prev, before)) / dt,  # jerk_lon: derivative of the projected signal
+            across(self.a),  # accel_lat:  |n.a| <= alpha + beta t.v
+            across(self.a),  # curvature: the same form, the tangent line's alpha and beta
+            across(jerk),  # jerk_lat: the jerk vector's normal component
+        ]
+        lo, hi, scale = data["lo"], data["hi"], problem.scale
+        constraints = [
+            self.a0 == cp.reshape(x0[4:6], (1, 2), order="C"),
+            # exact constant-jerk integration
+            self.v == v_prev + dt / 2 * (a_prev + self.a),
+            self.p == p_prev + dt * v_prev + dt**2 / 3 * a_prev + dt**2 / 6 * self.a,
+        ]
+        for f, r in enumerate(rows):
+            r_up = r - beta_v[f] if f in LATERAL else r
+            r_lo = r + beta_v[f] if f in LATERAL else r
+            # rows scaled like the fast path's, so a slack is in the same (compliance) units
+            constraints += [cp.multiply(scale[f], r_up - hi[f]) <= self.s[f], cp.multiply(scale[f], lo[f] - r_lo) <= self.s[f]]
+        if hard:  # every limit hard: can be infeasible (used to ask whether the hard problem is)
+            constraints.append(self.s == 0)
+        ramp = 1.0 + (w.position_end - 1.0) * np.arange(T) / (T - 1)
+        target_v = cp.hstack([cp.reshape(data["vref_cos"], (T, 1), order="C"), cp.reshape(data["vref_sin"], (T, 1), order="C")])
+        cost = (
+            w.position * cp.sum(ramp @ cp.square(self.p - data["raw"]))
+            + w.accel * cp.sum_squares(self.a)
+            + w.jerk * cp.sum_squares(jerk)
+            + w.heading * cp.sum_squares(self.v - target_v)
+            + w.slack * cp.sum(self.s)
+            + 0.5 * w.slack_quadratic * cp.sum_squares(self.s)
+        )
+        self.problem = cp.Problem(cp.Minimize(cost), constraints)
+
+    def solution(self) -> tuple[np.ndarray | None, ...]:
+        if self.p.value is None:
+            return None, None, None, None
+        return self.p.value.copy(), self.v.value.copy(), self.a.value.copy(), self.s.value.copy()
+
+
+def _inputs(problem: RefineProblem, raw_xy: np.ndarray, x0: np.ndarray, theta: np.ndarray, vref: np.ndarray) -> dict:
+    bnd = problem.limits.bounds(np.asarray(vref, float)[None])
+    c, s = np.cos(theta), np.sin(theta)
+    return {
+        "raw": np.asarray(raw_xy, float),
+        "x0": np.asarray(x0, float),
+        "cos": c,
+        "sin": s,
+        "lo": bnd.lo[0],
+        "hi": bnd.hi[0],
+        "beta_cos": {f: bnd.beta[0, f] * c[1:] for f in LATERAL},
+        "beta_sin": {f: bnd.beta[0, f] * s[1:] for f in LATERAL},
+        "vref_cos": vref * c[1:],
+        "vref_sin": vref * s[1:],
+    }
+
+
+class CvxpyRefineQP:
+    """The QP with cvxpy Parameters (DPP): compiled once, each solve only changes parameter values.
+
+    hard=True pins every slack at 0 (the hard-limit problem, which may be infeasible).
+    """
+
+    def __init__(self, problem: RefineProblem, hard: bool = False) -> None:
+        T, F = problem.horizon, len(FAMILIES)
+        self.problem = problem
+        self.params: dict[str, Any] = {
+            "raw": cp.Parameter((T, 2)),
+            "x0": cp.Parameter(6),
+            "cos": cp.Parameter(T + 1),
+            "sin": cp.Parameter(T + 1),
+            "lo": cp.Parameter((F, T)),
+            "hi": cp.Parameter((F, T)),
+            "beta_cos": {f: cp.Parameter(T) for f in LATERAL},
+            "beta_sin": {f: cp.Parameter(T) for f in LATERAL},
+            "vref_cos": cp.Parameter(T),
+            "vref_sin": cp.Parameter(T),
+        }
+        self.model = _Model(problem, self.params, hard)
+        if not self.model.problem.is_dpp():
+            raise AssertionError("the reference QP must be DPP so that re-solves skip recompilation")
+
+    def solve(
+        self, raw_xy: np.ndarray, x0: np.ndarray, theta: np.ndarray, vref: np.ndarray, solver: str = "CLARABEL", **options: Any
+    ) -> ReferenceSolution:
+        """One plan: raw_xy [T, 2], x0 [6] (p0, v0, a0), theta [T+1] (knot 0 first), vref [T]."""
+        for key, value in _inputs(self.problem, raw_xy, x0, theta, vref).items():
+            if isinstance(value, dict):
+                for f, v in value.items():
+                    self.params[key][f].value = v
+            else:
+                self.params[key].value = value
+        return _solve(self.model, solver, options)
+
+
+def solve_rebuilt(
+    problem: RefineProblem,
+    raw_xy: np.ndarray,
+    x0: np.ndarray,
+    theta: np.ndarray,
+    vref: np.ndarray,
+    solver: str = "CLARABEL",
+    **options: Any,
+) -> ReferenceSolution:
+    """The same QP built from constants for this one plan (what a naive caller does on every call)."""
+    data = _inputs(problem, raw_xy, x0, theta, vref)
+    return _solve(_Model(problem, data), solver, options)
+
+
+def _solve(model: _Model, solver: str, options: dict[str, Any]) -> ReferenceSolution:
+    try:
+        model.problem.solve(solver=solver, **options)
+    except cp.error.SolverError as err:
+        return ReferenceSolution(None, None, None, None, f"solver_error: {err}", float("nan"))
+    value = model.problem.value
+    return ReferenceSolution(*model.solution(), str(model.problem.status), float(value) if value is not None else float("nan"))

@@ -1,0 +1,99 @@
+"""The QP's formulation: control points are the exact constant-jerk integration, P is fixed, rows scale."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from boxplan.kinematics import Limits, VehicleParams
+from boxplan.refine.problem import FAMILIES, LimitValues, RefineProblem, initial_points
+
+from .conftest import DT
+
+PB = RefineProblem(20, DT)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_control_points_satisfy_the_exact_constant_jerk_integration(seed: int) -> None:
+    """Any control points give knot (p, v, a) that obey the issue's integration rows exactly."""
+    rng = np.random.default_rng(seed)
+    x0 = rng.normal(size=(1, 6)) * [5, 5, 10, 10, 3, 3]
+    points = np.concatenate((initial_points(x0, DT), rng.normal(size=(1, PB.horizon, 2)) * 3.0), axis=1)
+    sig = PB.knot_signals(points)
+    p = np.concatenate((x0[:, None, 0:2], sig["positions"]), axis=1)
+    v = np.concatenate((x0[:, None, 2:4], sig["velocity"]), axis=1)
+    a = np.concatenate((x0[:, None, 4:6], sig["accel"]), axis=1)
+    np.testing.assert_allclose(v[:, 1:], v[:, :-1] + DT / 2 * (a[:, :-1] + a[:, 1:]), atol=1e-9)
+    np.testing.assert_allclose(p[:, 1:], p[:, :-1] + DT * v[:, :-1] + DT**2 / 3 * a[:, :-1] + DT**2 / 6 * a[:, 1:], atol=1e-9)
+    np.testing.assert_allclose(sig["jerk"], np.diff(a, axis=1) / DT, atol=1e-6)
+
+
+def test_initial_points_reproduce_the_initial_state() -> None:
+    x0 = np.array([[1.0, -2.0, 3.0, 0.5, -1.0, 0.25]])
+    c = initial_points(x0, DT)[0]  # c_-1, c_0, c_1
+    np.testing.assert_allclose((c[0] + 4 * c[1] + c[2]) / 6, x0[0, 0:2], atol=1e-12)
+    np.testing.assert_allclose((c[2] - c[0]) / (2 * DT), x0[0, 2:4], atol=1e-12)
+    np.testing.assert_allclose((c[2] - 2 * c[1] + c[0]) / DT**2, x0[0, 4:6], atol=1e-9)
+
+
+def test_cost_at_zero_offset_is_the_gradient_of_the_issue_cost() -> None:
+    """q is the gradient at x = 0 and P the Hessian of the cost written out by hand (finite differences)."""
+    rng = np.random.default_rng(3)
+    T = PB.horizon
+    raw = np.cumsum(rng.normal(1.0, 0.1, size=(1, T, 2)), axis=1)
+    x0 = np.array([[0.0, 0.0, 8.0, 1.0, 0.5, 0.0]])
+    theta = rng.normal(0, 0.2, size=(1, T + 1))
+    vref = rng.uniform(2, 10, size=(1, T))
+    vals = PB.values(raw, x0, theta, vref)
+    w = PB.weights
+
+    def cost(delta: np.ndarray) -> float:
+        x = np.concatenate((delta, np.zeros(PB.n_slack)))[None]
+        sig = PB.knot_signals(PB.control_points(x, vals.points))
+        ramp = 1.0 + (w.position_end - 1.0) * np.arange(T) / (T - 1)
+        target = vref[0, :, None] * np.stack((np.cos(theta[0, 1:]), np.sin(theta[0, 1:])), -1)
+        return float(
+            w.position * (ramp[:, None] * (sig["positions"][0] - raw[0]) ** 2).sum()
+            + w.accel * (sig["accel"][0] ** 2).sum()
+            + w.jerk * (sig["jerk"][0] ** 2).sum()
+            + w.heading * ((sig["velocity"][0] - target) ** 2).sum()
+        )
+
+    grad = np.array([(cost(h * e) - cost(-h * e)) / (2 * h) for h in [1e-5] for e in np.eye(PB.n_x)])
+    np.testing.assert_allclose(vals.q[0, : PB.n_x] / PB.cost_scale, grad, rtol=1e-5, atol=1e-4)
+    d = rng.normal(size=PB.n_x) * 0.01
+    quad = cost(d) - cost(np.zeros(PB.n_x))
+    upper = PB.P.toarray()[: PB.n_x, : PB.n_x] / PB.cost_scale
+    P = upper + np.triu(upper, 1).T
+    np.testing.assert_allclose(quad, 0.5 * d @ P @ d + grad @ d, rtol=1e-6)
+
+
+def test_rows_have_unit_compliance_on_straight_headings() -> None:
+    """Each scaled limit row g has g' P^-1 g = 1 (what makes one slack weight and one rho fit all)."""
+    T = PB.horizon
+    # 10 m/s: accel_lat is the constant a_lat_max (beta = 0); the curvature line keeps its speed term.
+    vals = PB.values(np.zeros((1, T, 2)), np.zeros((1, 6)), np.zeros((1, T + 1)), np.full((1, T), 10.0))
+    A = PB.A_csc(vals.Ax[0]).toarray()[PB.upper_rows, : PB.n_x]  # compliance under the unscaled cost
+    compliance = np.einsum("ij,jk,ik->i", A, np.linalg.inv(PB.P_x), A).reshape(len(FAMILIES), T)
+    curvature = FAMILIES.index("curvature")
+    others = [f for f in range(len(FAMILIES)) if f != curvature]
+    np.testing.assert_allclose(compliance[others], 1.0, rtol=1e-6)
+    assert np.all((compliance[curvature] >= 1.0) & (compliance[curvature] < 1.5))  # + beta t.v
+
+
+def test_curvature_row_is_the_tangent_of_kappa_v_squared() -> None:
+    """|a_lat| <= alpha + beta v implies a_lat <= kappa_max v^2 at every speed (tangent below the parabola)."""
+    lim = LimitValues.from_params(VehicleParams(), Limits())
+    vref = np.array([[0.8, 1.2, 3.0, 15.0]])
+    bnd = lim.bounds(vref)
+    f = FAMILIES.index("curvature")
+    v = np.linspace(0.0, 40.0, 401)[:, None]
+    line = bnd.hi[0, f][None] + bnd.beta[0, f][None] * v
+    assert np.all(line <= lim.kappa_max * v**2 + 1e-12)
+    vh = np.minimum(vref[0], lim.v_cross)
+    np.testing.assert_allclose(bnd.hi[0, f] + bnd.beta[0, f] * vh, lim.kappa_max * vh**2)  # touches at vh
+    stop = lim.bounds(np.array([[0.1]]))
+    assert stop.beta[0, f, 0] == 0.0 and stop.hi[0, f, 0] == pytest.approx(lim.kappa_max * lim.speed_floor**2)

@@ -1,0 +1,248 @@
+"""QPRefiner: known answers, properties, the back ends and the restart, tracking, input checks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from boxplan.kinematics import Limits, VehicleParams, rear_axle_from_center, trajectory_derivatives
+from boxplan.refine.qp import NOT_CALLED, QPRefiner, RefineStatus, initial_state
+from boxplan.refine.samples import random_plans
+
+from .conftest import DT, line
+
+LIMITS, PARAMS = Limits(), VehicleParams()
+
+
+def test_straight_line_at_constant_speed_comes_back_unchanged(refiner80: QPRefiner) -> None:
+    raw, ego = line(80, 10.0, yaw=0.4)
+    out = refiner80.refine(raw, ego)
+    assert out.status == [RefineStatus.SOLVED]
+    assert out.solver == ["none"] and out.osqp_status[0] == NOT_CALLED  # no limit active: no solver call
+    assert np.abs(out.positions[0] - raw[:, :2]).max() < 1e-3
+    assert np.abs(out.yaw[0] - 0.4).max() < 1e-4
+    assert np.abs(out.speed[0] - 10.0).max() < 1e-3
+    assert np.abs(out.acceleration[0]).max() < 1e-2
+    assert all(v[0] < 1e-3 for v in out.violations.values())
+
+
+def test_single_plan_comes_back_with_batch_of_one_and_item_picks_a_plan(refiner30: QPRefiner) -> None:
+    raw, ego = random_plans(np.random.default_rng(2), 3, 30, DT, harsh=True)
+    out = refiner30.refine(raw, ego)
+    one = refiner30.refine(raw[1], ego[1])
+    assert one.positions.shape == (1, 30, 2) and one.yaw.shape == (1, 30) and len(one.status) == 1
+    picked = out.item(1)
+    assert len(picked) == 1 and picked.status == [out.status[1]] and picked.solver == [out.solver[1]]
+    np.testing.assert_array_equal(picked.positions[0], out.positions[1])
+    np.testing.assert_allclose(one.positions[0], out.positions[1], atol=1e-9)  # batching changes nothing
+    assert set(picked.violations) >= {"speed", "accel_lon", "jerk_lon", "accel_lat", "curvature"}
+    for name, value in picked.violations.items():
+        assert value[0] == pytest.approx(out.violations[name][1], abs=1e-12)
+    with pytest.raises(IndexError):
+        out.item(3)
+
+
+def spike_plan(T: int = 80) -> tuple[np.ndarray, np.ndarray]:
+    """10 m/s, then one step of +10 m/s^2 (speed 10 -> 11), then 11 m/s."""
+    accel = np.zeros(T)
+    accel[20] = 10.0
+    speed = 10.0 + np.cumsum(accel) * DT
+    x = np.cumsum(speed * DT)
+    return np.stack((x, np.zeros(T), np.zeros(T)), axis=-1), np.array([0.0, 0.0, 0.0, 10.0, 0.0])
+
+
+def test_acceleration_spike_comes_back_within_limits(refiner80: QPRefiner) -> None:
+    raw, ego = spike_plan()
+    assert trajectory_derivatives(raw, DT, start=ego).accel_lon.max() > 4.0  # the raw plan breaks the limit
+    out = refiner80.refine(raw, ego)
+    assert out.status == [RefineStatus.SOLVED]
+    assert all(v[0] < 1e-3 for v in out.model_violations.values())
+    d = trajectory_derivatives(out.poses(), DT, start=ego)
+    assert d.accel_lon.max() <= LIMITS.max_lon_accel + 0.02
+    assert d.accel_lon.min() >= LIMITS.min_lon_accel - 0.02
+    assert np.abs(d.jerk_lon).max() <= LIMITS.max_abs_lon_jerk + 0.05
+
+
+def u_turn(T: int = 80, speed: float = 2.0, radius: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """1 s straight, a half circle of `radius` (tighter than 1 / kappa_max), then straight back."""
+    s = speed * np.arange(1, T + 1) * DT
+    s1, arc = speed * 1.0, np.pi * radius
+    poses = np.zeros((T, 3))
+    for k, sk in enumerate(s):
+        if sk <= s1:
+            poses[k] = (sk, 0.0, 0.0)
+        elif sk <= s1 + arc:
+            phi = (sk - s1) / radius
+            poses[k] = (s1 + radius * np.sin(phi), radius * (1 - np.cos(phi)), phi)
+        else:
+            poses[k] = (s1 - (sk - s1 - arc), 2 * radius, np.pi)
+    poses[:, 2] = np.angle(np.exp(1j * poses[:, 2]))
+    return poses, np.array([0.0, 0.0, 0.0, speed, 0.0])
+
+
+@pytest.mark.parametrize("backend", ["osqp", "piqp"])
+def test_u_turn_tighter_than_the_minimum_radius_keeps_curvature_bound(refiner80: QPRefiner, backend: str) -> None:
+    raw, ego = u_turn()
+    assert 1.0 > PARAMS.kappa_max  # the raw plan is not drivable
+    refiner = refiner80 if backend == "osqp" else QPRefiner(horizon=80, dt=DT, backend="piqp")
+    out = refiner.refine(raw, ego)
+    # Relaxed is allowed: the lateral-jerk rows cannot be met on a path this tight.
+    assert out.status[0] in (RefineStatus.SOLVED, RefineStatus.SOLVED_RELAXED)
+    assert out.model_violations["curvature"][0] < 1e-3
+    assert np.abs(out.curvature[0]).max() <= PARAMS.kappa_max * 1.02
+    measured = trajectory_derivatives(out.poses(), DT, start=ego).curvature
+    assert np.abs(measured).max() <= PARAMS.kappa_max * 1.05
+
+
+def test_reported_violations_match_a_recomputation_with_kinematics(refiner30: QPRefiner) -> None:
+    raw, ego = random_plans(np.random.default_rng(5), 6, 30, DT, harsh=True)
+    out = refiner30.refine(raw, ego)
+    d = trajectory_derivatives(out.poses(), DT, PARAMS.wheelbase, start=ego)
+    expect = {
+        "speed": np.maximum(np.maximum(d.speed - LIMITS.max_speed, -d.speed), 0).max(-1),
+        "accel_lon": np.maximum(np.maximum(d.accel_lon - LIMITS.max_lon_accel, LIMITS.min_lon_accel - d.accel_lon), 0).max(-1),
+        "jerk_lon": np.maximum(np.abs(d.jerk_lon) - LIMITS.max_abs_lon_jerk, 0).max(-1),
+        "accel_lat": np.maximum(np.abs(d.accel_lat) - LIMITS.max_abs_lat_accel, 0).max(-1),
+        "curvature": np.maximum(np.abs(d.curvature) - PARAMS.kappa_max, 0).max(-1),
+        "yaw_rate": np.maximum(np.abs(d.yaw_rate) - LIMITS.max_abs_yaw_rate, 0).max(-1),
+        "steering_rate": np.maximum(np.abs(d.steering_rate) - LIMITS.max_steering_rate, 0).max(-1),
+    }
+    for name, value in expect.items():
+        np.testing.assert_allclose(out.violations[name], value, atol=1e-9, err_msg=name)
+
+
+def test_model_violations_are_the_linearised_limits_at_the_solution(refiner30: QPRefiner) -> None:
+    """Recompute the QP's own limits from the returned vectors by hand (first pass: the reference)."""
+    raw, ego = random_plans(np.random.default_rng(6), 3, 30, DT, harsh=True)
+    out = refiner30.refine(raw, ego)
+    theta, _ = refiner30.reference(raw, ego)
+    t = np.stack((np.cos(theta), np.sin(theta)), -1)
+    acc = np.concatenate((initial_state(ego)[:, None, 4:6], out.accel_xy), axis=1)
+    a_lon = (acc * t).sum(-1)
+    jerk_lon = np.diff(a_lon, axis=1) / DT
+    over = np.maximum(np.abs(jerk_lon) - LIMITS.max_abs_lon_jerk, 0).max(-1)
+    np.testing.assert_allclose(out.model_violations["jerk_lon"], over, atol=1e-9)
+    a_max = np.maximum(a_lon[:, 1:] - LIMITS.max_lon_accel, LIMITS.min_lon_accel - a_lon[:, 1:])
+    np.testing.assert_allclose(out.model_violations["accel_lon"], np.maximum(a_max, 0).max(-1), atol=1e-9)
+    speed = (out.velocity * t[:, 1:]).sum(-1)
+    v_over = np.maximum(np.maximum(speed - LIMITS.max_speed, -speed), 0).max(-1)
+    np.testing.assert_allclose(out.model_violations["speed"], v_over, atol=1e-9)
+
+
+def test_reference_heading_is_held_where_the_raw_plan_stops(refiner30: QPRefiner) -> None:
+    """At a stop the raw heading is noise: the linearisation keeps the last heading driven with."""
+    T = 30
+    x = np.minimum(np.arange(1, T + 1) * DT * 5.0, 5.0)  # 5 m/s for 1 s, then standing still
+    yaw = np.where(np.arange(T) < 10, 0.0, np.random.default_rng(0).normal(0.0, 0.3, T))
+    raw = np.stack((x, np.zeros(T), yaw), axis=-1)
+    theta, vref = refiner30.reference(raw[None], np.array([[0.0, 0.0, 0.0, 5.0, 0.0]]))
+    stopped = np.flatnonzero(vref[0] < refiner30.problem.limits.speed_floor) + 1
+    assert len(stopped) > 10
+    np.testing.assert_allclose(theta[0, stopped], 0.0, atol=1e-12)
+
+
+plans = st.tuples(
+    st.integers(0, 2**31 - 1),
+    st.booleans(),
+    st.floats(-5.0, 35.0),  # initial speed: may break [0, v_max]
+    st.floats(-8.0, 5.0),  # initial acceleration: may break the limits
+)
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(plans)
+def test_output_is_always_finite_and_never_raises(refiner30: QPRefiner, case: tuple[int, bool, float, float]) -> None:
+    seed, harsh, v0, a0 = case
+    raw, ego = random_plans(np.random.default_rng(seed), 2, 30, DT, harsh=harsh)
+    ego[:, 3], ego[:, 4] = v0, a0
+    out = refiner30.refine(raw, ego)
+    for field in (out.positions, out.yaw, out.speed, out.acceleration, out.curvature, out.velocity, out.accel_xy):
+        assert np.all(np.isfinite(field))
+    assert all(np.all(np.isfinite(v)) for v in out.violations.values())
+    assert len(out.status) == 2
+
+
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.integers(0, 2**31 - 1), st.booleans())
+def test_every_limit_holds_when_the_hard_problem_is_feasible(refiner30, cvxpy30_hard, seed: int, harsh: bool) -> None:
+    raw, ego = random_plans(np.random.default_rng(seed), 1, 30, DT, harsh=harsh)
+    x0 = initial_state(ego)
+    theta, vref = refiner30.reference(raw, ego)
+    hard = cvxpy30_hard.solve(raw[0, :, :2], x0[0], theta[0], vref[0])
+    if hard.status != "optimal":
+        return  # the property says nothing about infeasible hard problems
+    out = refiner30.refine(raw, ego)
+    assert out.status == [RefineStatus.SOLVED]
+    worst = {k: float(v[0]) for k, v in out.model_violations.items()}
+    assert max(worst.values()) <= 1e-3, worst
+
+
+def test_piqp_back_end_and_the_restart_give_the_same_plans() -> None:
+    raw, ego = random_plans(np.random.default_rng(8), 4, 30, DT, harsh=True)
+    osqp_out = QPRefiner(horizon=30, dt=DT).refine(raw, ego)
+    piqp_out = QPRefiner(horizon=30, dt=DT, backend="piqp").refine(raw, ego)
+    # max_iter=1: every OSQP solve that needs a solver fails and goes to the restart (piqp).
+    rescued = QPRefiner(horizon=30, dt=DT, max_iter=1).refine(raw, ego)
+    needs_solver = [b for b in range(4) if osqp_out.solver[b] != "none"]
+    assert needs_solver and all(rescued.solver[b] == "piqp" for b in needs_solver)
+    assert all(piqp_out.solver[b] == "piqp" for b in needs_solver)
+    assert np.abs(osqp_out.positions - piqp_out.positions).max() < 0.01
+    np.testing.assert_allclose(rescued.positions, piqp_out.positions, atol=1e-6)
+
+
+def test_second_sqp_pass_relinearises_and_still_holds_the_limits() -> None:
+    raw, ego = random_plans(np.random.default_rng(9), 3, 30, DT, harsh=False)
+    two = QPRefiner(horizon=30, dt=DT, sqp_passes=2).refine(raw, ego)
+    one = QPRefiner(horizon=30, dt=DT).refine(raw, ego)
+    assert all(s == RefineStatus.SOLVED for s in two.status)
+    assert max(float(v.max()) for v in two.model_violations.values()) <= 1e-3
+    assert np.abs(two.positions - one.positions).max() < 0.5  # a refinement of the same plan
+
+
+def test_refined_plan_is_tracked_by_lqr_on_the_bicycle_model(refiner80: QPRefiner) -> None:
+    control = pytest.importorskip("boxplan.kinematics.control")
+    raw, ego = random_plans(np.random.default_rng(11), 8, 80, DT, harsh=False)
+    # Moving plans: near standstill the LQR's stopping rule lags (a 2.6 m/s plan that slows down
+    # ends 0.53 m behind after 8 s, all of it along the track); that is the tracker's regime, not the QP's.
+    moving = np.nonzero(ego[:, 3] >= 5.0)[0][:3]
+    raw, ego = raw[moving], ego[moving]
+    out = refiner80.refine(raw, ego)
+    assert all(s != RefineStatus.FALLBACK_CLAMP for s in out.status), out.status
+    for b in range(len(moving)):
+        centre = np.concatenate((ego[b : b + 1, :3], out.poses()[b]), axis=0)  # t0, dt .. 8 s
+        rear = rear_axle_from_center(centre, PARAMS)
+        state0 = np.array([rear[0, 0], rear[0, 1], rear[0, 2], ego[b, 3], 0.0, ego[b, 4]])
+        tracker = control.LQRTracker(PARAMS, DT)
+        states = control.track(tracker, state0, rear, PARAMS, DT)
+        error = np.hypot(*(states[: len(rear), :2] - rear[:, :2]).T)
+        assert error.max() < 0.5, f"plan {b}: tracking error {error.max():.3f} m"
+
+
+@pytest.mark.parametrize(
+    "raw_shape, ego_shape, field",
+    [((30, 2), (5,), "raw"), ((2, 29, 3), (2, 5), "raw"), ((2, 30, 3), (3, 5), "ego_state"), ((30, 3), (4,), "ego_state")],
+)
+def test_wrongly_shaped_input_is_refused_by_name(refiner30: QPRefiner, raw_shape, ego_shape, field) -> None:
+    with pytest.raises(ValueError, match=field):
+        refiner30.refine(np.zeros(raw_shape), np.zeros(ego_shape))
+
+
+def test_non_finite_input_is_refused_before_solving(refiner30: QPRefiner) -> None:
+    raw, ego = line(30, 5.0)
+    bad = raw.copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(ValueError, match="raw"):
+        refiner30.refine(bad, ego)
+    ego_bad = ego.copy()
+    ego_bad[3] = np.inf
+    with pytest.raises(ValueError, match="ego_state"):
+        refiner30.refine(raw, ego_bad)
+
+
+def test_bad_settings_are_refused_by_name() -> None:
+    with pytest.raises(ValueError, match="backend"):
+        QPRefiner(horizon=10, backend="gurobi")
+    with pytest.raises(ValueError, match="sqp_passes"):
+        QPRefiner(horizon=10, sqp_passes=3)

@@ -1,0 +1,67 @@
+"""The OSQP path (control points, no dynamics rows) agrees with the cvxpy specification (p, v, a and the
+exact integration rows) of the same QP."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from boxplan.refine.problem import RefineProblem
+from boxplan.refine.qp import QPRefiner, initial_state
+from boxplan.refine.reference import CvxpyRefineQP, solve_rebuilt
+from boxplan.refine.samples import random_plans
+
+from .conftest import DT, TIGHT
+
+
+def _agreement(refiner: QPRefiner, reference: CvxpyRefineQP, raw: np.ndarray, ego: np.ndarray) -> np.ndarray:
+    out = refiner.refine(raw, ego)
+    x0 = initial_state(ego)
+    theta, vref = refiner.reference(raw, ego)
+    errors = []
+    for b in range(raw.shape[0]):
+        sol = reference.solve(raw[b, :, :2], x0[b], theta[b], vref[b], **TIGHT)
+        assert sol.status == "optimal"
+        errors.append(np.abs(out.positions[b] - sol.positions).max())
+    return np.asarray(errors)
+
+
+def test_osqp_and_cvxpy_agree_within_1cm(refiner30: QPRefiner, cvxpy30: CvxpyRefineQP) -> None:
+    raw, ego = random_plans(np.random.default_rng(21), 8, 30, DT, harsh=True)
+    assert _agreement(refiner30, cvxpy30, raw, ego).max() < 0.01
+
+
+def test_fast_exit_is_the_qp_optimum(refiner30: QPRefiner, cvxpy30: CvxpyRefineQP) -> None:
+    """A plan whose unconstrained optimum holds every limit skips the solver and is still exact."""
+    raw, ego = random_plans(np.random.default_rng(4), 6, 30, DT, harsh=False)
+    out = refiner30.refine(raw, ego)
+    exits = [b for b in range(6) if out.solver[b] == "none"]
+    assert exits
+    errors = _agreement(refiner30, cvxpy30, raw[exits], ego[exits])
+    assert errors.max() < 1e-6
+
+
+def test_rebuilt_and_dpp_references_agree() -> None:
+    pb = RefineProblem(12, DT)
+    raw, ego = random_plans(np.random.default_rng(3), 1, 12, DT, harsh=True)
+    x0 = initial_state(ego)
+    theta, vref = QPRefiner(horizon=12, dt=DT).reference(raw, ego)
+    a = CvxpyRefineQP(pb).solve(raw[0, :, :2], x0[0], theta[0], vref[0], **TIGHT)
+    b = solve_rebuilt(pb, raw[0, :, :2], x0[0], theta[0], vref[0], **TIGHT)
+    np.testing.assert_allclose(a.positions, b.positions, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_osqp_and_cvxpy_agree_within_1cm_over_many_plans() -> None:
+    refiner = QPRefiner(horizon=80, dt=DT)
+    reference = CvxpyRefineQP(refiner.problem)
+    rng = np.random.default_rng(22)
+    errors = []
+    for harsh in (True, False):
+        raw, ego = random_plans(rng, 100, 80, DT, harsh=harsh)
+        errors.append(_agreement(refiner, reference, raw, ego))
+    assert np.concatenate(errors).max() < 0.01
+
+
+def test_reference_is_dpp() -> None:
+    assert CvxpyRefineQP(RefineProblem(10, DT)).model.problem.is_dpp()
