@@ -43,24 +43,36 @@ class HighwayRun:
     statuses: list[str]
     plan_seconds: np.ndarray
     wall_seconds: float
+    first_step: int = 0
+    """The step the policy took over (after the warm-up)."""
 
     @property
     def steps(self) -> np.ndarray:
-        return np.arange(self.scene.num_steps)
+        """The steps the policy drove from, and the last one."""
+        return np.arange(self.first_step, self.scene.num_steps)
 
 
-def run_highway(env_name: str, policy: Policy | None, seed: int, duration_s: float = 15.0) -> HighwayRun:
-    """One episode of `env_name` (reset with `seed`); `policy=None` lets highway-env's expert drive."""
+def run_highway(
+    env_name: str, policy: Policy | None, seed: int, duration_s: float = 15.0, warmup_s: float = 2.0
+) -> HighwayRun:
+    """One episode of `env_name` (reset with `seed`); `policy=None` lets highway-env's expert drive.
+
+    For the first `warmup_s` the ego holds its initial speed and heading (no acceleration, no steering),
+    so the policy starts, as in nuPlan, with a history to plan from (planners are trained on samples
+    with 2 s of history); then the policy drives for `duration_s`."""
     start = time.perf_counter()
-    world = HighwayWorld(env_name, expert=policy is None, duration_s=duration_s)
+    warmup = 0 if policy is None else int(round(warmup_s / 0.1))
+    world = HighwayWorld(env_name, expert=policy is None, duration_s=duration_s + warmup * 0.1)
     try:
         world.reset(seed)
         if policy is None:
             world.run_expert()
-            return _result(world, "expert", [], [], [], [], start)
+            return _result(world, "expert", [], [], [], [], start, 0)
         tracker = LQRTracker(HIGHWAY_VEHICLE, 0.1)
         steering = 0.0
         plans, raws, statuses, seconds = [], [], [], []
+        while not world.done and world.scenario().num_steps <= warmup:
+            world.step_controls(0.0, 0.0)
         while not world.done:
             scene = world.scenario()
             k = scene.num_steps - 1
@@ -74,7 +86,7 @@ def run_highway(env_name: str, policy: Policy | None, seed: int, duration_s: flo
             accel, rate = _controls(tracker, scene, plan_world, steering)
             steering = float(np.clip(steering + rate * 0.1, -HIGHWAY_VEHICLE.max_steering_angle, HIGHWAY_VEHICLE.max_steering_angle))
             world.step_controls(float(np.clip(accel, -5.0, 5.0)), steering)
-        return _result(world, policy.name, plans, raws, statuses, seconds, start)
+        return _result(world, policy.name, plans, raws, statuses, seconds, start, warmup)
     finally:
         world.close()
 
@@ -91,7 +103,7 @@ def _controls(tracker: LQRTracker, scene: Scenario, plan_world: np.ndarray, stee
     return tracker.control(state, reference)
 
 
-def _result(world: HighwayWorld, name: str, plans, raws, statuses, seconds, start: float) -> HighwayRun:
+def _result(world: HighwayWorld, name: str, plans, raws, statuses, seconds, start: float, first: int) -> HighwayRun:
     scene = world.scenario()
     return HighwayRun(
         scenario_id=scene.scenario_id,
@@ -105,4 +117,5 @@ def _result(world: HighwayWorld, name: str, plans, raws, statuses, seconds, star
         statuses=list(statuses),
         plan_seconds=np.asarray(seconds, dtype=np.float64),
         wall_seconds=time.perf_counter() - start,
+        first_step=min(first, scene.num_steps - 1),
     )

@@ -97,16 +97,16 @@ def highway_row(run: HighwayRun) -> dict[str, Any]:
     """What a highway-env episode shows: crash, off-road, progress and comfort."""
     from boxplan.eval.metrics import ego_is_comfortable, kinematic_feasibility
 
-    ego = run.scene.ego
+    ego = run.scene.ego[run.first_step :]
     row: dict[str, Any] = {
         "end_reason": run.end_reason,
         "crashed": int(run.crashed),
         "off_road": int(run.off_road),
-        "duration_s": float(run.scene.timestamps[-1] - run.scene.timestamps[0]),
+        "duration_s": float(run.scene.timestamps[-1] - run.scene.timestamps[run.first_step]),
         "progress_m": float(np.hypot(*np.diff(ego[:, :2], axis=0).T).sum()),
         "mean_speed": float(np.hypot(ego[:, 3], ego[:, 4]).mean()),
     }
-    if run.scene.num_steps >= 4:
+    if len(ego) >= 4:
         row["ego_is_comfortable"] = float(ego_is_comfortable(ego[:, :3], run.scene.dt, params=HIGHWAY_VEHICLE).score.reshape(-1)[0])
         row["kinematic_feasibility"] = float(
             kinematic_feasibility(ego[:, :3], run.scene.dt, params=HIGHWAY_VEHICLE).score.reshape(-1)[0]
@@ -180,11 +180,11 @@ def run_one(index: int, spec: PolicySpec, scenario_source: Callable[[], tuple[st
             run = run_highway(env, policy, seed, config.duration_s)
             row["scenario_id"] = run.scenario_id
             row.update(highway_row(run))
-            row["steps"] = run.scene.num_steps - 1
+            row["steps"] = len(run.steps) - 1
             plans, raw, statuses, seconds = run.plans, run.raw, run.statuses, run.plan_seconds
-            steps = np.arange(run.scene.num_steps)
             if len(plans):
-                save_rollout(out / "rollouts" / f"{index:04d}_{_safe_name(run.scenario_id)}.npz", run.scene, steps, run.scene.ego, plans, raw, statuses, HIGHWAY_VEHICLE, None)
+                name = f"{index:04d}_{_safe_name(run.scenario_id)}.npz"
+                save_rollout(out / "rollouts" / name, run.scene, run.steps, run.scene.ego[run.steps], plans, raw, statuses, HIGHWAY_VEHICLE, None)
         row["plan_status"] = _status_counts(statuses)
         row["plan_ms_mean"] = float(np.mean(seconds) * 1e3) if len(seconds) else None
         row["status"] = "ok"
