@@ -215,7 +215,10 @@ class QPRefiner:
 
     params, limits: the vehicle and its limits; horizon: T steps of dt seconds; weights: the cost;
     sqp_passes: 1 linearises the limits around the raw plan's heading and speed, 2 re-linearises
-    around the first solution and solves again; time_limit: seconds per OSQP solve; max_iter: OSQP
+    around the first solution and solves again (a network's raw plan can point far from where its
+    refinement goes: measured on the refined poses of a demo planner's plans, one pass left acceleration
+    up to 1.6 m/s^2 and jerk up to 2.9 m/s^3 over their limits, two passes 0.1 and 0.25, at twice the
+    time; on the U-turn test the second pass ends 5 % over kappa_max where the first holds it); time_limit: seconds per OSQP solve; max_iter: OSQP
     iterations before the plan goes to the restart (piqp): about 3x the median on the harsh benchmark
     set (the stop-and-go tail needs thousands, which piqp does in 15-25 iterations); rho: OSQP's ADMM step in the scaled problem (reset before a solve when the last one
     adapted it); eps: OSQP's absolute tolerance (scaled rows); backend: "osqp" (the hot path) or
