@@ -90,7 +90,8 @@ class MapIndex:
     """A scenario's map elements flattened once, densified to at most `spacing` metres between points.
 
     points: [K, 2]; element: [K] element index of each point; arc: [K] arc length from the element's
-    first point; starts: [E] first point of each element; types: [E] MapType.
+    first point; starts: [E] first point of each element; types: [E] MapType; centers [E, 2] and
+    radii [E]: a circle around each element, to skip the far ones without touching their points.
     """
 
     points: np.ndarray
@@ -98,6 +99,8 @@ class MapIndex:
     arc: np.ndarray
     starts: np.ndarray
     types: np.ndarray
+    centers: np.ndarray
+    radii: np.ndarray
 
     @staticmethod
     def build(scenario: Scenario, types: tuple[int, ...], spacing: float = 2.0) -> MapIndex:
@@ -112,7 +115,7 @@ class MapIndex:
                 kinds.append(int(feature.type))
         if not polylines:
             empty = np.zeros(0, dtype=np.int64)
-            return MapIndex(np.zeros((0, 2)), empty, np.zeros(0), empty, empty)
+            return MapIndex(np.zeros((0, 2)), empty, np.zeros(0), empty, empty, np.zeros((0, 2)), np.zeros(0))
         counts = np.array([len(p) for p in polylines])
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
         element = np.repeat(np.arange(len(polylines)), counts)
@@ -121,7 +124,9 @@ class MapIndex:
         step[starts] = 0.0
         arc = np.cumsum(step)
         arc -= np.repeat(arc[starts], counts)
-        return MapIndex(points, element, arc, starts, np.array(kinds, dtype=np.int64))
+        centers = np.add.reduceat(points, starts) / counts[:, None]
+        radii = np.maximum.reduceat(np.hypot(*(points - centers[element]).T), starts)
+        return MapIndex(points, element, arc, starts, np.array(kinds, dtype=np.int64), centers, radii)
 
 
 def densify(line: np.ndarray, spacing: float) -> np.ndarray:
@@ -255,8 +260,16 @@ def _nearest_map(
     p = config.map_points
     if len(index.points) == 0:
         return np.zeros((0, p, 2)), np.zeros((0, p), dtype=bool), np.zeros(0, dtype=np.int64)
-    local = transform_points(e_from_w, index.points)
-    d = np.hypot(local[:, 0], local[:, 1])
+    # Only elements whose circle reaches the radius can have a point inside it.
+    ego_xy = -e_from_w[:2, :2].T @ e_from_w[:2, 2]
+    near = np.hypot(*(index.centers - ego_xy).T) - index.radii <= config.map_radius
+    if not near.any():
+        return np.zeros((0, p, 2)), np.zeros((0, p), dtype=bool), np.zeros(0, dtype=np.int64)
+    touched = near[index.element]
+    local = np.zeros_like(index.points)
+    local[touched] = transform_points(e_from_w, index.points[touched])
+    d = np.full(len(index.points), np.inf)
+    d[touched] = np.hypot(local[touched, 0], local[touched, 1])
     nearest = np.minimum.reduceat(d, index.starts)
     ok = np.nonzero(nearest <= config.map_radius)[0]
     chosen = ok[np.argsort(nearest[ok], kind="stable")][: config.max_map_elements]
