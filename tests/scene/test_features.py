@@ -131,12 +131,19 @@ def test_far_element_skipping_changes_nothing():
     from boxplan.scene.frames import ego_from_world
     from boxplan.scene.samples import MapIndex, _nearest_map
 
-    s = straight_scenario(steps=150)
-    index = MapIndex.build(s, SampleConfig().map_types)
-    every = replace(index, radii=np.full_like(index.radii, np.inf))  # no element skipped
-    for k in (0, 60, 149):
-        e_from_w = ego_from_world(*s.ego[k, :3])
-        for config in (SampleConfig(), SampleConfig(map_radius=5.0)):
-            a, b = _nearest_map(index, e_from_w, config), _nearest_map(every, e_from_w, config)
-            for x, y in zip(a, b):
-                np.testing.assert_array_equal(x, y)
+    from tests.conftest import SHARED_DATA
+
+    scenarios = [straight_scenario(steps=150)]
+    if (SHARED_DATA / "scenarionet" / "nuscenes_0").exists():
+        from boxplan.scene.readers import read_scenarios
+
+        scenarios += read_scenarios(SHARED_DATA / "scenarionet" / "nuscenes_0")
+    for s in scenarios:
+        index = MapIndex.build(s, SampleConfig().map_types)
+        every = replace(index, radii=np.full_like(index.radii, np.inf))  # no element skipped
+        for k in (0, 60, 149):
+            e_from_w = ego_from_world(*s.ego[k, :3])
+            for config in (SampleConfig(), SampleConfig(map_radius=5.0)):
+                a, b = _nearest_map(index, e_from_w, config), _nearest_map(every, e_from_w, config)
+                for x, y in zip(a, b):
+                    np.testing.assert_array_equal(x, y)
