@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from boxplan.kinematics.geometry import wrap_angle
 
-def wrap_angle(a: np.ndarray | float) -> np.ndarray:
-    """Angles wrapped to (-pi, pi]."""
-    return np.pi - np.mod(np.pi - np.asarray(a, dtype=np.float64), 2 * np.pi)
+__all__ = [
+    "ego_from_world", "transform_points", "transform_poses", "transform_states", "transform_vectors",
+    "transform_yaw", "world_from_pose", "wrap_angle",
+]  # fmt: skip
 
 
 def world_from_pose(x: float, y: float, yaw: float) -> np.ndarray:

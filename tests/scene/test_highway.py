@@ -233,7 +233,7 @@ def test_travel_direction_is_heading_plus_slip_of_the_applied_steering() -> None
                 continue
             moved = v.position - position
             beta = math.atan(math.tan(v.action["steering"]) / 2)
-            assert math.atan2(moved[1], moved[0]) == pytest.approx(wrap_angle(heading + beta), abs=1e-9)
+            assert abs(wrap_angle(math.atan2(moved[1], moved[0]) - (heading + beta))) < 1e-9
             checked += 1
     assert checked > 100
 
