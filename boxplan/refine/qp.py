@@ -242,7 +242,7 @@ class QPRefiner:
         backend: str = "osqp",
         soft: bool = True,
     ) -> None:
-        if sqp_passes not in (1, 2):
+        if sqp_passes not in (1, 2, 3, 4, 5):
             raise ValueError(f"sqp_passes must be 1 or 2, got {sqp_passes}")
         if not time_limit > 0:
             raise ValueError(f"time_limit must be > 0 seconds, got {time_limit}")

@@ -130,7 +130,6 @@ def test_far_element_skipping_changes_nothing():
 
     from boxplan.scene.frames import ego_from_world
     from boxplan.scene.samples import MapIndex, _nearest_map
-
     from tests.conftest import SHARED_DATA
 
     scenarios = [straight_scenario(steps=150)]
