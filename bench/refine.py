@@ -84,8 +84,11 @@ def time_refine(refiner: QPRefiner, raw: np.ndarray, ego: np.ndarray, tight: lis
 def bench_horizon(T: int, n_plans: int, n_slow: int, batch: int, seed: int) -> dict:
     rng = np.random.default_rng(seed)
     raw, ego = random_plans(rng, n_plans, T, 0.1, harsh=True)
-    refiner = QPRefiner(horizon=T)
-    piqp_refiner = QPRefiner(horizon=T, backend="piqp")
+    # Like for like: one QP (sqp_passes=1), the problem cvxpy and qpsolvers solve too; the default
+    # refiner (3 passes, measured-feasible) is timed on its own row.
+    refiner = QPRefiner(horizon=T, sqp_passes=1)
+    piqp_refiner = QPRefiner(horizon=T, backend="piqp", sqp_passes=1)
+    default_refiner = QPRefiner(horizon=T)
     pb = refiner.problem
     x0 = initial_state(ego)
     theta, vref = refiner.reference(raw, ego)
@@ -108,6 +111,9 @@ def bench_horizon(T: int, n_plans: int, n_slow: int, batch: int, seed: int) -> d
     )
     times, errs, pouts = time_refine(piqp_refiner, raw, ego, tight, n_plans)
     rows["piqp back end (ours, refine())"] = (*stats(times), max(errs))
+    times, _, douts = time_refine(default_refiner, raw, ego, tight, n_plans)
+    rows["osqp, default 3 SQP passes (error: n/a)"] = (*stats(times), float("nan"))
+    info["default_statuses"] = Counter(o.status[0].value for o in douts)
     info["piqp_iters"] = np.asarray([o.iterations[0] for o in pouts if o.solver[0] == "piqp"])
 
     def reference_rows(name: str, solve, n: int) -> None:  # noqa: ANN001
@@ -170,7 +176,9 @@ def main() -> None:
             print(f"{name:46s} {med:10.2f} {p90:10.2f} {e:12.2e}")
         for name, (ms, st, sv) in r["batch"].items():
             print(f"batch of {args.batch} in one refine() ({name}): {ms:.1f} ms ({ms / args.batch:.2f} ms per plan); {dict(st)}; {dict(sv)}")
-    r = results[80]
+    r = results[80]  # the headline: one QP, the same problem as the cvxpy reference
+    med, _, _ = r["rows"]["osqp, default 3 SQP passes (error: n/a)"]
+    print(f"default refiner (3 SQP passes) T=80: {med:.2f} ms median; statuses {dict(r['default_statuses'])}")
     med, _, e = r["rows"]["piqp back end (ours, refine())"]
     print(f"refine T=80 (piqp back end): {med:.2f} ms median, {r['dpp_med'] / med:.1f}x faster than cvxpy-DPP, max err {e:.2e} m")
     med, _, e = r["rows"]["osqp (ours, refine())"]

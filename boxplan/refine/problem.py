@@ -41,6 +41,13 @@ speed. Where the reference speed is below `speed_floor` (a stop) both lateral bo
 values at that speed: lines through v = 0 meet speed >= 0 in a degenerate vertex. The lateral rows are pairs n.a - beta t.v <= alpha and n.a + beta t.v >= -alpha
 that share one slack; the others are two-sided rows.
 
+On a re-linearisation (`values(..., coupling=...)`) the heading is the previous solution's velocity
+direction u, and it turns with the velocity: a . u(v) = u . a + omega n . v and a . n(v) = n . a -
+(u . a_ref / |v_ref|) n . v to first order (omega = n . a_ref / |v_ref|, n . v_ref = 0). These terms
+enter the accel_lon, jerk_lon (both knots) and lateral rows, inside their fixed pattern; without them a
+solution that wants more than a_max puts the rest of its acceleration sideways and turns its velocity,
+and the next linearisation chases it.
+
 Longitudinal jerk differentiates the projected signal (t_k . a_k - t_{k-1} . a_{k-1}), as
 boxplan.kinematics measures it (a circle at constant speed has none); lateral jerk is the jerk vector's
 normal component, which is also zero on a circle and does not see the reference heading's jitter (the
@@ -439,10 +446,11 @@ class RefineProblem:
         """Velocity [B, T, 2] at knots 1..T of control points [B, T+3, 2]."""
         return (points[:, 3:] - points[:, 1:-2]) / (2.0 * self.dt)
 
-    def forms(self, theta: np.ndarray, beta: np.ndarray) -> np.ndarray:
+    def forms(self, theta: np.ndarray, beta: np.ndarray, coupling: np.ndarray | None = None) -> np.ndarray:
         """Unscaled limit-row coefficients W [B, 2, F, T, 4, 2] over (point j, xy) of each knot.
 
-        theta [B, T+1] headings at knots 0..T; beta [B, F, T] speed coefficients of the lateral lines.
+        theta [B, T+1] headings at knots 0..T; beta [B, F, T] speed coefficients of the lateral lines;
+        coupling [B, 2, T+1] (see `coupling`) or None (the rows of a fixed heading).
         Side 0 holds r_up (r - beta t.v), side 1 r_lo (r + beta t.v).
         """
         st = self.stencils
@@ -455,10 +463,17 @@ class RefineProblem:
         W = np.empty((B, 2, len(FAMILIES), T, 4, 2))
         along_v = vel * tk
         W[:, 0, 0] = along_v
-        W[:, 0, 1] = acc * tk
-        W[:, 0, 2] = (acc * tk - accp * tp) / self.dt
-        across_a = acc * nk
-        W[:, 0, 5] = (across_a - accp * nk) / self.dt
+        a_lon, a_lon_prev, across_a = acc * tk, accp * tp, acc * nk
+        if coupling is not None:
+            # a_lon = a . v / |v| to first order in v as well: + omega n . v (n . v_ref = 0).
+            w_lon, w_lat = coupling[:, 0, :, None, None], coupling[:, 1, :, None, None]
+            velp = np.array([-1.0, 0.0, 1.0, 0.0])[:, None] / (2.0 * self.dt)  # v_{k-1} over c_{k-2..k+1}
+            a_lon = a_lon + w_lon[:, 1:] * (vel * nk)
+            a_lon_prev = a_lon_prev + w_lon[:, :-1] * (velp * nrm[:, :-1])
+            across_a = across_a + w_lat[:, 1:] * (vel * nk)
+        W[:, 0, 1] = a_lon
+        W[:, 0, 2] = (a_lon - a_lon_prev) / self.dt
+        W[:, 0, 5] = (acc * nk - accp * nk) / self.dt
         W[:, 1, (0, 1, 2, 5)] = W[:, 0, (0, 1, 2, 5)]
         for f in LATERAL:
             shift = beta[:, f, :, None, None] * along_v
@@ -466,18 +481,27 @@ class RefineProblem:
             W[:, 1, f] = across_a + shift
         return W
 
-    def values(self, raw_xy: np.ndarray, x0: np.ndarray, theta: np.ndarray, vref: np.ndarray, soft: bool = True) -> PlanValues:
+    def values(
+        self,
+        raw_xy: np.ndarray,
+        x0: np.ndarray,
+        theta: np.ndarray,
+        vref: np.ndarray,
+        soft: bool = True,
+        coupling: np.ndarray | None = None,
+    ) -> PlanValues:
         """QP data for a batch of plans.
 
         raw_xy: [B, T, 2] raw positions (tracking targets); x0: [B, 6] (p0, v0, a0) at t0;
         theta: [B, T+1] reference headings at knots 0..T (knot 0: the ego's yaw);
         vref: [B, T] reference speeds (m/s) at knots 1..T. soft=False pins every slack at 0.
+        coupling: [B, 2, T+1] or None (see `coupling`): the heading's dependence on the velocity.
         """
         B, T, F = raw_xy.shape[0], self.horizon, len(FAMILIES)
         w = self.weights
         pts = self.base_points(raw_xy, x0)
         bnd = self.limits.bounds(vref)
-        W = self.forms(theta, bnd.beta)
+        W = self.forms(theta, bnd.beta, coupling)
         gathered = pts[:, self.point_index]  # [B, T, 4, 2]
         r0 = np.einsum("bsftjd,btjd->bsft", W, gathered)  # row values at the warm start
         Ws = W * self.scale[None, None, :, :, None, None]
@@ -531,12 +555,39 @@ class RefineProblem:
         """[B, n] -> slacks [B, F, T] (scaled row units)."""
         return x[:, self.n_x :].reshape(x.shape[0], len(FAMILIES), self.horizon)
 
+    @staticmethod
+    def coupling(velocity: np.ndarray, accel: np.ndarray, moving: np.ndarray) -> np.ndarray:
+        """How the along- and across-heading accelerations turn with the velocity, at a linearisation point.
+
+        velocity, accel [B, T, 2] at knots 1..T of the point (a previous solution); moving [B, T]
+        (False: no coupling there). -> [B, 2, T+1] (knot 0: 0, its velocity is fixed): with u, n the
+        point's unit heading and normal, a . u(v) ~ u . a + (n . a_ref / |v_ref|) n . v and
+        a . n(v) ~ n . a - (u . a_ref / |v_ref|) n . v (first order in v; n . v_ref = 0). Without these
+        terms the rows of a fixed heading let a solution that wants more than a_max put the rest of its
+        acceleration sideways, which turns its velocity: measured, 0.3 rad and 1.3 m/s^2 over a_max.
+        """
+        speed = np.hypot(velocity[..., 0], velocity[..., 1])
+        inv = np.where(moving, 1.0 / np.maximum(speed, 1e-9), 0.0)
+        u = velocity * inv[..., None]
+        n = np.stack((-u[..., 1], u[..., 0]), axis=-1)
+        out = np.zeros((velocity.shape[0], 2, velocity.shape[1] + 1))
+        out[:, 0, 1:] = (accel * n).sum(-1) * inv
+        out[:, 1, 1:] = -(accel * u).sum(-1) * inv
+        return out
+
     def limit_values(
-        self, velocity: np.ndarray, accel: np.ndarray, x0: np.ndarray, theta: np.ndarray, beta: np.ndarray
+        self,
+        velocity: np.ndarray,
+        accel: np.ndarray,
+        x0: np.ndarray,
+        theta: np.ndarray,
+        beta: np.ndarray,
+        coupling: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """The linearised limits' row values (r_up, r_lo) per family at knots 1..T, physical units.
 
-        velocity, accel [B, T, 2]; x0 [B, 6]; theta [B, T+1] (knot 0 first); beta [B, F, T].
+        velocity, accel [B, T, 2]; x0 [B, 6]; theta [B, T+1] (knot 0 first); beta [B, F, T];
+        coupling [B, 2, T+1] or None, as the rows were built with (`values`).
         """
         t = np.stack((np.cos(theta), np.sin(theta)), axis=-1)
         n = np.stack((-t[..., 1], t[..., 0]), axis=-1)
@@ -544,13 +595,24 @@ class RefineProblem:
         a_lon, a_lat = (acc * t).sum(-1), (acc * n).sum(-1)
         v_lon = (velocity * t[:, 1:]).sum(-1)
         jerk_lat = ((acc[:, 1:] - acc[:, :-1]) * n[:, 1:]).sum(-1) / self.dt
+        if coupling is not None:
+            v_across = np.concatenate((np.zeros((len(x0), 1)), (velocity * n[:, 1:]).sum(-1)), axis=1)
+            v_across[:, 0] = (x0[:, 2:4] * n[:, 0]).sum(-1)
+            a_lon = a_lon + coupling[:, 0] * v_across
+            a_lat = a_lat + coupling[:, 1] * v_across
         r = np.stack((v_lon, a_lon[:, 1:], np.diff(a_lon, axis=1) / self.dt, a_lat[:, 1:], a_lat[:, 1:], jerk_lat), axis=1)
         shift = beta * v_lon[:, None, :]
         return r - shift, r + shift
 
     def model_violations(
-        self, velocity: np.ndarray, accel: np.ndarray, x0: np.ndarray, theta: np.ndarray, bounds: Bounds
+        self,
+        velocity: np.ndarray,
+        accel: np.ndarray,
+        x0: np.ndarray,
+        theta: np.ndarray,
+        bounds: Bounds,
+        coupling: np.ndarray | None = None,
     ) -> np.ndarray:
         """How far each linearised limit is broken (0 when held), physical units.  -> [B, F, T]."""
-        r_up, r_lo = self.limit_values(velocity, accel, x0, theta, bounds.beta)
+        r_up, r_lo = self.limit_values(velocity, accel, x0, theta, bounds.beta, coupling)
         return np.maximum(np.maximum(r_up - bounds.hi, bounds.lo - r_lo), 0.0)

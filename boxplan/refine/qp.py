@@ -25,6 +25,13 @@ Guards against OSQP 1.x traps:
   `check_pattern` checks a matrix against the pattern the solver was set up with (`PatternMismatch`).
 - P must be upper-triangular (a lower-only P silently loses terms): built upper and checked at setup.
 
+Passes (default 3): the first QP is linearised around the heading and speed of the cost's unconstrained
+optimum (a smoothed raw plan: a network's raw heading can be 0.3 rad off its own positions); each
+further pass re-linearises around the previous solution (heading, speed, and how the heading turns with
+the velocity: `RefineProblem.coupling`). Each plan keeps the pass whose solution breaks its limits least
+when they are linearised around its own heading; with more than one pass a plan is SOLVED only when
+that is within SELF_TOLERANCE, so that the limits measured on its poses hold.
+
 Output convention: `refine` always returns batch-shaped arrays; a single plan [T, 3] comes back as
 B = 1 (`item(0)` or index [0]).
 """
@@ -59,6 +66,11 @@ RELAXED_TOLERANCE = 1e-3
 """A linearised limit broken by more than this at the solution (compliance-scaled row units, about the
 limit's own unit): the QP relaxed it."""
 
+SELF_TOLERANCE = np.array([0.025, 0.025, 0.05, 0.025, 0.025, 0.05])
+"""Per family (problem.FAMILIES; m/s, m/s^2, m/s^3): how far a solution may break its limits linearised
+around its own heading and speed and still be SOLVED (half the tolerances the measured limits are
+tested with, 0.05 m/s^2 and 0.1 m/s^3, to leave room for the measurement's finite differences)."""
+
 SPEED_FOR_HEADING = 0.3
 """m/s. Below about this speed the output heading blends back to the reference heading."""
 
@@ -70,7 +82,9 @@ class RefineStatus(str, Enum):
     """The QP solved and held every (linearised) limit."""
     SOLVED_RELAXED = "solved_relaxed"
     """The QP solved with some slacks active: the limits could not all be met (e.g. from the initial
-    state); the violations left are as small as the L1 penalty makes them."""
+    state); the violations left are as small as the L1 penalty makes them. Also a solution that holds
+    its QP's limits but breaks them by more than SELF_TOLERANCE linearised around its own heading
+    (the re-linearisation did not settle in `sqp_passes`; not checked with sqp_passes = 1)."""
     FALLBACK_CLAMP = "fallback_clamp"
     """The QP failed twice (OSQP, then piqp): the raw plan passed through the kinematic clamp."""
 
@@ -214,11 +228,17 @@ class QPRefiner:
     """Refine raw plans under kinematic-bicycle limits with an OSQP QP set up once.
 
     params, limits: the vehicle and its limits; horizon: T steps of dt seconds; weights: the cost;
-    sqp_passes: 1 linearises the limits around the raw plan's heading and speed, 2 re-linearises
-    around the first solution and solves again (a network's raw plan can point far from where its
-    refinement goes: measured on the refined poses of a demo planner's plans, one pass left acceleration
-    up to 1.6 m/s^2 and jerk up to 2.9 m/s^3 over their limits, two passes 0.1 and 0.25, at twice the
-    time; on the U-turn test the second pass ends 5 % over kappa_max where the first holds it); time_limit: seconds per OSQP solve; max_iter: OSQP
+    sqp_passes: 1 linearises the limits around the reference (`reference`: the heading and speed of
+    the cost's unconstrained optimum, a smoothed raw plan), 2 and 3 re-linearise around the previous
+    solution (heading, speed and the heading's turn with the velocity) and solve again, OSQP starting
+    from the previous solution; each plan keeps its best pass, and is SOLVED only when that pass holds
+    its limits linearised around its own heading (SELF_TOLERANCE; with 1 pass, SOLVED speaks of the one
+    QP's linearisation). On 200 plans of a demo network on roundabout-v0 (raw headings far from the
+    refined path's) the largest measured excess over SOLVED plans, accel_lon / jerk_lon, was 1.64 /
+    2.90 m/s^2, m/s^3 for one QP on the raw heading (the old default), 0.24 / 0.63 for one QP on the
+    reference, and 0.003 / 0.049 with 3 passes (198 of 200 SOLVED; 2 passes: 105), at about twice the
+    time of the old default;
+    time_limit: seconds per OSQP solve; max_iter: OSQP
     iterations before the plan goes to the restart (piqp): about 3x the median on the harsh benchmark
     set (the stop-and-go tail needs thousands, which piqp does in 15-25 iterations); rho: OSQP's ADMM step in the scaled problem (reset before a solve when the last one
     adapted it); eps: OSQP's absolute tolerance (scaled rows); backend: "osqp" (the hot path) or
@@ -233,7 +253,7 @@ class QPRefiner:
         horizon: int = 80,
         dt: float = 0.1,
         weights: RefineWeights = RefineWeights(),
-        sqp_passes: int = 1,
+        sqp_passes: int = 3,
         time_limit: float = 0.1,
         *,
         rho: float = 1e-3,
@@ -242,8 +262,8 @@ class QPRefiner:
         backend: str = "osqp",
         soft: bool = True,
     ) -> None:
-        if sqp_passes not in (1, 2, 3, 4, 5):
-            raise ValueError(f"sqp_passes must be 1 or 2, got {sqp_passes}")
+        if sqp_passes not in (1, 2, 3):
+            raise ValueError(f"sqp_passes must be 1, 2 or 3, got {sqp_passes}")
         if not time_limit > 0:
             raise ValueError(f"time_limit must be > 0 seconds, got {time_limit}")
         if backend not in ("osqp", "piqp"):
@@ -318,8 +338,9 @@ class QPRefiner:
         y[pb.slack_rows] = -pb.weights.slack * pb.cost_scale  # s = 0 held by s >= 0 alone
         return np.zeros(pb.n), y
 
-    def _osqp(self, cold: bool) -> tuple[np.ndarray | None, int, int]:
-        """One OSQP solve of the written values. -> (x or None, iterations, status)."""
+    def _osqp(self, cold: bool, x_start: np.ndarray | None = None) -> tuple[np.ndarray | None, int, int]:
+        """One OSQP solve of the written values (warm: from x_start [n] if given, else the raw plan).
+        -> (x or None, iterations, status)."""
         solver = self._solver
         if self._rho_dirty:
             solver.update_settings(rho=self.rho)  # the last solve adapted rho to another plan
@@ -327,14 +348,15 @@ class QPRefiner:
         if cold:
             solver.warm_start(x=np.zeros(self.problem.n), y=np.zeros(self.problem.m))
         else:
-            solver.warm_start(*self._start())
+            x, y = self._start()
+            solver.warm_start(x=x if x_start is None else x_start, y=y)
         res = solver.solve(raise_error=False)
         self._rho_dirty = int(res.info.rho_updates) > 0
         status = int(res.info.status_val)
         ok = osqp_succeeded(status, res.x, accept_inaccurate=cold)
         return (res.x.copy() if ok else None), int(res.info.iter), status
 
-    def _solve_one(self, vals: PlanValues, b: int) -> _Solve:
+    def _solve_one(self, vals: PlanValues, b: int, x_start: np.ndarray | None = None) -> _Solve:
         """Plan b: the unconstrained optimum when it holds every limit; else the solver, then a cold restart."""
         t0 = time.perf_counter()
         pb = self.problem
@@ -343,7 +365,7 @@ class QPRefiner:
             x = np.concatenate((x_free, np.zeros(pb.n_slack)))
             return _Solve(x, 0, NOT_CALLED, time.perf_counter() - t0, "none")
         first, second = (self._try_osqp, self._try_piqp) if self.backend == "osqp" else (self._try_piqp, self._try_osqp)
-        x, iters, status, solver = first(vals, b, rescue=False)
+        x, iters, status, solver = first(vals, b, rescue=False, x_start=x_start)
         if x is None and status != OSQP_TIME_LIMIT:  # out of time: no time for a restart either
             # The one restart is the other method on the same QP: a cold OSQP restart rescued none of the
             # plans whose warm solve ran out of iterations (stop-and-go plans, thousands of iterations);
@@ -353,31 +375,51 @@ class QPRefiner:
             status = status if self.backend == "osqp" else status2
         return _Solve(x, iters, status, time.perf_counter() - t0, solver if x is not None else "clamp")
 
-    def _try_osqp(self, vals: PlanValues, b: int, rescue: bool) -> tuple[np.ndarray | None, int, int, str]:
+    def _try_osqp(
+        self, vals: PlanValues, b: int, rescue: bool, x_start: np.ndarray | None = None
+    ) -> tuple[np.ndarray | None, int, int, str]:
         self.write(vals.q[b], vals.Ax[b], vals.l[b], vals.u[b])
-        x, iters, status = self._osqp(cold=rescue)
+        x, iters, status = self._osqp(cold=rescue, x_start=x_start)
         return x, iters, status, "osqp"
 
-    def _try_piqp(self, vals: PlanValues, b: int, rescue: bool) -> tuple[np.ndarray | None, int, int, str]:
+    def _try_piqp(
+        self, vals: PlanValues, b: int, rescue: bool, x_start: np.ndarray | None = None
+    ) -> tuple[np.ndarray | None, int, int, str]:
+        del x_start  # interior point: no warm start
         r = self._piqp.solve(vals, b)
         return r.x, r.iterations, (OSQP_SOLVED if r.x is not None else PIQP_FAILED), "piqp"
 
     # ----------------------------------------------------------------- the API
-    def reference(self, raw: np.ndarray, ego: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Linearisation point of the first pass: headings [B, T+1] (ego yaw, raw yaw) and speeds [B, T].
+    def raw_reference(self, raw: np.ndarray, ego: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The raw plan's headings [B, T+1] (ego yaw, raw yaw) and speeds [B, T].
 
         The speed is the QP's own knot velocity of the warm-start control points (central differences of
         the raw positions, the ego's state at the start) along the raw heading. Where the raw plan is
         stopped (speed below the limits' speed floor) its heading is noise: the reference holds the last
         heading it moved with (the ego's yaw before it first moves).
         """
-        x0 = initial_state(ego)
         theta = np.concatenate((ego[:, 2:3], raw[..., 2]), axis=1)
-        vel = self.problem.knot_velocity(self.problem.base_points(raw[..., :2], x0))
+        vel = self.problem.knot_velocity(self.problem.base_points(raw[..., :2], initial_state(ego)))
         speed = vel[..., 0] * np.cos(theta[:, 1:]) + vel[..., 1] * np.sin(theta[:, 1:])
-        moving = np.concatenate((np.ones((len(raw), 1), dtype=bool), speed >= self.problem.limits.speed_floor), axis=1)
-        last = np.maximum.accumulate(np.where(moving, np.arange(self.horizon + 1), 0), axis=1)
-        return np.take_along_axis(theta, last, axis=1), speed
+        return _hold_when_stopped(theta, speed, self.problem.limits.speed_floor), speed
+
+    def reference(self, raw: np.ndarray, ego: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Linearisation point of the first pass: headings [B, T+1] (ego yaw first) and speeds [B, T].
+
+        The heading and speed of the velocity of the cost's unconstrained optimum with the raw
+        reference (`raw_reference`) in its heading term: a smoothed raw plan, one cached P^-1 product
+        per plan. A network's raw heading can be far (0.3 rad and more) from where its positions go;
+        limits projected on it are the wrong limits. Stopped knots hold the last heading moved with.
+        """
+        pb = self.problem
+        theta, vref = self.raw_reference(raw, ego)
+        x0 = initial_state(ego)
+        vals = pb.values(raw[..., :2], x0, theta, vref, soft=self.soft)
+        x_free = np.concatenate((pb.unconstrained(vals.q), np.zeros((len(raw), pb.n_slack))), axis=1)
+        v = pb.knot_signals(pb.control_points(x_free, vals.points))["velocity"]
+        speed = np.hypot(v[..., 0], v[..., 1])
+        heading = np.concatenate((ego[:, 2:3], np.arctan2(v[..., 1], v[..., 0])), axis=1)
+        return _hold_when_stopped(heading, speed, pb.limits.speed_floor), speed
 
     def refine(self, raw: np.ndarray, ego_state: np.ndarray) -> RefinedTrajectory:
         """Refine raw plans.
@@ -396,35 +438,72 @@ class QPRefiner:
         ok = np.zeros(B, dtype=bool)
         xs = np.zeros((B, self.problem.n))
         solver = ["clamp"] * B
+        # Each plan keeps the pass whose solution breaks its limits least when they are linearised
+        # around its own heading and speed (an SQP iterate can move away: on a U-turn tighter than the
+        # minimum radius the third pass's heading is 0.17 rad off its linearisation's).
+        best = np.full(B, np.inf)
+        theta_out, vref_out = theta.copy(), vref.copy()
+        coupling = np.zeros((B, 2, self.horizon + 1))  # pass 1: the rows of a fixed heading
+        coupling_out = coupling.copy()
+        last, last_ok = xs.copy(), ok.copy()
         vals = self.problem.values(raw[..., :2], x0, theta, vref, soft=self.soft)
         for sqp_pass in range(self.sqp_passes):
             if sqp_pass > 0:
-                # The warm-start points depend on (raw, x0) only: both passes share them, so a plan
-                # whose second pass fails keeps its first solution as is.
-                theta, vref = self._relinearise(xs, vals, theta, vref, ok)
-                vals = self.problem.values(raw[..., :2], x0, theta, vref, soft=self.soft)
+                # The warm-start points depend on (raw, x0) only: every pass shares them, so the
+                # solutions of all passes are read with the same `vals.points`.
+                theta, vref, coupling = self._relinearise(last, vals, theta, vref, last_ok)
+                vals = self.problem.values(raw[..., :2], x0, theta, vref, soft=self.soft, coupling=coupling)
+            prev_ok = last_ok.copy() if sqp_pass > 0 else np.zeros(B, dtype=bool)
+            last_ok[:] = False
+            pass_status = np.zeros(B, dtype=np.int64)
+            pass_solver = ["clamp"] * B
             for b in range(B):
-                r = self._solve_one(vals, b)
+                # Later passes start OSQP from the previous pass's solution (same warm-start points).
+                r = self._solve_one(vals, b, last[b] if prev_ok[b] else None)
                 iters[b] += r.iterations
                 seconds[b] += r.seconds
+                pass_status[b], pass_solver[b] = r.status, r.solver
                 if r.x is not None:
-                    xs[b], ok[b], status[b], solver[b] = r.x, True, r.status, r.solver
+                    last[b], last_ok[b] = r.x, True
                 elif sqp_pass == 0:
                     status[b] = r.status
-        return self._assemble(raw, ego, x0, xs, ok, theta, vref, vals, iters, seconds, status, solver)
+            merit = np.where(last_ok, self._self_violation(last, vals, x0, theta, vref, last_ok), np.inf)
+            take = last_ok & (merit <= best)
+            best[take], xs[take], ok[take], status[take] = merit[take], last[take], True, pass_status[take]
+            theta_out[take], vref_out[take], coupling_out[take] = theta[take], vref[take], coupling[take]
+            for b in np.flatnonzero(take):
+                solver[b] = pass_solver[b]
+        out = self._assemble(raw, ego, x0, xs, ok, theta_out, vref_out, coupling_out, vals, iters, seconds, status, solver)
+        if self.sqp_passes > 1:  # one pass is one QP: its status speaks of that QP's limits only
+            for b in np.flatnonzero(ok & (best > 1.0)):
+                out.status[b] = RefineStatus.SOLVED_RELAXED  # holds its linearisation, not its own limits
+        return out
+
+    def _self_violation(
+        self, x: np.ndarray, vals: PlanValues, x0: np.ndarray, theta: np.ndarray, vref: np.ndarray, ok: np.ndarray
+    ) -> np.ndarray:
+        """[B] largest limit excess of solutions x [B, n], linearised at their own heading and speed,
+        as a multiple of SELF_TOLERANCE (<= 1: within it)."""
+        pb = self.problem
+        own_theta, own_speed, _ = self._relinearise(x, vals, theta, vref, ok)  # coupling terms: n . v = 0 here
+        sig = pb.knot_signals(pb.control_points(x, vals.points))
+        excess = pb.model_violations(sig["velocity"], sig["accel"], x0, own_theta, pb.limits.bounds(own_speed))
+        return (excess / SELF_TOLERANCE[None, :, None]).max(axis=(1, 2))
 
     def _relinearise(
         self, x: np.ndarray, vals: PlanValues, theta: np.ndarray, vref: np.ndarray, ok: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Headings and speeds of the first solution where it moves; the old reference elsewhere."""
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Headings, speeds and coupling (`RefineProblem.coupling`) of solutions x [B, n] where they
+        move (and ok [B]); the old headings and speeds, and no coupling, elsewhere."""
         pb = self.problem
-        v = pb.knot_signals(pb.control_points(x, vals.points))["velocity"]
+        sig = pb.knot_signals(pb.control_points(x, vals.points))
+        v = sig["velocity"]
         speed = np.hypot(v[..., 0], v[..., 1])
         moving = (speed > 0.5) & ok[:, None]
         new_theta = theta.copy()
         new_theta[:, 1:] = np.where(moving, np.arctan2(v[..., 1], v[..., 0]), theta[:, 1:])
         new_vref = np.where(ok[:, None], speed, vref)
-        return new_theta, new_vref
+        return new_theta, new_vref, pb.coupling(v, sig["accel"], moving)
 
     def _assemble(
         self,
@@ -435,6 +514,7 @@ class QPRefiner:
         ok: np.ndarray,
         theta: np.ndarray,
         vref: np.ndarray,
+        coupling: np.ndarray,
         vals: PlanValues,
         iters: np.ndarray,
         seconds: np.ndarray,
@@ -447,7 +527,7 @@ class QPRefiner:
         yaw = _heading(vel, ego[:, 2])
         speed = np.hypot(vel[..., 0], vel[..., 1])
         bounds = self.problem.limits.bounds(vref)
-        excess = pb.model_violations(vel, acc, x0, theta, bounds)  # [B, F, T]
+        excess = pb.model_violations(vel, acc, x0, theta, bounds, coupling)  # [B, F, T]
         relaxed = np.any(excess * pb.scale > RELAXED_TOLERANCE, axis=(1, 2))
         model = excess.max(axis=2)  # [B, F]
         statuses = [RefineStatus.SOLVED_RELAXED if relaxed[b] else RefineStatus.SOLVED for b in range(len(ok))]
@@ -493,6 +573,13 @@ class QPRefiner:
         vel[bad] = d.speed[..., None] * heading
         acc[bad] = d.accel_lon[..., None] * heading + d.accel_lat[..., None] * normal
         accel_lon[bad], curvature[bad] = d.accel_lon, d.curvature
+
+
+def _hold_when_stopped(theta: np.ndarray, speed: np.ndarray, floor: float) -> np.ndarray:
+    """Headings [B, T+1] (knot 0 first) held at the last knot whose speed [B, T] reached `floor`."""
+    moving = np.concatenate((np.ones((len(theta), 1), dtype=bool), speed >= floor), axis=1)
+    last = np.maximum.accumulate(np.where(moving, np.arange(theta.shape[1]), 0), axis=1)
+    return np.take_along_axis(theta, last, axis=1)
 
 
 def _heading(velocity: np.ndarray, ego_yaw: np.ndarray) -> np.ndarray:

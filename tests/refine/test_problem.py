@@ -97,3 +97,30 @@ def test_curvature_row_is_the_tangent_of_kappa_v_squared() -> None:
     np.testing.assert_allclose(bnd.hi[0, f] + bnd.beta[0, f] * vh, lim.kappa_max * vh**2)  # touches at vh
     stop = lim.bounds(np.array([[0.1]]))
     assert stop.beta[0, f, 0] == 0.0 and stop.hi[0, f, 0] == pytest.approx(lim.kappa_max * lim.speed_floor**2)
+
+
+def test_coupled_rows_are_the_first_order_expansion_of_the_true_accelerations() -> None:
+    """With `coupling`, the accel_lon / accel_lat rows follow a . v/|v| and a . n(v) to second order in a
+    step away from the linearisation point; the rows of a fixed heading only to first order."""
+    rng = np.random.default_rng(4)
+    T = PB.horizon
+    x0 = np.array([[0.0, 0.0, 8.0, 0.0, 0.0, 0.0]])
+    base = np.concatenate((initial_points(x0, DT), np.cumsum(np.full((1, T, 2), (0.8, 0.0)) + rng.normal(0, 0.05, (1, T, 2)), axis=1)), axis=1)
+    sig = PB.knot_signals(base)
+    theta = np.concatenate(([[0.0]], np.arctan2(sig["velocity"][..., 1], sig["velocity"][..., 0])), axis=1)
+    coupling = PB.coupling(sig["velocity"], sig["accel"], np.ones((1, T), dtype=bool))
+    step = np.concatenate((np.zeros((1, 3, 2)), rng.normal(0, 1.0, (1, T, 2))), axis=1)
+
+    def errors(h: float, with_coupling: bool) -> float:
+        pts = base + h * step
+        s = PB.knot_signals(pts)
+        u = s["velocity"] / np.linalg.norm(s["velocity"], axis=-1, keepdims=True)
+        n = np.stack((-u[..., 1], u[..., 0]), axis=-1)
+        exact = np.stack(((s["accel"] * u).sum(-1), (s["accel"] * n).sum(-1)), axis=1)  # [1, 2, T]
+        W = PB.forms(theta, np.zeros((1, len(FAMILIES), T)), coupling if with_coupling else None)
+        rows = np.einsum("bsftjd,btjd->bsft", W, pts[:, PB.point_index])[:, 0, [1, 3]]
+        return float(np.abs(rows - exact).max())
+
+    h = 1e-3
+    assert errors(h, True) < 0.05 * errors(h, False)  # second order against first order
+    assert errors(h / 10, True) < errors(h, True) / 30  # quadratic in the step

@@ -195,7 +195,7 @@ def test_piqp_back_end_and_the_restart_give_the_same_plans() -> None:
 def test_second_sqp_pass_relinearises_and_still_holds_the_limits() -> None:
     raw, ego = random_plans(np.random.default_rng(9), 3, 30, DT, harsh=False)
     two = QPRefiner(horizon=30, dt=DT, sqp_passes=2).refine(raw, ego)
-    one = QPRefiner(horizon=30, dt=DT).refine(raw, ego)
+    one = QPRefiner(horizon=30, dt=DT, sqp_passes=1).refine(raw, ego)
     assert all(s == RefineStatus.SOLVED for s in two.status)
     assert max(float(v.max()) for v in two.model_violations.values()) <= 1e-3
     assert np.abs(two.positions - one.positions).max() < 0.5  # a refinement of the same plan
@@ -245,4 +245,4 @@ def test_bad_settings_are_refused_by_name() -> None:
     with pytest.raises(ValueError, match="backend"):
         QPRefiner(horizon=10, backend="gurobi")
     with pytest.raises(ValueError, match="sqp_passes"):
-        QPRefiner(horizon=10, sqp_passes=3)
+        QPRefiner(horizon=10, sqp_passes=4)

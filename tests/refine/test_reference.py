@@ -53,7 +53,7 @@ def test_rebuilt_and_dpp_references_agree() -> None:
 
 @pytest.mark.slow
 def test_osqp_and_cvxpy_agree_within_1cm_over_many_plans() -> None:
-    refiner = QPRefiner(horizon=80, dt=DT)
+    refiner = QPRefiner(horizon=80, dt=DT, sqp_passes=1)  # one QP, as the cvxpy reference
     reference = CvxpyRefineQP(refiner.problem)
     rng = np.random.default_rng(22)
     errors = []
