@@ -39,7 +39,7 @@ B = 1 (`item(0)` or index [0]).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from enum import Enum
 
 import numpy as np
@@ -224,6 +224,11 @@ class _Solve:
     solver: str
 
 
+def _inside(limits: Limits, margin: float) -> Limits:
+    """Every bound of `limits` pulled `margin` (a fraction) toward zero."""
+    return replace(limits, **{f.name: getattr(limits, f.name) * (1.0 - margin) for f in fields(limits)})
+
+
 class QPRefiner:
     """Refine raw plans under kinematic-bicycle limits with an OSQP QP set up once.
 
@@ -261,7 +266,10 @@ class QPRefiner:
         max_iter: int = 500,
         backend: str = "osqp",
         soft: bool = True,
+        margin: float = 0.01,
     ) -> None:
+        if not 0.0 <= margin < 0.5:
+            raise ValueError(f"margin must be in [0, 0.5), got {margin}")
         if sqp_passes not in (1, 2, 3):
             raise ValueError(f"sqp_passes must be 1, 2 or 3, got {sqp_passes}")
         if not time_limit > 0:
@@ -272,7 +280,10 @@ class QPRefiner:
         self.horizon, self.dt = int(horizon), float(dt)
         self.sqp_passes, self.rho, self.soft = sqp_passes, float(rho), soft
         self.backend, self.max_iter = backend, int(max_iter)
-        self.problem = RefineProblem(self.horizon, self.dt, params, limits, weights)
+        # The QP aims `margin` inside every limit: a plan that rides a bound (braking at exactly
+        # -4.05 m/s^2) would fail nuPlan's strict comparisons after the last rounding.
+        self.margin = float(margin)
+        self.problem = RefineProblem(self.horizon, self.dt, params, _inside(limits, self.margin), weights)
         self.settings = dict(
             verbose=False,
             # Absolute only: a relative dual tolerance scales with |q|, which the raw plan's jitter

@@ -8,7 +8,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from boxplan.kinematics import Limits, VehicleParams, rear_axle_from_center, trajectory_derivatives
-from boxplan.refine.qp import NOT_CALLED, QPRefiner, RefineStatus, initial_state
+from boxplan.refine.qp import NOT_CALLED, QPRefiner, RefineStatus, _inside, initial_state
 from boxplan.refine.samples import random_plans
 
 from .conftest import DT, line
@@ -122,12 +122,13 @@ def test_model_violations_are_the_linearised_limits_at_the_solution(refiner30: Q
     acc = np.concatenate((initial_state(ego)[:, None, 4:6], out.accel_xy), axis=1)
     a_lon = (acc * t).sum(-1)
     jerk_lon = np.diff(a_lon, axis=1) / DT
-    over = np.maximum(np.abs(jerk_lon) - LIMITS.max_abs_lon_jerk, 0).max(-1)
+    lim = _inside(LIMITS, refiner30.margin)  # the QP aims `margin` inside the limits
+    over = np.maximum(np.abs(jerk_lon) - lim.max_abs_lon_jerk, 0).max(-1)
     np.testing.assert_allclose(out.model_violations["jerk_lon"], over, atol=1e-9)
-    a_max = np.maximum(a_lon[:, 1:] - LIMITS.max_lon_accel, LIMITS.min_lon_accel - a_lon[:, 1:])
+    a_max = np.maximum(a_lon[:, 1:] - lim.max_lon_accel, lim.min_lon_accel - a_lon[:, 1:])
     np.testing.assert_allclose(out.model_violations["accel_lon"], np.maximum(a_max, 0).max(-1), atol=1e-9)
     speed = (out.velocity * t[:, 1:]).sum(-1)
-    v_over = np.maximum(np.maximum(speed - LIMITS.max_speed, -speed), 0).max(-1)
+    v_over = np.maximum(np.maximum(speed - lim.max_speed, -speed), 0).max(-1)
     np.testing.assert_allclose(out.model_violations["speed"], v_over, atol=1e-9)
 
 
@@ -246,3 +247,22 @@ def test_bad_settings_are_refused_by_name() -> None:
         QPRefiner(horizon=10, backend="gurobi")
     with pytest.raises(ValueError, match="sqp_passes"):
         QPRefiner(horizon=10, sqp_passes=4)
+
+
+@pytest.mark.xfail(strict=True, reason="known bug: the L1 slack weight is below the multiplier of the "
+                   "position cost here, so the QP brakes at -6.3 m/s^2 (SOLVED_RELAXED) although braking within "
+                   "the limit and overshooting the stop is feasible")
+def test_hard_braking_comes_back_strictly_inside_the_comfort_bound() -> None:
+    """nuPlan's comfort checks are strict (-4.05 < a): a refined plan must not ride the bound."""
+    from boxplan.kinematics import trajectory_derivatives
+
+    t = np.arange(1, 81) * 0.1
+    v = np.maximum(20.0 - 6.0 * t, 0.0)  # braking at 6 m/s^2, beyond the -4.05 bound
+    x = np.cumsum(v) * 0.1
+    raw = np.column_stack([x, np.zeros(80), np.zeros(80)])
+    ego = np.array([0.0, 0.0, 0.0, 20.0, 0.0])
+    out = QPRefiner().refine(raw, ego)
+    poses = np.column_stack([out.positions[0], out.yaw[0]])
+    accel = trajectory_derivatives(poses, 0.1, start=ego).accel_lon
+    assert accel.min() > LIMITS.min_lon_accel
+    assert accel.min() < 0.9 * LIMITS.min_lon_accel  # it does brake near the bound
