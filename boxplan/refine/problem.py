@@ -104,9 +104,11 @@ class RefineWeights:
     """Per (m/s^3)^2 of jerk."""
     heading: float = 1.0
     """Per (m/s)^2 of velocity away from the raw plan's heading at its speed."""
-    slack: float = 1000.0
-    """Per unit of limit violation, in compliance-scaled row units (L1: exact above the multipliers,
-    which are of order 1-30 in these units on hard plans)."""
+    slack: float = 1e4
+    """Per unit of limit violation, in compliance-scaled row units (L1: exact above the multipliers).
+    1e3 lost to the position cost on hard braking (a plan braking at 6 m/s^2 came back at -6.3 m/s^2
+    although braking within the limit was feasible); 1e4 holds it at the same speed on the benchmark,
+    1e5 too but 2.5x slower."""
     slack_quadratic: float = 1.0
     """Per unit^2 of violation (scaled units): keeps the slack columns well conditioned."""
 

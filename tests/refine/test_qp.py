@@ -249,9 +249,6 @@ def test_bad_settings_are_refused_by_name() -> None:
         QPRefiner(horizon=10, sqp_passes=4)
 
 
-@pytest.mark.xfail(strict=True, reason="known bug: the L1 slack weight is below the multiplier of the "
-                   "position cost here, so the QP brakes at -6.3 m/s^2 (SOLVED_RELAXED) although braking within "
-                   "the limit and overshooting the stop is feasible")
 def test_hard_braking_comes_back_strictly_inside_the_comfort_bound() -> None:
     """nuPlan's comfort checks are strict (-4.05 < a): a refined plan must not ride the bound."""
     from boxplan.kinematics import trajectory_derivatives
