@@ -7,6 +7,8 @@ from typing import Literal
 import torch
 from torch import Tensor
 
+from boxplan.kinematics.derivatives import Derivatives, trajectory_derivatives
+
 Mode = Literal["squared", "hinge"]
 MODES = ("squared", "hinge")
 
@@ -31,6 +33,11 @@ def start_state(ego_state: Tensor, plan: Tensor) -> Tensor:
         )
     zeros = plan.new_zeros((b, 3))
     return torch.cat((zeros, ego_state[:, :2].to(plan.dtype)), dim=-1)
+
+
+def plan_derivatives(plan: Tensor, ego_state: Tensor, dt: float, wheelbase: float) -> Derivatives:
+    """The plan's derivatives from the current ego state (so its first step counts).  [B, T, 3] -> [B, T]."""
+    return trajectory_derivatives(plan, dt, wheelbase, start=start_state(ego_state, plan))
 
 
 def magnitude_penalty(x: Tensor, mode: Mode, bound: float) -> Tensor:

@@ -5,9 +5,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from boxplan.kinematics.derivatives import trajectory_derivatives
+from boxplan.kinematics.derivatives import Derivatives
 from boxplan.kinematics.params import Limits, VehicleParams
-from boxplan.losses.common import Mode, check_plan, magnitude_penalty, start_state
+from boxplan.losses.common import Mode, check_plan, magnitude_penalty, plan_derivatives
 
 
 def jerk_loss(
@@ -17,6 +17,7 @@ def jerk_loss(
     mode: Mode = "squared",
     max_abs_jerk: float = Limits().max_abs_lon_jerk,
     wheelbase: float = VehicleParams().wheelbase,
+    derivatives: Derivatives | None = None,
 ) -> tuple[Tensor, dict[str, Tensor]]:
     """Penalty on the longitudinal jerk (m/s^3) of the planned centre poses.
 
@@ -25,10 +26,12 @@ def jerk_loss(
     state, so a plan that jumps away from the current speed or acceleration is penalised.
     mode 'squared': mean over B*T of jerk^2; 'hinge': mean of relu(|jerk| - max_abs_jerk)^2
     (zero for plans within the comfort bound, nuPlan's 4.13 m/s^3 by default).
+    derivatives: the plan's `plan_derivatives`, when the caller already has them (PlanningLoss shares
+    one computation between the jerk and curvature terms).
     Returns (value scalar, parts) with parts (detached) rms and max_abs (m/s^3).
     """
     check_plan(plan)
-    jerk = trajectory_derivatives(plan, dt, wheelbase, start=start_state(ego_state, plan)).jerk_lon  # [B, T]
+    jerk = (derivatives or plan_derivatives(plan, ego_state, dt, wheelbase)).jerk_lon  # [B, T]
     value = magnitude_penalty(jerk, mode, max_abs_jerk)
     with torch.no_grad():
         parts = {"rms": jerk.square().mean().sqrt(), "max_abs": jerk.abs().amax()}

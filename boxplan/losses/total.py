@@ -9,7 +9,7 @@ from torch import Tensor
 
 from boxplan.kinematics.params import Limits, VehicleParams
 from boxplan.losses.collision import PENALTIES, REDUCTIONS, collision_loss
-from boxplan.losses.common import MODES
+from boxplan.losses.common import MODES, plan_derivatives
 from boxplan.losses.curvature import curvature_loss
 from boxplan.losses.imitation import imitation_loss
 from boxplan.losses.jerk import jerk_loss
@@ -119,13 +119,15 @@ class PlanningLoss(torch.nn.Module):
                 plan, batch.target, batch.target_mask, w.imitation_xy_weight, w.imitation_yaw_weight,
                 w.time_decay, self.dt,
             )
+        if w.jerk > 0 or w.curvature > 0:  # one derivative computation serves both terms
+            d = plan_derivatives(plan, batch.ego_state, self.dt, self.params.wheelbase)
         if w.jerk > 0:
             terms["jerk"] = jerk_loss(
-                plan, batch.ego_state, self.dt, w.jerk_mode, self.limits.max_abs_lon_jerk, self.params.wheelbase
+                plan, batch.ego_state, self.dt, w.jerk_mode, self.limits.max_abs_lon_jerk, self.params.wheelbase, d
             )
         if w.curvature > 0:
             terms["curvature"] = curvature_loss(
-                plan, batch.ego_state, self.dt, w.curvature_mode, self.params.kappa_max, self.params.wheelbase
+                plan, batch.ego_state, self.dt, w.curvature_mode, self.params.kappa_max, self.params.wheelbase, d
             )
         if w.collision > 0:
             terms["collision"] = collision_loss(
