@@ -80,8 +80,8 @@ def test_malformed_observations_are_refused(checkpoint):
 
 
 def test_a_failed_solve_never_raises(checkpoint):
-    # an impossible time limit makes every solve fail: the plan comes back clamped, with its status
-    planner = Planner.from_checkpoint(checkpoint[0], refiner=QPRefiner(time_limit=1e-7))
+    # an impossible time limit makes every OSQP solve fail: the plan comes back clamped, with its status
+    planner = Planner.from_checkpoint(checkpoint[0], refiner=QPRefiner(time_limit=1e-7, backend="osqp"))
     plan = planner.plan((straight_scenario(steps=150), 3.0))
     assert plan.status == RefineStatus.FALLBACK_CLAMP.value
     assert np.all(np.isfinite(plan.trajectory)) and np.all(np.isfinite(plan.controls))

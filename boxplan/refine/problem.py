@@ -76,7 +76,7 @@ heading at its speed, which penalises velocity across the heading and keeps P th
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
@@ -239,24 +239,47 @@ def initial_points(x0: np.ndarray, dt: float) -> np.ndarray:
 
 @dataclass
 class PlanValues:
-    """One batch of QP data in the fixed pattern: row b of every array is plan b's QP."""
+    """One batch of QP data in the fixed pattern: row b of every array is plan b's QP.
+
+    The sparse solvers' form (Ax, l, u) is built on first use: the interior-point path reads only
+    the one-sided forms (H, b) and q.
+    """
 
     q: np.ndarray
     """[B, n]"""
-    Ax: np.ndarray
-    """[B, nnz(A)] CSC data."""
-    l: np.ndarray  # noqa: E741
-    """[B, m]"""
-    u: np.ndarray
-    """[B, m]"""
     points: np.ndarray
     """[B, T+3, 2] the warm-start control points c_bar (fixed ones included); x = 0 is this plan."""
     H: np.ndarray
-    """[B, 2FT, 8] the scaled one-sided limit forms h . delta <= b over 8 variables (the fast exit)."""
+    """[B, 2FT, 8] the scaled one-sided limit forms h . delta <= b over 8 variables (lower rows negated)."""
     b: np.ndarray
     """[B, 2FT] their right-hand sides."""
     bounds: Bounds
     """the physical bounds the rows were built from"""
+    Ws: np.ndarray = field(repr=False)
+    """[B, 2, F, T, 4, 2] the scaled row coefficients (side 0: r_up, side 1: r_lo)."""
+    soft: bool = True
+    problem: RefineProblem | None = field(default=None, repr=False)
+    _sparse: tuple[np.ndarray, np.ndarray, np.ndarray] | None = field(default=None, repr=False)
+
+    def _sparse_form(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self._sparse is None:
+            self._sparse = self.problem.sparse_form(self.Ws, self.b, self.soft)
+        return self._sparse
+
+    @property
+    def Ax(self) -> np.ndarray:
+        """[B, nnz(A)] CSC data of A."""
+        return self._sparse_form()[0]
+
+    @property
+    def l(self) -> np.ndarray:  # noqa: E743
+        """[B, m] lower bounds of A's rows."""
+        return self._sparse_form()[1]
+
+    @property
+    def u(self) -> np.ndarray:
+        """[B, m] upper bounds of A's rows."""
+        return self._sparse_form()[2]
 
 
 class RefineProblem:
@@ -431,6 +454,13 @@ class RefineProblem:
         """The minimiser of the tracking cost alone, delta [B, 2T], for q [B, n] (P^-1 is cached)."""
         return -(q[:, : self.n_x] @ self.Q.T) / self.cost_scale
 
+    def unconstrained_points(self, raw_xy: np.ndarray, x0: np.ndarray, theta: np.ndarray, vref: np.ndarray) -> np.ndarray:
+        """Control points [B, T+3, 2] of the tracking cost's minimiser (no limits): a smoothed raw plan."""
+        points = self.base_points(raw_xy, x0)
+        delta = -(self.tracking_gradient(raw_xy, points, theta, vref) @ self.Q.T)
+        points[:, 3:] += delta.reshape(len(points), self.horizon, 2)
+        return points
+
     def form_violations(self, vals: PlanValues, b: int, x: np.ndarray) -> np.ndarray:
         """h . x - b for every one-sided limit form of plan b at delta x [2T] (scaled units)  -> [2FT]."""
         return np.einsum("rm,rm->r", vals.H[b], x[self.form_cols]) - vals.b[b]
@@ -507,35 +537,44 @@ class RefineProblem:
         gathered = pts[:, self.point_index]  # [B, T, 4, 2]
         r0 = np.einsum("bsftjd,btjd->bsft", W, gathered)  # row values at the warm start
         Ws = W * self.scale[None, None, :, :, None, None]
-        Ax = np.empty((B, self.A_nnz))
-        Ax[:, self._a_from_w] = Ws.reshape(B, -1)[:, self._a_w_src]
-        Ax[:, self._a_const] = self._a_const_val
         hi = (bnd.hi - r0[:, 0]) * self.scale  # [B, F, T]
         lo = (bnd.lo - r0[:, 1]) * self.scale
-        l = np.empty((B, self.m))  # noqa: E741
-        u = np.empty((B, self.m))
-        l[:, self.upper_rows] = -np.inf
-        u[:, self.upper_rows] = hi.reshape(B, -1)
-        l[:, self.lower_rows] = lo.reshape(B, -1)
-        u[:, self.lower_rows] = np.inf
-        l[:, self.slack_rows] = 0.0
-        u[:, self.slack_rows] = np.inf if soft else 0.0
-        # q at delta = 0: gradient of the tracking cost at the warm start.
-        c, s = np.cos(theta[:, 1:]), np.sin(theta[:, 1:])
-        target_v = vref[..., None] * np.stack((c, s), axis=-1)  # [B, T, 2]
-        qx = (
-            np.einsum("ij,bjd->bid", self._q_points, pts)
-            - np.einsum("ij,bjd->bid", self._q_raw, raw_xy)
-            - np.einsum("ij,bjd->bid", self._q_vel, target_v)
-        )
         q = np.empty((B, self.n))
-        q[:, : self.n_x] = qx.reshape(B, -1) * self.cost_scale
+        q[:, : self.n_x] = self.tracking_gradient(raw_xy, pts, theta, vref) * self.cost_scale
         q[:, self.n_x :] = w.slack * self.cost_scale
-        # One-sided forms h . delta <= b for the fast exit's check (lower rows negated).
+        # One-sided forms h . delta <= b (lower rows negated).
         H = Ws.reshape(B, 2, F, T, 8) * self._form_free[None, None, None]
         H[:, 1] *= -1.0
         b = np.concatenate((hi, -lo), axis=1).reshape(B, -1)
-        return PlanValues(q=q, Ax=Ax, l=l, u=u, points=pts, H=H.reshape(B, 2 * F * T, 8), b=b, bounds=bnd)
+        return PlanValues(q=q, points=pts, H=H.reshape(B, 2 * F * T, 8), b=b, bounds=bnd, Ws=Ws, soft=soft, problem=self)
+
+    def sparse_form(self, Ws: np.ndarray, b: np.ndarray, soft: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(Ax [B, nnz], l [B, m], u [B, m]) of the sparse solvers' form l <= A (delta, s) <= u.
+
+        Ws [B, 2, F, T, 4, 2] scaled row coefficients; b [B, 2FT] the one-sided bounds (hi, -lo).
+        """
+        B, FT = Ws.shape[0], self.n_slack
+        Ax = np.empty((B, self.A_nnz))
+        Ax[:, self._a_from_w] = Ws.reshape(B, -1)[:, self._a_w_src]
+        Ax[:, self._a_const] = self._a_const_val
+        l = np.empty((B, self.m))  # noqa: E741
+        u = np.empty((B, self.m))
+        l[:, self.upper_rows] = -np.inf
+        u[:, self.upper_rows] = b[:, :FT]
+        l[:, self.lower_rows] = -b[:, FT:]
+        u[:, self.lower_rows] = np.inf
+        l[:, self.slack_rows] = 0.0
+        u[:, self.slack_rows] = np.inf if soft else 0.0
+        return Ax, l, u
+
+    def tracking_gradient(self, raw_xy: np.ndarray, points: np.ndarray, theta: np.ndarray, vref: np.ndarray) -> np.ndarray:
+        """Gradient of the tracking cost at delta = 0 (the warm-start points), unscaled.  -> [B, 2T].
+
+        raw_xy [B, T, 2]; points [B, T+3, 2] (`base_points`); theta [B, T+1]; vref [B, T].
+        """
+        target_v = vref[..., None] * np.stack((np.cos(theta[:, 1:]), np.sin(theta[:, 1:])), axis=-1)  # [B, T, 2]
+        qx = self._q_points @ points - self._q_raw @ raw_xy - self._q_vel @ target_v
+        return qx.reshape(len(qx), -1)
 
     # ----------------------------------------------------------------- reading a solution
     def control_points(self, x: np.ndarray, base: np.ndarray) -> np.ndarray:
@@ -547,10 +586,10 @@ class RefineProblem:
     def knot_signals(self, points: np.ndarray) -> dict[str, np.ndarray]:
         """Control points [B, T+3, 2] -> positions, velocity, accel, jerk [B, T, 2] at knots 1..T."""
         return {
-            "positions": np.einsum("kj,bjd->bkd", self.G_pos, points),
-            "velocity": np.einsum("kj,bjd->bkd", self.G_vel, points),
-            "accel": np.einsum("kj,bjd->bkd", self.G_acc, points),
-            "jerk": np.einsum("kj,bjd->bkd", self.G_jerk, points),
+            "positions": self.G_pos @ points,
+            "velocity": self.G_vel @ points,
+            "accel": self.G_acc @ points,
+            "jerk": self.G_jerk @ points,
         }
 
     def slacks(self, x: np.ndarray) -> np.ndarray:

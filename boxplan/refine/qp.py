@@ -1,22 +1,28 @@
-"""QPRefiner: every raw plan made drivable by one small QP, solved by OSQP 1.x (the hot path).
+"""QPRefiner: every raw plan made drivable by one small QP (a few, with SQP passes).
 
 The QP (variables, limits, cost) is `problem.RefineProblem`; its readable twin is
-`reference.CvxpyRefineQP`. Here: OSQP set up ONCE per horizon with a fixed CSC pattern (P is the same
-for every plan; A's values, q, l and u change); every call writes new values through the precomputed
-index map (`update(q, l, u, Ax)`), resets rho when the last solve adapted it, and warm-starts from the
-raw plan (x = 0) with the slack-bound duals at their value for inactive limits; eps_abs 5e-5
-(compliance-scaled rows, cost scaled by `RefineProblem.cost_scale`; the jerk rows' scale is about 0.15,
-so this keeps them within 1e-3 m/s^3, for 11 % more iterations than 1e-4), no polishing, no Ruiz scaling,
-an iteration cap and a time limit. (On independent plans the last plan's solution is no better a
-start: 142 vs 135 median iterations over 40 harsh plans at T = 80.) When the unconstrained optimum (cached P^-1) already holds every limit it is the QP's
-solution and no solver is called (osqp_status 0). backend="piqp" solves the same QP with piqp's
-interior-point method instead (set up once, `update` per plan).
+`reference.CvxpyRefineQP`. Three solvers take it, all set up once per horizon (P is the same for every
+plan; the limit rows, q and the bounds change):
+- backend="interior" (the default, the hot path): `interior.solve_one`, a banded primal-dual interior
+  point compiled with numba, on the one-sided forms (H, b). 7 iterations median on the harsh
+  benchmark set, about 1 ms at T = 80 (`bench/refine.py`).
+- backend="osqp" (the issue's design, kept as a back end): OSQP 1.x with a fixed CSC pattern; every
+  call writes new values through the precomputed index map (`update(q, l, u, Ax)`), resets rho when the
+  last solve adapted it, and warm-starts from the raw plan (x = 0) with the slack-bound duals at their
+  value for inactive limits; eps_abs 5e-5 (compliance-scaled rows, cost scaled by
+  `RefineProblem.cost_scale`; the jerk rows' scale is about 0.15, so this keeps them within 1e-3
+  m/s^3, for 11 % more iterations than 1e-4), no polishing, no Ruiz scaling, an iteration cap and a
+  time limit. It needs 130-160 ADMM iterations on plans with 30+ active limits (5-7 ms); on
+  independent plans the last plan's solution is no better a start (142 vs 135 median iterations).
+- backend="piqp": piqp's sparse interior point (set up once, `update` per plan).
+When the unconstrained optimum (cached P^-1) already holds every limit it is the QP's solution and no
+solver is called (osqp_status 0).
 
-A failed solve (anything but status 1) gets one restart with the other method on the same QP (piqp
-after OSQP: a cold OSQP restart rescued none of the plans whose warm solve ran out of iterations),
-except when OSQP stopped on its time limit (status 8: the control loop's budget is spent); a second
-failure hands back the raw plan through `fallback.kinematic_clamp`. The control
-path never raises on a bad solve; bad input (wrong shape, non-finite) raises ValueError before any solve.
+A failed solve gets one restart with another method on the same QP: piqp after the interior point or
+OSQP (a cold OSQP restart rescued none of the plans whose warm solve ran out of iterations), OSQP after
+piqp; except when OSQP stopped on its time limit (status 8: the control loop's budget is spent). A
+second failure hands back the raw plan through `fallback.kinematic_clamp`. The control path never
+raises on a bad solve; bad input (wrong shape, non-finite) raises ValueError before any solve.
 
 Guards against OSQP 1.x traps:
 - status codes: 1 solved, 2 solved inaccurate, 3 primal infeasible, ... (0.6's "negative is failure"
@@ -48,6 +54,7 @@ import scipy.sparse as sp
 
 from boxplan.kinematics import trajectory_derivatives
 from boxplan.kinematics.params import Limits, VehicleParams
+from boxplan.refine import interior
 from boxplan.refine.backends import PiqpSolver
 from boxplan.refine.fallback import kinematic_clamp
 from boxplan.refine.problem import FAMILIES, PlanValues, RefineProblem, RefineWeights
@@ -61,6 +68,12 @@ NOT_CALLED = 0
 """osqp_status of a plan whose unconstrained optimum held every limit (no solver call needed)."""
 PIQP_FAILED = 11
 """osqp_status of a plan that piqp (as the primary back end) did not solve (OSQP's "unsolved")."""
+BACKENDS = ("interior", "osqp", "piqp")
+"""The primary solvers `QPRefiner(backend=...)` takes; the restart after a failure is piqp (OSQP for piqp)."""
+INTERIOR_TOLERANCES = dict(tol_p=1e-7, tol_d=1e-7, tol_gap=1e-6)
+"""Stopping rule of the interior-point back end (`interior.solve_one`): positions within 1 mm of a
+1e-10 reference on the harsh benchmark set (1e-7 on the gap: 0.1 mm, one more iteration, and 2 of 100
+plans lost to rounding)."""
 
 RELAXED_TOLERANCE = 1e-3
 """A linearised limit broken by more than this at the solution (compliance-scaled row units, about the
@@ -230,25 +243,27 @@ def _inside(limits: Limits, margin: float) -> Limits:
 
 
 class QPRefiner:
-    """Refine raw plans under kinematic-bicycle limits with an OSQP QP set up once.
+    """Refine raw plans under kinematic-bicycle limits with a QP set up once (module docstring).
 
     params, limits: the vehicle and its limits; horizon: T steps of dt seconds; weights: the cost;
     sqp_passes: 1 linearises the limits around the reference (`reference`: the heading and speed of
     the cost's unconstrained optimum, a smoothed raw plan), 2 and 3 re-linearise around the previous
-    solution (heading, speed and the heading's turn with the velocity) and solve again, OSQP starting
-    from the previous solution; each plan keeps its best pass, and is SOLVED only when that pass holds
+    solution (heading, speed and the heading's turn with the velocity) and solve again (OSQP warm-started
+    from the previous solution); each plan keeps its best pass, and is SOLVED only when that pass holds
     its limits linearised around its own heading (SELF_TOLERANCE; with 1 pass, SOLVED speaks of the one
     QP's linearisation). On 200 plans of a demo network on roundabout-v0 (raw headings far from the
     refined path's) the largest measured excess over SOLVED plans, accel_lon / jerk_lon, was 1.64 /
     2.90 m/s^2, m/s^3 for one QP on the raw heading (the old default), 0.24 / 0.63 for one QP on the
     reference, and 0.003 / 0.049 with 3 passes (198 of 200 SOLVED; 2 passes: 105), at about twice the
     time of the old default;
-    time_limit: seconds per OSQP solve; max_iter: OSQP
-    iterations before the plan goes to the restart (piqp): about 3x the median on the harsh benchmark
-    set (the stop-and-go tail needs thousands, which piqp does in 15-25 iterations); rho: OSQP's ADMM step in the scaled problem (reset before a solve when the last one
-    adapted it); eps: OSQP's absolute tolerance (scaled rows); backend: "osqp" (the hot path) or
-    "piqp"; soft: False makes every limit hard (diagnostics only: the QP can then be infeasible, and
-    the refiner falls back).
+    time_limit: seconds per OSQP solve; max_iter: OSQP iterations before the plan goes to the restart
+    (piqp): about 3x the median on the harsh benchmark set (the stop-and-go tail needs thousands, which
+    piqp does in 15-25 iterations); rho: OSQP's ADMM step in the scaled problem (reset before a solve
+    when the last one adapted it); eps: OSQP's absolute tolerance (scaled rows); interior_max_iter:
+    interior-point iterations before the restart (median 7, worst 32 of 60 harsh plans at T = 80, about
+    0.1 ms each, so the cap also bounds the time); backend: "interior" (the hot path), "osqp" or
+    "piqp"; soft: False makes every limit hard (diagnostics only, OSQP or piqp: the QP can then be
+    infeasible, and the refiner falls back).
     """
 
     def __init__(
@@ -264,7 +279,8 @@ class QPRefiner:
         rho: float = 1e-3,
         eps: float = 5e-5,
         max_iter: int = 500,
-        backend: str = "osqp",
+        interior_max_iter: int = 60,
+        backend: str = "interior",
         soft: bool = True,
         margin: float = 0.01,
     ) -> None:
@@ -274,12 +290,14 @@ class QPRefiner:
             raise ValueError(f"sqp_passes must be 1, 2 or 3, got {sqp_passes}")
         if not time_limit > 0:
             raise ValueError(f"time_limit must be > 0 seconds, got {time_limit}")
-        if backend not in ("osqp", "piqp"):
-            raise ValueError(f"backend must be 'osqp' or 'piqp', got {backend!r}")
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        if backend == "interior" and not soft:
+            raise ValueError("soft=False (hard limits, for diagnostics) needs backend 'osqp' or 'piqp'")
         self.params, self.limits = params, limits
         self.horizon, self.dt = int(horizon), float(dt)
         self.sqp_passes, self.rho, self.soft = sqp_passes, float(rho), soft
-        self.backend, self.max_iter = backend, int(max_iter)
+        self.backend, self.max_iter, self.interior_max_iter = backend, int(max_iter), int(interior_max_iter)
         # The QP aims `margin` inside every limit: a plan that rides a bound (braking at exactly
         # -4.05 m/s^2) would fail nuPlan's strict comparisons after the last rounding.
         self.margin = float(margin)
@@ -308,6 +326,8 @@ class QPRefiner:
         self._solver = osqp.OSQP()
         self._solver.setup(self.problem.P, vals.q[0], self.problem.A_csc(vals.Ax[0]), vals.l[0], vals.u[0], **self.settings)
         self._piqp = PiqpSolver(self.problem, vals, soft=soft)  # the primary solver or the restart
+        self._band = interior.band_of(self.problem.P_x)
+        self._cols = np.ascontiguousarray(self.problem.form_cols[: self.horizon], dtype=np.int64)  # per knot
         self._rho_dirty = False
 
     # ----------------------------------------------------------------- solver plumbing
@@ -375,7 +395,10 @@ class QPRefiner:
         if np.all(pb.form_violations(vals, b, x_free) <= 0.0):
             x = np.concatenate((x_free, np.zeros(pb.n_slack)))
             return _Solve(x, 0, NOT_CALLED, time.perf_counter() - t0, "none")
-        first, second = (self._try_osqp, self._try_piqp) if self.backend == "osqp" else (self._try_piqp, self._try_osqp)
+        first = {"interior": self._try_interior, "osqp": self._try_osqp, "piqp": self._try_piqp}[self.backend]
+        second = self._try_osqp if self.backend == "piqp" else self._try_piqp
+        if self.backend == "interior" and x_start is None:
+            x_start = x_free  # an interior point needs no warm start; this one seeds its row slacks
         x, iters, status, solver = first(vals, b, rescue=False, x_start=x_start)
         if x is None and status != OSQP_TIME_LIMIT:  # out of time: no time for a restart either
             # The one restart is the other method on the same QP: a cold OSQP restart rescued none of the
@@ -383,7 +406,7 @@ class QPRefiner:
             # piqp's interior point solved all of them in 15-25 iterations (measured).
             x, it2, status2, solver = second(vals, b, rescue=True)
             iters += it2
-            status = status if self.backend == "osqp" else status2
+            status = status2 if self.backend == "piqp" else status
         return _Solve(x, iters, status, time.perf_counter() - t0, solver if x is not None else "clamp")
 
     def _try_osqp(
@@ -392,6 +415,21 @@ class QPRefiner:
         self.write(vals.q[b], vals.Ax[b], vals.l[b], vals.u[b])
         x, iters, status = self._osqp(cold=rescue, x_start=x_start)
         return x, iters, status, "osqp"
+
+    def _try_interior(
+        self, vals: PlanValues, b: int, rescue: bool, x_start: np.ndarray | None = None
+    ) -> tuple[np.ndarray | None, int, int, str]:
+        del rescue
+        pb = self.problem
+        x = np.array(x_start[: pb.n_x], dtype=np.float64)
+        H, bounds = interior.knot_major(vals.H[b], vals.b[b], len(FAMILIES))
+        s = np.empty((pb.horizon, len(FAMILIES)))
+        status, iters = interior.solve_one(
+            self._band, vals.q[b, : pb.n_x] / pb.cost_scale, H, self._cols, bounds,
+            pb.weights.slack, pb.weights.slack_quadratic, x, s, self.interior_max_iter, **INTERIOR_TOLERANCES,
+        )
+        ok = status == interior.SOLVED and np.all(np.isfinite(x)) and np.all(np.isfinite(s))
+        return (np.concatenate((x, s.T.ravel())) if ok else None), int(iters), int(status), "interior"
 
     def _try_piqp(
         self, vals: PlanValues, b: int, rescue: bool, x_start: np.ndarray | None = None
@@ -424,10 +462,7 @@ class QPRefiner:
         """
         pb = self.problem
         theta, vref = self.raw_reference(raw, ego)
-        x0 = initial_state(ego)
-        vals = pb.values(raw[..., :2], x0, theta, vref, soft=self.soft)
-        x_free = np.concatenate((pb.unconstrained(vals.q), np.zeros((len(raw), pb.n_slack))), axis=1)
-        v = pb.knot_signals(pb.control_points(x_free, vals.points))["velocity"]
+        v = pb.knot_velocity(pb.unconstrained_points(raw[..., :2], initial_state(ego), theta, vref))
         speed = np.hypot(v[..., 0], v[..., 1])
         heading = np.concatenate((ego[:, 2:3], np.arctan2(v[..., 1], v[..., 0])), axis=1)
         return _hold_when_stopped(heading, speed, pb.limits.speed_floor), speed
@@ -478,7 +513,8 @@ class QPRefiner:
                     last[b], last_ok[b] = r.x, True
                 elif sqp_pass == 0:
                     status[b] = r.status
-            merit = np.where(last_ok, self._self_violation(last, vals, x0, theta, vref, last_ok), np.inf)
+            # One pass is one QP, taken as it is; with more, each plan keeps its best pass.
+            merit = np.where(last_ok, self._self_violation(last, vals, x0, theta, vref, last_ok) if self.sqp_passes > 1 else 0.0, np.inf)
             take = last_ok & (merit <= best)
             best[take], xs[take], ok[take], status[take] = merit[take], last[take], True, pass_status[take]
             theta_out[take], vref_out[take], coupling_out[take] = theta[take], vref[take], coupling[take]

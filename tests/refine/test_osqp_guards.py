@@ -31,7 +31,7 @@ def test_status_codes_of_osqp_1x() -> None:
 
 
 def test_a_primal_infeasible_solve_reports_3_and_falls_back_without_raising() -> None:
-    hard = QPRefiner(horizon=30, dt=DT, soft=False, max_iter=20000)  # detection takes a few thousand
+    hard = QPRefiner(horizon=30, dt=DT, soft=False, max_iter=20000, backend="osqp")  # detection takes a few thousand
     raw, ego = line(30, 5.0)
     ego = ego.copy()
     ego[4] = -9.0  # brakes harder than min_lon_accel allows: the hard problem is infeasible
@@ -107,7 +107,7 @@ def test_p_is_upper_triangular_and_a_lower_only_p_would_be_wrong(refiner30: QPRe
 
 def test_a_solve_out_of_time_goes_straight_to_the_clamp() -> None:
     """Status 8 (time limit): the budget is spent, so no restart; a plan needing no solver is still exact."""
-    refiner = QPRefiner(horizon=30, dt=DT, time_limit=1e-7)
+    refiner = QPRefiner(horizon=30, dt=DT, time_limit=1e-7, backend="osqp")
     raw, ego = random_plans(np.random.default_rng(0), 1, 30, DT, harsh=True)  # limits active: needs a solver
     out = refiner.refine(raw, ego)
     assert out.osqp_status[0] == 8 and out.solver == ["clamp"] and out.status == [RefineStatus.FALLBACK_CLAMP]

@@ -82,11 +82,11 @@ def u_turn(T: int = 80, speed: float = 2.0, radius: float = 1.0) -> tuple[np.nda
     return poses, np.array([0.0, 0.0, 0.0, speed, 0.0])
 
 
-@pytest.mark.parametrize("backend", ["osqp", "piqp"])
+@pytest.mark.parametrize("backend", ["interior", "osqp", "piqp"])
 def test_u_turn_tighter_than_the_minimum_radius_keeps_curvature_bound(refiner80: QPRefiner, backend: str) -> None:
     raw, ego = u_turn()
     assert 1.0 > PARAMS.kappa_max  # the raw plan is not drivable
-    refiner = refiner80 if backend == "osqp" else QPRefiner(horizon=80, dt=DT, backend="piqp")
+    refiner = refiner80 if backend == "interior" else QPRefiner(horizon=80, dt=DT, backend=backend)
     out = refiner.refine(raw, ego)
     # Relaxed is allowed: the lateral-jerk rows cannot be met on a path this tight.
     assert out.status[0] in (RefineStatus.SOLVED, RefineStatus.SOLVED_RELAXED)
@@ -180,16 +180,18 @@ def test_every_limit_holds_when_the_hard_problem_is_feasible(refiner30, cvxpy30_
     assert max(worst.values()) <= 1e-3, worst
 
 
-def test_piqp_back_end_and_the_restart_give_the_same_plans() -> None:
+@pytest.mark.parametrize("primary", ["interior", "osqp"])
+def test_piqp_back_end_and_the_restart_give_the_same_plans(primary: str) -> None:
     raw, ego = random_plans(np.random.default_rng(8), 4, 30, DT, harsh=True)
-    osqp_out = QPRefiner(horizon=30, dt=DT).refine(raw, ego)
+    first = QPRefiner(horizon=30, dt=DT, backend=primary).refine(raw, ego)
     piqp_out = QPRefiner(horizon=30, dt=DT, backend="piqp").refine(raw, ego)
-    # max_iter=1: every OSQP solve that needs a solver fails and goes to the restart (piqp).
-    rescued = QPRefiner(horizon=30, dt=DT, max_iter=1).refine(raw, ego)
-    needs_solver = [b for b in range(4) if osqp_out.solver[b] != "none"]
-    assert needs_solver and all(rescued.solver[b] == "piqp" for b in needs_solver)
+    # One iteration: every solve of the primary solver that needs one fails and goes to the restart (piqp).
+    rescued = QPRefiner(horizon=30, dt=DT, backend=primary, max_iter=1, interior_max_iter=1).refine(raw, ego)
+    needs_solver = [b for b in range(4) if first.solver[b] != "none"]
+    assert needs_solver and all(first.solver[b] == primary for b in needs_solver)
+    assert all(rescued.solver[b] == "piqp" for b in needs_solver)
     assert all(piqp_out.solver[b] == "piqp" for b in needs_solver)
-    assert np.abs(osqp_out.positions - piqp_out.positions).max() < 0.01
+    assert np.abs(first.positions - piqp_out.positions).max() < 0.01
     np.testing.assert_allclose(rescued.positions, piqp_out.positions, atol=1e-6)
 
 
@@ -245,6 +247,8 @@ def test_non_finite_input_is_refused_before_solving(refiner30: QPRefiner) -> Non
 def test_bad_settings_are_refused_by_name() -> None:
     with pytest.raises(ValueError, match="backend"):
         QPRefiner(horizon=10, backend="gurobi")
+    with pytest.raises(ValueError, match="soft=False"):
+        QPRefiner(horizon=10, soft=False)  # the interior point keeps every limit soft
     with pytest.raises(ValueError, match="sqp_passes"):
         QPRefiner(horizon=10, sqp_passes=4)
 

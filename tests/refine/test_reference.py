@@ -1,5 +1,5 @@
-"""The OSQP path (control points, no dynamics rows) agrees with the cvxpy specification (p, v, a and the
-exact integration rows) of the same QP."""
+"""Every solver path (control points, no dynamics rows) agrees with the cvxpy specification (p, v, a and
+the exact integration rows) of the same QP."""
 
 from __future__ import annotations
 
@@ -26,9 +26,12 @@ def _agreement(refiner: QPRefiner, reference: CvxpyRefineQP, raw: np.ndarray, eg
     return np.asarray(errors)
 
 
-def test_osqp_and_cvxpy_agree_within_1cm(refiner30: QPRefiner, cvxpy30: CvxpyRefineQP) -> None:
+@pytest.mark.parametrize("backend", ["interior", "osqp"])
+def test_solvers_and_cvxpy_agree_within_1cm(cvxpy30: CvxpyRefineQP, backend: str) -> None:
+    refiner = QPRefiner(horizon=30, dt=DT, sqp_passes=1, backend=backend)
     raw, ego = random_plans(np.random.default_rng(21), 8, 30, DT, harsh=True)
-    assert _agreement(refiner30, cvxpy30, raw, ego).max() < 0.01
+    errors = _agreement(refiner, cvxpy30, raw, ego)
+    assert errors.max() < (1e-3 if backend == "interior" else 0.01)
 
 
 def test_fast_exit_is_the_qp_optimum(refiner30: QPRefiner, cvxpy30: CvxpyRefineQP) -> None:
@@ -48,12 +51,17 @@ def test_rebuilt_and_dpp_references_agree() -> None:
     theta, vref = QPRefiner(horizon=12, dt=DT).reference(raw, ego)
     a = CvxpyRefineQP(pb).solve(raw[0, :, :2], x0[0], theta[0], vref[0], **TIGHT)
     b = solve_rebuilt(pb, raw[0, :, :2], x0[0], theta[0], vref[0], **TIGHT)
-    np.testing.assert_allclose(a.positions, b.positions, atol=1e-6)
+    # Clarabel stops within 2e-6 of the optimum's value here, and the positions follow to about 1e-5 m (a
+    # 1e-12 change of theta moved the two solves 3e-5 m apart, and OSQP, piqp and the interior point
+    # land within that spread too).
+    assert abs(a.objective - b.objective) <= 1e-5 * max(1.0, abs(a.objective))
+    np.testing.assert_allclose(a.positions, b.positions, atol=1e-4)
 
 
 @pytest.mark.slow
-def test_osqp_and_cvxpy_agree_within_1cm_over_many_plans() -> None:
-    refiner = QPRefiner(horizon=80, dt=DT, sqp_passes=1)  # one QP, as the cvxpy reference
+@pytest.mark.parametrize("backend", ["interior", "osqp"])
+def test_solvers_and_cvxpy_agree_within_1cm_over_many_plans(backend: str) -> None:
+    refiner = QPRefiner(horizon=80, dt=DT, sqp_passes=1, backend=backend)  # one QP, as the cvxpy reference
     reference = CvxpyRefineQP(refiner.problem)
     rng = np.random.default_rng(22)
     errors = []

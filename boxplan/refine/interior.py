@@ -1,0 +1,346 @@
+"""A banded primal-dual interior-point solver for the refiner's QP, compiled with numba.
+
+The QP of `problem.RefineProblem`, per plan (x: the 2T control-point offsets; s: one slack per
+limit family and knot; every limit row in one-sided form h . x[cols_k] - s <= b):
+
+    min  1/2 x'Px + q'x + sum (w s + rho/2 s^2)
+    s.t. G x - E s <= b,  s >= 0
+
+Knot-major layout: knot k has 2F rows over the same eight columns cols[k] (four consecutive
+control points, interleaved x, y): rows f < F are family f's upper rows, rows F + f its lower rows
+(negated), and the pair shares slack (k, f). P is banded (half-bandwidth 6: the jerk stencil spans
+four points), so the Newton system, with the row slacks z, the limit slacks and all multipliers
+eliminated, is a banded SPD matrix of half-bandwidth KD = 7:
+
+    M = P + sum_(k, f) [c (d1 g1 g1' + d2 g2 g2') + d1 d2 (g1 - g2)(g1 - g2)'] / (c + d1 + d2)
+
+for the pair's rows g1, g2 (d = lambda / z, row multiplier over row slack; c = rho + mu / s of the
+pair's slack). Written that way every term is PSD: the textbook form (sum d g g' - u u' / D)
+subtracts numbers of order d (1e12 near the end) and loses the digits that matter. Factor and
+solves cost about n KD^2 flops; Mehrotra's predictor-corrector takes 5-15 iterations.
+
+Why our own solver: OSQP (the issue's first choice, still a back end) needs 130-160 ADMM iterations
+on this QP with 30+ active limits, 5-7 ms at T = 80 (`bench/refine.py`); piqp's generic sparse
+interior point spends 4-5 ms on its generic KKT system. `../shared/reference/qp-solvers.md` puts the
+floating-point floor at tens of microseconds. numba compiles these loops to machine code (cached on
+disk after the first use, which compiles for about 10 s).
+
+Statuses: SOLVED (1), MAX_ITER (7), NUMERICAL (10: the Newton matrix lost positive definiteness
+in rounding, or an iterate went non-finite). The caller restarts failures with another solver.
+Stopping rule: rows within tol_p (scaled units), dual residual within tol_d * max(1, |q|), mean
+complementarity within tol_gap.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+KD = 7
+"""Half-bandwidth of the Newton matrix in the interleaved (x, y) per control point order."""
+SOLVED, MAX_ITER, NUMERICAL = 1, 7, 10
+PIVOT_FLOOR = 1e-13
+"""Relative size below which a Cholesky pivot counts as lost to rounding."""
+START_SLACK = 1e-2
+"""Initial value of every limit slack (compliance-scaled units)."""
+FAST = {"nsz", "arcp", "contract", "reassoc"}
+"""fastmath without 'nnan' / 'ninf': the solver's finiteness checks must survive."""
+
+
+def band_of(P: np.ndarray, kd: int = KD) -> np.ndarray:
+    """Symmetric P [n, n] -> its lower band [n, kd+1], band[i, d] = P[i, i-d]; raises if P is wider."""
+    n = P.shape[0]
+    i, j = np.nonzero(P)
+    if len(i) and np.max(np.abs(i - j)) > kd:
+        raise ValueError(f"P has half-bandwidth {np.max(np.abs(i - j))}, more than {kd}")
+    band = np.zeros((n, kd + 1))
+    for d in range(kd + 1):
+        band[d:, d] = np.diagonal(P, -d)
+    return band
+
+
+def knot_major(H: np.ndarray, b: np.ndarray, n_families: int) -> tuple[np.ndarray, np.ndarray]:
+    """Problem-order forms H [2FT, 8] and bounds b [2FT] (side, family, knot) -> [T, 2F, 8], [T, 2F]."""
+    T = H.shape[0] // (2 * n_families)
+    Hk = H.reshape(2 * n_families, T, H.shape[1]).transpose(1, 0, 2)
+    return np.ascontiguousarray(Hk), np.ascontiguousarray(b.reshape(2 * n_families, T).T)
+
+
+@njit(cache=True, fastmath=FAST)
+def _band_matvec(band: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
+    """out = P x for the symmetric P whose lower band is `band`."""
+    n, kd1 = band.shape
+    for i in range(n):
+        out[i] = band[i, 0] * x[i]
+    for i in range(n):
+        for d in range(1, min(kd1, i + 1)):
+            out[i] += band[i, d] * x[i - d]
+            out[i - d] += band[i, d] * x[i]
+
+
+@njit(cache=True, fastmath=FAST)
+def _cholesky(M: np.ndarray) -> bool:
+    """In place: lower band of SPD M -> its Cholesky factor's band. False if not positive definite.
+
+    A pivot lost to rounding (below PIVOT_FLOOR of its diagonal: near the end the row weights reach
+    1e12 and more) is set huge, which drops that direction from the step (as PCx and LIPSOL do).
+    """
+    n, kd1 = M.shape
+    for j in range(n):
+        acc = M[j, 0]
+        floor = PIVOT_FLOOR * acc
+        for k in range(1, min(kd1, j + 1)):
+            acc -= M[j, k] * M[j, k]
+        if not acc > floor:
+            if not floor > 0.0:
+                return False
+            acc = 1e128
+        ljj = np.sqrt(acc)
+        M[j, 0] = ljj
+        for i in range(j + 1, min(n, j + kd1)):
+            # L[i, j] = (M[i, j] - sum_k L[i, k] L[j, k]) / L[j, j] over k in both rows' bands
+            acc = M[i, i - j]
+            for k in range(max(0, i - kd1 + 1), j):
+                acc -= M[i, i - k] * M[j, j - k]
+            M[i, i - j] = acc / ljj
+    return True
+
+
+@njit(cache=True, fastmath=FAST)
+def _cho_solve(L: np.ndarray, r: np.ndarray) -> None:
+    """In place: r <- (L L')^-1 r for the banded factor L."""
+    n, kd1 = L.shape
+    for i in range(n):
+        acc = r[i]
+        for d in range(1, min(kd1, i + 1)):
+            acc -= L[i, d] * r[i - d]
+        r[i] = acc / L[i, 0]
+    for i in range(n - 1, -1, -1):
+        acc = r[i]
+        for d in range(1, min(kd1, n - i)):
+            acc -= L[i + d, d] * r[i + d]
+        r[i] = acc / L[i, 0]
+
+
+@njit(cache=True, fastmath=FAST)
+def _rows(H: np.ndarray, cols: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
+    """out[k, r] = H[k, r] . x[cols[k]]."""
+    T, R, C = H.shape
+    xk = np.empty(C)
+    for k in range(T):
+        for c in range(C):
+            xk[c] = x[cols[k, c]]
+        for r in range(R):
+            acc = 0.0
+            for c in range(C):
+                acc += H[k, r, c] * xk[c]
+            out[k, r] = acc
+
+
+@njit(cache=True, fastmath=FAST)
+def _rows_t(H: np.ndarray, cols: np.ndarray, v: np.ndarray, out: np.ndarray) -> None:
+    """out += G' v, v [T, 2F]."""
+    T, R, C = H.shape
+    for k in range(T):
+        for c in range(C):
+            acc = 0.0
+            for r in range(R):
+                acc += H[k, r, c] * v[k, r]
+            out[cols[k, c]] += acc
+
+
+@njit(cache=True)
+def _max_step(v: np.ndarray, dv: np.ndarray, alpha: float) -> float:
+    """The largest step <= alpha that keeps v + step * dv >= 0 (any shape)."""
+    vf, df = v.ravel(), dv.ravel()
+    for i in range(vf.shape[0]):
+        if df[i] < 0.0:
+            a = -vf[i] / df[i]
+            if a < alpha:
+                alpha = a
+    return alpha
+
+
+@njit(cache=True, fastmath=FAST)
+def _newton_matrix(band: np.ndarray, H: np.ndarray, cols: np.ndarray, d: np.ndarray, c: np.ndarray, inv_D: np.ndarray, M: np.ndarray) -> None:
+    """M <- lower band of P plus the eliminated rows and slacks (module docstring).
+
+    A pair whose lower row is its upper row negated (g2 = -g1: every family but the lateral lines)
+    is one rank-1 term, (c (d1 + d2) + 4 d1 d2) / D g1 g1'.
+    """
+    T, R, C = H.shape
+    F = R // 2
+    M[:, :] = band
+    block = np.empty((C, C))
+    for k in range(T):
+        block[:, :] = 0.0
+        for f in range(F):
+            d1, d2, cf = d[k, f], d[k, f + F], c[k, f]
+            paired = True
+            for a in range(C):
+                if H[k, f + F, a] != -H[k, f, a]:
+                    paired = False
+                    break
+            if paired:
+                w = (cf * (d1 + d2) + 4.0 * d1 * d2) * inv_D[k, f]
+                for a in range(C):
+                    ga = w * H[k, f, a]
+                    for b in range(a + 1):
+                        block[a, b] += ga * H[k, f, b]
+            else:
+                w1, w2, w12 = cf * d1 * inv_D[k, f], cf * d2 * inv_D[k, f], d1 * d2 * inv_D[k, f]
+                for a in range(C):
+                    g1a, g2a = H[k, f, a], H[k, f + F, a]
+                    ha = w12 * (g1a - g2a)
+                    g1a *= w1
+                    g2a *= w2
+                    for b in range(a + 1):
+                        g1b, g2b = H[k, f, b], H[k, f + F, b]
+                        block[a, b] += g1a * g1b + g2a * g2b + ha * (g1b - g2b)
+        for a in range(C):
+            ra = cols[k, a]
+            for b in range(a + 1):
+                rb = cols[k, b]
+                if rb <= ra:
+                    M[ra, ra - rb] += block[a, b]
+                else:
+                    M[rb, rb - ra] += block[a, b]
+
+
+@njit(cache=True, fastmath=FAST)
+def _direction(L, H, cols, x_res, s_res, p_res, lam, mu, rc, rcs, d, inv_z, inv_s, inv_D, dx, ds, dz, dlam, dmu, e, f, gdx) -> None:  # noqa: ANN001
+    """One Newton direction for complementarity right-hand sides rc [T, 2F] (rows) and rcs [T, F]."""
+    T, R = lam.shape
+    F = R // 2
+    for k in range(T):
+        for r in range(R):
+            e[k, r] = (rc[k, r] + lam[k, r] * p_res[k, r]) * inv_z[k, r]
+        for j in range(F):
+            f[k, j] = -s_res[k, j] + e[k, j] + e[k, j + F] + rcs[k, j] * inv_s[k, j]
+    # (P + G'dG - sum u u'/D) dx = -r_d - G'e + sum u f / D, u = d1 g1 + d2 g2 per pair
+    dx[:] = 0.0
+    _rows_t(H, cols, e, dx)
+    for i in range(dx.shape[0]):
+        dx[i] = -x_res[i] - dx[i]
+    for k in range(T):
+        for a in range(H.shape[2]):
+            acc = 0.0
+            for j in range(F):
+                acc += (d[k, j] * H[k, j, a] + d[k, j + F] * H[k, j + F, a]) * (f[k, j] * inv_D[k, j])
+            dx[cols[k, a]] += acc
+    _cho_solve(L, dx)
+    _rows(H, cols, dx, gdx)
+    for k in range(T):
+        for j in range(F):
+            ds[k, j] = (f[k, j] + d[k, j] * gdx[k, j] + d[k, j + F] * gdx[k, j + F]) * inv_D[k, j]
+            dmu[k, j] = (rcs[k, j] - mu[k, j] * ds[k, j]) * inv_s[k, j]
+        for r in range(R):
+            j = r if r < F else r - F
+            dlam[k, r] = e[k, r] + d[k, r] * (gdx[k, r] - ds[k, j])
+            dz[k, r] = -p_res[k, r] - gdx[k, r] + ds[k, j]
+
+
+@njit(cache=True, fastmath=FAST)
+def _residuals(band, q, H, cols, b, w, rho, x, s, z, lam, mu, x_res, s_res, p_res, gx) -> tuple[float, float, float]:  # noqa: ANN001
+    """Fill the three residuals (gx = G x on the way). -> (largest row residual, largest dual
+    residual, mean complementarity)."""
+    T, R = z.shape
+    F = R // 2
+    _band_matvec(band, x, x_res)
+    for i in range(x.shape[0]):
+        x_res[i] += q[i]
+    _rows_t(H, cols, lam, x_res)
+    _rows(H, cols, x, gx)
+    worst_p, worst_d, gap = 0.0, 0.0, 0.0
+    for i in range(x.shape[0]):
+        worst_d = max(worst_d, abs(x_res[i]))
+    for k in range(T):
+        for j in range(F):
+            for r in (j, j + F):
+                p_res[k, r] = gx[k, r] - s[k, j] + z[k, r] - b[k, r]
+                worst_p = max(worst_p, abs(p_res[k, r]))
+                gap += z[k, r] * lam[k, r]
+            s_res[k, j] = w + rho * s[k, j] - lam[k, j] - lam[k, j + F] - mu[k, j]
+            worst_d = max(worst_d, abs(s_res[k, j]))
+            gap += s[k, j] * mu[k, j]
+    return worst_p, worst_d, gap / (3 * T * F)
+
+
+@njit(cache=True)
+def _affine_gap(z, lam, s, mu, dz, dlam, ds, dmu, alpha) -> float:  # noqa: ANN001
+    """Mean complementarity after a step alpha."""
+    total = 0.0
+    zf, lf, dzf, dlf = z.ravel(), lam.ravel(), dz.ravel(), dlam.ravel()
+    for i in range(zf.shape[0]):
+        total += (zf[i] + alpha * dzf[i]) * (lf[i] + alpha * dlf[i])
+    sf, mf, dsf, dmf = s.ravel(), mu.ravel(), ds.ravel(), dmu.ravel()
+    for i in range(sf.shape[0]):
+        total += (sf[i] + alpha * dsf[i]) * (mf[i] + alpha * dmf[i])
+    return total / (zf.shape[0] + sf.shape[0])
+
+
+@njit(cache=True)
+def solve_one(band, q, H, cols, b, w, rho, x, s, max_iter, tol_p, tol_d, tol_gap):  # noqa: ANN001
+    """Solve one plan's QP in place: x [n] holds the start (any point; its row values seed the row
+    slacks) and comes back as the solution, s [T, F] the slacks.
+
+    band [n, KD+1] lower band of P; q [n]; H [T, 2F, 8] knot-major row forms over cols [T, 8];
+    b [T, 2F]; w, rho: the slacks' linear and quadratic weights. -> (status, iterations).
+    """
+    n = x.shape[0]
+    T, R = b.shape
+    F = R // 2
+    gx = np.empty((T, R))
+    _rows(H, cols, x, gx)
+    # Start: slacks small with their bound's multiplier at the slack weight (its value wherever the
+    # limit can be met), rows at unit slack and multiplier (they are compliance-scaled). Measured on
+    # the harsh benchmark plans: 7 iterations median against 11 from unit slacks.
+    z, lam, mu = np.empty((T, R)), np.ones((T, R)), np.full((T, F), w)
+    s[:, :] = START_SLACK
+    for k in range(T):
+        for r in range(R):
+            z[k, r] = max(b[k, r] - gx[k, r] + START_SLACK, 1.0)
+    x_res, s_res, p_res = np.empty(n), np.empty((T, F)), np.empty((T, R))
+    rc, rcs, d, c = np.empty((T, R)), np.empty((T, F)), np.empty((T, R)), np.empty((T, F))
+    inv_z, inv_s, inv_D = np.empty((T, R)), np.empty((T, F)), np.empty((T, F))
+    dx, ds, dz, dlam, dmu = np.empty(n), np.empty((T, F)), np.empty((T, R)), np.empty((T, R)), np.empty((T, F))
+    ax, as_, az, alam, amu = np.empty(n), np.empty((T, F)), np.empty((T, R)), np.empty((T, R)), np.empty((T, F))
+    e, f, gdx = np.empty((T, R)), np.empty((T, F)), np.empty((T, R))
+    M = np.empty_like(band)
+    q_scale = max(1.0, np.max(np.abs(q)))
+    status, iters = MAX_ITER, max_iter
+    for it in range(max_iter):
+        worst_p, worst_d, gap = _residuals(band, q, H, cols, b, w, rho, x, s, z, lam, mu, x_res, s_res, p_res, gx)
+        if worst_p <= tol_p and worst_d <= tol_d * q_scale and gap <= tol_gap:
+            status, iters = SOLVED, it
+            break
+        if not (np.isfinite(gap) and np.isfinite(worst_p) and np.isfinite(worst_d)):
+            status, iters = NUMERICAL, it
+            break
+        inv_z[:, :] = 1.0 / z
+        inv_s[:, :] = 1.0 / s
+        d[:, :] = lam * inv_z
+        c[:, :] = rho + mu * inv_s
+        inv_D[:, :] = 1.0 / (c + d[:, :F] + d[:, F:])
+        _newton_matrix(band, H, cols, d, c, inv_D, M)
+        if not _cholesky(M):
+            status, iters = NUMERICAL, it
+            break
+        # Predictor (affine scaling): complementarity driven to zero.
+        rc[:, :] = -z * lam
+        rcs[:, :] = -s * mu
+        _direction(M, H, cols, x_res, s_res, p_res, lam, mu, rc, rcs, d, inv_z, inv_s, inv_D, ax, as_, az, alam, amu, e, f, gdx)
+        alpha = _max_step(mu, amu, _max_step(s, as_, _max_step(lam, alam, _max_step(z, az, 1.0))))
+        sigma = (_affine_gap(z, lam, s, mu, az, alam, as_, amu, alpha) / gap) ** 3
+        # Corrector: centring plus the predictor's second-order term.
+        rc[:, :] = sigma * gap - z * lam - az * alam
+        rcs[:, :] = sigma * gap - s * mu - as_ * amu
+        _direction(M, H, cols, x_res, s_res, p_res, lam, mu, rc, rcs, d, inv_z, inv_s, inv_D, dx, ds, dz, dlam, dmu, e, f, gdx)
+        alpha = _max_step(mu, dmu, _max_step(s, ds, _max_step(lam, dlam, _max_step(z, dz, 1.0 / 0.99))))
+        alpha = min(0.99 * alpha, 1.0)
+        x += alpha * dx
+        z += alpha * dz
+        lam += alpha * dlam
+        s += alpha * ds
+        mu += alpha * dmu
+    return status, iters
