@@ -217,17 +217,17 @@ def _direction(L, H, cols, x_res, s_res, p_res, lam, mu, rc, rcs, d, inv_z, inv_
             e[k, r] = (rc[k, r] + lam[k, r] * p_res[k, r]) * inv_z[k, r]
         for j in range(F):
             f[k, j] = -s_res[k, j] + e[k, j] + e[k, j + F] + rcs[k, j] * inv_s[k, j]
-    # (P + G'dG - sum u u'/D) dx = -r_d - G'e + sum u f / D, u = d1 g1 + d2 g2 per pair
+    # (P + G'dG - sum u u'/D) dx = -r_d - G'e + sum u f / D, u = d1 g1 + d2 g2 per pair,
+    # that is -r_d - G'(e - d * (f / D) per row); gdx holds that row vector for the moment.
+    for k in range(T):
+        for j in range(F):
+            fD = f[k, j] * inv_D[k, j]
+            gdx[k, j] = e[k, j] - d[k, j] * fD
+            gdx[k, j + F] = e[k, j + F] - d[k, j + F] * fD
     dx[:] = 0.0
-    _rows_t(H, cols, e, dx)
+    _rows_t(H, cols, gdx, dx)
     for i in range(dx.shape[0]):
         dx[i] = -x_res[i] - dx[i]
-    for k in range(T):
-        for a in range(H.shape[2]):
-            acc = 0.0
-            for j in range(F):
-                acc += (d[k, j] * H[k, j, a] + d[k, j + F] * H[k, j + F, a]) * (f[k, j] * inv_D[k, j])
-            dx[cols[k, a]] += acc
     _cho_solve(L, dx)
     _rows(H, cols, dx, gdx)
     for k in range(T):
