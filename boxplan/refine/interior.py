@@ -79,8 +79,9 @@ def _band_matvec(band: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
 
 
 @njit(cache=True, fastmath=FAST)
-def _cholesky(M: np.ndarray) -> bool:
-    """In place: lower band of SPD M -> its Cholesky factor's band. False if not positive definite.
+def _cholesky(M: np.ndarray, inv_diag: np.ndarray) -> bool:
+    """In place: lower band of SPD M -> its Cholesky factor's band (inv_diag [n] <- 1 / its diagonal).
+    False if not positive definite.
 
     A pivot lost to rounding (below PIVOT_FLOOR of its diagonal: near the end the row weights reach
     1e12 and more) is set huge, which drops that direction from the step (as PCx and LIPSOL do).
@@ -97,29 +98,31 @@ def _cholesky(M: np.ndarray) -> bool:
             acc = 1e128
         ljj = np.sqrt(acc)
         M[j, 0] = ljj
+        inv = 1.0 / ljj
+        inv_diag[j] = inv
         for i in range(j + 1, min(n, j + kd1)):
             # L[i, j] = (M[i, j] - sum_k L[i, k] L[j, k]) / L[j, j] over k in both rows' bands
             acc = M[i, i - j]
             for k in range(max(0, i - kd1 + 1), j):
                 acc -= M[i, i - k] * M[j, j - k]
-            M[i, i - j] = acc / ljj
+            M[i, i - j] = acc * inv
     return True
 
 
 @njit(cache=True, fastmath=FAST)
-def _cho_solve(L: np.ndarray, r: np.ndarray) -> None:
-    """In place: r <- (L L')^-1 r for the banded factor L."""
+def _cho_solve(L: np.ndarray, inv_diag: np.ndarray, r: np.ndarray) -> None:
+    """In place: r <- (L L')^-1 r for the banded factor L (inv_diag: 1 / its diagonal)."""
     n, kd1 = L.shape
     for i in range(n):
         acc = r[i]
         for d in range(1, min(kd1, i + 1)):
             acc -= L[i, d] * r[i - d]
-        r[i] = acc / L[i, 0]
+        r[i] = acc * inv_diag[i]
     for i in range(n - 1, -1, -1):
         acc = r[i]
         for d in range(1, min(kd1, n - i)):
             acc -= L[i + d, d] * r[i + d]
-        r[i] = acc / L[i, 0]
+        r[i] = acc * inv_diag[i]
 
 
 @njit(cache=True, fastmath=FAST)
@@ -141,12 +144,15 @@ def _rows(H: np.ndarray, cols: np.ndarray, x: np.ndarray, out: np.ndarray) -> No
 def _rows_t(H: np.ndarray, cols: np.ndarray, v: np.ndarray, out: np.ndarray) -> None:
     """out += G' v, v [T, 2F]."""
     T, R, C = H.shape
+    acc = np.empty(C)
     for k in range(T):
+        acc[:] = 0.0
+        for r in range(R):
+            vr = v[k, r]
+            for c in range(C):
+                acc[c] += H[k, r, c] * vr
         for c in range(C):
-            acc = 0.0
-            for r in range(R):
-                acc += H[k, r, c] * v[k, r]
-            out[cols[k, c]] += acc
+            out[cols[k, c]] += acc[c]
 
 
 @njit(cache=True)
@@ -185,16 +191,14 @@ def _newton_matrix(band: np.ndarray, H: np.ndarray, cols: np.ndarray, d: np.ndar
                 w = (cf * (d1 + d2) + 4.0 * d1 * d2) * inv_D[k, f]
                 for a in range(C):
                     ga = w * H[k, f, a]
-                    for b in range(a + 1):
+                    for b in range(C):
                         block[a, b] += ga * H[k, f, b]
             else:
                 w1, w2, w12 = cf * d1 * inv_D[k, f], cf * d2 * inv_D[k, f], d1 * d2 * inv_D[k, f]
                 for a in range(C):
                     g1a, g2a = H[k, f, a], H[k, f + F, a]
-                    ha = w12 * (g1a - g2a)
-                    g1a *= w1
-                    g2a *= w2
-                    for b in range(a + 1):
+                    ha, g1a, g2a = w12 * (g1a - g2a), w1 * g1a, w2 * g2a
+                    for b in range(C):
                         g1b, g2b = H[k, f, b], H[k, f + F, b]
                         block[a, b] += g1a * g1b + g2a * g2b + ha * (g1b - g2b)
         for a in range(C):
@@ -208,7 +212,7 @@ def _newton_matrix(band: np.ndarray, H: np.ndarray, cols: np.ndarray, d: np.ndar
 
 
 @njit(cache=True, fastmath=FAST)
-def _direction(L, H, cols, x_res, s_res, p_res, lam, mu, rc, rcs, d, inv_z, inv_s, inv_D, dx, ds, dz, dlam, dmu, e, f, gdx) -> None:  # noqa: ANN001
+def _direction(L, inv_diag, H, cols, x_res, s_res, p_res, lam, mu, rc, rcs, d, inv_z, inv_s, inv_D, dx, ds, dz, dlam, dmu, e, f, gdx) -> None:  # noqa: ANN001
     """One Newton direction for complementarity right-hand sides rc [T, 2F] (rows) and rcs [T, F]."""
     T, R = lam.shape
     F = R // 2
@@ -228,7 +232,7 @@ def _direction(L, H, cols, x_res, s_res, p_res, lam, mu, rc, rcs, d, inv_z, inv_
     _rows_t(H, cols, gdx, dx)
     for i in range(dx.shape[0]):
         dx[i] = -x_res[i] - dx[i]
-    _cho_solve(L, dx)
+    _cho_solve(L, inv_diag, dx)
     _rows(H, cols, dx, gdx)
     for k in range(T):
         for j in range(F):
@@ -306,7 +310,7 @@ def solve_one(band, q, H, cols, b, w, rho, x, s, max_iter, tol_p, tol_d, tol_gap
     dx, ds, dz, dlam, dmu = np.empty(n), np.empty((T, F)), np.empty((T, R)), np.empty((T, R)), np.empty((T, F))
     ax, as_, az, alam, amu = np.empty(n), np.empty((T, F)), np.empty((T, R)), np.empty((T, R)), np.empty((T, F))
     e, f, gdx = np.empty((T, R)), np.empty((T, F)), np.empty((T, R))
-    M = np.empty_like(band)
+    M, inv_diag = np.empty_like(band), np.empty(n)
     q_scale = max(1.0, np.max(np.abs(q)))
     status, iters = MAX_ITER, max_iter
     for it in range(max_iter):
@@ -323,19 +327,19 @@ def solve_one(band, q, H, cols, b, w, rho, x, s, max_iter, tol_p, tol_d, tol_gap
         c[:, :] = rho + mu * inv_s
         inv_D[:, :] = 1.0 / (c + d[:, :F] + d[:, F:])
         _newton_matrix(band, H, cols, d, c, inv_D, M)
-        if not _cholesky(M):
+        if not _cholesky(M, inv_diag):
             status, iters = NUMERICAL, it
             break
         # Predictor (affine scaling): complementarity driven to zero.
         rc[:, :] = -z * lam
         rcs[:, :] = -s * mu
-        _direction(M, H, cols, x_res, s_res, p_res, lam, mu, rc, rcs, d, inv_z, inv_s, inv_D, ax, as_, az, alam, amu, e, f, gdx)
+        _direction(M, inv_diag, H, cols, x_res, s_res, p_res, lam, mu, rc, rcs, d, inv_z, inv_s, inv_D, ax, as_, az, alam, amu, e, f, gdx)
         alpha = _max_step(mu, amu, _max_step(s, as_, _max_step(lam, alam, _max_step(z, az, 1.0))))
         sigma = (_affine_gap(z, lam, s, mu, az, alam, as_, amu, alpha) / gap) ** 3
         # Corrector: centring plus the predictor's second-order term.
         rc[:, :] = sigma * gap - z * lam - az * alam
         rcs[:, :] = sigma * gap - s * mu - as_ * amu
-        _direction(M, H, cols, x_res, s_res, p_res, lam, mu, rc, rcs, d, inv_z, inv_s, inv_D, dx, ds, dz, dlam, dmu, e, f, gdx)
+        _direction(M, inv_diag, H, cols, x_res, s_res, p_res, lam, mu, rc, rcs, d, inv_z, inv_s, inv_D, dx, ds, dz, dlam, dmu, e, f, gdx)
         alpha = _max_step(mu, dmu, _max_step(s, ds, _max_step(lam, dlam, _max_step(z, dz, 1.0 / 0.99))))
         alpha = min(0.99 * alpha, 1.0)
         x += alpha * dx

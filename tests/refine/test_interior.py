@@ -46,11 +46,11 @@ def test_banded_cholesky_solves_like_dense_numpy(seed: int, n: int) -> None:
     rng = np.random.default_rng(seed)
     band = random_band(rng, n)
     M = dense(band)
-    L = band.copy()
-    assert interior._cholesky(L)
+    L, inv_diag = band.copy(), np.empty(n)
+    assert interior._cholesky(L, inv_diag)
     r = rng.normal(size=n)
     x = r.copy()
-    interior._cho_solve(L, x)
+    interior._cho_solve(L, inv_diag, x)
     np.testing.assert_allclose(M @ x, r, atol=1e-9 * max(1.0, np.abs(r).max()) * n)
     out = np.empty(n)
     interior._band_matvec(band, r, out)
@@ -59,7 +59,7 @@ def test_banded_cholesky_solves_like_dense_numpy(seed: int, n: int) -> None:
 
 def test_cholesky_reports_an_indefinite_matrix() -> None:
     band = interior.band_of(np.diag([1.0, -1.0, 2.0]))
-    assert not interior._cholesky(band)
+    assert not interior._cholesky(band, np.empty(3))
 
 
 def test_band_of_refuses_a_wider_matrix() -> None:
