@@ -22,7 +22,7 @@ test-all: $(STAMP)
 	$(PY) -m pytest -q -n 2 -m ''
 
 bench: $(STAMP)
-	for b in bench/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+	for b in bench/[!_]*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check boxplan tests bench

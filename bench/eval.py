@@ -1,5 +1,5 @@
 """Evaluation speed: every metric for many trajectories, vectorised against a plain per-step shapely loop;
-closed-loop log replay in steps per second.
+closed-loop log replay in steps per second (a network fitted to the logs: `_common.py`).
 
     python bench/eval.py [--trajectories 10000] [--steps 80] [--loop-sample 40]
 
@@ -31,6 +31,9 @@ import torch  # noqa: E402
 from boxplan.eval.metrics import MetricMap, evaluate_closed_loop, open_loop_metrics  # noqa: E402
 from boxplan.eval.metrics.loop import evaluate_loop, open_loop_loop  # noqa: E402
 from boxplan.scene.scenario import AgentType  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import SHARED, bench_logs, planner_for  # noqa: E402
 
 DT = 0.1
 LANE_WIDTH = 3.5
@@ -141,57 +144,34 @@ def bench_metrics(trajectories: int = 10_000, steps: int = 80, loop_sample: int 
     return ratio
 
 
-def _bench_planner(tmp: Path):
-    """A planner with the refiner around a randomly initialised default-size network (timing only)."""
-    from boxplan.model import ModelConfig, PlannerNet, save_checkpoint
-    from boxplan.planner import Planner
-    from boxplan.refine import QPRefiner
-    from boxplan.scene.features import FeatureConfig
-
-    torch.manual_seed(0)
-    model = PlannerNet(ModelConfig())
-    path = save_checkpoint(tmp / "bench.pt", model, {"model": model.config.to_dict(), "features": FeatureConfig().to_dict()})
-    return Planner.from_checkpoint(path, refiner=QPRefiner())
-
-
-def bench_log_replay(seconds: float = 15.0) -> float:
+def bench_log_replay(planner, logs: list, seconds: float = 15.0) -> float:  # noqa: ANN001
     """Closed-loop log replay (planner with refiner, LQR tracker, bicycle model) in simulated steps per
     second on one core, over the shared ScenarioNet logs (or a highway-env recording without them)."""
-    import tempfile
-
     from boxplan.eval.policies import PlannerPolicy
     from boxplan.eval.simulate import SimConfig, simulate
-    from boxplan.scene.readers import read_scenarios
-    from boxplan.scene.sources import load_scenarios
 
-    shared = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "scenarionet"
-    logs = read_scenarios(shared) if shared.exists() else load_scenarios("highway-env:highway-v0:2", progress=False)
-    with tempfile.TemporaryDirectory() as tmp:
-        policy = PlannerPolicy(_bench_planner(Path(tmp)))
-        steps, wall = 0, 0.0
-        for log in logs:
-            r = simulate(log, policy, SimConfig(duration_s=seconds))
-            steps += len(r.steps) - 1
-            wall += r.wall_seconds
+    policy = PlannerPolicy(planner)
+    steps, wall = 0, 0.0
+    for log in logs:
+        r = simulate(log, policy, SimConfig(duration_s=seconds))
+        steps += len(r.steps) - 1
+        wall += r.wall_seconds
     rate = steps / wall
     print(f"{'log replay, planner + refiner + LQR':<44}{rate:10.0f} steps/s   ({steps} steps, {len(logs)} logs)")
     return rate
 
 
-def bench_highway(episodes: int = 2) -> float:
+def bench_highway(planner, episodes: int = 2) -> float:  # noqa: ANN001
     """Closed loop in highway-env (roundabout-v0) with the same planner, steps per second."""
-    import tempfile
-
     from boxplan.eval.highway import run_highway
     from boxplan.eval.policies import PlannerPolicy
 
-    with tempfile.TemporaryDirectory() as tmp:
-        policy = PlannerPolicy(_bench_planner(Path(tmp)))
-        steps, wall = 0, 0.0
-        for k in range(episodes):
-            run = run_highway("roundabout-v0", policy, seed=100 + k, duration_s=10.0)
-            steps += run.scene.num_steps - 1
-            wall += run.wall_seconds
+    policy = PlannerPolicy(planner)
+    steps, wall = 0, 0.0
+    for k in range(episodes):
+        run = run_highway("roundabout-v0", policy, seed=100 + k, duration_s=10.0)
+        steps += run.scene.num_steps - 1
+        wall += run.wall_seconds
     rate = steps / wall
     print(f"{'highway-env roundabout, planner + refiner':<44}{rate:10.0f} steps/s   ({steps} steps)")
     return rate
@@ -202,11 +182,15 @@ def main() -> int:
     parser.add_argument("--trajectories", type=int, default=10_000)
     parser.add_argument("--steps", type=int, default=80)
     parser.add_argument("--loop-sample", type=int, default=40)
+    parser.add_argument("--checkpoint", default=None, help="trained checkpoint for the closed loops (default: fit one)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     ratio = bench_metrics(args.trajectories, args.steps, args.loop_sample)
-    replay = bench_log_replay()
-    bench_highway()
+    logs, name = bench_logs()
+    planner, path = planner_for(args.checkpoint, logs, "scenarionet" if SHARED.exists() else "highway")
+    print(f"closed loops with the network {path} (fitted to {name} unless --checkpoint)")
+    replay = bench_log_replay(planner, logs)
+    bench_highway(planner)
     print(f"eval: metrics {ratio:.0f}x faster than per-step loop, log replay {replay:.0f} steps/s")
     return 0
 

@@ -7,7 +7,8 @@
 3. collision loss forward and backward at B = 64, T = 80, 64 agents (its screened path against the dense
    evaluation of every circle-box pair, the baseline);
 4. the whole Planner.plan cycle on a real log (features, network, refiner, controls), against nuPlan's
-   1 s planning budget per step.
+   1 s planning budget per step, with a network fitted to the logs (`_common.fitted_checkpoint`, or
+   `--checkpoint`): an untrained one plans impossible stops, which no working planner does.
 Last line: `plan cycle: <ms> ms median (network <ms>, refine <ms>)`.
 """
 
@@ -16,7 +17,6 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -25,14 +25,12 @@ import torch
 
 from boxplan.kinematics import VehicleParams
 from boxplan.losses import LossWeights, PlanningLoss, collision_loss
-from boxplan.model import ModelConfig, PlannerNet, describe, save_checkpoint
+from boxplan.model import ModelConfig, PlannerNet, describe
 from boxplan.model.data import random_batch
 from boxplan.model.perf import keep_freed_memory
-from boxplan.planner import Planner
-from boxplan.refine import QPRefiner
-from boxplan.scene.features import FeatureConfig
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "scenarionet"
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import SHARED, bench_logs, planner_for  # noqa: E402
 
 
 def timed(fn, repeats: int, warmup: int = 3) -> list[float]:
@@ -103,20 +101,13 @@ def bench_collision(repeats: int) -> dict[str, tuple[float, float]]:
     return out
 
 
-def bench_plan_cycle(model: PlannerNet, repeats: int) -> tuple[dict[str, float], str]:
+def bench_plan_cycle(checkpoint: str | None, repeats: int) -> tuple[dict[str, float], str]:
     from boxplan.scene.readers import read_scenarios
-    from boxplan.scene.sources import load_scenarios
 
-    if SHARED.exists():
-        scenario = read_scenarios(SHARED / "nuscenes_0")[0]
-        where = f"{scenario.scenario_id} (nuScenes, {scenario.num_agents} agents)"
-    else:
-        scenario = load_scenarios("highway-env:highway-v0:1", progress=False)[0]
-        where = f"{scenario.scenario_id} (highway-env)"
-    features = FeatureConfig()
-    with tempfile.TemporaryDirectory() as tmp:
-        path = save_checkpoint(Path(tmp) / "bench.pt", model, {"model": model.config.to_dict(), "features": features.to_dict()})
-        planner = Planner.from_checkpoint(path, refiner=QPRefiner())
+    logs, name = bench_logs()
+    planner, path = planner_for(checkpoint, logs, "scenarionet" if SHARED.exists() else "highway")
+    scenario = read_scenarios(SHARED / "nuscenes_0")[0] if SHARED.exists() else logs[0]
+    where = f"{scenario.scenario_id} ({scenario.num_agents} agents), network {path}"
     times = np.arange(2.0, min(scenario.timestamps[-1] - scenario.timestamps[0] - 8.0, 12.0), 0.1) + scenario.timestamps[0]
     stages: dict[str, list[float]] = {"features": [], "network": [], "refine": [], "control": [], "total": []}
     statuses: dict[str, int] = {}
@@ -134,6 +125,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=50)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--checkpoint", default=None, help="trained checkpoint for the plan cycle (default: fit one)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     keep_freed_memory()
@@ -148,7 +140,7 @@ def main() -> int:
     col = bench_collision(args.repeats)
     print(f"{'collision loss fwd+bwd B64 T80 N64':<44}{col['auto'][0]:8.2f} ms median, p90 {col['auto'][1]:.2f} ms   (target <= 20 ms)")
     print(f"{'  baseline: dense, every pair':<44}{col['dense'][0]:8.2f} ms median   ({col['dense'][0] / col['auto'][0]:.1f}x slower)")
-    cycle, where = bench_plan_cycle(model, args.repeats)
+    cycle, where = bench_plan_cycle(args.checkpoint, args.repeats)
     print(f"plan cycle on {where}")
     for key in ("features", "network", "refine", "control"):
         print(f"  {key:<42}{cycle[key]:8.2f} ms median")

@@ -1,4 +1,4 @@
-"""Benchmark of the QP refiner: OSQP hot path and piqp back end vs cvxpy (DPP and rebuilt) vs qpsolvers.
+"""Benchmark of the QP refiner: the interior-point hot path, the OSQP and piqp back ends, cvxpy (DPP and rebuilt), qpsolvers.
 
 Pinned to one core (os.sched_setaffinity to one CPU, and torch / BLAS threads = 1) so that the
 numbers are single-core. Plans come from `boxplan.refine.samples.random_plans(harsh=True)`, a set
@@ -10,7 +10,8 @@ Clarabel solve of the same QP written the issue's way (cvxpy: p, v, a with integ
 computed when first read and are not included). The machine may be shared: compare rows of one run.
 
 Usage: .venv/bin/python bench/refine.py [--plans N] [--slow-plans N] [--batch 64]
-Last line: refine T=80: <ms> ms median, <X>x faster than cvxpy-DPP, max err <m> m   (the OSQP path)
+Last line: refine T=80: <ms> ms median, <X>x faster than cvxpy-DPP, max err <m> m   (the hot path:
+the default back end, the banded interior point; OSQP's own line comes before it)
 """
 
 from __future__ import annotations
@@ -86,7 +87,8 @@ def bench_horizon(T: int, n_plans: int, n_slow: int, batch: int, seed: int) -> d
     raw, ego = random_plans(rng, n_plans, T, 0.1, harsh=True)
     # Like for like: one QP (sqp_passes=1), the problem cvxpy and qpsolvers solve too; the default
     # refiner (3 passes, measured-feasible) is timed on its own row.
-    refiner = QPRefiner(horizon=T, sqp_passes=1)
+    refiner = QPRefiner(horizon=T, sqp_passes=1)  # the hot path: backend="interior"
+    osqp_refiner = QPRefiner(horizon=T, backend="osqp", sqp_passes=1)
     piqp_refiner = QPRefiner(horizon=T, backend="piqp", sqp_passes=1)
     default_refiner = QPRefiner(horizon=T)
     pb = refiner.problem
@@ -99,20 +101,22 @@ def bench_horizon(T: int, n_plans: int, n_slow: int, batch: int, seed: int) -> d
     rows: dict[str, tuple[float, float, float]] = {}
 
     times, errs, outs = time_refine(refiner, raw, ego, tight, n_plans)
-    rows["osqp (ours, refine())"] = (*stats(times), max(errs))
-    solver_times = [o.solve_time_s[0] for o in outs]
-    rows["osqp (ours, solver only)"] = (*stats(solver_times), max(errs))
-    osqp_only = [o.solve_time_s[0] for o in outs if o.solver[0] == "osqp"]
+    rows["interior point (ours, refine())"] = (*stats(times), max(errs))
+    rows["interior point (ours, solver only)"] = (*stats([o.solve_time_s[0] for o in outs]), max(errs))
     info = dict(
         statuses=Counter(o.status[0].value for o in outs),
         solvers=Counter(o.solver[0] for o in outs),
-        iters=np.asarray([o.iterations[0] for o in outs if o.solver[0] == "osqp"]),
-        osqp_only=stats(osqp_only) if osqp_only else (float("nan"), float("nan")),
+        ip_iters=np.asarray([o.iterations[0] for o in outs if o.solver[0] == "interior"]),
     )
+    times, errs, oouts = time_refine(osqp_refiner, raw, ego, tight, n_plans)
+    rows["osqp (ours, refine())"] = (*stats(times), max(errs))
+    osqp_only = [o.solve_time_s[0] for o in oouts if o.solver[0] == "osqp"]
+    info["iters"] = np.asarray([o.iterations[0] for o in oouts if o.solver[0] == "osqp"])
+    info["osqp_only"] = stats(osqp_only) if osqp_only else (float("nan"), float("nan"))
     times, errs, pouts = time_refine(piqp_refiner, raw, ego, tight, n_plans)
     rows["piqp back end (ours, refine())"] = (*stats(times), max(errs))
     times, _, douts = time_refine(default_refiner, raw, ego, tight, n_plans)
-    rows["osqp, default 3 SQP passes (error: n/a)"] = (*stats(times), float("nan"))
+    rows["interior point, default 3 SQP passes (error: n/a)"] = (*stats(times), float("nan"))
     info["default_statuses"] = Counter(o.status[0].value for o in douts)
     info["piqp_iters"] = np.asarray([o.iterations[0] for o in pouts if o.solver[0] == "piqp"])
 
@@ -139,7 +143,7 @@ def bench_horizon(T: int, n_plans: int, n_slow: int, batch: int, seed: int) -> d
     # A batch of plans in one refine() call.
     braw, bego = random_plans(np.random.default_rng(seed + 1), batch, T, 0.1, harsh=True)
     batch_ms = {}
-    for name, r in (("osqp", refiner), ("piqp", piqp_refiner)):
+    for name, r in (("interior point", refiner), ("osqp", osqp_refiner), ("piqp", piqp_refiner)):
         r.refine(braw[:2], bego[:2])
         t0 = time.perf_counter()
         bout = r.refine(braw, bego)
@@ -166,6 +170,9 @@ def main() -> None:
             f"(min {a.min()}, max {a.max()}; {np.mean(a >= 30):.0%} with >= 30)"
         )
         print(f"   statuses {dict(r['statuses'])}; produced by {dict(r['solvers'])}")
+        ip_it = r["ip_iters"]
+        if len(ip_it):
+            print(f"   interior-point iterations median {np.median(ip_it):.0f}, p90 {np.percentile(ip_it, 90):.0f}, max {ip_it.max()}")
         if len(it):
             print(
                 f"   OSQP iterations median {np.median(it):.0f}, p90 {np.percentile(it, 90):.0f}; plans OSQP solved: "
@@ -177,11 +184,12 @@ def main() -> None:
         for name, (ms, st, sv) in r["batch"].items():
             print(f"batch of {args.batch} in one refine() ({name}): {ms:.1f} ms ({ms / args.batch:.2f} ms per plan); {dict(st)}; {dict(sv)}")
     r = results[80]  # the headline: one QP, the same problem as the cvxpy reference
-    med, _, _ = r["rows"]["osqp, default 3 SQP passes (error: n/a)"]
+    med, _, _ = r["rows"]["interior point, default 3 SQP passes (error: n/a)"]
     print(f"default refiner (3 SQP passes) T=80: {med:.2f} ms median; statuses {dict(r['default_statuses'])}")
-    med, _, e = r["rows"]["piqp back end (ours, refine())"]
-    print(f"refine T=80 (piqp back end): {med:.2f} ms median, {r['dpp_med'] / med:.1f}x faster than cvxpy-DPP, max err {e:.2e} m")
-    med, _, e = r["rows"]["osqp (ours, refine())"]
+    for label, key in (("piqp back end", "piqp back end (ours, refine())"), ("OSQP back end", "osqp (ours, refine())")):
+        med, _, e = r["rows"][key]
+        print(f"refine T=80 ({label}): {med:.2f} ms median, {r['dpp_med'] / med:.1f}x faster than cvxpy-DPP, max err {e:.2e} m")
+    med, _, e = r["rows"]["interior point (ours, refine())"]
     print(f"refine T=80: {med:.2f} ms median, {r['dpp_med'] / med:.1f}x faster than cvxpy-DPP, max err {e:.2e} m")
 
 

@@ -77,7 +77,10 @@ class PiqpSolver:
         self.solver = piqp.SparseSolver()
         self.solver.settings.eps_abs = eps
         self.solver.settings.eps_rel = 0.0
-        self.solver.settings.preconditioner_reuse_on_update = True  # measured: 2.7 vs 4.5 ms at T = 80
+        # A fresh preconditioner per plan: reusing the last plan's (2.7 vs 4.5 ms at T = 80) made the
+        # restart fail on a plan it solves from scratch (one of 100 harsh plans, measured), and the
+        # restart is where piqp runs now that the interior point is the hot path.
+        self.solver.settings.preconditioner_reuse_on_update = False
         self.solver.setup(
             problem.P, vals.q[0], None, None, problem.G_csc(vals.Ax[0]), vals.l[0, self._rows], vals.u[0, self._rows],
             self.x_lower, self.x_upper,

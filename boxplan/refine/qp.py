@@ -494,6 +494,8 @@ class QPRefiner:
         last, last_ok = xs.copy(), ok.copy()
         vals = self.problem.values(raw[..., :2], x0, theta, vref, soft=self.soft)
         for sqp_pass in range(self.sqp_passes):
+            if sqp_pass > 0 and np.all(best <= 1.0):
+                break
             if sqp_pass > 0:
                 # The warm-start points depend on (raw, x0) only: every pass shares them, so the
                 # solutions of all passes are read with the same `vals.points`.
@@ -504,6 +506,8 @@ class QPRefiner:
             pass_status = np.zeros(B, dtype=np.int64)
             pass_solver = ["clamp"] * B
             for b in range(B):
+                if best[b] <= 1.0:
+                    continue  # settled: an earlier pass already holds its own limits (SELF_TOLERANCE)
                 # Later passes start OSQP from the previous pass's solution (same warm-start points).
                 r = self._solve_one(vals, b, last[b] if prev_ok[b] else None)
                 iters[b] += r.iterations

@@ -21,7 +21,9 @@ def _agreement(refiner: QPRefiner, reference: CvxpyRefineQP, raw: np.ndarray, eg
     errors = []
     for b in range(raw.shape[0]):
         sol = reference.solve(raw[b, :, :2], x0[b], theta[b], vref[b], **TIGHT)
-        assert sol.status == "optimal"
+        # Clarabel at 1e-10 stalls just short of its tolerance on 1 of the 200 slow-test plans
+        # ("optimal_inaccurate"); its answer is still good to well under the 1 cm compared here.
+        assert sol.status in ("optimal", "optimal_inaccurate")
         errors.append(np.abs(out.positions[b] - sol.positions).max())
     return np.asarray(errors)
 
