@@ -81,6 +81,9 @@ class PiqpSolver:
         # restart fail on a plan it solves from scratch (one of 100 harsh plans, measured), and the
         # restart is where piqp runs now that the interior point is the hot path.
         self.solver.settings.preconditioner_reuse_on_update = False
+        # piqp usually needs 15-25 iterations; a plan that stops and backs up took 216 (its default cap is
+        # 250), and as the restart it is the last solver before the clamp.
+        self.solver.settings.max_iter = 1000
         self.solver.setup(
             problem.P, vals.q[0], None, None, problem.G_csc(vals.Ax[0]), vals.l[0, self._rows], vals.u[0, self._rows],
             self.x_lower, self.x_upper,

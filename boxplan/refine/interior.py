@@ -41,6 +41,10 @@ KD = 7
 SOLVED, MAX_ITER, NUMERICAL = 1, 7, 10
 PIVOT_FLOOR = 1e-13
 """Relative size below which a Cholesky pivot counts as lost to rounding."""
+NEGLIGIBLE = 1e-10
+"""Row weight lambda / z below which a limit pair is left out of the Newton matrix. The rows have unit
+compliance (g' P^-1 g = 1), so such a term changes M by about 1e-10 of P: the step stays a Newton
+step to rounding, and the residuals are always computed exactly."""
 START_SLACK = 1e-2
 """Initial value of every limit slack (compliance-scaled units)."""
 FAST = {"nsz", "arcp", "contract", "reassoc"}
@@ -182,6 +186,8 @@ def _newton_matrix(band: np.ndarray, H: np.ndarray, cols: np.ndarray, d: np.ndar
         block[:, :] = 0.0
         for f in range(F):
             d1, d2, cf = d[k, f], d[k, f + F], c[k, f]
+            if d1 + d2 < NEGLIGIBLE:
+                continue  # far from its bounds: its term is below rounding next to P's (unit-compliance rows)
             paired = True
             for a in range(C):
                 if H[k, f + F, a] != -H[k, f, a]:

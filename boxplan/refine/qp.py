@@ -36,7 +36,8 @@ optimum (a smoothed raw plan: a network's raw heading can be 0.3 rad off its own
 further pass re-linearises around the previous solution (heading, speed, and how the heading turns with
 the velocity: `RefineProblem.coupling`). Each plan keeps the pass whose solution breaks its limits least
 when they are linearised around its own heading; with more than one pass a plan is SOLVED only when
-that is within SELF_TOLERANCE, so that the limits measured on its poses hold.
+that is within SELF_TOLERANCE, so that the limits measured on its poses hold, and a plan whose pass is
+already within it skips the passes left (a straight or gentle plan settles after one).
 
 Output convention: `refine` always returns batch-shaped arrays; a single plan [T, 3] comes back as
 B = 1 (`item(0)` or index [0]).
@@ -458,12 +459,17 @@ class QPRefiner:
         The heading and speed of the velocity of the cost's unconstrained optimum with the raw
         reference (`raw_reference`) in its heading term: a smoothed raw plan, one cached P^-1 product
         per plan. A network's raw heading can be far (0.3 rad and more) from where its positions go;
-        limits projected on it are the wrong limits. Stopped knots hold the last heading moved with.
+        limits projected on it are the wrong limits. Stopped knots, and knots that back up against the
+        raw plan's held heading (speed 0 there), hold the last heading moved with.
         """
         pb = self.problem
         theta, vref = self.raw_reference(raw, ego)
         v = pb.knot_velocity(pb.unconstrained_points(raw[..., :2], initial_state(ego), theta, vref))
-        speed = np.hypot(v[..., 0], v[..., 1])
+        # A raw plan that backs up (a network near a stop) moves against its own held heading: the car
+        # cannot reverse (speed >= 0), so there it is stopped, heading held, rather than turned round
+        # by pi in one step (which made the jerk rows there unmeetable: 28 m/s^3, measured).
+        along = v[..., 0] * np.cos(theta[:, 1:]) + v[..., 1] * np.sin(theta[:, 1:])
+        speed = np.where(along > 0.0, np.hypot(v[..., 0], v[..., 1]), 0.0)
         heading = np.concatenate((ego[:, 2:3], np.arctan2(v[..., 1], v[..., 0])), axis=1)
         return _hold_when_stopped(heading, speed, pb.limits.speed_floor), speed
 

@@ -267,3 +267,20 @@ def test_hard_braking_comes_back_strictly_inside_the_comfort_bound() -> None:
     accel = trajectory_derivatives(poses, 0.1, start=ego).accel_lon
     assert accel.min() > LIMITS.min_lon_accel
     assert accel.min() < 0.9 * LIMITS.min_lon_accel  # it does brake near the bound
+
+
+def test_a_raw_plan_that_backs_up_is_refined_to_a_stop_not_a_reversal(refiner80: QPRefiner) -> None:
+    """Forward at 5 m/s, braking to rest at 3 s, then backing up at 2 m/s: the car cannot reverse, so the
+    refined plan stops and stays, heading unchanged (the reference heading used to flip by pi there)."""
+    t = np.arange(1, 81) * DT
+    s = np.where(t <= 3.0, 5.0 * t - 5.0 / 6.0 * t**2, 7.5 - 2.0 * (t - 3.0))  # v = 5 - 5t/3, then -2 m/s
+    raw = np.stack((s, np.zeros(80), np.zeros(80)), axis=-1)
+    ego = np.array([0.0, 0.0, 0.0, 5.0, 0.0])
+    out = refiner80.refine(raw, ego)
+    assert out.status[0] == RefineStatus.SOLVED
+    along = out.velocity[0, :, 0]  # heading 0: the x velocity is the signed speed
+    assert along.min() > -0.05  # never backs up
+    assert np.abs(out.yaw[0]).max() < 0.05
+    measured = trajectory_derivatives(out.poses(), DT, start=ego)
+    assert measured.accel_lon.min() >= LIMITS.min_lon_accel - 0.05
+    assert np.abs(measured.jerk_lon).max() <= LIMITS.max_abs_lon_jerk + 0.1
