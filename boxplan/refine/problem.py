@@ -255,15 +255,13 @@ class PlanValues:
     """[B, 2FT] their right-hand sides."""
     bounds: Bounds
     """the physical bounds the rows were built from"""
-    Ws: np.ndarray = field(repr=False)
-    """[B, 2, F, T, 4, 2] the scaled row coefficients (side 0: r_up, side 1: r_lo)."""
     soft: bool = True
     problem: RefineProblem | None = field(default=None, repr=False)
     _sparse: tuple[np.ndarray, np.ndarray, np.ndarray] | None = field(default=None, repr=False)
 
     def _sparse_form(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if self._sparse is None:
-            self._sparse = self.problem.sparse_form(self.Ws, self.b, self.soft)
+            self._sparse = self.problem.sparse_form(self.H, self.b, self.soft)
         return self._sparse
 
     @property
@@ -534,28 +532,32 @@ class RefineProblem:
         pts = self.base_points(raw_xy, x0)
         bnd = self.limits.bounds(vref)
         W = self.forms(theta, bnd.beta, coupling)
+        W *= self.scale[None, None, :, :, None, None]  # compliance-scaled rows, in place
         gathered = pts[:, self.point_index]  # [B, T, 4, 2]
-        r0 = np.einsum("bsftjd,btjd->bsft", W, gathered)  # row values at the warm start
-        Ws = W * self.scale[None, None, :, :, None, None]
-        hi = (bnd.hi - r0[:, 0]) * self.scale  # [B, F, T]
-        lo = (bnd.lo - r0[:, 1]) * self.scale
+        r0 = np.einsum("bsftjd,btjd->bsft", W, gathered)  # scaled row values at the warm start
+        hi = bnd.hi * self.scale - r0[:, 0]  # [B, F, T]
+        lo = bnd.lo * self.scale - r0[:, 1]
         q = np.empty((B, self.n))
         q[:, : self.n_x] = self.tracking_gradient(raw_xy, pts, theta, vref) * self.cost_scale
         q[:, self.n_x :] = w.slack * self.cost_scale
-        # One-sided forms h . delta <= b (lower rows negated).
-        H = Ws.reshape(B, 2, F, T, 8) * self._form_free[None, None, None]
+        # One-sided forms h . delta <= b: the fixed points' weights dropped, lower rows negated (in place).
+        H = W.reshape(B, 2, F, T, 8)
+        H *= self._form_free[None, None, None]
         H[:, 1] *= -1.0
         b = np.concatenate((hi, -lo), axis=1).reshape(B, -1)
-        return PlanValues(q=q, points=pts, H=H.reshape(B, 2 * F * T, 8), b=b, bounds=bnd, Ws=Ws, soft=soft, problem=self)
+        return PlanValues(q=q, points=pts, H=H.reshape(B, 2 * F * T, 8), b=b, bounds=bnd, soft=soft, problem=self)
 
-    def sparse_form(self, Ws: np.ndarray, b: np.ndarray, soft: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def sparse_form(self, H: np.ndarray, b: np.ndarray, soft: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(Ax [B, nnz], l [B, m], u [B, m]) of the sparse solvers' form l <= A (delta, s) <= u.
 
-        Ws [B, 2, F, T, 4, 2] scaled row coefficients; b [B, 2FT] the one-sided bounds (hi, -lo).
+        H [B, 2FT, 8] the one-sided forms (`values`); b [B, 2FT] their bounds (hi, -lo). A holds the
+        rows r_up and r_lo themselves: the lower forms negated back (A has no fixed-point columns).
         """
-        B, FT = Ws.shape[0], self.n_slack
+        B, FT = H.shape[0], self.n_slack
+        W = H.reshape(B, 2, FT * 8).copy()
+        W[:, 1] *= -1.0
         Ax = np.empty((B, self.A_nnz))
-        Ax[:, self._a_from_w] = Ws.reshape(B, -1)[:, self._a_w_src]
+        Ax[:, self._a_from_w] = W.reshape(B, -1)[:, self._a_w_src]
         Ax[:, self._a_const] = self._a_const_val
         l = np.empty((B, self.m))  # noqa: E741
         u = np.empty((B, self.m))

@@ -58,7 +58,7 @@ from boxplan.kinematics.params import Limits, VehicleParams
 from boxplan.refine import interior
 from boxplan.refine.backends import PiqpSolver
 from boxplan.refine.fallback import kinematic_clamp
-from boxplan.refine.problem import FAMILIES, PlanValues, RefineProblem, RefineWeights
+from boxplan.refine.problem import FAMILIES, Bounds, PlanValues, RefineProblem, RefineWeights
 from boxplan.refine.violations import measured_violations
 
 OSQP_SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)  # 1
@@ -494,11 +494,12 @@ class QPRefiner:
         # around its own heading and speed (an SQP iterate can move away: on a U-turn tighter than the
         # minimum radius the third pass's heading is 0.17 rad off its linearisation's).
         best = np.full(B, np.inf)
-        theta_out, vref_out = theta.copy(), vref.copy()
+        theta_out = theta.copy()
         coupling = np.zeros((B, 2, self.horizon + 1))  # pass 1: the rows of a fixed heading
         coupling_out = coupling.copy()
         last, last_ok = xs.copy(), ok.copy()
         vals = self.problem.values(raw[..., :2], x0, theta, vref, soft=self.soft)
+        bounds_out = Bounds(vals.bounds.lo.copy(), vals.bounds.hi.copy(), vals.bounds.beta.copy())
         for sqp_pass in range(self.sqp_passes):
             if sqp_pass > 0 and np.all(best <= 1.0):
                 break
@@ -527,10 +528,12 @@ class QPRefiner:
             merit = np.where(last_ok, self._self_violation(last, vals, x0, theta, vref, last_ok) if self.sqp_passes > 1 else 0.0, np.inf)
             take = last_ok & (merit <= best)
             best[take], xs[take], ok[take], status[take] = merit[take], last[take], True, pass_status[take]
-            theta_out[take], vref_out[take], coupling_out[take] = theta[take], vref[take], coupling[take]
+            theta_out[take], coupling_out[take] = theta[take], coupling[take]
+            for mine, theirs in ((bounds_out.lo, vals.bounds.lo), (bounds_out.hi, vals.bounds.hi), (bounds_out.beta, vals.bounds.beta)):
+                mine[take] = theirs[take]
             for b in np.flatnonzero(take):
                 solver[b] = pass_solver[b]
-        out = self._assemble(raw, ego, x0, xs, ok, theta_out, vref_out, coupling_out, vals, iters, seconds, status, solver)
+        out = self._assemble(raw, ego, x0, xs, ok, theta_out, bounds_out, coupling_out, vals, iters, seconds, status, solver)
         if self.sqp_passes > 1:  # one pass is one QP: its status speaks of that QP's limits only
             for b in np.flatnonzero(ok & (best > 1.0)):
                 out.status[b] = RefineStatus.SOLVED_RELAXED  # holds its linearisation, not its own limits
@@ -570,7 +573,7 @@ class QPRefiner:
         x: np.ndarray,
         ok: np.ndarray,
         theta: np.ndarray,
-        vref: np.ndarray,
+        bounds: Bounds,
         coupling: np.ndarray,
         vals: PlanValues,
         iters: np.ndarray,
@@ -583,7 +586,6 @@ class QPRefiner:
         pos, vel, acc = sig["positions"], sig["velocity"], sig["accel"]
         yaw = _heading(vel, ego[:, 2])
         speed = np.hypot(vel[..., 0], vel[..., 1])
-        bounds = self.problem.limits.bounds(vref)
         excess = pb.model_violations(vel, acc, x0, theta, bounds, coupling)  # [B, F, T]
         relaxed = np.any(excess * pb.scale > RELAXED_TOLERANCE, axis=(1, 2))
         model = excess.max(axis=2)  # [B, F]
@@ -634,6 +636,8 @@ class QPRefiner:
 
 def _hold_when_stopped(theta: np.ndarray, speed: np.ndarray, floor: float) -> np.ndarray:
     """Headings [B, T+1] (knot 0 first) held at the last knot whose speed [B, T] reached `floor`."""
+    if np.all(speed >= floor):
+        return theta
     moving = np.concatenate((np.ones((len(theta), 1), dtype=bool), speed >= floor), axis=1)
     last = np.maximum.accumulate(np.where(moving, np.arange(theta.shape[1]), 0), axis=1)
     return np.take_along_axis(theta, last, axis=1)
@@ -650,6 +654,8 @@ def _heading(velocity: np.ndarray, ego_yaw: np.ndarray) -> np.ndarray:
     own = np.arctan2(velocity[..., 1], velocity[..., 0])
     v2 = velocity[..., 0] ** 2 + velocity[..., 1] ** 2
     moving = v2 >= SPEED_FOR_HEADING**2
+    if moving.all():
+        return own
     headings = np.concatenate((ego_yaw[:, None], own), axis=1)  # index 0: the ego's yaw
     last = np.where(moving, np.arange(1, T + 1), 0)
     last = np.maximum.accumulate(last, axis=1)
