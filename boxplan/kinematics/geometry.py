@@ -40,9 +40,9 @@ def to_numpy(x: torch.Tensor) -> np.ndarray:
     return x.detach().cpu().numpy()
 
 
-def _wrap_torch(angle: torch.Tensor) -> torch.Tensor:
-    wrapped = torch.remainder(angle + math.pi, 2.0 * math.pi) - math.pi  # [-pi, pi)
-    return torch.where(wrapped <= -math.pi, wrapped + 2.0 * math.pi, wrapped)
+def _wrap(angle, xp):  # noqa: ANN001, ANN202 - xp: torch or numpy, which share remainder and where
+    wrapped = xp.remainder(angle + math.pi, 2.0 * math.pi) - math.pi  # [-pi, pi)
+    return xp.where(wrapped <= -math.pi, wrapped + 2.0 * math.pi, wrapped)
 
 
 @overload
@@ -55,9 +55,8 @@ def wrap_angle(angle: np.ndarray | torch.Tensor | float) -> np.ndarray | torch.T
     angle: any shape, torch or numpy (a Python float comes back as a 0-d numpy array).
     """
     if isinstance(angle, torch.Tensor):
-        return _wrap_torch(angle)
-    t, _ = as_tensor(np.asarray(angle, dtype=np.float64), "angle")
-    return to_numpy(_wrap_torch(t))
+        return _wrap(angle, torch)
+    return np.asarray(_wrap(np.asarray(angle, dtype=np.float64), np))  # one definition, no torch round trip
 
 
 def _check_poses(poses: torch.Tensor, name: str) -> None:

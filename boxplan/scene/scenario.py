@@ -133,9 +133,12 @@ class Scenario:
         _validate_tracks(self)
         _validate_map(self)
 
-    def with_tracks(self, **arrays: np.ndarray) -> Scenario:
+    def with_tracks(self, validate: bool = True, **arrays: np.ndarray) -> Scenario:
         """A copy with new track arrays (ego, ego_valid, agents, agents_valid, ...), validating only those:
-        the map, already validated, is shared. For simulators that update the tracks every step."""
+        the map, already validated, is shared. For simulators that update the tracks every step.
+
+        validate=False skips the check (about 1 ms on a nuScenes log): for a simulator's inner loop,
+        which then validates its last scene once."""
         allowed = {"timestamps", "ego", "ego_valid", "ego_size", "agents", "agents_valid", "agents_size",
                    "agents_type", "agent_ids"}  # fmt: skip
         unknown = sorted(set(arrays) - allowed)
@@ -144,7 +147,8 @@ class Scenario:
         new = copy.copy(self)
         for name, value in arrays.items():
             object.__setattr__(new, name, value)
-        _validate_tracks(new)
+        if validate:
+            _validate_tracks(new)
         return new
 
     @property
