@@ -276,6 +276,46 @@ def _residuals(band, q, H, cols, b, w, rho, x, s, z, lam, mu, x_res, s_res, p_re
     return worst_p, worst_d, gap / (3 * T * F)
 
 
+@njit(cache=True, fastmath=FAST)
+def _scalings(z, lam, s, mu, rho, inv_z, inv_s, d, c, inv_D) -> None:  # noqa: ANN001
+    """The Newton system's diagonal scalings, in one sweep (no temporaries)."""
+    T, R = z.shape
+    F = R // 2
+    for k in range(T):
+        for r in range(R):
+            inv_z[k, r] = 1.0 / z[k, r]
+            d[k, r] = lam[k, r] * inv_z[k, r]
+        for j in range(F):
+            inv_s[k, j] = 1.0 / s[k, j]
+            c[k, j] = rho + mu[k, j] * inv_s[k, j]
+            inv_D[k, j] = 1.0 / (c[k, j] + d[k, j] + d[k, j + F])
+
+
+@njit(cache=True, fastmath=FAST)
+def _complementarity(z, lam, s, mu, target, dz, dlam, ds, dmu, rc, rcs) -> None:  # noqa: ANN001
+    """rc = target - z lam (- dz dlam, the corrector's second-order term when dz is given); rcs likewise."""
+    zf, lf, rf = z.ravel(), lam.ravel(), rc.ravel()
+    sf, mf, rsf = s.ravel(), mu.ravel(), rcs.ravel()
+    if dz is None:
+        for i in range(zf.shape[0]):
+            rf[i] = target - zf[i] * lf[i]
+        for i in range(sf.shape[0]):
+            rsf[i] = target - sf[i] * mf[i]
+    else:
+        dzf, dlf, dsf, dmf = dz.ravel(), dlam.ravel(), ds.ravel(), dmu.ravel()
+        for i in range(zf.shape[0]):
+            rf[i] = target - zf[i] * lf[i] - dzf[i] * dlf[i]
+        for i in range(sf.shape[0]):
+            rsf[i] = target - sf[i] * mf[i] - dsf[i] * dmf[i]
+
+
+@njit(cache=True, fastmath=FAST)
+def _axpy(alpha: float, dv: np.ndarray, v: np.ndarray) -> None:
+    """v += alpha dv (1-d views)."""
+    for i in range(v.shape[0]):
+        v[i] += alpha * dv[i]
+
+
 @njit(cache=True)
 def _affine_gap(z, lam, s, mu, dz, dlam, ds, dmu, alpha) -> float:  # noqa: ANN001
     """Mean complementarity after a step alpha."""
@@ -327,30 +367,22 @@ def solve_one(band, q, H, cols, b, w, rho, x, s, max_iter, tol_p, tol_d, tol_gap
         if not (np.isfinite(gap) and np.isfinite(worst_p) and np.isfinite(worst_d)):
             status, iters = NUMERICAL, it
             break
-        inv_z[:, :] = 1.0 / z
-        inv_s[:, :] = 1.0 / s
-        d[:, :] = lam * inv_z
-        c[:, :] = rho + mu * inv_s
-        inv_D[:, :] = 1.0 / (c + d[:, :F] + d[:, F:])
+        _scalings(z, lam, s, mu, rho, inv_z, inv_s, d, c, inv_D)
         _newton_matrix(band, H, cols, d, c, inv_D, M)
         if not _cholesky(M, inv_diag):
             status, iters = NUMERICAL, it
             break
         # Predictor (affine scaling): complementarity driven to zero.
-        rc[:, :] = -z * lam
-        rcs[:, :] = -s * mu
+        _complementarity(z, lam, s, mu, 0.0, None, None, None, None, rc, rcs)
         _direction(M, inv_diag, H, cols, x_res, s_res, p_res, lam, mu, rc, rcs, d, inv_z, inv_s, inv_D, ax, as_, az, alam, amu, e, f, gdx)
         alpha = _max_step(mu, amu, _max_step(s, as_, _max_step(lam, alam, _max_step(z, az, 1.0))))
         sigma = (_affine_gap(z, lam, s, mu, az, alam, as_, amu, alpha) / gap) ** 3
         # Corrector: centring plus the predictor's second-order term.
-        rc[:, :] = sigma * gap - z * lam - az * alam
-        rcs[:, :] = sigma * gap - s * mu - as_ * amu
+        _complementarity(z, lam, s, mu, sigma * gap, az, alam, as_, amu, rc, rcs)
         _direction(M, inv_diag, H, cols, x_res, s_res, p_res, lam, mu, rc, rcs, d, inv_z, inv_s, inv_D, dx, ds, dz, dlam, dmu, e, f, gdx)
         alpha = _max_step(mu, dmu, _max_step(s, ds, _max_step(lam, dlam, _max_step(z, dz, 1.0 / 0.99))))
         alpha = min(0.99 * alpha, 1.0)
-        x += alpha * dx
-        z += alpha * dz
-        lam += alpha * dlam
-        s += alpha * ds
-        mu += alpha * dmu
+        for v, dv in ((z, dz), (lam, dlam), (s, ds), (mu, dmu)):
+            _axpy(alpha, dv.ravel(), v.ravel())
+        _axpy(alpha, dx, x)
     return status, iters
