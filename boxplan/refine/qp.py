@@ -261,8 +261,9 @@ class QPRefiner:
     (piqp): about 3x the median on the harsh benchmark set (the stop-and-go tail needs thousands, which
     piqp does in 15-25 iterations); rho: OSQP's ADMM step in the scaled problem (reset before a solve
     when the last one adapted it); eps: OSQP's absolute tolerance (scaled rows); interior_max_iter:
-    interior-point iterations before the restart (median 7, worst 32 of 60 harsh plans at T = 80, about
-    0.1 ms each, so the cap also bounds the time); backend: "interior" (the hot path), "osqp" or
+    interior-point iterations before the restart (median 9, worst 77 of 128 harsh plans at T = 80, where
+    Mehrotra's steps stall on a near-degenerate plan; about 70 us each, so 100 of them still cost less
+    than the piqp restart, about 15 ms); backend: "interior" (the hot path), "osqp" or
     "piqp"; soft: False makes every limit hard (diagnostics only, OSQP or piqp: the QP can then be
     infeasible, and the refiner falls back).
     """
@@ -280,7 +281,7 @@ class QPRefiner:
         rho: float = 1e-3,
         eps: float = 5e-5,
         max_iter: int = 500,
-        interior_max_iter: int = 60,
+        interior_max_iter: int = 100,
         backend: str = "interior",
         soft: bool = True,
         margin: float = 0.01,
