@@ -386,3 +386,23 @@ def solve_one(band, q, H, cols, b, w, rho, x, s, max_iter, tol_p, tol_d, tol_gap
             _axpy(alpha, dv.ravel(), v.ravel())
         _axpy(alpha, dx, x)
     return status, iters
+
+
+@njit(cache=True)
+def rows_hold(H: np.ndarray, cols: np.ndarray, b: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Per plan p: do all rows H[p] . x[p] <= b[p] hold?  H [P, T, 2F, 8], b [P, T, 2F], x [P, n] -> [P]."""
+    out = np.empty(H.shape[0], dtype=np.bool_)
+    gx = np.empty(b.shape[1:])
+    for p in range(H.shape[0]):
+        _rows(H[p], cols, x[p], gx)
+        out[p] = np.all(gx <= b[p])
+    return out
+
+
+@njit(cache=True)
+def solve_batch(band, q, H, cols, b, w, rho, x, s, max_iter, tol_p, tol_d, tol_gap, active, status, iters):  # noqa: ANN001
+    """`solve_one` for each plan p of a batch with active[p], in one call: q [P, n], H [P, T, 2F, 8],
+    b [P, T, 2F], x [P, n] (starts in, solutions out), s [P, T, F] out, status and iters [P] out."""
+    for p in range(q.shape[0]):
+        if active[p]:
+            status[p], iters[p] = solve_one(band, q[p], H[p], cols, b[p], w, rho, x[p], s[p], max_iter, tol_p, tol_d, tol_gap)

@@ -389,6 +389,45 @@ class QPRefiner:
         ok = osqp_succeeded(status, res.x, accept_inaccurate=cold)
         return (res.x.copy() if ok else None), int(res.info.iter), status
 
+    def _solve_many(self, vals: PlanValues, todo: np.ndarray, last: np.ndarray, warm: np.ndarray) -> list[_Solve]:
+        """Plans `todo` of `vals`, starting from `last` [B, n] where `warm` [B]: one compiled call for the
+        interior point (each plan's seconds: the call's time shared by iterations), else one by one."""
+        if self.backend != "interior":
+            return [self._solve_one(vals, b, last[b] if warm[b] else None) for b in todo]
+        t0 = time.perf_counter()
+        pb, F, T, P = self.problem, len(FAMILIES), self.horizon, len(todo)
+        every = P == len(vals.q)  # the whole batch (the first pass): views, no copies
+        H, b, q = (vals.H, vals.b, vals.q) if every else (vals.H[todo], vals.b[todo], vals.q[todo])
+        Hk = np.ascontiguousarray(H.reshape(P, 2 * F, T, 8).transpose(0, 2, 1, 3))  # knot-major
+        bk = np.ascontiguousarray(b.reshape(P, 2 * F, T).transpose(0, 2, 1))
+        x_free = pb.unconstrained(q)
+        holds = interior.rows_hold(Hk, self._cols, bk, x_free)  # the unconstrained optimum is the answer
+        x = np.where(warm[todo, None], last[todo, : pb.n_x], x_free)
+        s = np.zeros((P, T, F))
+        status = np.zeros(P, dtype=np.int64)
+        count = np.zeros(P, dtype=np.int64)
+        interior.solve_batch(
+            self._band, np.ascontiguousarray(q[:, : pb.n_x]) / pb.cost_scale, Hk, self._cols, bk,
+            pb.weights.slack, pb.weights.slack_quadratic, x, s, self.interior_max_iter,
+            INTERIOR_TOLERANCES["tol_p"], INTERIOR_TOLERANCES["tol_d"], INTERIOR_TOLERANCES["tol_gap"], ~holds, status, count,
+        )
+        share = (time.perf_counter() - t0) * (count + 1) / max(1, int((count + 1).sum()))
+        out = []
+        for i, plan in enumerate(todo):
+            if holds[i]:
+                xi = np.concatenate((x_free[i], np.zeros(pb.n_slack)))
+                out.append(_Solve(xi, 0, NOT_CALLED, float(share[i]), "none"))
+                continue
+            xi = np.concatenate((x[i], s[i].T.ravel()))
+            if status[i] == interior.SOLVED and np.all(np.isfinite(xi)):
+                out.append(_Solve(xi, int(count[i]), int(status[i]), float(share[i]), "interior"))
+                continue
+            t1 = time.perf_counter()  # the one restart: piqp on the same QP
+            xr, it2, _, solver = self._try_piqp(vals, plan, rescue=True)
+            seconds = float(share[i]) + time.perf_counter() - t1
+            out.append(_Solve(xr, int(count[i]) + it2, int(status[i]), seconds, solver if xr is not None else "clamp"))
+        return out
+
     def _solve_one(self, vals: PlanValues, b: int, x_start: np.ndarray | None = None) -> _Solve:
         """Plan b: the unconstrained optimum when it holds every limit; else the solver, then a cold restart."""
         t0 = time.perf_counter()
@@ -397,10 +436,8 @@ class QPRefiner:
         if np.all(pb.form_violations(vals, b, x_free) <= 0.0):
             x = np.concatenate((x_free, np.zeros(pb.n_slack)))
             return _Solve(x, 0, NOT_CALLED, time.perf_counter() - t0, "none")
-        first = {"interior": self._try_interior, "osqp": self._try_osqp, "piqp": self._try_piqp}[self.backend]
+        first = self._try_osqp if self.backend == "osqp" else self._try_piqp  # the interior point: `_solve_many`
         second = self._try_osqp if self.backend == "piqp" else self._try_piqp
-        if self.backend == "interior" and x_start is None:
-            x_start = x_free  # an interior point needs no warm start; this one seeds its row slacks
         x, iters, status, solver = first(vals, b, rescue=False, x_start=x_start)
         if x is None and status != OSQP_TIME_LIMIT:  # out of time: no time for a restart either
             # The one restart is the other method on the same QP: a cold OSQP restart rescued none of the
@@ -417,21 +454,6 @@ class QPRefiner:
         self.write(vals.q[b], vals.Ax[b], vals.l[b], vals.u[b])
         x, iters, status = self._osqp(cold=rescue, x_start=x_start)
         return x, iters, status, "osqp"
-
-    def _try_interior(
-        self, vals: PlanValues, b: int, rescue: bool, x_start: np.ndarray | None = None
-    ) -> tuple[np.ndarray | None, int, int, str]:
-        del rescue
-        pb = self.problem
-        x = np.array(x_start[: pb.n_x], dtype=np.float64)
-        H, bounds = interior.knot_major(vals.H[b], vals.b[b], len(FAMILIES))
-        s = np.empty((pb.horizon, len(FAMILIES)))
-        status, iters = interior.solve_one(
-            self._band, vals.q[b, : pb.n_x] / pb.cost_scale, H, self._cols, bounds,
-            pb.weights.slack, pb.weights.slack_quadratic, x, s, self.interior_max_iter, **INTERIOR_TOLERANCES,
-        )
-        ok = status == interior.SOLVED and np.all(np.isfinite(x)) and np.all(np.isfinite(s))
-        return (np.concatenate((x, s.T.ravel())) if ok else None), int(iters), int(status), "interior"
 
     def _try_piqp(
         self, vals: PlanValues, b: int, rescue: bool, x_start: np.ndarray | None = None
@@ -513,11 +535,9 @@ class QPRefiner:
             last_ok[:] = False
             pass_status = np.zeros(B, dtype=np.int64)
             pass_solver = ["clamp"] * B
-            for b in range(B):
-                if best[b] <= 1.0:
-                    continue  # settled: an earlier pass already holds its own limits (SELF_TOLERANCE)
-                # Later passes start OSQP from the previous pass's solution (same warm-start points).
-                r = self._solve_one(vals, b, last[b] if prev_ok[b] else None)
+            todo = np.flatnonzero(best > 1.0)  # settled plans (an earlier pass holds its own limits) skip
+            # Later passes start from the previous pass's solution (same warm-start points).
+            for b, r in zip(todo, self._solve_many(vals, todo, last, prev_ok)):
                 iters[b] += r.iterations
                 seconds[b] += r.seconds
                 pass_status[b], pass_solver[b] = r.status, r.solver
