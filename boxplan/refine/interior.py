@@ -207,6 +207,12 @@ def _newton_matrix(band: np.ndarray, H: np.ndarray, cols: np.ndarray, d: np.ndar
                     for b in range(C):
                         g1b, g2b = H[k, f, b], H[k, f + F, b]
                         block[a, b] += g1a * g1b + g2a * g2b + ha * (g1b - g2b)
+        c0 = cols[k, 0]
+        if cols[k, C - 1] - c0 == C - 1:  # consecutive columns (every knot past the fixed points)
+            for a in range(C):
+                for b in range(a + 1):
+                    M[c0 + a, a - b] += block[a, b]
+            continue
         for a in range(C):
             ra = cols[k, a]
             for b in range(a + 1):
