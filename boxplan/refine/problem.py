@@ -182,7 +182,7 @@ class LimitValues:
         hi[:, 3] = np.where(use_rate, 0.0, np.minimum(self.a_lat, self.yaw_rate_max * v))
         beta[:, 3] = np.where(use_rate, self.yaw_rate_max, 0.0)
         # curvature: tangent of kappa_max v^2 at vh.
-        vh = np.clip(vref, 0.0, self.v_cross)
+        vh = np.minimum(np.maximum(vref, 0.0), self.v_cross)  # np.clip costs more than both on small arrays
         floor2 = self.kappa_max * self.speed_floor**2
         hi[:, 4] = np.where(stopped, floor2, -self.kappa_max * vh * vh)
         beta[:, 4] = np.where(stopped, 0.0, 2.0 * self.kappa_max * vh)
@@ -452,9 +452,12 @@ class RefineProblem:
         """The minimiser of the tracking cost alone, delta [B, 2T], for q [B, n] (P^-1 is cached)."""
         return -(q[:, : self.n_x] @ self.Q.T) / self.cost_scale
 
-    def unconstrained_points(self, raw_xy: np.ndarray, x0: np.ndarray, theta: np.ndarray, vref: np.ndarray) -> np.ndarray:
-        """Control points [B, T+3, 2] of the tracking cost's minimiser (no limits): a smoothed raw plan."""
-        points = self.base_points(raw_xy, x0)
+    def unconstrained_points(
+        self, raw_xy: np.ndarray, x0: np.ndarray, theta: np.ndarray, vref: np.ndarray, base: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Control points [B, T+3, 2] of the tracking cost's minimiser (no limits): a smoothed raw plan.
+        base: `base_points(raw_xy, x0)` when the caller has them."""
+        points = (self.base_points(raw_xy, x0) if base is None else base).copy()
         delta = -(self.tracking_gradient(raw_xy, points, theta, vref) @ self.Q.T)
         points[:, 3:] += delta.reshape(len(points), self.horizon, 2)
         return points
@@ -519,6 +522,7 @@ class RefineProblem:
         vref: np.ndarray,
         soft: bool = True,
         coupling: np.ndarray | None = None,
+        base: np.ndarray | None = None,
     ) -> PlanValues:
         """QP data for a batch of plans.
 
@@ -526,10 +530,11 @@ class RefineProblem:
         theta: [B, T+1] reference headings at knots 0..T (knot 0: the ego's yaw);
         vref: [B, T] reference speeds (m/s) at knots 1..T. soft=False pins every slack at 0.
         coupling: [B, 2, T+1] or None (see `coupling`): the heading's dependence on the velocity.
+        base: `base_points(raw_xy, x0)` when the caller has them (they are not modified).
         """
         B, T, F = raw_xy.shape[0], self.horizon, len(FAMILIES)
         w = self.weights
-        pts = self.base_points(raw_xy, x0)
+        pts = self.base_points(raw_xy, x0) if base is None else base
         bnd = self.limits.bounds(vref)
         W = self.forms(theta, bnd.beta, coupling)
         W *= self.scale[None, None, :, :, None, None]  # compliance-scaled rows, in place

@@ -463,7 +463,7 @@ class QPRefiner:
         return r.x, r.iterations, (OSQP_SOLVED if r.x is not None else PIQP_FAILED), "piqp"
 
     # ----------------------------------------------------------------- the API
-    def raw_reference(self, raw: np.ndarray, ego: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def raw_reference(self, raw: np.ndarray, ego: np.ndarray, base: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The raw plan's headings [B, T+1] (ego yaw, raw yaw) and speeds [B, T].
 
         The speed is the QP's own knot velocity of the warm-start control points (central differences of
@@ -472,11 +472,13 @@ class QPRefiner:
         heading it moved with (the ego's yaw before it first moves).
         """
         theta = np.concatenate((ego[:, 2:3], raw[..., 2]), axis=1)
-        vel = self.problem.knot_velocity(self.problem.base_points(raw[..., :2], initial_state(ego)))
+        if base is None:
+            base = self.problem.base_points(raw[..., :2], initial_state(ego))
+        vel = self.problem.knot_velocity(base)
         speed = vel[..., 0] * np.cos(theta[:, 1:]) + vel[..., 1] * np.sin(theta[:, 1:])
         return _hold_when_stopped(theta, speed, self.problem.limits.speed_floor), speed
 
-    def reference(self, raw: np.ndarray, ego: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def reference(self, raw: np.ndarray, ego: np.ndarray, base: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Linearisation point of the first pass: headings [B, T+1] (ego yaw first) and speeds [B, T].
 
         The heading and speed of the velocity of the cost's unconstrained optimum with the raw
@@ -486,8 +488,11 @@ class QPRefiner:
         raw plan's held heading (speed 0 there), hold the last heading moved with.
         """
         pb = self.problem
-        theta, vref = self.raw_reference(raw, ego)
-        v = pb.knot_velocity(pb.unconstrained_points(raw[..., :2], initial_state(ego), theta, vref))
+        x0 = initial_state(ego)
+        if base is None:
+            base = pb.base_points(raw[..., :2], x0)
+        theta, vref = self.raw_reference(raw, ego, base)
+        v = pb.knot_velocity(pb.unconstrained_points(raw[..., :2], x0, theta, vref, base))
         # A raw plan that backs up (a network near a stop) moves against its own held heading: the car
         # cannot reverse (speed >= 0), so there it is stopped, heading held, rather than turned round
         # by pi in one step (which made the jerk rows there unmeetable: 28 m/s^3, measured).
@@ -506,7 +511,8 @@ class QPRefiner:
         raw, ego = _check_input(raw, ego_state, self.horizon)
         B = raw.shape[0]
         x0 = initial_state(ego)
-        theta, vref = self.reference(raw, ego)
+        base = self.problem.base_points(raw[..., :2], x0)  # shared by the reference and every pass
+        theta, vref = self.reference(raw, ego, base)
         iters = np.zeros(B, dtype=np.int64)
         seconds = np.zeros(B)
         status = np.zeros(B, dtype=np.int64)
@@ -521,7 +527,7 @@ class QPRefiner:
         coupling = np.zeros((B, 2, self.horizon + 1))  # pass 1: the rows of a fixed heading
         coupling_out = coupling.copy()
         last, last_ok = xs.copy(), ok.copy()
-        vals = self.problem.values(raw[..., :2], x0, theta, vref, soft=self.soft)
+        vals = self.problem.values(raw[..., :2], x0, theta, vref, soft=self.soft, base=base)
         bounds_out = Bounds(vals.bounds.lo.copy(), vals.bounds.hi.copy(), vals.bounds.beta.copy())
         for sqp_pass in range(self.sqp_passes):
             if sqp_pass > 0 and np.all(best <= 1.0):
@@ -530,7 +536,7 @@ class QPRefiner:
                 # The warm-start points depend on (raw, x0) only: every pass shares them, so the
                 # solutions of all passes are read with the same `vals.points`.
                 theta, vref, coupling = self._relinearise(last, vals, theta, vref, last_ok)
-                vals = self.problem.values(raw[..., :2], x0, theta, vref, soft=self.soft, coupling=coupling)
+                vals = self.problem.values(raw[..., :2], x0, theta, vref, soft=self.soft, coupling=coupling, base=base)
             prev_ok = last_ok.copy() if sqp_pass > 0 else np.zeros(B, dtype=bool)
             last_ok[:] = False
             pass_status = np.zeros(B, dtype=np.int64)
