@@ -2,10 +2,11 @@
 
 A randomly initialised network plans to stay at the origin (its head starts at zero): from 10 m/s
 that is an impossible stop, so every refinement is a relaxed one with many active limits, and the
-timings say little about a working planner. `fitted_planner` trains the default-size network briefly
-on the logs (imitation, jerk and curvature; FIT_EPOCHS epochs, several minutes on 2 cores), keeps the
-checkpoint under runs/bench/ and reuses it on later runs. `--checkpoint` in the benchmarks takes any
-other trained checkpoint instead.
+timings say little about a working planner. `fitted_checkpoint` trains the default-size network on
+the logs (imitation, jerk and curvature; FIT_EPOCHS epochs, about 10 minutes on 2 cores; on the 8
+shared logs it reaches a training loss of 4 and a validation ADE of 13 m: it drives the logs it has
+seen, which is what the timings need), keeps the checkpoint under runs/bench/ and reuses it on later
+runs. `--checkpoint` in the benchmarks takes any other trained checkpoint instead.
 """
 
 from __future__ import annotations
