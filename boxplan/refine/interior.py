@@ -64,10 +64,12 @@ def band_of(P: np.ndarray, kd: int = KD) -> np.ndarray:
 
 
 def knot_major(H: np.ndarray, b: np.ndarray, n_families: int) -> tuple[np.ndarray, np.ndarray]:
-    """Problem-order forms H [2FT, 8] and bounds b [2FT] (side, family, knot) -> [T, 2F, 8], [T, 2F]."""
-    T = H.shape[0] // (2 * n_families)
-    Hk = H.reshape(2 * n_families, T, H.shape[1]).transpose(1, 0, 2)
-    return np.ascontiguousarray(Hk), np.ascontiguousarray(b.reshape(2 * n_families, T).T)
+    """Problem-order forms H [..., 2FT, 8] and bounds b [..., 2FT] (side, family, knot) -> knot-major
+    [..., T, 2F, 8] and [..., T, 2F] (C-contiguous copies)."""
+    lead, R2 = H.shape[:-2], 2 * n_families
+    T = H.shape[-2] // R2
+    Hk = np.swapaxes(H.reshape(lead + (R2, T, H.shape[-1])), -3, -2)
+    return np.ascontiguousarray(Hk), np.ascontiguousarray(np.swapaxes(b.reshape(lead + (R2, T)), -2, -1))
 
 
 @njit(cache=True, fastmath=FAST)

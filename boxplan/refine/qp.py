@@ -398,8 +398,7 @@ class QPRefiner:
         pb, F, T, P = self.problem, len(FAMILIES), self.horizon, len(todo)
         every = P == len(vals.q)  # the whole batch (the first pass): views, no copies
         H, b, q = (vals.H, vals.b, vals.q) if every else (vals.H[todo], vals.b[todo], vals.q[todo])
-        Hk = np.ascontiguousarray(H.reshape(P, 2 * F, T, 8).transpose(0, 2, 1, 3))  # knot-major
-        bk = np.ascontiguousarray(b.reshape(P, 2 * F, T).transpose(0, 2, 1))
+        Hk, bk = interior.knot_major(H, b, F)
         x_free = pb.unconstrained(q)
         holds = interior.rows_hold(Hk, self._cols, bk, x_free)  # the unconstrained optimum is the answer
         x = np.where(warm[todo, None], last[todo, : pb.n_x], x_free)

@@ -182,3 +182,13 @@ def test_knot_major_is_a_reordering() -> None:
             for k in range(T):
                 row = side * F * T + f * T + k
                 assert np.array_equal(Hk[k, side * F + f], H[row]) and bk[k, side * F + f] == b[row]
+
+
+def test_knot_major_takes_a_batch() -> None:
+    F, T = len(FAMILIES), 4
+    H = np.random.default_rng(0).normal(size=(3, 2 * F * T, 8))
+    b = np.random.default_rng(1).normal(size=(3, 2 * F * T))
+    Hk, bk = interior.knot_major(H, b, F)
+    for p in range(3):
+        one_H, one_b = interior.knot_major(H[p], b[p], F)
+        assert np.array_equal(Hk[p], one_H) and np.array_equal(bk[p], one_b)
