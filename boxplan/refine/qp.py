@@ -85,6 +85,11 @@ SELF_TOLERANCE = np.array([0.025, 0.025, 0.05, 0.025, 0.025, 0.05])
 around its own heading and speed and still be SOLVED (half the tolerances the measured limits are
 tested with, 0.05 m/s^2 and 0.1 m/s^3, to leave room for the measurement's finite differences)."""
 
+STALL = 0.9
+"""A pass whose merit (own-heading excess over SELF_TOLERANCE) is above this fraction of the best so far
+ends the passes for that plan: on plans whose limits cannot be met from the initial state the merit
+stays put (1350, 1350, 1350 on a benchmark plan) and the later passes only cost time."""
+
 SPEED_FOR_HEADING = 0.3
 """m/s. Below about this speed the output heading blends back to the reference heading."""
 
@@ -528,8 +533,9 @@ class QPRefiner:
         last, last_ok = xs.copy(), ok.copy()
         vals = self.problem.values(raw[..., :2], x0, theta, vref, soft=self.soft, base=base)
         bounds_out = Bounds(vals.bounds.lo.copy(), vals.bounds.hi.copy(), vals.bounds.beta.copy())
+        done = np.zeros(B, dtype=bool)  # settled (holds its own limits) or stalled (a pass did not help)
         for sqp_pass in range(self.sqp_passes):
-            if sqp_pass > 0 and np.all(best <= 1.0):
+            if sqp_pass > 0 and np.all(done):
                 break
             if sqp_pass > 0:
                 # The warm-start points depend on (raw, x0) only: every pass shares them, so the
@@ -540,7 +546,7 @@ class QPRefiner:
             last_ok[:] = False
             pass_status = np.zeros(B, dtype=np.int64)
             pass_solver = ["clamp"] * B
-            todo = np.flatnonzero(best > 1.0)  # settled plans (an earlier pass holds its own limits) skip
+            todo = np.flatnonzero(~done)
             # Later passes start from the previous pass's solution (same warm-start points).
             for b, r in zip(todo, self._solve_many(vals, todo, last, prev_ok)):
                 iters[b] += r.iterations
@@ -553,12 +559,15 @@ class QPRefiner:
             # One pass is one QP, taken as it is; with more, each plan keeps its best pass.
             merit = np.where(last_ok, self._self_violation(last, vals, x0, theta, vref, last_ok) if self.sqp_passes > 1 else 0.0, np.inf)
             take = last_ok & (merit <= best)
+            if sqp_pass > 0:  # re-linearising again will not help a plan whose last pass gained little
+                done |= ~take | (merit > STALL * best)
             best[take], xs[take], ok[take], status[take] = merit[take], last[take], True, pass_status[take]
             theta_out[take], coupling_out[take] = theta[take], coupling[take]
             for mine, theirs in ((bounds_out.lo, vals.bounds.lo), (bounds_out.hi, vals.bounds.hi), (bounds_out.beta, vals.bounds.beta)):
                 mine[take] = theirs[take]
             for b in np.flatnonzero(take):
                 solver[b] = pass_solver[b]
+            done |= best <= 1.0
         out = self._assemble(raw, ego, x0, xs, ok, theta_out, bounds_out, coupling_out, vals, iters, seconds, status, solver)
         if self.sqp_passes > 1:  # one pass is one QP: its status speaks of that QP's limits only
             for b in np.flatnonzero(ok & (best > 1.0)):
