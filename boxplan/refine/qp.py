@@ -335,6 +335,8 @@ class QPRefiner:
         self._piqp = PiqpSolver(self.problem, vals, soft=soft)  # the primary solver or the restart
         self._band = interior.band_of(self.problem.P_x)
         self._cols = np.ascontiguousarray(self.problem.form_cols[: self.horizon], dtype=np.int64)  # per knot
+        if backend == "interior":
+            self._warm_up(vals)
         self._rho_dirty = False
 
     # ----------------------------------------------------------------- solver plumbing
@@ -344,6 +346,21 @@ class QPRefiner:
         raw = np.stack((np.arange(1, T + 1) * self.dt, np.zeros(T)), axis=-1)[None]
         x0 = np.array([[0.0, 0.0, 1.0, 0.0, 0.0, 0.0]])
         return self.problem.values(raw, x0, np.zeros((1, T + 1)), np.ones((1, T)), soft=self.soft)
+
+    def _warm_up(self, vals: PlanValues) -> None:
+        """Load (or, in a fresh checkout, compile: about 10 s) the interior point's machine code now, so
+        that the first plan of a control loop does not wait for it: one solve of the set-up plan."""
+        pb = self.problem
+        active = np.ones(1, dtype=bool)
+        H, b = interior.knot_major(vals.H, vals.b, len(FAMILIES))
+        x = pb.unconstrained(vals.q)
+        interior.rows_hold(H, self._cols, b, x)
+        interior.solve_batch(
+            self._band, np.ascontiguousarray(vals.q[:, : pb.n_x]) / pb.cost_scale, H, self._cols, b,
+            pb.weights.slack, pb.weights.slack_quadratic, x, np.zeros((1, self.horizon, len(FAMILIES))), 5,
+            INTERIOR_TOLERANCES["tol_p"], INTERIOR_TOLERANCES["tol_d"], INTERIOR_TOLERANCES["tol_gap"], active,
+            np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64),
+        )
 
     def check_pattern(self, P: sp.spmatrix | None = None, A: sp.spmatrix | None = None) -> None:
         """Raise PatternMismatch unless P / A have exactly the set-up pattern (OSQP would not notice)."""
