@@ -1,7 +1,7 @@
-"""Other solvers for the refiner's QP: a persistent piqp solver (an alternative hot path) and the
-qpsolvers back ends (piqp, clarabel, proxqp, osqp, ...) for comparison.
+"""Other solvers for the refiner's QP: a persistent piqp solver (a back end, and the restart after a
+failed solve) and the qpsolvers back ends (piqp, clarabel, proxqp, osqp, ...) for comparison.
 
-Both take the very matrices of the OSQP hot path (`RefineProblem.values`):
+Both take the sparse form of the QP that the OSQP back end solves (`PlanValues.Ax`, `l`, `u`):
 - `PiqpSolver`: piqp's sparse interior-point solver set up ONCE per horizon with the fixed pattern;
   each plan writes new values with piqp's own `update(c, G, h_l, h_u)`. The limit rows go in as
   two-sided inequalities h_l <= G x <= h_u, the slacks' s >= 0 as variable bounds (no rows).
