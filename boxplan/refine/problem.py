@@ -80,6 +80,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
+from numba import njit
 
 from boxplan.kinematics.params import Limits, VehicleParams
 
@@ -484,34 +485,20 @@ class RefineProblem:
 
         theta [B, T+1] headings at knots 0..T; beta [B, F, T] speed coefficients of the lateral lines;
         coupling [B, 2, T+1] (see `coupling`) or None (the rows of a fixed heading).
-        Side 0 holds r_up (r - beta t.v), side 1 r_lo (r + beta t.v).
+        Side 0 holds r_up (r - beta t.v), side 1 r_lo (r + beta t.v). Compiled (`_forms`): numpy took
+        about 50 us a plan in small broadcasts.
         """
         st = self.stencils
-        c, s = np.cos(theta), np.sin(theta)
-        t = np.stack((c, s), axis=-1)[:, :, None, :]  # [B, T+1, 1, 2]
-        nrm = np.stack((-s, c), axis=-1)[:, :, None, :]
-        tk, tp, nk = t[:, 1:], t[:, :-1], nrm[:, 1:]
-        vel, acc, accp = st.vel[:, None], st.acc[:, None], st.acc_prev[:, None]
-        B, T = theta.shape[0], self.horizon
-        W = np.empty((B, 2, len(FAMILIES), T, 4, 2))
-        along_v = vel * tk
-        W[:, 0, 0] = along_v
-        a_lon, a_lon_prev, across_a = acc * tk, accp * tp, acc * nk
-        if coupling is not None:
-            # a_lon = a . v / |v| to first order in v as well: + omega n . v (n . v_ref = 0).
-            w_lon, w_lat = coupling[:, 0, :, None, None], coupling[:, 1, :, None, None]
-            velp = np.array([-1.0, 0.0, 1.0, 0.0])[:, None] / (2.0 * self.dt)  # v_{k-1} over c_{k-2..k+1}
-            a_lon = a_lon + w_lon[:, 1:] * (vel * nk)
-            a_lon_prev = a_lon_prev + w_lon[:, :-1] * (velp * nrm[:, :-1])
-            across_a = across_a + w_lat[:, 1:] * (vel * nk)
-        W[:, 0, 1] = a_lon
-        W[:, 0, 2] = (a_lon - a_lon_prev) / self.dt
-        W[:, 0, 5] = (acc * nk - accp * nk) / self.dt
-        W[:, 1, (0, 1, 2, 5)] = W[:, 0, (0, 1, 2, 5)]
-        for f in LATERAL:
-            shift = beta[:, f, :, None, None] * along_v
-            W[:, 0, f] = across_a - shift
-            W[:, 1, f] = across_a + shift
+        B = theta.shape[0]
+        if coupling is None:
+            coupling = np.zeros((B, 2, self.horizon + 1))
+        W = np.empty((B, 2, len(FAMILIES), self.horizon, 4, 2))
+        velp = np.array([-1.0, 0.0, 1.0, 0.0]) / (2.0 * self.dt)  # v_{k-1} over c_{k-2..k+1}
+        _forms(
+            np.ascontiguousarray(theta, dtype=np.float64), np.ascontiguousarray(beta, dtype=np.float64),
+            np.ascontiguousarray(coupling, dtype=np.float64), st.vel, st.acc, st.acc_prev, velp, self.dt,
+            np.asarray(LATERAL, dtype=np.int64), W,
+        )
         return W
 
     def values(
@@ -664,3 +651,43 @@ class RefineProblem:
         """How far each linearised limit is broken (0 when held), physical units.  -> [B, F, T]."""
         r_up, r_lo = self.limit_values(velocity, accel, x0, theta, bounds.beta, coupling)
         return np.maximum(np.maximum(r_up - bounds.hi, bounds.lo - r_lo), 0.0)
+
+
+@njit(cache=True)
+def _forms(theta, beta, coupling, vel, acc, accp, velp, dt, lateral, W) -> None:  # noqa: ANN001
+    """W [B, 2, F, T, 4, 2] <- the limit rows of `RefineProblem.forms`, per plan, knot, point and axis.
+
+    Per knot k (1..T) with unit heading t_k, normal n_k and coupling (w_lon, w_lat) at k:
+      speed     vel . t_k
+      accel_lon acc . t_k + w_lon_k vel . n_k                 (a . u(v) to first order in v)
+      jerk_lon  (accel_lon_k - accel_lon_{k-1}) / dt,  accel_lon_{k-1} = accp . t_{k-1} + w_lon_{k-1} velp . n_{k-1}
+      lateral   acc . n_k + w_lat_k vel . n_k  -+ beta vel . t_k  (side 0 / side 1)
+      jerk_lat  (acc - accp) . n_k / dt
+    Families other than the lateral lines have the same row on both sides.
+    """
+    B, T1 = theta.shape
+    for p in range(B):
+        for k in range(T1 - 1):
+            ck, sk = np.cos(theta[p, k + 1]), np.sin(theta[p, k + 1])
+            cq, sq = np.cos(theta[p, k]), np.sin(theta[p, k])
+            wl_k, wl_q, wt_k = coupling[p, 0, k + 1], coupling[p, 0, k], coupling[p, 1, k + 1]
+            for d in range(2):
+                t_k = ck if d == 0 else sk
+                n_k = -sk if d == 0 else ck
+                t_q = cq if d == 0 else sq
+                n_q = -sq if d == 0 else cq
+                for j in range(4):
+                    along_v = vel[j] * t_k
+                    a_lon = acc[j] * t_k + wl_k * (vel[j] * n_k)
+                    a_lon_prev = accp[j] * t_q + wl_q * (velp[j] * n_q)
+                    across = acc[j] * n_k + wt_k * (vel[j] * n_k)
+                    jerk_lat = (acc[j] * n_k - accp[j] * n_k) / dt
+                    for side in range(2):
+                        W[p, side, 0, k, j, d] = along_v
+                        W[p, side, 1, k, j, d] = a_lon
+                        W[p, side, 2, k, j, d] = (a_lon - a_lon_prev) / dt
+                        W[p, side, 5, k, j, d] = jerk_lat
+                    for f in lateral:
+                        shift = beta[p, f, k] * along_v
+                        W[p, 0, f, k, j, d] = across - shift
+                        W[p, 1, f, k, j, d] = across + shift
