@@ -624,20 +624,16 @@ class RefineProblem:
         velocity, accel [B, T, 2]; x0 [B, 6]; theta [B, T+1] (knot 0 first); beta [B, F, T];
         coupling [B, 2, T+1] or None, as the rows were built with (`values`).
         """
-        t = np.stack((np.cos(theta), np.sin(theta)), axis=-1)
-        n = np.stack((-t[..., 1], t[..., 0]), axis=-1)
-        acc = np.concatenate((x0[:, None, 4:6], accel), axis=1)  # knots 0..T
-        a_lon, a_lat = (acc * t).sum(-1), (acc * n).sum(-1)
-        v_lon = (velocity * t[:, 1:]).sum(-1)
-        jerk_lat = ((acc[:, 1:] - acc[:, :-1]) * n[:, 1:]).sum(-1) / self.dt
-        if coupling is not None:
-            v_across = np.concatenate((np.zeros((len(x0), 1)), (velocity * n[:, 1:]).sum(-1)), axis=1)
-            v_across[:, 0] = (x0[:, 2:4] * n[:, 0]).sum(-1)
-            a_lon = a_lon + coupling[:, 0] * v_across
-            a_lat = a_lat + coupling[:, 1] * v_across
-        r = np.stack((v_lon, a_lon[:, 1:], np.diff(a_lon, axis=1) / self.dt, a_lat[:, 1:], a_lat[:, 1:], jerk_lat), axis=1)
-        shift = beta * v_lon[:, None, :]
-        return r - shift, r + shift
+        B, F, T = len(x0), len(FAMILIES), self.horizon
+        r_up, r_lo = np.empty((B, F, T)), np.empty((B, F, T))
+        _limit_rows(
+            np.ascontiguousarray(velocity, dtype=np.float64), np.ascontiguousarray(accel, dtype=np.float64),
+            np.ascontiguousarray(x0, dtype=np.float64), np.ascontiguousarray(theta, dtype=np.float64),
+            np.ascontiguousarray(beta, dtype=np.float64),
+            np.zeros((B, 2, T + 1)) if coupling is None else np.ascontiguousarray(coupling, dtype=np.float64),
+            self.dt, r_up, r_lo,
+        )
+        return r_up, r_lo
 
     def model_violations(
         self,
@@ -691,3 +687,34 @@ def _forms(theta, beta, coupling, vel, acc, accp, velp, dt, lateral, W) -> None:
                         shift = beta[p, f, k] * along_v
                         W[p, 0, f, k, j, d] = across - shift
                         W[p, 1, f, k, j, d] = across + shift
+
+
+@njit(cache=True)
+def _limit_rows(velocity, accel, x0, theta, beta, coupling, dt, r_up, r_lo) -> None:  # noqa: ANN001
+    """r_up, r_lo [B, F, T] <- `RefineProblem.limit_values`: the rows of `_forms` evaluated at a
+    trajectory's knot velocity and acceleration (knot 0: x0's), in physical units.
+
+    With t_k, n_k the heading and normal at knot k and v_across_k = v_k . n_k (0 at knot 0 but for x0's):
+      speed v_k . t_k; accel_lon a_k . t_k + w_lon_k v_across_k; jerk_lon its difference over dt;
+      lateral a_k . n_k + w_lat_k v_across_k -+ beta v_k . t_k; jerk_lat (a_k - a_{k-1}) . n_k / dt.
+    """
+    B, T, _ = velocity.shape
+    for p in range(B):
+        c0, s0 = np.cos(theta[p, 0]), np.sin(theta[p, 0])
+        ax, ay = x0[p, 4], x0[p, 5]
+        across0 = -x0[p, 2] * s0 + x0[p, 3] * c0
+        lon_prev = ax * c0 + ay * s0 + coupling[p, 0, 0] * across0
+        for k in range(T):
+            c, s = np.cos(theta[p, k + 1]), np.sin(theta[p, k + 1])
+            vx, vy, bx, by = velocity[p, k, 0], velocity[p, k, 1], accel[p, k, 0], accel[p, k, 1]
+            v_lon = vx * c + vy * s
+            across = -vx * s + vy * c
+            a_lon = bx * c + by * s + coupling[p, 0, k + 1] * across
+            a_lat = -bx * s + by * c + coupling[p, 1, k + 1] * across
+            jerk_lat = (-(bx - ax) * s + (by - ay) * c) / dt
+            rows = (v_lon, a_lon, (a_lon - lon_prev) / dt, a_lat, a_lat, jerk_lat)
+            for f in range(6):
+                shift = beta[p, f, k] * v_lon
+                r_up[p, f, k] = rows[f] - shift
+                r_lo[p, f, k] = rows[f] + shift
+            lon_prev, ax, ay = a_lon, bx, by
