@@ -168,28 +168,22 @@ class LimitValues:
         return self.yaw_rate_max / self.kappa_max
 
     def bounds(self, vref: np.ndarray) -> Bounds:
-        """Bounds per family and knot at the reference speeds.  vref [B, T] -> Bounds of [B, F, T]."""
+        """Bounds per family and knot at the reference speeds.  vref [B, T] -> Bounds of [B, F, T].
+
+        speed [0, v_max]; accel_lon [a_min, a_max]; jerk_lon +-j_lon; accel_lat the tighter of a_lat and
+        yaw_rate_max * v at vref (the yaw-rate line, exact, where it is the tighter); curvature the
+        tangent of kappa_max v^2 at vh = clip(vref, 0, v_cross); jerk_lat +-kappa_rate_max v^2, v at least
+        speed_floor. Where the raw plan stops (vref < speed_floor) both lateral bounds are constants,
+        their values at the floor speed: lines through v = 0 would make a cone whose tip, with speed >= 0,
+        is a degenerate vertex (three rows through one point), on which ADMM took thousands of
+        iterations (measured). Compiled (`_bounds`).
+        """
         B, T = vref.shape
         lo, hi, beta = (np.zeros((B, len(FAMILIES), T)) for _ in range(3))
-        hi[:, 0], hi[:, 1], hi[:, 2] = self.v_max, self.a_max, self.j_lon
-        lo[:, 1], lo[:, 2] = self.a_min, -self.j_lon
-        # Where the raw plan stops, both lateral bounds are constants (their values at the floor speed):
-        # lines through v = 0 would make a cone whose tip, with speed >= 0, is a degenerate vertex
-        # (three rows through one point), on which ADMM took thousands of iterations (measured).
-        v = np.maximum(vref, self.speed_floor)
-        stopped = vref < self.speed_floor
-        # accel_lat: the tighter of a_lat_max and yaw_rate_max * v at vref (the yaw-rate line is exact).
-        use_rate = (self.yaw_rate_max * v < self.a_lat) & ~stopped
-        hi[:, 3] = np.where(use_rate, 0.0, np.minimum(self.a_lat, self.yaw_rate_max * v))
-        beta[:, 3] = np.where(use_rate, self.yaw_rate_max, 0.0)
-        # curvature: tangent of kappa_max v^2 at vh.
-        vh = np.minimum(np.maximum(vref, 0.0), self.v_cross)  # np.clip costs more than both on small arrays
-        floor2 = self.kappa_max * self.speed_floor**2
-        hi[:, 4] = np.where(stopped, floor2, -self.kappa_max * vh * vh)
-        beta[:, 4] = np.where(stopped, 0.0, 2.0 * self.kappa_max * vh)
-        hi[:, 5] = self.kappa_rate_max * v * v
-        lo[:, 5] = -hi[:, 5]
-        lo[:, 3], lo[:, 4] = -hi[:, 3], -hi[:, 4]
+        _bounds(
+            np.ascontiguousarray(vref, dtype=np.float64), self.v_max, self.a_min, self.a_max, self.j_lon, self.a_lat,
+            self.kappa_max, self.yaw_rate_max, self.kappa_rate_max, self.speed_floor, self.v_cross, lo, hi, beta,
+        )
         return Bounds(lo=lo, hi=hi, beta=beta)
 
 
@@ -718,3 +712,29 @@ def _limit_rows(velocity, accel, x0, theta, beta, coupling, dt, r_up, r_lo) -> N
                 r_up[p, f, k] = rows[f] - shift
                 r_lo[p, f, k] = rows[f] + shift
             lon_prev, ax, ay = a_lon, bx, by
+
+
+@njit(cache=True)
+def _bounds(vref, v_max, a_min, a_max, j_lon, a_lat, kappa_max, yaw_rate_max, kappa_rate_max, floor, v_cross, lo, hi, beta) -> None:  # noqa: ANN001
+    """lo, hi, beta [B, F, T] <- `LimitValues.bounds` at reference speeds vref [B, T] (zeros in)."""
+    B, T = vref.shape
+    floor2 = kappa_max * floor * floor
+    for p in range(B):
+        for k in range(T):
+            vr = vref[p, k]
+            v = max(vr, floor)
+            stopped = vr < floor
+            hi[p, 0, k], hi[p, 1, k], hi[p, 2, k] = v_max, a_max, j_lon
+            lo[p, 1, k], lo[p, 2, k] = a_min, -j_lon
+            if yaw_rate_max * v < a_lat and not stopped:
+                hi[p, 3, k], beta[p, 3, k] = 0.0, yaw_rate_max
+            else:
+                hi[p, 3, k] = min(a_lat, yaw_rate_max * v)
+            vh = min(max(vr, 0.0), v_cross)
+            if stopped:
+                hi[p, 4, k] = floor2
+            else:
+                hi[p, 4, k], beta[p, 4, k] = -kappa_max * vh * vh, 2.0 * kappa_max * vh
+            hi[p, 5, k] = kappa_rate_max * v * v
+            lo[p, 5, k] = -hi[p, 5, k]
+            lo[p, 3, k], lo[p, 4, k] = -hi[p, 3, k], -hi[p, 4, k]
