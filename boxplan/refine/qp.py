@@ -432,7 +432,8 @@ class QPRefiner:
             pb.weights.slack, pb.weights.slack_quadratic, x, s, self.interior_max_iter,
             INTERIOR_TOLERANCES["tol_p"], INTERIOR_TOLERANCES["tol_d"], INTERIOR_TOLERANCES["tol_gap"], ~holds, status, count,
         )
-        share = (time.perf_counter() - t0) * (count + 1) / max(1, int((count + 1).sum()))
+        elapsed = time.perf_counter() - t0
+        share = [elapsed] if P == 1 else elapsed * (count + 1) / (count + 1).sum()
         out = []
         for i, plan in enumerate(todo):
             if holds[i]:
