@@ -71,10 +71,10 @@ PIQP_FAILED = 11
 """osqp_status of a plan that piqp (as the primary back end) did not solve (OSQP's "unsolved")."""
 BACKENDS = ("interior", "osqp", "piqp")
 """The primary solvers `QPRefiner(backend=...)` takes; the restart after a failure is piqp (OSQP for piqp)."""
-INTERIOR_TOLERANCES = dict(tol_p=1e-7, tol_d=1e-7, tol_gap=1e-6)
-"""Stopping rule of the interior-point back end (`interior.solve_one`): positions within 1 mm of a
-1e-10 reference on the harsh benchmark set (1e-7 on the gap: 0.1 mm, one more iteration, and 2 of 100
-plans lost to rounding)."""
+INTERIOR_TOLERANCES = dict(tol_p=1e-5, tol_d=1e-6, tol_gap=1e-4)
+"""Stopping rule of the interior-point back end (`interior.solve_one`). On 60 harsh benchmark plans at
+T = 80, against a 1e-10 Clarabel solve: positions within 1.7 mm, 6 iterations median (1e-7 / 1e-7 /
+1e-6: 0.18 mm and 8 iterations; the issue asks for 1 cm)."""
 
 RELAXED_TOLERANCE = 1e-3
 """A linearised limit broken by more than this at the solution (compliance-scaled row units, about the

@@ -33,7 +33,7 @@ def test_solvers_and_cvxpy_agree_within_1cm(cvxpy30: CvxpyRefineQP, backend: str
     refiner = QPRefiner(horizon=30, dt=DT, sqp_passes=1, backend=backend)
     raw, ego = random_plans(np.random.default_rng(21), 8, 30, DT, harsh=True)
     errors = _agreement(refiner, cvxpy30, raw, ego)
-    assert errors.max() < (1e-3 if backend == "interior" else 0.01)
+    assert errors.max() < (5e-3 if backend == "interior" else 0.01)  # interior: INTERIOR_TOLERANCES, about 2 mm
 
 
 def test_fast_exit_is_the_qp_optimum(refiner30: QPRefiner, cvxpy30: CvxpyRefineQP) -> None:
