@@ -417,38 +417,43 @@ class QPRefiner:
         if self.backend != "interior":
             return [self._solve_one(vals, b, last[b] if warm[b] else None) for b in todo]
         t0 = time.perf_counter()
+        x, status, count, holds = self._interior_batch(vals, todo, last, warm)
+        elapsed = time.perf_counter() - t0
+        share = [elapsed] if len(todo) == 1 else elapsed * (count + 1) / (count + 1).sum()
+        out = []
+        for i, plan in enumerate(todo):
+            if holds[i]:
+                out.append(_Solve(x[i], 0, NOT_CALLED, float(share[i]), "none"))
+            elif status[i] == interior.SOLVED and np.all(np.isfinite(x[i])):
+                out.append(_Solve(x[i], int(count[i]), int(status[i]), float(share[i]), "interior"))
+            else:  # the one restart: piqp on the same QP
+                t1 = time.perf_counter()
+                xr, it2, _, solver = self._try_piqp(vals, plan, rescue=True)
+                seconds = float(share[i]) + time.perf_counter() - t1
+                out.append(_Solve(xr, int(count[i]) + it2, int(status[i]), seconds, solver if xr is not None else "clamp"))
+        return out
+
+    def _interior_batch(
+        self, vals: PlanValues, todo: np.ndarray, last: np.ndarray, warm: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The interior point on plans `todo` in one compiled call -> solutions [P, n] (offsets, then
+        slacks in the problem's order), status [P], iterations [P], and holds [P]: the unconstrained
+        optimum held every row, so it is the solution (no solve)."""
         pb, F, T, P = self.problem, len(FAMILIES), self.horizon, len(todo)
         every = P == len(vals.q)  # the whole batch (the first pass): views, no copies
         H, b, q = (vals.H, vals.b, vals.q) if every else (vals.H[todo], vals.b[todo], vals.q[todo])
         Hk, bk = interior.knot_major(H, b, F)
         x_free = pb.unconstrained(q)
-        holds = interior.rows_hold(Hk, self._cols, bk, x_free)  # the unconstrained optimum is the answer
-        x = np.where(warm[todo, None], last[todo, : pb.n_x], x_free)
+        holds = interior.rows_hold(Hk, self._cols, bk, x_free)
+        x = np.where((warm[todo] & ~holds)[:, None], last[todo, : pb.n_x], x_free)
         s = np.zeros((P, T, F))
-        status = np.zeros(P, dtype=np.int64)
-        count = np.zeros(P, dtype=np.int64)
+        status, count = np.zeros(P, dtype=np.int64), np.zeros(P, dtype=np.int64)
         interior.solve_batch(
             self._band, np.ascontiguousarray(q[:, : pb.n_x]) / pb.cost_scale, Hk, self._cols, bk,
             pb.weights.slack, pb.weights.slack_quadratic, x, s, self.interior_max_iter,
             INTERIOR_TOLERANCES["tol_p"], INTERIOR_TOLERANCES["tol_d"], INTERIOR_TOLERANCES["tol_gap"], ~holds, status, count,
         )
-        elapsed = time.perf_counter() - t0
-        share = [elapsed] if P == 1 else elapsed * (count + 1) / (count + 1).sum()
-        out = []
-        for i, plan in enumerate(todo):
-            if holds[i]:
-                xi = np.concatenate((x_free[i], np.zeros(pb.n_slack)))
-                out.append(_Solve(xi, 0, NOT_CALLED, float(share[i]), "none"))
-                continue
-            xi = np.concatenate((x[i], s[i].T.ravel()))
-            if status[i] == interior.SOLVED and np.all(np.isfinite(xi)):
-                out.append(_Solve(xi, int(count[i]), int(status[i]), float(share[i]), "interior"))
-                continue
-            t1 = time.perf_counter()  # the one restart: piqp on the same QP
-            xr, it2, _, solver = self._try_piqp(vals, plan, rescue=True)
-            seconds = float(share[i]) + time.perf_counter() - t1
-            out.append(_Solve(xr, int(count[i]) + it2, int(status[i]), seconds, solver if xr is not None else "clamp"))
-        return out
+        return np.concatenate((x, s.transpose(0, 2, 1).reshape(P, -1)), axis=1), status, count, holds
 
     def _solve_one(self, vals: PlanValues, b: int, x_start: np.ndarray | None = None) -> _Solve:
         """Plan b: the unconstrained optimum when it holds every limit; else the solver, then a cold restart."""
