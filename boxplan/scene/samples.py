@@ -258,38 +258,42 @@ def _nearest_map(
     """The nearest map elements within map_radius, each cropped to the stretch from its first to its last
     point inside the radius and resampled by arc length: [M, P, 2], [M, P], [M]."""
     p = config.map_points
+    empty = np.zeros((0, p, 2)), np.zeros((0, p), dtype=bool), np.zeros(0, dtype=np.int64)
     if len(index.points) == 0:
-        return np.zeros((0, p, 2)), np.zeros((0, p), dtype=bool), np.zeros(0, dtype=np.int64)
-    # Only elements whose circle reaches the radius can have a point inside it.
+        return empty
+    # Only elements whose circle reaches the radius can have a point inside it: work on their points
+    # alone, one after another (a third of a nuScenes map's points or fewer).
     ego_xy = -e_from_w[:2, :2].T @ e_from_w[:2, 2]
-    near = np.hypot(*(index.centers - ego_xy).T) - index.radii <= config.map_radius
-    if not near.any():
-        return np.zeros((0, p, 2)), np.zeros((0, p), dtype=bool), np.zeros(0, dtype=np.int64)
-    touched = near[index.element]
-    local = np.zeros_like(index.points)
-    local[touched] = transform_points(e_from_w, index.points[touched])
-    d = np.full(len(index.points), np.inf)
-    d[touched] = np.hypot(local[touched, 0], local[touched, 1])
-    nearest = np.minimum.reduceat(d, index.starts)
+    near = np.flatnonzero(np.hypot(*(index.centers - ego_xy).T) - index.radii <= config.map_radius)
+    if not len(near):
+        return empty
+    counts = np.diff(np.append(index.starts, len(index.points)))[near]
+    ends = np.cumsum(counts)
+    begins = ends - counts
+    pts = np.repeat(index.starts[near] - begins, counts) + np.arange(ends[-1])
+    local = transform_points(e_from_w, index.points[pts])
+    d = np.hypot(local[:, 0], local[:, 1])
+    nearest = np.minimum.reduceat(d, begins)
     ok = np.nonzero(nearest <= config.map_radius)[0]
-    chosen = ok[np.argsort(nearest[ok], kind="stable")][: config.max_map_elements]
+    chosen = ok[np.argsort(nearest[ok], kind="stable")][: config.max_map_elements]  # among `near`
     if len(chosen) == 0:
-        return np.zeros((0, p, 2)), np.zeros((0, p), dtype=bool), np.zeros(0, dtype=np.int64)
+        return empty
     k = np.arange(len(d))
     inside = d <= config.map_radius
-    first = np.minimum.reduceat(np.where(inside, k, len(d)), index.starts)[chosen]
-    last = np.maximum.reduceat(np.where(inside, k, -1), index.starts)[chosen]
+    first = np.minimum.reduceat(np.where(inside, k, len(d)), begins)[chosen]
+    last = np.maximum.reduceat(np.where(inside, k, -1), begins)[chosen]
     # Query arc lengths along each cropped stretch; locate them on the flat, per-element arc axis.
+    arc = index.arc[pts]
     frac = np.linspace(0.0, 1.0, p)
-    q = index.arc[first, None] + frac[None, :] * (index.arc[last] - index.arc[first])[:, None]
-    offset = index.arc.max() + 1.0  # elements one after another on one increasing key
-    key = index.arc + index.element * offset
+    q = arc[first, None] + frac[None, :] * (arc[last] - arc[first])[:, None]
+    offset = arc.max() + 1.0  # elements one after another on one increasing key
+    key = arc + np.repeat(np.arange(len(near)), counts) * offset
     seg = np.searchsorted(key, q + (chosen * offset)[:, None], side="right") - 1
     seg = np.clip(seg, first[:, None], np.maximum(last - 1, first)[:, None])
     nxt = np.minimum(seg + 1, last[:, None])
-    span = index.arc[nxt] - index.arc[seg]
-    t = np.divide(q - index.arc[seg], span, out=np.zeros_like(q), where=span > 1e-12)
+    span = arc[nxt] - arc[seg]
+    t = np.divide(q - arc[seg], span, out=np.zeros_like(q), where=span > 1e-12)
     polylines = local[seg] + (local[nxt] - local[seg]) * t[..., None]
     valid = np.ones((len(chosen), p), dtype=bool)
     valid[last == first, 1:] = False  # a single point (a stop sign) is one valid point
-    return polylines, valid, index.types[chosen]
+    return polylines, valid, index.types[near[chosen]]
