@@ -340,6 +340,9 @@ class RefineProblem:
         self._q_points = full[free, :]  # q_x = this @ c_bar - targets
         self._q_raw = 2.0 * (w_pos[:, None] * self.G_pos[:, free]).T  # [T, T] @ raw
         self._q_vel = 2.0 * w.heading * self.G_vel[:, free].T  # [T, T] @ target velocity
+        # One matmul each for the gradient and the knot signals (four small ones cost 4x the calls).
+        self._q_all = np.concatenate((self._q_points, -self._q_raw, -self._q_vel), axis=1)  # [T, 3T+3]
+        self._G_all = np.concatenate((self.G_pos, self.G_vel, self.G_acc, self.G_jerk))  # [4T, T+3]
         self.Q_scalar = np.linalg.inv(self.P_scalar)
         self.Q_scalar = 0.5 * (self.Q_scalar + self.Q_scalar.T)
         # Interleaved (x, y) per point: P_x = kron(P_scalar, I2).
@@ -561,7 +564,7 @@ class RefineProblem:
         raw_xy [B, T, 2]; points [B, T+3, 2] (`base_points`); theta [B, T+1]; vref [B, T].
         """
         target_v = vref[..., None] * np.stack((np.cos(theta[:, 1:]), np.sin(theta[:, 1:])), axis=-1)  # [B, T, 2]
-        qx = self._q_points @ points - self._q_raw @ raw_xy - self._q_vel @ target_v
+        qx = self._q_all @ np.concatenate((points, raw_xy, target_v), axis=1)
         return qx.reshape(len(qx), -1)
 
     # ----------------------------------------------------------------- reading a solution
@@ -573,12 +576,9 @@ class RefineProblem:
 
     def knot_signals(self, points: np.ndarray) -> dict[str, np.ndarray]:
         """Control points [B, T+3, 2] -> positions, velocity, accel, jerk [B, T, 2] at knots 1..T."""
-        return {
-            "positions": self.G_pos @ points,
-            "velocity": self.G_vel @ points,
-            "accel": self.G_acc @ points,
-            "jerk": self.G_jerk @ points,
-        }
+        T = self.horizon
+        out = self._G_all @ points
+        return {"positions": out[:, :T], "velocity": out[:, T : 2 * T], "accel": out[:, 2 * T : 3 * T], "jerk": out[:, 3 * T :]}
 
     def slacks(self, x: np.ndarray) -> np.ndarray:
         """[B, n] -> slacks [B, F, T] (scaled row units)."""
