@@ -460,10 +460,6 @@ class RefineProblem:
         points[:, 3:] += delta.reshape(len(points), self.horizon, 2)
         return points
 
-    def form_violations(self, vals: PlanValues, b: int, x: np.ndarray) -> np.ndarray:
-        """h . x - b for every one-sided limit form of plan b at delta x [2T] (scaled units)  -> [2FT]."""
-        return np.einsum("rm,rm->r", vals.H[b], x[self.form_cols]) - vals.b[b]
-
     def base_points(self, raw_xy: np.ndarray, x0: np.ndarray) -> np.ndarray:
         """Warm-start control points [B, T+3, 2]: fixed c_{-1..1} from x0, c_j = raw_j, c_{T+1} extrapolated."""
         T = self.horizon

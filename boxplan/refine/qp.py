@@ -349,18 +349,9 @@ class QPRefiner:
 
     def _warm_up(self, vals: PlanValues) -> None:
         """Load (or, in a fresh checkout, compile: about 10 s) the interior point's machine code now, so
-        that the first plan of a control loop does not wait for it: one solve of the set-up plan."""
-        pb = self.problem
-        active = np.ones(1, dtype=bool)
-        H, b = interior.knot_major(vals.H, vals.b, len(FAMILIES))
-        x = pb.unconstrained(vals.q)
-        interior.rows_hold(H, self._cols, b, x)
-        interior.solve_batch(
-            self._band, np.ascontiguousarray(vals.q[:, : pb.n_x]) / pb.cost_scale, H, self._cols, b,
-            pb.weights.slack, pb.weights.slack_quadratic, x, np.zeros((1, self.horizon, len(FAMILIES))), 5,
-            INTERIOR_TOLERANCES["tol_p"], INTERIOR_TOLERANCES["tol_d"], INTERIOR_TOLERANCES["tol_gap"], active,
-            np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64),
-        )
+        that the first plan of a control loop does not wait for it: the set-up plan through the batch call."""
+        rows = self._knot_rows(vals, np.zeros(1, dtype=np.int64))
+        self._interior_batch(*rows, np.ones(1, dtype=bool), np.zeros((1, self.problem.n)))
 
     def check_pattern(self, P: sp.spmatrix | None = None, A: sp.spmatrix | None = None) -> None:
         """Raise PatternMismatch unless P / A have exactly the set-up pattern (OSQP would not notice)."""
@@ -412,14 +403,27 @@ class QPRefiner:
         return (res.x.copy() if ok else None), int(res.info.iter), status
 
     def _solve_many(self, vals: PlanValues, todo: np.ndarray, last: np.ndarray, warm: np.ndarray) -> list[_Solve]:
-        """Plans `todo` of `vals`, starting from `last` [B, n] where `warm` [B]: one compiled call for the
-        interior point (each plan's seconds: the call's time shared by iterations), else one by one."""
-        if self.backend != "interior":
-            return [self._solve_one(vals, b, last[b] if warm[b] else None) for b in todo]
+        """Plans `todo` of `vals`, starting from `last` [B, n] where `warm` [B]. A plan whose unconstrained
+        optimum holds every row has it as its solution (no solver call); the interior point takes the
+        others in one compiled call (each plan's seconds: the call's time shared by iterations), OSQP and
+        piqp one by one."""
         t0 = time.perf_counter()
-        x, status, count, holds = self._interior_batch(vals, todo, last, warm)
+        pb, P = self.problem, len(todo)
+        q, Hk, bk = self._knot_rows(vals, todo)
+        x_free = pb.unconstrained(q)
+        holds = interior.rows_hold(Hk, self._cols, bk, x_free)
+        free = np.concatenate((x_free, np.zeros((P, pb.n_slack))), axis=1)
+        if self.backend != "interior":
+            checked = (time.perf_counter() - t0) / P
+            return [
+                _Solve(free[i], 0, NOT_CALLED, checked, "none") if holds[i]
+                else self._solve_one(vals, plan, last[plan] if warm[plan] else None)
+                for i, plan in enumerate(todo)
+            ]  # fmt: skip
+        start = np.where((warm[todo] & ~holds)[:, None], last[todo], free)
+        x, status, count = self._interior_batch(q, Hk, bk, ~holds, start)
         elapsed = time.perf_counter() - t0
-        share = [elapsed] if len(todo) == 1 else elapsed * (count + 1) / (count + 1).sum()
+        share = [elapsed] if P == 1 else elapsed * (count + 1) / (count + 1).sum()
         out = []
         for i, plan in enumerate(todo):
             if holds[i]:
@@ -433,37 +437,34 @@ class QPRefiner:
                 out.append(_Solve(xr, int(count[i]) + it2, int(status[i]), seconds, solver if xr is not None else "clamp"))
         return out
 
-    def _interior_batch(
-        self, vals: PlanValues, todo: np.ndarray, last: np.ndarray, warm: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The interior point on plans `todo` in one compiled call -> solutions [P, n] (offsets, then
-        slacks in the problem's order), status [P], iterations [P], and holds [P]: the unconstrained
-        optimum held every row, so it is the solution (no solve)."""
-        pb, F, T, P = self.problem, len(FAMILIES), self.horizon, len(todo)
-        every = P == len(vals.q)  # the whole batch (the first pass): views, no copies
+    def _knot_rows(self, vals: PlanValues, todo: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """q [P, n] and the one-sided rows of plans `todo`, knot-major: H [P, T, 2F, 8], b [P, T, 2F]."""
+        every = len(todo) == len(vals.q)  # the whole batch (the first pass): views, no copies
         H, b, q = (vals.H, vals.b, vals.q) if every else (vals.H[todo], vals.b[todo], vals.q[todo])
-        Hk, bk = interior.knot_major(H, b, F)
-        x_free = pb.unconstrained(q)
-        holds = interior.rows_hold(Hk, self._cols, bk, x_free)
-        x = np.where((warm[todo] & ~holds)[:, None], last[todo, : pb.n_x], x_free)
-        s = np.zeros((P, T, F))
+        Hk, bk = interior.knot_major(H, b, len(FAMILIES))
+        return q, Hk, bk
+
+    def _interior_batch(
+        self, q: np.ndarray, Hk: np.ndarray, bk: np.ndarray, active: np.ndarray, start: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The interior point on the `active` plans [P] in one compiled call, from `start` [P, n] (the
+        others keep their start) -> solutions [P, n] (offsets, then slacks in the problem's order),
+        status [P], iterations [P]."""
+        pb, F, T, P = self.problem, len(FAMILIES), self.horizon, len(q)
+        x = np.ascontiguousarray(start[:, : pb.n_x])
+        s = start[:, pb.n_x :].reshape(P, F, T).transpose(0, 2, 1).copy()
         status, count = np.zeros(P, dtype=np.int64), np.zeros(P, dtype=np.int64)
         interior.solve_batch(
             self._band, np.ascontiguousarray(q[:, : pb.n_x]) / pb.cost_scale, Hk, self._cols, bk,
             pb.weights.slack, pb.weights.slack_quadratic, x, s, self.interior_max_iter,
-            INTERIOR_TOLERANCES["tol_p"], INTERIOR_TOLERANCES["tol_d"], INTERIOR_TOLERANCES["tol_gap"], ~holds, status, count,
+            INTERIOR_TOLERANCES["tol_p"], INTERIOR_TOLERANCES["tol_d"], INTERIOR_TOLERANCES["tol_gap"], active, status, count,
         )
-        return np.concatenate((x, s.transpose(0, 2, 1).reshape(P, -1)), axis=1), status, count, holds
+        return np.concatenate((x, s.transpose(0, 2, 1).reshape(P, -1)), axis=1), status, count
 
     def _solve_one(self, vals: PlanValues, b: int, x_start: np.ndarray | None = None) -> _Solve:
-        """Plan b: the unconstrained optimum when it holds every limit; else the solver, then a cold restart."""
+        """Plan b with OSQP or piqp (the one that is not `backend` as the restart)."""
         t0 = time.perf_counter()
-        pb = self.problem
-        x_free = pb.unconstrained(vals.q[b : b + 1])[0]
-        if np.all(pb.form_violations(vals, b, x_free) <= 0.0):
-            x = np.concatenate((x_free, np.zeros(pb.n_slack)))
-            return _Solve(x, 0, NOT_CALLED, time.perf_counter() - t0, "none")
-        first = self._try_osqp if self.backend == "osqp" else self._try_piqp  # the interior point: `_solve_many`
+        first = self._try_osqp if self.backend == "osqp" else self._try_piqp
         second = self._try_osqp if self.backend == "piqp" else self._try_piqp
         x, iters, status, solver = first(vals, b, rescue=False, x_start=x_start)
         if x is None and status != OSQP_TIME_LIMIT:  # out of time: no time for a restart either
