@@ -337,11 +337,11 @@ class RefineProblem:
         )
         free = slice(3, self.n_points)
         self.P_scalar = full[free, free]  # [T, T], the same for x and y
-        self._q_points = full[free, :]  # q_x = this @ c_bar - targets
-        self._q_raw = 2.0 * (w_pos[:, None] * self.G_pos[:, free]).T  # [T, T] @ raw
-        self._q_vel = 2.0 * w.heading * self.G_vel[:, free].T  # [T, T] @ target velocity
-        # One matmul each for the gradient and the knot signals (four small ones cost 4x the calls).
-        self._q_all = np.concatenate((self._q_points, -self._q_raw, -self._q_vel), axis=1)  # [T, 3T+3]
+        # q_x = full[free] @ c_bar - q_raw @ raw - q_vel @ target velocity, as one matmul over the three
+        # stacked (`tracking_gradient`); likewise the knot signals (four small matmuls cost 4x the calls).
+        q_raw = 2.0 * (w_pos[:, None] * self.G_pos[:, free]).T  # [T, T]
+        q_vel = 2.0 * w.heading * self.G_vel[:, free].T  # [T, T]
+        self._q_all = np.concatenate((full[free, :], -q_raw, -q_vel), axis=1)  # [T, 3T+3]
         self._G_all = np.concatenate((self.G_pos, self.G_vel, self.G_acc, self.G_jerk))  # [4T, T+3]
         self.Q_scalar = np.linalg.inv(self.P_scalar)
         self.Q_scalar = 0.5 * (self.Q_scalar + self.Q_scalar.T)
