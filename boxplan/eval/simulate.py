@@ -85,7 +85,7 @@ def simulate(log: Scenario, policy: Policy, config: SimConfig = SimConfig(), par
             new_agents, new_valid = agents.step(k, ego[k + 1], config.dt)
         # Checked once after the loop: the planner refuses non-finite features by name anyway.
         scene = scene.with_tracks(validate=False, ego=ego.copy(), ego_valid=valid, agents=new_agents, agents_valid=new_valid)
-    scene = scene.with_tracks(ego=scene.ego, ego_valid=scene.ego_valid, agents=scene.agents, agents_valid=scene.agents_valid)
+    scene.validate_tracks()
     steps = np.arange(start, stop + 1)
     return Rollout(
         scenario_id=log.scenario_id,

@@ -138,7 +138,7 @@ class Scenario:
         the map, already validated, is shared. For simulators that update the tracks every step.
 
         validate=False skips the check (about 1 ms on a nuScenes log): for a simulator's inner loop,
-        which then validates its last scene once."""
+        which then calls `validate_tracks` on its last scene once."""
         allowed = {"timestamps", "ego", "ego_valid", "ego_size", "agents", "agents_valid", "agents_size",
                    "agents_type", "agent_ids"}  # fmt: skip
         unknown = sorted(set(arrays) - allowed)
@@ -150,6 +150,10 @@ class Scenario:
         if validate:
             _validate_tracks(new)
         return new
+
+    def validate_tracks(self) -> None:
+        """Raise ValueError, naming the field, unless the track arrays are well formed (as on construction)."""
+        _validate_tracks(self)
 
     @property
     def num_steps(self) -> int:

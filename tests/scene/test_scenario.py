@@ -76,3 +76,14 @@ def test_with_tracks_validates_the_new_arrays_and_shares_the_map():
         s.with_tracks(ego=ego[:, :4])
     with pytest.raises(ValueError, match="not track fields"):
         s.with_tracks(map_features=())
+
+
+def test_tracks_written_unchecked_are_caught_by_validate_tracks():
+    scenario = straight_scenario(steps=30)
+    bad = scenario.ego.copy()
+    bad[5, 0] = np.nan  # a valid step
+    unchecked = scenario.with_tracks(validate=False, ego=bad)
+    assert np.isnan(unchecked.ego[5, 0])
+    with pytest.raises(ScenarioError, match="ego"):
+        unchecked.validate_tracks()
+    scenario.validate_tracks()  # a well-formed scene passes
