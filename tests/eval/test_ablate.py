@@ -13,7 +13,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from boxplan.eval.ablation import GridError, ablate, ablate_command, build_table, grid_from_dict, load_grid
 from boxplan.eval.ablation.ablate import plan_runs
@@ -34,12 +33,7 @@ REPO = Path(__file__).resolve().parents[2]
 T_975_2DOF = 4.302652729911275  # Student t, 97.5% quantile, 2 degrees of freedom (tables: 4.303)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 # --- intervals -------------------------------------------------------------------------------------

@@ -4,12 +4,8 @@ slow these small models down."""
 from __future__ import annotations
 
 import pytest
-import torch
 
 
 @pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+def _on_one_thread(one_thread: None) -> None:  # noqa: PT004 - `one_thread` (tests/conftest.py) does the work
+    """Every model test on one torch thread."""
