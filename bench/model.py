@@ -2,7 +2,9 @@
 
     python bench/model.py [--repeats 50] [--threads 2]
 
-1. batch-1 inference: 1 ego + 64 agents x 21 steps + 128 map elements x 20 points, every element valid;
+1. batch-1 inference: 1 ego + 64 agents x 21 steps + 128 map elements x 20 points, every element valid,
+   with the fitted network (below) in float32 and with bf16 GNN matmuls (the Planner's default on CPUs
+   with AMX), timed in turns, and how far the bf16 plan is from the float32 one;
 2. training throughput: batch 64, forward and backward with all four losses;
 3. collision loss forward and backward at B = 64, T = 80, 64 agents (its screened path against the dense
    evaluation of every circle-box pair, the baseline);
@@ -27,6 +29,7 @@ from boxplan.kinematics import VehicleParams
 from boxplan.losses import LossWeights, PlanningLoss, collision_loss
 from boxplan.model import ModelConfig, PlannerNet, describe
 from boxplan.model.data import random_batch
+from boxplan.model.network import fast_bf16_matmul
 from boxplan.model.perf import keep_freed_memory
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -58,10 +61,24 @@ def full_batch(batch_size: int) -> torch.Tensor:
     return b
 
 
-def bench_inference(model: PlannerNet, repeats: int) -> tuple[float, float]:
+def bench_inference(model: PlannerNet, repeats: int) -> dict[str, tuple[float, float]]:
+    """(median, p90) ms per inference precision, the two timed in turns; and the largest plan
+    difference of bf16 from fp32, in m ("diff")."""
     batch = full_batch(1)
+    times: dict[str, list[float]] = {"fp32": [], "bf16": []}
+    plans = {}
     with torch.inference_mode():
-        return ms(timed(lambda: model(batch), repeats))
+        for precision in times:
+            plans[precision] = model.set_inference_precision(precision)(batch)
+            timed(lambda: model(batch), 0, warmup=3)
+        for _ in range(repeats):  # in turns, so both see the same machine
+            for precision, out in times.items():
+                model.set_inference_precision(precision)
+                out.extend(timed(lambda: model(batch), 1, warmup=0))
+    model.set_inference_precision("fp32")
+    result = {precision: ms(v) for precision, v in times.items()}
+    result["diff"] = (float((plans["bf16"] - plans["fp32"]).abs().max()), 0.0)
+    return result
 
 
 def bench_training(model: PlannerNet, repeats: int) -> float:
@@ -101,13 +118,11 @@ def bench_collision(repeats: int) -> dict[str, tuple[float, float]]:
     return out
 
 
-def bench_plan_cycle(checkpoint: str | None, repeats: int) -> tuple[dict[str, float], str]:
+def bench_plan_cycle(planner, logs: list, repeats: int) -> tuple[dict[str, float], str]:  # noqa: ANN001
     from boxplan.scene.readers import read_scenarios
 
-    logs, name = bench_logs()
-    planner, path = planner_for(checkpoint, logs, "scenarionet" if SHARED.exists() else "highway")
     scenario = read_scenarios(SHARED / "nuscenes_0")[0] if SHARED.exists() else logs[0]
-    where = f"{scenario.scenario_id} ({scenario.num_agents} agents), network {path}"
+    where = f"{scenario.scenario_id} ({scenario.num_agents} agents), network precision {planner.model.inference_precision}"
     times = np.arange(2.0, min(scenario.timestamps[-1] - scenario.timestamps[0] - 8.0, 12.0), 0.1) + scenario.timestamps[0]
     stages: dict[str, list[float]] = {"features": [], "network": [], "refine": [], "control": [], "total": []}
     statuses: dict[str, int] = {}
@@ -130,17 +145,23 @@ def main() -> int:
     torch.set_num_threads(args.threads)
     keep_freed_memory()
     torch.manual_seed(0)
-    model = PlannerNet(ModelConfig()).eval()
+    logs, name = bench_logs()
+    planner, path = planner_for(args.checkpoint, logs, "scenarionet" if SHARED.exists() else "highway")
+    model = planner.model
     print(describe(model))
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, CPU")
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, CPU; network {path}")
     inf = bench_inference(model, args.repeats)
-    print(f"{'batch-1 inference':<44}{inf[0]:8.2f} ms median, p90 {inf[1]:.2f} ms   (target <= 5 ms)")
+    print(f"{'batch-1 inference, fp32':<44}{inf['fp32'][0]:8.2f} ms median, p90 {inf['fp32'][1]:.2f} ms")
+    bf16 = "bf16 GNN matmuls" + (" (AMX)" if fast_bf16_matmul() else " (no AMX here: emulated)")
+    print(f"{'batch-1 inference, ' + bf16:<44}{inf['bf16'][0]:8.2f} ms median, p90 {inf['bf16'][1]:.2f} ms   "
+          f"(target <= 5 ms; plan within {inf['diff'][0] * 100:.1f} cm of fp32)")
     throughput = bench_training(PlannerNet(ModelConfig()).train(), args.repeats)
     print(f"{'training, batch 64, all losses':<44}{throughput:8.0f} samples/s")
     col = bench_collision(args.repeats)
     print(f"{'collision loss fwd+bwd B64 T80 N64':<44}{col['auto'][0]:8.2f} ms median, p90 {col['auto'][1]:.2f} ms   (target <= 20 ms)")
     print(f"{'  baseline: dense, every pair':<44}{col['dense'][0]:8.2f} ms median   ({col['dense'][0] / col['auto'][0]:.1f}x slower)")
-    cycle, where = bench_plan_cycle(args.checkpoint, args.repeats)
+    planner.model.set_inference_precision("auto")  # the Planner's default
+    cycle, where = bench_plan_cycle(planner, logs, args.repeats)
     print(f"plan cycle on {where}")
     for key in ("features", "network", "refine", "control"):
         print(f"  {key:<42}{cycle[key]:8.2f} ms median")

@@ -63,8 +63,9 @@ class Planner:
         refiner: QPRefiner | None = None,
         params: VehicleParams = VehicleParams(),
         dt: float = 0.1,
+        precision: str = "auto",
     ):
-        self.model = model.eval()
+        self.model = model.eval().set_inference_precision(precision)
         self.features = features
         self.refiner = refiner
         self.params = params
@@ -74,13 +75,17 @@ class Planner:
 
     @staticmethod
     def from_checkpoint(
-        path: str | Path, refiner: QPRefiner | None = None, params: VehicleParams = VehicleParams()
+        path: str | Path,
+        refiner: QPRefiner | None = None,
+        params: VehicleParams = VehicleParams(),
+        precision: str = "auto",
     ) -> Planner:
         """Rebuild the trained network and its feature config from a checkpoint (weights_only load)."""
         model, config = load_checkpoint(path)
         if "features" not in config:
             raise ValueError(f"{path}: checkpoint has no 'features' config (train it with `boxplan train`)")
-        return Planner(model, FeatureConfig.from_dict(config["features"], f"{path} features"), refiner, params)
+        features = FeatureConfig.from_dict(config["features"], f"{path} features")
+        return Planner(model, features, refiner, params, precision=precision)
 
     def sample(self, observation: Observation) -> PlanningSample:
         """The PlanningSample of an observation (a sample already, or a Scenario and a time)."""

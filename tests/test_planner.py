@@ -29,12 +29,15 @@ def checkpoint(tmp_path_factory):
 def test_checkpoint_planner_matches_the_network(checkpoint):
     path, model = checkpoint
     scenario = straight_scenario(steps=150)
-    planner = Planner.from_checkpoint(path)
+    planner = Planner.from_checkpoint(path, precision="fp32")
     plan = planner.plan((scenario, 3.0))
     sample = build_sample(scenario, 30)
     with torch.no_grad():
         expected = model.eval()(collate([sample])).double().numpy()[0]
     np.testing.assert_allclose(plan.raw, expected, atol=1e-6)
+    # bf16 matmuls in the GNN (the default on CPUs with AMX) move the plan by far less than a metre.
+    fast = Planner.from_checkpoint(path, precision="bf16").plan((scenario, 3.0))
+    np.testing.assert_allclose(fast.raw, expected, atol=0.02 * np.abs(expected).max() + 1e-3)
     assert plan.status == RAW and plan.refined is None
     np.testing.assert_array_equal(plan.trajectory, plan.raw)
     assert plan.controls.shape == (2,) and np.all(np.isfinite(plan.controls))

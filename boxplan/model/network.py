@@ -9,17 +9,19 @@ map element (P points). Data flow, with E = 1 + N + M elements and L = max(H, P)
    padded points or elements leaves the output bit-for-bit unchanged (same shapes, same reduction
    order), and invalid entries are replaced with `where` (never multiplied by zero), so NaN or huge
    garbage there cannot leak.
-2. per-kind point encoder: fixed input scales (see config.py), Linear -> ReLU to `hidden`
-   ([B, K, L, F] -> [B, K, L, D]); one encoder per kind because feature sizes differ.
-3. all kinds as one padded tensor [B, E, L, .] plus a sinusoidal embedding of each point's index.
+2. per-kind point encoder: fixed input scales (see config.py), Linear -> ReLU to `hidden`. The kinds
+   have different feature sizes; `block_inputs` puts each kind's inputs in its own columns of one
+   [B, E, L, sum F] tensor (zeros elsewhere), so all three encoders are one matmul with their weights
+   side by side, and every later tensor is joined already: [B, E, L, D].
+3. a sinusoidal embedding of each point's index, added to the first layer's input.
 4. local GNN, `gnn_layers` layers over each element's points (VectorNet's polyline subgraph; Urban
    Driver's local subgraph is the same with a max readout). Each layer: node MLP (Linear -> LayerNorm
    -> ReLU) to D/2; aggregate over the element's valid points with the readout; the next layer's input
    is the node feature concatenated with its element's aggregate (D/2 + D/2 = D), projected by the
    next node MLP. That projection is computed as W_node h_i + (W_agg a + b), the same linear map on the
    concatenation, so the aggregate half costs one matmul per element, not per point; likewise the
-   first layer runs per kind before the kinds are joined (at width D/2), and the positional embedding
-   passes through it once per point index. The last layer's aggregate is the element readout, lifted
+   positional embedding passes through the first layer once per point index. Without a gradient to
+   record, each layer's tail (add, LayerNorm, ReLU, pool) is one compiled pass (fused.py). The last layer's aggregate is the element readout, lifted
    to a D-d descriptor by a linear map: [B, E, D].
 5. attention: the ego descriptor is the query; all valid element descriptors are values, and keys
    after adding a type embedding (ego / agent type / map type); multi-head; context = LayerNorm(query
@@ -32,7 +34,9 @@ map element (P points). Data flow, with E = 1 + N + M elements and L = max(H, P)
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Iterator
 
 import torch
 import torch.nn.functional as F
@@ -46,6 +50,7 @@ from boxplan.model.config import (
     PIXEL_SCALE,
     ModelConfig,
 )
+from boxplan.model.fused import fused_available, norm_relu_pool
 from boxplan.scene.batch import EGO_FEATURES, MAP_FEATURES, Batch
 from boxplan.scene.scenario import NUM_AGENT_TYPES, NUM_MAP_TYPES
 
@@ -71,17 +76,43 @@ class PointEncoder(nn.Module):
         width = in_features - 1 + one_hot_classes if one_hot_classes else in_features
         self.linear = nn.Linear(width, hidden)
 
-    def forward(self, x: Tensor) -> Tensor:
-        """[..., F] -> [..., D]."""
+    def features(self, x: Tensor) -> Tensor:
+        """[..., F] -> the linear layer's input [..., F'] (scaled; the class one-hot where configured)."""
         x = x * self.inv_scale
         if self.one_hot_classes:
             cls = x[..., 0].round().long().clamp(0, self.one_hot_classes - 1)
             x = torch.cat([F.one_hot(cls, self.one_hot_classes).to(x.dtype), x[..., 1:]], dim=-1)
-        # The bias as a weight on a constant-1 feature: a bias-free matmul writes its output once, where
-        # addmm first fills the D-wide output with the broadcast bias.
+        return x
+
+    def weight_with_bias(self) -> Tensor:
+        """[D, F' + 1]: the bias as the weight of a constant-1 input feature."""
+        return torch.cat([self.linear.weight, self.linear.bias.unsqueeze(1)], dim=1)
+
+    def forward(self, x: Tensor) -> Tensor:
+        """[..., F] -> [..., D]."""
+        x = self.features(x)
         ones = torch.ones(x.shape[:-1] + (1,), dtype=x.dtype, device=x.device)
-        weight = torch.cat([self.linear.weight, self.linear.bias.unsqueeze(1)], dim=1)
-        return F.relu(F.linear(torch.cat([x, ones], dim=-1), weight), inplace=True)
+        return F.relu(F.linear(torch.cat([x, ones], dim=-1), self.weight_with_bias()), inplace=True)
+
+
+def block_inputs(parts: list[Tensor], length: int) -> Tensor:
+    """All element kinds' encoder inputs as one tensor, each kind in its own columns.
+
+    parts: per kind [B, K, Lk, Fk] -> [B, E, L, sum(Fk + 1)] with E = sum K: kind k's rows hold its
+    features and a constant 1 (for its bias) in its own column block, exact zeros elsewhere and at
+    points past Lk. One linear map with the kinds' weights side by side is then each kind's own
+    encoder (the zeros add exactly nothing), in one matmul and without joining D-wide tensors.
+    """
+    rows = sum(p.shape[1] for p in parts)
+    width = sum(p.shape[-1] + 1 for p in parts)
+    x = parts[0].new_zeros(parts[0].shape[0], rows, length, width)
+    row = col = 0
+    for p in parts:
+        k, points, f = p.shape[1:]
+        x[:, row : row + k, :points, col : col + f] = p
+        x[:, row : row + k, :points, col + f] = 1.0
+        row, col = row + k, col + f + 1
+    return x
 
 
 class GNNLayer(nn.Module):
@@ -101,13 +132,22 @@ class GNNLayer(nn.Module):
         """x [B, E, L, Fin], agg [B, E, W] or None, mask [B, E, L] -> nodes [B, E, L, W], agg [B, E, W]."""
         z = F.linear(x, self.node.weight)  # no bias: it rides on the per-element term
         if self.aggregate is not None and agg is not None:
-            z = z.add_(F.linear(agg, self.aggregate.weight, self.node.bias).unsqueeze(-2))
-        else:
-            z = z.add_(self.node.bias)
-        return self.finish(z, mask, readout)
+            return self.finish(z, mask, readout, element_term=F.linear(agg, self.aggregate.weight, self.node.bias))
+        return self.finish(z, mask, readout, element_term=self.node.bias.expand(z.shape[0], z.shape[1], -1))
 
-    def finish(self, z: Tensor, mask: Tensor, readout: str) -> tuple[Tensor, Tensor]:
-        """The layer after its linear map z [B, E, L, W] (bias included): normalise, ReLU, pool."""
+    def finish(
+        self, z: Tensor, mask: Tensor, readout: str, element_term: Tensor | None = None, point_term: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """The layer after its linear map: z [B, E, L, W] plus element_term [B, E, W] and point_term
+        [L, W] (the bias rides on one of them), then LayerNorm, ReLU, pool. Without a gradient to record
+        this is one compiled pass (boxplan.model.fused); nodes at invalid points are then 0 instead of
+        ReLU(beta), which no valid output sees."""
+        if fused_available(z):
+            return norm_relu_pool(z, mask, self.norm, readout, element_term, point_term)
+        if element_term is not None:
+            z = z.add_(element_term.unsqueeze(-2))
+        if point_term is not None:
+            z = z.add_(point_term)
         h = F.relu(self.norm(z), inplace=True)
         return h, pool_points(h, mask, readout)
 
@@ -212,6 +252,30 @@ class PlannerNet(nn.Module):
         nn.init.zeros_(self.head[-1].weight)
         nn.init.zeros_(self.head[-1].bias)
         self.register_buffer("output_scale", torch.tensor(OUTPUT_SCALE), persistent=False)
+        self.inference_precision = "fp32"
+
+    def set_inference_precision(self, precision: str) -> PlannerNet:
+        """Precision of the local GNN's matmuls when no gradient is recorded: "fp32" (the default),
+        "bf16", or "auto" (bf16 where the CPU has AMX, else fp32).
+
+        With "bf16", oneDNN rounds the matmul inputs of the three GNN layers to bfloat16 and
+        accumulates in float32 (on CPUs with AMX about 3 times faster than float32). Everything else
+        stays float32: the input encoder (so positions keep their resolution), LayerNorms, pooling,
+        attention and head (so the plan is not rounded). Training, and any forward that records
+        gradients, always computes in float32. The README gives the effect on plans (a few cm).
+        """
+        if precision == "auto":
+            precision = "bf16" if fast_bf16_matmul() else "fp32"
+        if precision not in ("fp32", "bf16"):
+            raise ValueError(f"inference precision must be 'fp32', 'bf16' or 'auto', got {precision!r}")
+        self.inference_precision = precision
+        return self
+
+    def gnn_matmul_precision(self) -> contextlib.AbstractContextManager:
+        """The context the GNN's matmuls run in (see set_inference_precision)."""
+        if self.inference_precision == "bf16" and not torch.is_grad_enabled():
+            return bf16_matmuls()
+        return contextlib.nullcontext()
 
     def check_batch(self, batch: Batch) -> None:
         """Raise ValueError naming the field when `batch` does not fit this network."""
@@ -243,31 +307,28 @@ class PlannerNet(nn.Module):
         agents, agents_mask, agents_type = _compact(batch.agents, batch.agents_mask, batch.agents_type)
         map_pts, map_mask, map_type = _compact(batch.map_points, batch.map_mask, batch.map_type)
         length = max(ego.shape[2], agents.shape[2], map_pts.shape[2])
-        # The first GNN layer's matmul runs per kind, so the kinds are joined at width D/2, and the
-        # positional embedding (and the bias) goes through it once per point index:
-        # node(x + pe) = W x + (W pe + b).
+        encoders = (self.ego_encoder, self.agent_encoder, self.map_encoder)
+        x = block_inputs([enc.features(p) for enc, p in zip(encoders, (ego, agents, map_pts))], length)
+        weight = torch.cat([enc.weight_with_bias() for enc in encoders], dim=1)
         first = self.gnn[0]
-        z = torch.cat(
-            [
-                _pad_points(F.linear(self.ego_encoder(ego), first.node.weight), length),
-                _pad_points(F.linear(self.agent_encoder(agents), first.node.weight), length),
-                _pad_points(F.linear(self.map_encoder(map_pts), first.node.weight), length),
-            ],
-            dim=1,
-        )
+        encoded = F.relu(F.linear(x, weight), inplace=True)
         mask = torch.cat(
             [_pad_points(ego_mask, length), _pad_points(agents_mask, length), _pad_points(map_mask, length)],
             dim=1,
         )
-        pe = sinusoidal_embedding(length, self.config.hidden, z.device, z.dtype)
-        h, agg = first.finish(z.add_(F.linear(pe, first.node.weight, first.node.bias)), mask, self.config.readout)
-        for layer in self.gnn[1:]:
-            h, agg = layer(h, agg, mask, self.config.readout)
+        # The positional embedding (and the bias) goes through the first layer's linear map once per
+        # point index: node(x + pe) = W x + (W pe + b).
+        pe = sinusoidal_embedding(length, self.config.hidden, x.device, x.dtype)
+        pe = F.linear(pe, first.node.weight, first.node.bias)
+        with self.gnn_matmul_precision():
+            h, agg = first.finish(F.linear(encoded, first.node.weight), mask, self.config.readout, point_term=pe)
+            for layer in self.gnn[1:]:
+                h, agg = layer(h, agg, mask, self.config.readout)
         valid = mask.any(dim=-1)
         valid[:, 0] = True  # the ego is the query: always a valid key, so no row is fully masked
-        zero = torch.zeros((), dtype=z.dtype, device=z.device)
+        zero = torch.zeros((), dtype=x.dtype, device=x.device)
         desc = torch.where(valid.unsqueeze(-1), self.descriptor(agg), zero)
-        ego_type = torch.zeros(z.shape[0], 1, dtype=torch.long, device=z.device)
+        ego_type = torch.zeros(x.shape[0], 1, dtype=torch.long, device=x.device)
         types = torch.cat([ego_type, agents_type + AGENT_TYPE_OFFSET, map_type + MAP_TYPE_OFFSET], dim=1)
         types = torch.where(valid, types, torch.zeros((), dtype=types.dtype, device=types.device))
         return desc, types, valid
@@ -286,6 +347,23 @@ class PlannerNet(nn.Module):
             qh, kh, vh, attn_mask=valid[:, None, None, :], dropout_p=self.config.dropout if self.training else 0.0
         )
         return self.context_norm(q + self.attn_out(out.reshape(b, c)))
+
+
+def fast_bf16_matmul() -> bool:
+    """True when this CPU multiplies bfloat16 matrices in hardware (AMX tiles) through oneDNN."""
+    init_amx = getattr(torch._C._cpu, "_init_amx", None)  # asks the kernel for the AMX state; False without it
+    return torch.backends.mkldnn.is_available() and init_amx is not None and bool(init_amx())
+
+
+@contextlib.contextmanager
+def bf16_matmuls() -> Iterator[None]:
+    """float32 matmuls computed by oneDNN from bfloat16-rounded inputs, float32 accumulation."""
+    before = torch.backends.mkldnn.matmul.fp32_precision
+    torch.backends.mkldnn.matmul.fp32_precision = "bf16"
+    try:
+        yield
+    finally:
+        torch.backends.mkldnn.matmul.fp32_precision = before
 
 
 def count_parameters(model: nn.Module) -> int:

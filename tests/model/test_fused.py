@@ -1,0 +1,92 @@
+"""The compiled GNN-layer tail (boxplan.model.fused) against the torch ops it stands in for, and the
+network's inference paths (fused tail, bf16 matmuls) against its gradient-recording one."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from boxplan.model import PlannerNet, random_batch
+from boxplan.model.fused import fused_available, norm_relu_pool
+from boxplan.model.network import fast_bf16_matmul, pool_points
+from tests.model.helpers import tiny_config
+
+
+def _torch_tail(z, mask, norm, readout, elem, point):
+    x = z + elem.unsqueeze(-2) + point
+    h = torch.relu(norm(x))
+    return h, pool_points(h, mask, readout)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    b=st.integers(1, 3),
+    e=st.integers(1, 6),
+    length=st.integers(1, 9),
+    width=st.sampled_from([4, 16, 33]),
+    readout=st.sampled_from(["sum", "max", "mean"]),
+    seed=st.integers(0, 2**16),
+)
+def test_fused_tail_matches_torch_at_valid_points(b, e, length, width, readout, seed):
+    gen = torch.Generator().manual_seed(seed)
+    z = torch.randn(b, e, length, width, generator=gen) * 3
+    mask = torch.rand(b, e, length, generator=gen) < 0.7
+    mask[0, 0] = False  # an element without valid points pools to 0
+    elem = torch.randn(b, e, width, generator=gen)
+    point = torch.randn(length, width, generator=gen)
+    norm = torch.nn.LayerNorm(width)
+    with torch.no_grad():
+        norm.weight.copy_(torch.rand(width, generator=gen) + 0.5)
+        norm.bias.copy_(torch.randn(width, generator=gen) * 0.3)
+        want_h, want_agg = _torch_tail(z, mask, norm, readout, elem, point)
+        assert fused_available(z)
+        h, agg = norm_relu_pool(z.clone(), mask, norm, readout, elem, point)
+    valid = mask.unsqueeze(-1).expand_as(h)
+    torch.testing.assert_close(h[valid], want_h[valid], rtol=1e-5, atol=1e-5)
+    assert torch.equal(h[~valid], torch.zeros_like(h[~valid]))
+    torch.testing.assert_close(agg, want_agg, rtol=1e-5, atol=1e-4)
+    assert torch.equal(agg[0, 0], torch.zeros(width))
+
+
+def test_fused_tail_needs_no_grad_float32_cpu():
+    z = torch.zeros(1, 1, 1, 4)
+    assert not fused_available(z)  # grad mode on: the torch path, which autograd can follow
+    with torch.no_grad():
+        assert fused_available(z)
+        assert not fused_available(z.double())
+
+
+@pytest.mark.parametrize("readout", ["sum", "max", "mean"])
+def test_inference_forward_matches_the_training_path(readout):
+    torch.manual_seed(0)
+    net = PlannerNet(tiny_config(readout=readout)).eval()
+    torch.nn.init.normal_(net.head[-1].weight, std=0.1)
+    batch = random_batch(batch_size=3, agents=5, map_elements=6, history=9, points=7, horizon=20, seed=3)
+    recorded = net(batch)  # grad mode: torch ops throughout
+    with torch.inference_mode():
+        fused = net(batch)
+    torch.testing.assert_close(fused, recorded.detach(), rtol=1e-5, atol=1e-5)
+
+
+def test_bf16_precision_applies_to_inference_only():
+    torch.manual_seed(0)
+    net = PlannerNet(tiny_config()).eval()
+    torch.nn.init.normal_(net.head[-1].weight, std=0.1)
+    batch = random_batch(batch_size=2, agents=5, map_elements=6, history=9, points=7, horizon=20, seed=4)
+    fp32 = net(batch).detach()
+    net.set_inference_precision("bf16")
+    assert torch.equal(net(batch).detach(), fp32)  # gradients recorded: always float32
+    with torch.inference_mode():
+        bf16 = net(batch)
+    # bfloat16 keeps 8 significant bits: the GNN's relative error is a few 1e-3; plans here are a few m.
+    torch.testing.assert_close(bf16, fp32, rtol=0.0, atol=0.05 * float(fp32.abs().max()) + 1e-3)
+    assert torch.backends.mkldnn.matmul.fp32_precision != "bf16"  # the setting is restored
+
+
+def test_inference_precision_names():
+    net = PlannerNet(tiny_config())
+    assert net.set_inference_precision("auto").inference_precision == ("bf16" if fast_bf16_matmul() else "fp32")
+    with pytest.raises(ValueError, match="'fp32', 'bf16' or 'auto'"):
+        net.set_inference_precision("fp16")
