@@ -40,7 +40,9 @@ class Plan:
 
     raw: [T, 3] the network's plan. refined: the refiner's output for this plan (None without a refiner).
     trajectory: [T, 3] what the controls track (the refined poses; the raw plan without a refiner).
-    controls: [2] (acceleration m/s^2, steering rate rad/s) for the next step, at the rear axle.
+    controls: [2] (acceleration m/s^2, steering rate rad/s) for the next step, at the rear axle; None
+    when the caller tracks the trajectory itself (`plan(..., controls=False)`, as the simulator does
+    from its exact vehicle state).
     status: the refiner's status name, or "raw". timings: seconds per stage (features, network,
     refine, control, total).
     """
@@ -48,7 +50,7 @@ class Plan:
     raw: np.ndarray
     refined: RefinedTrajectory | None
     trajectory: np.ndarray
-    controls: np.ndarray
+    controls: np.ndarray | None
     status: str
     timings: dict[str, float] = field(default_factory=dict)
 
@@ -108,11 +110,12 @@ class Planner:
             self._map_index = (features, MapIndex.build(scenario, self.features.sample.map_types))
         return self._map_index[1]
 
-    def plan(self, observation: Observation) -> Plan:
-        return self.plan_batch([observation])[0]
+    def plan(self, observation: Observation, controls: bool = True) -> Plan:
+        return self.plan_batch([observation], controls)[0]
 
-    def plan_batch(self, observations: Sequence[Observation]) -> list[Plan]:
-        """Plan for several observations at once (one network call, one refiner call)."""
+    def plan_batch(self, observations: Sequence[Observation], controls: bool = True) -> list[Plan]:
+        """Plan for several observations at once (one network call, one refiner call); `controls`
+        False skips the tracker (Plan.controls None, the control timing 0)."""
         if not observations:
             return []
         start = time.perf_counter()
@@ -136,8 +139,8 @@ class Planner:
                 one = refined.item(i)
                 trajectory = np.column_stack([one.positions[0], one.yaw[0]])
                 status = one.status[0].value if hasattr(one.status[0], "value") else str(one.status[0])
-            controls = self.controls(trajectory, batch.ego_state[i].double().numpy())
-            plans.append(Plan(raw[i], one, trajectory, controls, status))
+            command = self.controls(trajectory, batch.ego_state[i].double().numpy()) if controls else None
+            plans.append(Plan(raw[i], one, trajectory, command, status))
         t_control = time.perf_counter()
         n = len(plans)
         timings = {

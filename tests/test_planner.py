@@ -52,6 +52,16 @@ def test_sample_and_scenario_time_give_the_same_plan(checkpoint):
     np.testing.assert_array_equal(a.raw, b.raw)
 
 
+def test_plan_without_controls_is_the_same_plan(checkpoint):
+    planner = Planner.from_checkpoint(checkpoint[0], refiner=QPRefiner())
+    scenario = straight_scenario(steps=150)
+    full = planner.plan((scenario, 2.5))
+    bare = planner.plan((scenario, 2.5), controls=False)
+    assert bare.controls is None and full.controls is not None
+    np.testing.assert_array_equal(bare.trajectory, full.trajectory)
+    assert bare.status == full.status
+
+
 def test_plan_batch_matches_single_plans(checkpoint):
     planner = Planner.from_checkpoint(checkpoint[0], refiner=QPRefiner())
     scenario = straight_scenario(steps=150)

@@ -41,7 +41,9 @@ class PlannerPolicy:
         self.name = name or ("planner" if planner.refiner is not None else "planner-raw")
 
     def plan(self, scene: Scenario, step: int) -> PolicyOutput:
-        p = self.planner.plan((scene, float(scene.timestamps[step])))
+        # The simulator tracks the plan from its own exact vehicle state: the planner's controls,
+        # from the state it estimates off the history, would be thrown away.
+        p = self.planner.plan((scene, float(scene.timestamps[step])), controls=False)
         return PolicyOutput(p.trajectory, p.raw, p.status, p.timings.get("total", 0.0))
 
 
