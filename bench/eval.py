@@ -30,6 +30,7 @@ import torch  # noqa: E402
 
 from boxplan.eval.metrics import MetricMap, evaluate_closed_loop, open_loop_metrics  # noqa: E402
 from boxplan.eval.metrics.loop import evaluate_loop, open_loop_loop  # noqa: E402
+from boxplan.model.perf import keep_freed_memory  # noqa: E402
 from boxplan.scene.scenario import AgentType  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -185,6 +186,7 @@ def main() -> int:
     parser.add_argument("--checkpoint", default=None, help="trained checkpoint for the closed loops (default: fit one)")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    keep_freed_memory()  # as `boxplan simulate` does
     ratio = bench_metrics(args.trajectories, args.steps, args.loop_sample)
     logs, name = bench_logs()
     planner, path = planner_for(args.checkpoint, logs, "scenarionet" if SHARED.exists() else "highway")

@@ -80,7 +80,9 @@ def train_command(args: argparse.Namespace) -> int:
 def simulate_command(args: argparse.Namespace) -> int:
     from boxplan.eval.runner import PolicySpec, run_simulations
     from boxplan.eval.simulate import SimConfig
+    from boxplan.model.perf import keep_freed_memory
 
+    keep_freed_memory()  # a process of thousands of network calls: reuse freed blocks (model/perf.py)
     spec = PolicySpec(args.planner, refine=not args.no_refine)
     if spec.is_planner and not Path(args.planner).exists():
         raise FileNotFoundError(f"--planner {args.planner}: no such checkpoint (or use expert, constant-velocity, idm)")
