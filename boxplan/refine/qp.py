@@ -564,7 +564,7 @@ class QPRefiner:
             if sqp_pass > 0:
                 # The warm-start points depend on (raw, x0) only: every pass shares them, so the
                 # solutions of all passes are read with the same `vals.points`.
-                theta, vref, coupling = self._relinearise(last, vals, theta, vref, last_ok)
+                theta, vref, coupling = relinearised  # around `last`, from the merit of the pass before
                 vals = self.problem.values(raw[..., :2], x0, theta, vref, soft=self.soft, coupling=coupling, base=base)
             prev_ok = last_ok.copy() if sqp_pass > 0 else np.zeros(B, dtype=bool)
             last_ok[:] = False
@@ -581,7 +581,10 @@ class QPRefiner:
                 elif sqp_pass == 0:
                     status[b] = r.status
             # One pass is one QP, taken as it is; with more, each plan keeps its best pass.
-            merit = np.where(last_ok, self._self_violation(last, vals, x0, theta, vref, last_ok) if self.sqp_passes > 1 else 0.0, np.inf)
+            merit = np.zeros(B)
+            if self.sqp_passes > 1:
+                merit, relinearised = self._self_violation(last, vals, x0, theta, vref, last_ok)
+            merit = np.where(last_ok, merit, np.inf)
             take = last_ok & (merit <= best)
             if sqp_pass > 0:  # re-linearising again will not help a plan whose last pass gained little
                 done |= ~take | (merit > STALL * best)
@@ -600,22 +603,24 @@ class QPRefiner:
 
     def _self_violation(
         self, x: np.ndarray, vals: PlanValues, x0: np.ndarray, theta: np.ndarray, vref: np.ndarray, ok: np.ndarray
-    ) -> np.ndarray:
+    ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """[B] largest limit excess of solutions x [B, n], linearised at their own heading and speed,
-        as a multiple of SELF_TOLERANCE (<= 1: within it)."""
+        as a multiple of SELF_TOLERANCE (<= 1: within it); and that linearisation (`_relinearise`),
+        which the next SQP pass uses."""
         pb = self.problem
-        own_theta, own_speed, _ = self._relinearise(x, vals, theta, vref, ok)  # coupling terms: n . v = 0 here
         sig = pb.knot_signals(pb.control_points(x, vals.points))
+        relinearised = self._relinearise(sig, theta, vref, ok)
+        own_theta, own_speed, _ = relinearised  # coupling terms: n . v = 0 here
         excess = pb.model_violations(sig["velocity"], sig["accel"], x0, own_theta, pb.limits.bounds(own_speed))
-        return (excess / SELF_TOLERANCE[None, :, None]).max(axis=(1, 2))
+        return (excess / SELF_TOLERANCE[None, :, None]).max(axis=(1, 2)), relinearised
 
     def _relinearise(
-        self, x: np.ndarray, vals: PlanValues, theta: np.ndarray, vref: np.ndarray, ok: np.ndarray
+        self, sig: dict[str, np.ndarray], theta: np.ndarray, vref: np.ndarray, ok: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Headings, speeds and coupling (`RefineProblem.coupling`) of solutions x [B, n] where they
-        move (and ok [B]); the old headings and speeds, and no coupling, elsewhere."""
+        """Headings, speeds and coupling (`RefineProblem.coupling`) of solutions with knot signals `sig`
+        (`RefineProblem.knot_signals`) where they move (and ok [B]); the old headings and speeds, and
+        no coupling, elsewhere."""
         pb = self.problem
-        sig = pb.knot_signals(pb.control_points(x, vals.points))
         v = sig["velocity"]
         speed = np.hypot(v[..., 0], v[..., 1])
         moving = (speed > 0.5) & ok[:, None]
