@@ -21,8 +21,9 @@ map element (P points). Data flow, with E = 1 + N + M elements and L = max(H, P)
    next node MLP. That projection is computed as W_node h_i + (W_agg a + b), the same linear map on the
    concatenation, so the aggregate half costs one matmul per element, not per point; likewise the
    positional embedding passes through the first layer once per point index. Without a gradient to
-   record, each layer's tail (add, LayerNorm, ReLU, pool) is one compiled pass (fused.py). The last layer's aggregate is the element readout, lifted
-   to a D-d descriptor by a linear map: [B, E, D].
+   record, each layer's tail (add, LayerNorm, ReLU, pool) is one compiled pass (fused.py), and the
+   layers' matmuls may run from bfloat16-rounded inputs (`set_inference_precision`). The last layer's
+   aggregate is the element readout, lifted to a D-d descriptor by a linear map: [B, E, D].
 5. attention: the ego descriptor is the query; all valid element descriptors are values, and keys
    after adding a type embedding (ego / agent type / map type); multi-head; context = LayerNorm(query
    projection + attention output), [B, C].
@@ -262,7 +263,8 @@ class PlannerNet(nn.Module):
         accumulates in float32 (on CPUs with AMX about 3 times faster than float32). Everything else
         stays float32: the input encoder (so positions keep their resolution), LayerNorms, pooling,
         attention and head (so the plan is not rounded). Training, and any forward that records
-        gradients, always computes in float32. The README gives the effect on plans (a few cm).
+        gradients, always computes in float32. On the fitted benchmark network plans moved by at most
+        2.2 mm (README).
         """
         if precision == "auto":
             precision = "bf16" if fast_bf16_matmul() else "fp32"

@@ -558,6 +558,7 @@ class QPRefiner:
         vals = self.problem.values(raw[..., :2], x0, theta, vref, soft=self.soft, base=base)
         bounds_out = Bounds(vals.bounds.lo.copy(), vals.bounds.hi.copy(), vals.bounds.beta.copy())
         done = np.zeros(B, dtype=bool)  # settled (holds its own limits) or stalled (a pass did not help)
+        relinearised = (theta, vref, coupling)  # each later pass: around the last solution (its merit's)
         for sqp_pass in range(self.sqp_passes):
             if sqp_pass > 0 and np.all(done):
                 break
