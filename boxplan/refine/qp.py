@@ -4,7 +4,7 @@ The QP (variables, limits, cost) is `problem.RefineProblem`; its readable twin i
 `reference.CvxpyRefineQP`. Three solvers take it, all set up once per horizon (P is the same for every
 plan; the limit rows, q and the bounds change):
 - backend="interior" (the default, the hot path): `interior.solve_one`, a banded primal-dual interior
-  point compiled with numba, on the one-sided forms (H, b). 7 iterations median on the harsh
+  point compiled with numba, on the one-sided forms (H, b). 6 iterations median on the harsh
   benchmark set, about 1 ms at T = 80 (`bench/refine.py`).
 - backend="osqp" (the issue's design, kept as a back end): OSQP 1.x with a fixed CSC pattern; every
   call writes new values through the precomputed index map (`update(q, l, u, Ax)`), resets rho when the
@@ -254,7 +254,7 @@ class QPRefiner:
     params, limits: the vehicle and its limits; horizon: T steps of dt seconds; weights: the cost;
     sqp_passes: 1 linearises the limits around the reference (`reference`: the heading and speed of
     the cost's unconstrained optimum, a smoothed raw plan), 2 and 3 re-linearise around the previous
-    solution (heading, speed and the heading's turn with the velocity) and solve again (OSQP warm-started
+    solution (heading, speed and the heading's turn with the velocity) and solve again (the solver starting
     from the previous solution); each plan keeps its best pass, and is SOLVED only when that pass holds
     its limits linearised around its own heading (SELF_TOLERANCE; with 1 pass, SOLVED speaks of the one
     QP's linearisation). On 200 plans of a demo network on roundabout-v0 (raw headings far from the
@@ -504,7 +504,7 @@ class QPRefiner:
             base = self.problem.base_points(raw[..., :2], initial_state(ego))
         vel = self.problem.knot_velocity(base)
         speed = vel[..., 0] * np.cos(theta[:, 1:]) + vel[..., 1] * np.sin(theta[:, 1:])
-        return _hold_when_stopped(theta, speed, self.problem.limits.speed_floor), speed
+        return _hold_when_stopped(theta, speed >= self.problem.limits.speed_floor), speed
 
     def reference(self, raw: np.ndarray, ego: np.ndarray, base: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Linearisation point of the first pass: headings [B, T+1] (ego yaw first) and speeds [B, T].
@@ -527,7 +527,7 @@ class QPRefiner:
         along = v[..., 0] * np.cos(theta[:, 1:]) + v[..., 1] * np.sin(theta[:, 1:])
         speed = np.where(along > 0.0, np.hypot(v[..., 0], v[..., 1]), 0.0)
         heading = np.concatenate((ego[:, 2:3], np.arctan2(v[..., 1], v[..., 0])), axis=1)
-        return _hold_when_stopped(heading, speed, pb.limits.speed_floor), speed
+        return _hold_when_stopped(heading, speed >= pb.limits.speed_floor), speed
 
     def refine(self, raw: np.ndarray, ego_state: np.ndarray) -> RefinedTrajectory:
         """Refine raw plans.
@@ -699,12 +699,13 @@ class QPRefiner:
         accel_lon[bad], curvature[bad] = d.accel_lon, d.curvature
 
 
-def _hold_when_stopped(theta: np.ndarray, speed: np.ndarray, floor: float) -> np.ndarray:
-    """Headings [B, T+1] (knot 0 first) held at the last knot whose speed [B, T] reached `floor`."""
-    if np.all(speed >= floor):
+def _hold_when_stopped(theta: np.ndarray, moving: np.ndarray) -> np.ndarray:
+    """Headings [B, T+1] (knot 0 first) held at the last knot that is `moving` [B, T] (knots 1..T;
+    knot 0 always counts as moving)."""
+    if np.all(moving):
         return theta
-    moving = np.concatenate((np.ones((len(theta), 1), dtype=bool), speed >= floor), axis=1)
-    last = np.maximum.accumulate(np.where(moving, np.arange(theta.shape[1]), 0), axis=1)
+    moved = np.concatenate((np.ones((len(theta), 1), dtype=bool), moving), axis=1)
+    last = np.maximum.accumulate(np.where(moved, np.arange(theta.shape[1]), 0), axis=1)
     return np.take_along_axis(theta, last, axis=1)
 
 
@@ -715,15 +716,11 @@ def _heading(velocity: np.ndarray, ego_yaw: np.ndarray) -> np.ndarray:
     heading is held at the last knot that moved faster, nudged toward the velocity's own direction by
     v^2 / (v^2 + SPEED_FOR_HEADING^2), so a stop does not turn the car on the spot.
     """
-    B, T, _ = velocity.shape
     own = np.arctan2(velocity[..., 1], velocity[..., 0])
     v2 = velocity[..., 0] ** 2 + velocity[..., 1] ** 2
     moving = v2 >= SPEED_FOR_HEADING**2
     if moving.all():
         return own
-    headings = np.concatenate((ego_yaw[:, None], own), axis=1)  # index 0: the ego's yaw
-    last = np.where(moving, np.arange(1, T + 1), 0)
-    last = np.maximum.accumulate(last, axis=1)
-    held = np.take_along_axis(headings, last, axis=1)
+    held = _hold_when_stopped(np.concatenate((ego_yaw[:, None], own), axis=1), moving)[:, 1:]  # knot 0: the ego
     nudge = np.angle(np.exp(1j * (own - held))) * v2 / (v2 + SPEED_FOR_HEADING**2)
     return np.angle(np.exp(1j * np.where(moving, own, held + nudge)))
