@@ -57,10 +57,11 @@ def fitted_checkpoint(logs: list, name: str, epochs: int = FIT_EPOCHS) -> Path:
     return checkpoint
 
 
-def planner_for(checkpoint: str | Path | None, logs: list, name: str):  # noqa: ANN201
-    """Planner (with the default refiner) on `checkpoint`, or on a network fitted to `logs`."""
+def planner_for(checkpoint: str | Path | None, logs: list):  # noqa: ANN201
+    """Planner (with the default refiner) on `checkpoint`, or on a network fitted to `logs` (the
+    `bench_logs`, so cached under the name of their source)."""
     from boxplan.planner import Planner
     from boxplan.refine import QPRefiner
 
-    path = Path(checkpoint) if checkpoint else fitted_checkpoint(logs, name)
+    path = Path(checkpoint) if checkpoint else fitted_checkpoint(logs, "scenarionet" if SHARED.exists() else "highway")
     return Planner.from_checkpoint(path, refiner=QPRefiner()), path

@@ -34,7 +34,7 @@ from boxplan.model.perf import keep_freed_memory  # noqa: E402
 from boxplan.scene.scenario import AgentType  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import SHARED, bench_logs, planner_for  # noqa: E402
+from _common import bench_logs, planner_for  # noqa: E402
 
 DT = 0.1
 LANE_WIDTH = 3.5
@@ -189,7 +189,7 @@ def main() -> int:
     keep_freed_memory()  # as `boxplan simulate` does
     ratio = bench_metrics(args.trajectories, args.steps, args.loop_sample)
     logs, name = bench_logs()
-    planner, path = planner_for(args.checkpoint, logs, "scenarionet" if SHARED.exists() else "highway")
+    planner, path = planner_for(args.checkpoint, logs)
     print(f"closed loops with the network {path} (fitted to {name} unless --checkpoint)")
     replay = bench_log_replay(planner, logs)
     bench_highway(planner)

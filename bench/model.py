@@ -61,9 +61,9 @@ def full_batch(batch_size: int) -> torch.Tensor:
     return b
 
 
-def bench_inference(model: PlannerNet, repeats: int) -> dict[str, tuple[float, float]]:
-    """(median, p90) ms per inference precision, the two timed in turns; and the largest plan
-    difference of bf16 from fp32, in m ("diff")."""
+def bench_inference(model: PlannerNet, repeats: int) -> tuple[dict[str, tuple[float, float]], float]:
+    """(median, p90) ms per inference precision, the two timed in turns; and the largest difference
+    of the bf16 plan from the fp32 one, in m."""
     batch = full_batch(1)
     times: dict[str, list[float]] = {"fp32": [], "bf16": []}
     plans = {}
@@ -76,9 +76,8 @@ def bench_inference(model: PlannerNet, repeats: int) -> dict[str, tuple[float, f
                 model.set_inference_precision(precision)
                 out.extend(timed(lambda: model(batch), 1, warmup=0))
     model.set_inference_precision("fp32")
-    result = {precision: ms(v) for precision, v in times.items()}
-    result["diff"] = (float((plans["bf16"] - plans["fp32"]).abs().max()), 0.0)
-    return result
+    diff = float((plans["bf16"] - plans["fp32"]).abs().max())
+    return {precision: ms(v) for precision, v in times.items()}, diff
 
 
 def bench_training(model: PlannerNet, repeats: int) -> float:
@@ -146,15 +145,15 @@ def main() -> int:
     keep_freed_memory()
     torch.manual_seed(0)
     logs, name = bench_logs()
-    planner, path = planner_for(args.checkpoint, logs, "scenarionet" if SHARED.exists() else "highway")
+    planner, path = planner_for(args.checkpoint, logs)
     model = planner.model
     print(describe(model))
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, CPU; network {path}")
-    inf = bench_inference(model, args.repeats)
+    inf, diff = bench_inference(model, args.repeats)
     print(f"{'batch-1 inference, fp32':<44}{inf['fp32'][0]:8.2f} ms median, p90 {inf['fp32'][1]:.2f} ms")
     bf16 = "bf16 GNN matmuls" + (" (AMX)" if fast_bf16_matmul() else " (no AMX here: emulated)")
     print(f"{'batch-1 inference, ' + bf16:<44}{inf['bf16'][0]:8.2f} ms median, p90 {inf['bf16'][1]:.2f} ms   "
-          f"(target <= 5 ms; plan within {inf['diff'][0] * 100:.1f} cm of fp32)")
+          f"(target <= 5 ms; plan within {diff * 100:.1f} cm of fp32)")
     throughput = bench_training(PlannerNet(ModelConfig()).train(), args.repeats)
     print(f"{'training, batch 64, all losses':<44}{throughput:8.0f} samples/s")
     col = bench_collision(args.repeats)
