@@ -115,7 +115,7 @@ class Planner:
 
     def plan_batch(self, observations: Sequence[Observation], controls: bool = True) -> list[Plan]:
         """Plan for several observations at once (one network call, one refiner call); `controls`
-        False skips the tracker (Plan.controls None, the control timing 0)."""
+        False skips the tracker (Plan.controls None)."""
         if not observations:
             return []
         start = time.perf_counter()

@@ -4,9 +4,9 @@ In eager torch, the tail of each GNN layer on [B, E, L, W] (a bias term, LayerNo
 matmul) is four passes over a tensor of a few MB, and at batch 1 those passes, not the matmuls, were
 most of the network's time (LayerNorm alone about 0.4 ms a layer on 2 cores). This kernel does the
 same arithmetic row by row while each point's W values sit in L1 cache, elements split over as many
-threads as torch is set to use. It also skips invalid points
-(their nodes are set to 0): they never reach a valid output, since pooling masks them and every later
-layer is per point until the next pooling.
+threads as torch is set to use. It also skips invalid points (their nodes are set to 0): they never
+reach a valid output, since pooling masks them and every later layer is per point until the next
+pooling.
 
 It runs only where no gradient is recorded (numba has no autograd); training uses the torch path,
 and the tests hold the two to float32 rounding.
