@@ -60,6 +60,12 @@ class Derivatives(Generic[ArrayT]):
         return Derivatives(**{k: v if isinstance(v, np.ndarray) else to_numpy(v) for k, v in self.as_dict().items()})
 
 
+def curvature_of(yaw_rate: ArrayT, speed: ArrayT, speed_eps: float = DEFAULT_SPEED_EPS) -> ArrayT:
+    """1/m, yaw_rate * speed / (speed^2 + eps^2): yaw rate over speed, finite and 0 at standstill
+    (numpy or torch, any matching shapes)."""
+    return yaw_rate * speed / (speed * speed + speed_eps * speed_eps)
+
+
 def to_steps(mid: torch.Tensor) -> torch.Tensor:
     """Values at the T - 1 midpoints between steps -> values at the T steps.  [..., T-1] -> [..., T].
 
@@ -138,7 +144,7 @@ def _derivatives_torch(
     jerk = time_derivative(accel, dt)
     yaw_rate = time_derivative(yaw, dt)
     yaw_accel = time_derivative(yaw_rate, dt)
-    curvature = yaw_rate * speed / (speed * speed + speed_eps * speed_eps)
+    curvature = curvature_of(yaw_rate, speed, speed_eps)
     steering = torch.atan(wheelbase * curvature)
     steering_rate = time_derivative(steering, dt)
     out = Derivatives(

@@ -21,7 +21,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-from boxplan.kinematics.derivatives import trajectory_derivatives
+from boxplan.kinematics.derivatives import curvature_of
 from boxplan.perception.noise import NoiseConfig
 from boxplan.scene.batch import Batch
 from boxplan.scene.samples import PlanningSample, SampleConfig
@@ -30,6 +30,8 @@ from boxplan.scene.scenario import NUM_AGENT_TYPES
 AGENT_REPRS = ("bev", "image_boxes")
 BEV_FEATURES = 8 + NUM_AGENT_TYPES
 IMAGE_BOX_FEATURES = 5
+EGO_FIT_WINDOW = 1.5
+"""Seconds of ego history that `ego_state` fits its lines to (FeatureConfig.ego_fit_window)."""
 
 
 @dataclass(frozen=True)
@@ -41,12 +43,16 @@ class FeatureConfig:
     noise: NoiseConfig = field(default_factory=NoiseConfig)
     """Perception ablation knobs for `image_boxes` (box jitter, missed detections, id switches)."""
     noise_seed: int = 0
+    ego_fit_window: float = EGO_FIT_WINDOW
+    """Seconds of valid ego history behind the ego state's speed, acceleration and yaw rate (`ego_state`)."""
 
     def __post_init__(self) -> None:
         if self.agent_repr not in AGENT_REPRS:
             raise ValueError(f"FeatureConfig.agent_repr must be one of {AGENT_REPRS}, got {self.agent_repr!r}")
         if self.noise != NoiseConfig() and self.agent_repr != "image_boxes":
             raise ValueError("FeatureConfig.noise applies to agent_repr 'image_boxes' only")
+        if not self.ego_fit_window > 0:
+            raise ValueError(f"FeatureConfig.ego_fit_window must be > 0 seconds, got {self.ego_fit_window!r}")
 
     @property
     def agent_features(self) -> int:
@@ -61,7 +67,7 @@ class FeatureConfig:
     @staticmethod
     def from_dict(d: dict[str, Any], where: str = "feature config") -> FeatureConfig:
         """From `to_dict`'s layout ({"sample": {...}, "agent_repr": ...}); unknown keys are refused."""
-        unknown = sorted(set(d) - {"sample", "agent_repr", "noise", "noise_seed"})
+        unknown = sorted(set(d) - {"sample", "agent_repr", "noise", "noise_seed", "ego_fit_window"})
         sample, noise = dict(d.get("sample", {})), dict(d.get("noise", {}))
         unknown += [f"sample.{k}" for k in sorted(set(sample) - {f.name for f in fields(SampleConfig)})]
         unknown += [f"noise.{k}" for k in sorted(set(noise) - {f.name for f in fields(NoiseConfig)})]
@@ -74,6 +80,7 @@ class FeatureConfig:
             agent_repr=d.get("agent_repr", "bev"),
             noise=NoiseConfig(**noise),
             noise_seed=int(d.get("noise_seed", 0)),
+            ego_fit_window=float(d.get("ego_fit_window", EGO_FIT_WINDOW)),
         )
 
     @staticmethod
@@ -91,16 +98,39 @@ def ego_features(sample: PlanningSample) -> np.ndarray:
     return np.where(sample.ego_history_valid[:, None], out, 0.0)
 
 
-def ego_state(sample: PlanningSample, dt: float) -> np.ndarray:
-    """[4] speed, longitudinal acceleration, yaw rate and curvature at t0, from the valid history tail."""
+def ego_state(sample: PlanningSample, dt: float, window: float = EGO_FIT_WINDOW) -> np.ndarray:
+    """[4] speed, longitudinal acceleration, yaw rate and curvature at t0, fitted to the valid history tail.
+
+    Least-squares lines through the last `window` seconds of valid poses: through the step speeds
+    (each step's displacement on its mid-step heading, at the step's midpoint) for speed and
+    acceleration at t0, through the unwrapped heading for the yaw rate. Logged poses jitter: on the
+    shared nuScenes logs, finite differences at t0 put |acceleration| above 35 m/s^2 in 1 % of the
+    steps (420 at most), the lines over 1.5 s under 2.7 m/s^2 (6.9 at most). The refiner starts
+    every plan from this acceleration, and its first jerk is measured from it.
+    """
     valid = sample.ego_history_valid
     run = int(np.argmin(valid[::-1])) if not valid.all() else len(valid)
-    poses = sample.ego_history[len(valid) - run :, :3]
-    if len(poses) < 3:
+    n = min(run, max(3, int(round(window / dt)) + 1))
+    if n < 3:
         speed = float(np.hypot(*sample.ego_history[-1, 3:5]))
         return np.array([speed, 0.0, 0.0, 0.0])
-    d = trajectory_derivatives(poses, dt)
-    return np.array([d.speed[-1], d.accel_lon[-1], d.yaw_rate[-1], d.curvature[-1]], dtype=np.float64)
+    poses = sample.ego_history[len(valid) - n :, :3]
+    yaw = np.unwrap(poses[:, 2])
+    mid = 0.5 * (yaw[1:] + yaw[:-1])
+    step = np.diff(poses[:, :2], axis=0)
+    step_speed = (step[:, 0] * np.cos(mid) + step[:, 1] * np.sin(mid)) / dt
+    speed, accel = _line_at_end(step_speed, dt, 0.5)
+    _, yaw_rate = _line_at_end(yaw, dt, 0.0)
+    return np.array([speed, accel, yaw_rate, curvature_of(yaw_rate, speed)], dtype=np.float64)
+
+
+def _line_at_end(values: np.ndarray, dt: float, offset: float) -> tuple[float, float]:
+    """Least-squares line through `values` [n] at times (i - n + 1 - offset) dt (the last `offset` steps
+    before t0) -> (its value at t0, its slope)."""
+    t = (np.arange(len(values)) - (len(values) - 1) - offset) * dt
+    tc, vc = t - t.mean(), values - values.mean()
+    slope = float(tc @ vc / (tc @ tc))
+    return float(values.mean() - slope * t.mean()), slope
 
 
 def bev_agent_features(sample: PlanningSample) -> np.ndarray:
@@ -147,7 +177,7 @@ def sample_arrays(sample: PlanningSample, config: FeatureConfig) -> dict[str, np
     return {
         "ego_history": ego_features(sample),
         "ego_history_mask": sample.ego_history_valid,
-        "ego_state": ego_state(sample, config.sample.dt),
+        "ego_state": ego_state(sample, config.sample.dt, config.ego_fit_window),
         "agents": agents,
         "agents_mask": agents_mask,
         "agents_type": sample.agents_type,

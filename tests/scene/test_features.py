@@ -146,3 +146,72 @@ def test_far_element_skipping_changes_nothing():
                 a, b = _nearest_map(index, e_from_w, config), _nearest_map(every, e_from_w, config)
                 for x, y in zip(a, b):
                     np.testing.assert_array_equal(x, y)
+
+
+def _with_ego_history(poses: np.ndarray, valid: np.ndarray | None = None):
+    """A sample of the straight scenario whose ego history is `poses` [H, 3] (velocity columns 0)."""
+    from dataclasses import replace
+
+    sample = build_sample(straight_scenario(), 20)
+    history = np.zeros((len(poses), 5))
+    history[:, :3] = poses
+    return replace(sample, ego_history=history, ego_history_valid=np.ones(len(poses), bool) if valid is None else valid)
+
+
+def test_ego_state_is_exact_for_constant_acceleration_and_a_circle():
+    from boxplan.scene.features import ego_state
+
+    t = (np.arange(21) - 20) * 0.1  # t0 = 0 last
+    v0, a = 8.0, -2.5  # speed and acceleration at t0
+    straight = np.stack([v0 * t + 0.5 * a * t**2, np.zeros(21), np.zeros(21)], axis=-1)
+    np.testing.assert_allclose(ego_state(_with_ego_history(straight), 0.1), [v0, a, 0.0, 0.0], atol=1e-9)
+    # A circle of radius 20 m at 10 m/s, turning left: its chord speed, yaw rate 0.5 rad/s, curvature 1/20.
+    w, r = 0.5, 20.0
+    circle = np.stack([r * np.sin(w * t), r * (1 - np.cos(w * t)), w * t], axis=-1)
+    chord = 2 * r * np.sin(w * 0.1 / 2) / 0.1
+    speed, accel, yaw_rate, curvature = ego_state(_with_ego_history(circle), 0.1)
+    np.testing.assert_allclose([speed, accel, yaw_rate], [chord, 0.0, w], atol=1e-9)
+    assert curvature == pytest.approx(1 / r, rel=1e-3)
+
+
+def test_ego_state_is_robust_to_jittered_poses():
+    """Pose jitter of 2 cm (as logged poses have) moves the fitted acceleration by well under 1 m/s^2,
+    where the last finite difference of the same poses is off by several m/s^2."""
+    from boxplan.kinematics import trajectory_derivatives
+    from boxplan.scene.features import ego_state
+
+    t = (np.arange(21) - 20) * 0.1
+    clean = np.stack([10.0 * t + 0.5 * t**2, np.zeros(21), np.zeros(21)], axis=-1)  # a = 1 m/s^2
+    rng = np.random.default_rng(0)
+    fitted, differenced = [], []
+    for _ in range(200):
+        poses = clean.copy()
+        poses[:, :2] += rng.normal(0.0, 0.02, (21, 2))
+        fitted.append(ego_state(_with_ego_history(poses), 0.1)[1] - 1.0)
+        differenced.append(trajectory_derivatives(poses, 0.1).accel_lon[-1] - 1.0)
+    assert np.max(np.abs(fitted)) < 1.0
+    assert np.percentile(np.abs(differenced), 90) > 5.0
+
+
+def test_ego_state_fits_only_the_valid_tail():
+    """Poses before an invalid step are not used: a jump there changes nothing; under 3 valid poses the
+    logged speed is taken, with no acceleration or turning."""
+    from boxplan.scene.features import ego_state
+
+    t = (np.arange(21) - 20) * 0.1
+    poses = np.stack([6.0 * t, np.zeros(21), np.zeros(21)], axis=-1)
+    valid = np.ones(21, bool)
+    valid[15] = False
+    jumped = poses.copy()
+    jumped[:15, 0] -= 30.0
+    np.testing.assert_allclose(ego_state(_with_ego_history(jumped, valid), 0.1), [6.0, 0.0, 0.0, 0.0], atol=1e-9)
+    short = _with_ego_history(poses, np.arange(21) >= 19)
+    short.ego_history[-1, 3:5] = (3.0, 4.0)
+    np.testing.assert_allclose(ego_state(short, 0.1), [5.0, 0.0, 0.0, 0.0])
+
+
+def test_ego_fit_window_round_trips_and_is_checked():
+    config = FeatureConfig(ego_fit_window=0.8)
+    assert FeatureConfig.from_dict(config.to_dict()) == config
+    with pytest.raises(ValueError, match="ego_fit_window"):
+        FeatureConfig(ego_fit_window=0.0)
