@@ -244,15 +244,28 @@ class PlanValues:
     """[B, n]"""
     points: np.ndarray
     """[B, T+3, 2] the warm-start control points c_bar (fixed ones included); x = 0 is this plan."""
-    H: np.ndarray
-    """[B, 2FT, 8] the scaled one-sided limit forms h . delta <= b over 8 variables (lower rows negated)."""
-    b: np.ndarray
-    """[B, 2FT] their right-hand sides."""
+    Hk: np.ndarray
+    """[B, T, 2F, 8] the scaled one-sided limit forms h . delta <= b over each knot's 8 variables,
+    knot-major (rows f < F: family f's upper rows; F + f: its lower rows, negated)."""
+    bk: np.ndarray
+    """[B, T, 2F] their right-hand sides."""
     bounds: Bounds
     """the physical bounds the rows were built from"""
     soft: bool = True
     problem: RefineProblem | None = field(default=None, repr=False)
     _sparse: tuple[np.ndarray, np.ndarray, np.ndarray] | None = field(default=None, repr=False)
+
+    @property
+    def H(self) -> np.ndarray:
+        """[B, 2FT, 8] the forms in problem order (side, family, knot), as the sparse solvers' rows."""
+        B, T, R, C = self.Hk.shape
+        return np.swapaxes(self.Hk, 1, 2).reshape(B, R * T, C)
+
+    @property
+    def b(self) -> np.ndarray:
+        """[B, 2FT] their right-hand sides in problem order."""
+        B, T, R = self.bk.shape
+        return np.swapaxes(self.bk, 1, 2).reshape(B, R * T)
 
     def _sparse_form(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if self._sparse is None:
@@ -426,6 +439,9 @@ class RefineProblem:
         pts = self.point_index - 1  # c index per (knot, j): k-2+j
         var = np.where(pts >= 2, pts - 2, 0)
         self._form_free = np.broadcast_to((pts >= 2)[:, :, None], (T, 4, 2)).reshape(T, 8)
+        self._form_free_f = np.ascontiguousarray(self._form_free, dtype=np.float64)
+        self._vel_prev = np.array([-1.0, 0.0, 1.0, 0.0]) / (2.0 * self.dt)  # v_{k-1} over c_{k-2..k+1}
+        self._lateral = np.asarray(LATERAL, dtype=np.int64)
         cols8 = (2 * var[:, :, None] + np.arange(2)[None, None, :]).reshape(T, 8)
         self.form_cols = np.tile(cols8, (2 * F, 1))  # [2FT, 8]
 
@@ -486,11 +502,10 @@ class RefineProblem:
         if coupling is None:
             coupling = np.zeros((B, 2, self.horizon + 1))
         W = np.empty((B, 2, len(FAMILIES), self.horizon, 4, 2))
-        velp = np.array([-1.0, 0.0, 1.0, 0.0]) / (2.0 * self.dt)  # v_{k-1} over c_{k-2..k+1}
         _forms(
             np.ascontiguousarray(theta, dtype=np.float64), np.ascontiguousarray(beta, dtype=np.float64),
-            np.ascontiguousarray(coupling, dtype=np.float64), st.vel, st.acc, st.acc_prev, velp, self.dt,
-            np.asarray(LATERAL, dtype=np.int64), W,
+            np.ascontiguousarray(coupling, dtype=np.float64), st.vel, st.acc, st.acc_prev, self._vel_prev, self.dt,
+            self._lateral, W,
         )
         return W
 
@@ -516,21 +531,19 @@ class RefineProblem:
         w = self.weights
         pts = self.base_points(raw_xy, x0) if base is None else base
         bnd = self.limits.bounds(vref)
-        W = self.forms(theta, bnd.beta, coupling)
-        W *= self.scale[None, None, :, :, None, None]  # compliance-scaled rows, in place
-        gathered = pts[:, self.point_index]  # [B, T, 4, 2]
-        r0 = np.einsum("bsftjd,btjd->bsft", W, gathered)  # scaled row values at the warm start
-        hi = bnd.hi * self.scale - r0[:, 0]  # [B, F, T]
-        lo = bnd.lo * self.scale - r0[:, 1]
+        if coupling is None:
+            coupling = np.zeros((B, 2, T + 1))
+        st = self.stencils
+        H, b = np.empty((B, T, 2 * F, 8)), np.empty((B, T, 2 * F))
+        _one_sided_rows(
+            np.ascontiguousarray(theta, dtype=np.float64), bnd.beta, np.ascontiguousarray(coupling, dtype=np.float64),
+            st.vel, st.acc, st.acc_prev, self._vel_prev, self.dt, self._lateral, self.scale, self._form_free_f,
+            np.ascontiguousarray(pts, dtype=np.float64), bnd.lo, bnd.hi, H, b,
+        )
         q = np.empty((B, self.n))
         q[:, : self.n_x] = self.tracking_gradient(raw_xy, pts, theta, vref) * self.cost_scale
         q[:, self.n_x :] = w.slack * self.cost_scale
-        # One-sided forms h . delta <= b: the fixed points' weights dropped, lower rows negated (in place).
-        H = W.reshape(B, 2, F, T, 8)
-        H *= self._form_free[None, None, None]
-        H[:, 1] *= -1.0
-        b = np.concatenate((hi, -lo), axis=1).reshape(B, -1)
-        return PlanValues(q=q, points=pts, H=H.reshape(B, 2 * F * T, 8), b=b, bounds=bnd, soft=soft, problem=self)
+        return PlanValues(q=q, points=pts, Hk=H, bk=b, bounds=bnd, soft=soft, problem=self)
 
     def sparse_form(self, H: np.ndarray, b: np.ndarray, soft: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(Ax [B, nnz], l [B, m], u [B, m]) of the sparse solvers' form l <= A (delta, s) <= u.
@@ -640,10 +653,10 @@ class RefineProblem:
 
 
 @njit(cache=True)
-def _forms(theta, beta, coupling, vel, acc, accp, velp, dt, lateral, W) -> None:  # noqa: ANN001
-    """W [B, 2, F, T, 4, 2] <- the limit rows of `RefineProblem.forms`, per plan, knot, point and axis.
+def _knot_forms(theta, beta, coupling, k, vel, acc, accp, velp, dt, lateral, out) -> None:  # noqa: ANN001
+    """out [2, F, 4, 2] <- one plan's limit rows at knot k + 1 (theta [T+1], beta [F, T], coupling [2, T+1]).
 
-    Per knot k (1..T) with unit heading t_k, normal n_k and coupling (w_lon, w_lat) at k:
+    With unit heading t_k, normal n_k and coupling (w_lon, w_lat) at k:
       speed     vel . t_k
       accel_lon acc . t_k + w_lon_k vel . n_k                 (a . u(v) to first order in v)
       jerk_lon  (accel_lon_k - accel_lon_{k-1}) / dt,  accel_lon_{k-1} = accp . t_{k-1} + w_lon_{k-1} velp . n_{k-1}
@@ -651,32 +664,70 @@ def _forms(theta, beta, coupling, vel, acc, accp, velp, dt, lateral, W) -> None:
       jerk_lat  (acc - accp) . n_k / dt
     Families other than the lateral lines have the same row on both sides.
     """
+    ck, sk = np.cos(theta[k + 1]), np.sin(theta[k + 1])
+    cq, sq = np.cos(theta[k]), np.sin(theta[k])
+    wl_k, wl_q, wt_k = coupling[0, k + 1], coupling[0, k], coupling[1, k + 1]
+    for d in range(2):
+        t_k = ck if d == 0 else sk
+        n_k = -sk if d == 0 else ck
+        t_q = cq if d == 0 else sq
+        n_q = -sq if d == 0 else cq
+        for j in range(4):
+            along_v = vel[j] * t_k
+            a_lon = acc[j] * t_k + wl_k * (vel[j] * n_k)
+            a_lon_prev = accp[j] * t_q + wl_q * (velp[j] * n_q)
+            across = acc[j] * n_k + wt_k * (vel[j] * n_k)
+            jerk_lat = (acc[j] * n_k - accp[j] * n_k) / dt
+            for side in range(2):
+                out[side, 0, j, d] = along_v
+                out[side, 1, j, d] = a_lon
+                out[side, 2, j, d] = (a_lon - a_lon_prev) / dt
+                out[side, 5, j, d] = jerk_lat
+            for f in lateral:
+                shift = beta[f, k] * along_v
+                out[0, f, j, d] = across - shift
+                out[1, f, j, d] = across + shift
+
+
+@njit(cache=True)
+def _forms(theta, beta, coupling, vel, acc, accp, velp, dt, lateral, W) -> None:  # noqa: ANN001
+    """W [B, 2, F, T, 4, 2] <- the limit rows of `RefineProblem.forms`, per plan and knot (`_knot_forms`)."""
     B, T1 = theta.shape
+    out = np.empty((2, W.shape[2], 4, 2))
     for p in range(B):
         for k in range(T1 - 1):
-            ck, sk = np.cos(theta[p, k + 1]), np.sin(theta[p, k + 1])
-            cq, sq = np.cos(theta[p, k]), np.sin(theta[p, k])
-            wl_k, wl_q, wt_k = coupling[p, 0, k + 1], coupling[p, 0, k], coupling[p, 1, k + 1]
-            for d in range(2):
-                t_k = ck if d == 0 else sk
-                n_k = -sk if d == 0 else ck
-                t_q = cq if d == 0 else sq
-                n_q = -sq if d == 0 else cq
-                for j in range(4):
-                    along_v = vel[j] * t_k
-                    a_lon = acc[j] * t_k + wl_k * (vel[j] * n_k)
-                    a_lon_prev = accp[j] * t_q + wl_q * (velp[j] * n_q)
-                    across = acc[j] * n_k + wt_k * (vel[j] * n_k)
-                    jerk_lat = (acc[j] * n_k - accp[j] * n_k) / dt
-                    for side in range(2):
-                        W[p, side, 0, k, j, d] = along_v
-                        W[p, side, 1, k, j, d] = a_lon
-                        W[p, side, 2, k, j, d] = (a_lon - a_lon_prev) / dt
-                        W[p, side, 5, k, j, d] = jerk_lat
-                    for f in lateral:
-                        shift = beta[p, f, k] * along_v
-                        W[p, 0, f, k, j, d] = across - shift
-                        W[p, 1, f, k, j, d] = across + shift
+            _knot_forms(theta[p], beta[p], coupling[p], k, vel, acc, accp, velp, dt, lateral, out)
+            W[p, :, :, k] = out
+
+
+@njit(cache=True)
+def _one_sided_rows(theta, beta, coupling, vel, acc, accp, velp, dt, lateral, scale, free, points, lo, hi, H, b) -> None:  # noqa: ANN001
+    """The rows of `RefineProblem.values` in one pass, knot-major: H [B, T, 2F, 8], b [B, T, 2F].
+
+    Per knot, the rows of `_knot_forms` times their compliance scale [F, T], evaluated at the warm-start
+    points [B, T+3, 2] (r0); h . delta <= b with the fixed points' weights dropped (free [T, 8]) and the
+    lower rows negated: b = hi scale - r0 (upper), -(lo scale - r0) (lower); lo, hi [B, F, T].
+    """
+    B, T1 = theta.shape
+    F = scale.shape[0]
+    out = np.empty((2, F, 4, 2))
+    for p in range(B):
+        for k in range(T1 - 1):
+            _knot_forms(theta[p], beta[p], coupling[p], k, vel, acc, accp, velp, dt, lateral, out)
+            for side in range(2):
+                sign = 1.0 if side == 0 else -1.0
+                for f in range(F):
+                    sc = scale[f, k]
+                    r0 = 0.0
+                    for j in range(4):
+                        for d in range(2):
+                            h = out[side, f, j, d] * sc
+                            r0 += h * points[p, k + j, d]  # knot k + 1 uses c_{k-1 .. k+2}: index k .. k+3
+                            H[p, k, side * F + f, 2 * j + d] = sign * h * free[k, 2 * j + d]
+                    if side == 0:
+                        b[p, k, f] = hi[p, f, k] * sc - r0
+                    else:
+                        b[p, k, F + f] = r0 - lo[p, f, k] * sc
 
 
 @njit(cache=True)

@@ -439,10 +439,9 @@ class QPRefiner:
 
     def _knot_rows(self, vals: PlanValues, todo: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """q [P, n] and the one-sided rows of plans `todo`, knot-major: H [P, T, 2F, 8], b [P, T, 2F]."""
-        every = len(todo) == len(vals.q)  # the whole batch (the first pass): views, no copies
-        H, b, q = (vals.H, vals.b, vals.q) if every else (vals.H[todo], vals.b[todo], vals.q[todo])
-        Hk, bk = interior.knot_major(H, b, len(FAMILIES))
-        return q, Hk, bk
+        if len(todo) == len(vals.q):  # the whole batch (the first pass): no copies
+            return vals.q, vals.Hk, vals.bk
+        return vals.q[todo], vals.Hk[todo], vals.bk[todo]
 
     def _interior_batch(
         self, q: np.ndarray, Hk: np.ndarray, bk: np.ndarray, active: np.ndarray, start: np.ndarray
