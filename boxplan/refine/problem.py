@@ -604,14 +604,35 @@ class RefineProblem:
         terms the rows of a fixed heading let a solution that wants more than a_max put the rest of its
         acceleration sideways, which turns its velocity: measured, 0.3 rad and 1.3 m/s^2 over a_max.
         """
-        speed = np.hypot(velocity[..., 0], velocity[..., 1])
-        inv = np.where(moving, 1.0 / np.maximum(speed, 1e-9), 0.0)
-        u = velocity * inv[..., None]
-        n = np.stack((-u[..., 1], u[..., 0]), axis=-1)
-        out = np.zeros((velocity.shape[0], 2, velocity.shape[1] + 1))
-        out[:, 0, 1:] = (accel * n).sum(-1) * inv
-        out[:, 1, 1:] = -(accel * u).sum(-1) * inv
+        out = np.empty((velocity.shape[0], 2, velocity.shape[1] + 1))
+        _coupling(np.ascontiguousarray(velocity, dtype=np.float64), np.ascontiguousarray(accel, dtype=np.float64), moving, out)
         return out
+
+    def relinearise(
+        self, velocity: np.ndarray, accel: np.ndarray, x0: np.ndarray, theta: np.ndarray, vref: np.ndarray,
+        ok: np.ndarray, tolerance: np.ndarray, moving_speed: float = 0.5,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """A solution's own linearisation and how far it breaks the limits there, in one compiled pass.
+
+        velocity, accel [B, T, 2] at knots 1..T; x0 [B, 6]; theta [B, T+1], vref [B, T] the previous
+        linearisation; ok [B] (False: keep it); tolerance [F] per family. Where the solution moves
+        (faster than moving_speed, and ok) the heading is its velocity's and the coupling
+        (`coupling`) is its own; the speed is its own wherever ok. -> (excess [B]: the largest excess
+        of the limits linearised at the new headings and speeds (no coupling: n . v = 0 there), as a
+        multiple of `tolerance`; theta [B, T+1]; vref [B, T]; coupling [B, 2, T+1]).
+        """
+        B, T = vref.shape
+        new_theta, new_vref = np.empty((B, T + 1)), np.empty((B, T))
+        coupling, excess = np.empty((B, 2, T + 1)), np.empty(B)
+        lim = self.limits
+        _relinearise(
+            np.ascontiguousarray(velocity, dtype=np.float64), np.ascontiguousarray(accel, dtype=np.float64),
+            np.ascontiguousarray(x0, dtype=np.float64), np.ascontiguousarray(theta, dtype=np.float64),
+            np.ascontiguousarray(vref, dtype=np.float64), ok, moving_speed, np.asarray(tolerance, dtype=np.float64),
+            lim.v_max, lim.a_min, lim.a_max, lim.j_lon, lim.a_lat, lim.kappa_max, lim.yaw_rate_max,
+            lim.kappa_rate_max, lim.speed_floor, lim.v_cross, self.dt, excess, new_theta, new_vref, coupling,
+        )
+        return excess, new_theta, new_vref, coupling
 
     def limit_values(
         self,
@@ -785,3 +806,50 @@ def _bounds(vref, v_max, a_min, a_max, j_lon, a_lat, kappa_max, yaw_rate_max, ka
             hi[p, 5, k] = kappa_rate_max * v * v
             lo[p, 5, k] = -hi[p, 5, k]
             lo[p, 3, k], lo[p, 4, k] = -hi[p, 3, k], -hi[p, 4, k]
+
+
+@njit(cache=True)
+def _coupling(velocity, accel, moving, out) -> None:  # noqa: ANN001
+    """out [B, 2, T+1] <- `RefineProblem.coupling` (knot 0 and knots not moving: 0)."""
+    B, T, _ = velocity.shape
+    for p in range(B):
+        out[p, :, 0] = 0.0
+        for k in range(T):
+            vx, vy, ax, ay = velocity[p, k, 0], velocity[p, k, 1], accel[p, k, 0], accel[p, k, 1]
+            if not moving[p, k]:
+                out[p, 0, k + 1], out[p, 1, k + 1] = 0.0, 0.0
+                continue
+            inv = 1.0 / max(np.sqrt(vx * vx + vy * vy), 1e-9)
+            ux, uy = vx * inv, vy * inv  # unit heading; normal (-uy, ux)
+            out[p, 0, k + 1] = (-ax * uy + ay * ux) * inv
+            out[p, 1, k + 1] = -(ax * ux + ay * uy) * inv
+
+
+@njit(cache=True)
+def _relinearise(velocity, accel, x0, theta, vref, ok, moving_speed, tolerance, v_max, a_min, a_max, j_lon, a_lat, kappa_max, yaw_rate_max, kappa_rate_max, floor, v_cross, dt, excess, new_theta, new_vref, coupling) -> None:  # noqa: ANN001
+    """`RefineProblem.relinearise`: the new linearisation, then the rows of `_limit_rows` at it against
+    the bounds of `_bounds` at its speeds."""
+    B, T, _ = velocity.shape
+    F = tolerance.shape[0]
+    moving = np.empty((B, T), dtype=np.bool_)
+    for p in range(B):
+        new_theta[p, 0] = theta[p, 0]
+        for k in range(T):
+            vx, vy = velocity[p, k, 0], velocity[p, k, 1]
+            speed = np.sqrt(vx * vx + vy * vy)
+            moving[p, k] = ok[p] and speed > moving_speed
+            new_theta[p, k + 1] = np.arctan2(vy, vx) if moving[p, k] else theta[p, k + 1]
+            new_vref[p, k] = speed if ok[p] else vref[p, k]
+    _coupling(velocity, accel, moving, coupling)
+    lo, hi, beta = np.zeros((B, F, T)), np.zeros((B, F, T)), np.zeros((B, F, T))
+    _bounds(new_vref, v_max, a_min, a_max, j_lon, a_lat, kappa_max, yaw_rate_max, kappa_rate_max, floor, v_cross, lo, hi, beta)
+    r_up, r_lo = np.empty((B, F, T)), np.empty((B, F, T))
+    _limit_rows(velocity, accel, x0, new_theta, beta, np.zeros((B, 2, T + 1)), dt, r_up, r_lo)
+    for p in range(B):
+        worst = 0.0
+        for f in range(F):
+            inv_tol = 1.0 / tolerance[f]
+            for k in range(T):
+                over = max(r_up[p, f, k] - hi[p, f, k], lo[p, f, k] - r_lo[p, f, k], 0.0) * inv_tol
+                worst = max(worst, over)
+        excess[p] = worst

@@ -605,29 +605,12 @@ class QPRefiner:
         self, x: np.ndarray, vals: PlanValues, x0: np.ndarray, theta: np.ndarray, vref: np.ndarray, ok: np.ndarray
     ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """[B] largest limit excess of solutions x [B, n], linearised at their own heading and speed,
-        as a multiple of SELF_TOLERANCE (<= 1: within it); and that linearisation (`_relinearise`),
-        which the next SQP pass uses."""
+        as a multiple of SELF_TOLERANCE (<= 1: within it); and that linearisation (headings, speeds,
+        coupling: `RefineProblem.relinearise`), which the next SQP pass uses."""
         pb = self.problem
         sig = pb.knot_signals(pb.control_points(x, vals.points))
-        relinearised = self._relinearise(sig, theta, vref, ok)
-        own_theta, own_speed, _ = relinearised  # coupling terms: n . v = 0 here
-        excess = pb.model_violations(sig["velocity"], sig["accel"], x0, own_theta, pb.limits.bounds(own_speed))
-        return (excess / SELF_TOLERANCE[None, :, None]).max(axis=(1, 2)), relinearised
-
-    def _relinearise(
-        self, sig: dict[str, np.ndarray], theta: np.ndarray, vref: np.ndarray, ok: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Headings, speeds and coupling (`RefineProblem.coupling`) of solutions with knot signals `sig`
-        (`RefineProblem.knot_signals`) where they move (and ok [B]); the old headings and speeds, and
-        no coupling, elsewhere."""
-        pb = self.problem
-        v = sig["velocity"]
-        speed = np.hypot(v[..., 0], v[..., 1])
-        moving = (speed > 0.5) & ok[:, None]
-        new_theta = theta.copy()
-        new_theta[:, 1:] = np.where(moving, np.arctan2(v[..., 1], v[..., 0]), theta[:, 1:])
-        new_vref = np.where(ok[:, None], speed, vref)
-        return new_theta, new_vref, pb.coupling(v, sig["accel"], moving)
+        excess, *relinearised = pb.relinearise(sig["velocity"], sig["accel"], x0, theta, vref, ok, SELF_TOLERANCE)
+        return excess, tuple(relinearised)
 
     def _assemble(
         self,
