@@ -51,6 +51,7 @@ from enum import Enum
 
 import numpy as np
 import osqp
+from numba import njit
 import scipy.sparse as sp
 
 from boxplan.kinematics import trajectory_derivatives
@@ -631,16 +632,12 @@ class QPRefiner:
         pb, dt = self.problem, self.dt
         sig = pb.knot_signals(pb.control_points(x, vals.points))
         pos, vel, acc = sig["positions"], sig["velocity"], sig["accel"]
-        yaw = _heading(vel, ego[:, 2])
-        speed = np.hypot(vel[..., 0], vel[..., 1])
+        yaw, speed, accel_lon, curvature = (np.empty(vel.shape[:2]) for _ in range(4))
+        _driven(vel, acc, ego[:, 2].copy(), SPEED_FOR_HEADING, yaw, speed, accel_lon, curvature)
         excess = pb.model_violations(vel, acc, x0, theta, bounds, coupling)  # [B, F, T]
         relaxed = np.any(excess * pb.scale > RELAXED_TOLERANCE, axis=(1, 2))
         model = excess.max(axis=2)  # [B, F]
         statuses = [RefineStatus.SOLVED_RELAXED if relaxed[b] else RefineStatus.SOLVED for b in range(len(ok))]
-        c, s = np.cos(yaw), np.sin(yaw)
-        accel_lon = acc[..., 0] * c + acc[..., 1] * s
-        cross = vel[..., 0] * acc[..., 1] - vel[..., 1] * acc[..., 0]
-        curvature = cross / (speed * speed + 0.1**2) ** 1.5  # regularised: 0 at standstill
         bad = np.flatnonzero(~ok)
         if len(bad):
             self._clamp(raw, ego, bad, pos, yaw, speed, vel, acc, accel_lon, curvature)
@@ -691,18 +688,32 @@ def _hold_when_stopped(theta: np.ndarray, moving: np.ndarray) -> np.ndarray:
     return np.take_along_axis(theta, last, axis=1)
 
 
-def _heading(velocity: np.ndarray, ego_yaw: np.ndarray) -> np.ndarray:
-    """Heading of the velocity; near standstill, the last heading driven with (or the ego's yaw).
+@njit(cache=True)
+def _driven(velocity, accel, ego_yaw, hold_speed, yaw, speed, accel_lon, curvature) -> None:  # noqa: ANN001
+    """Heading, speed, longitudinal acceleration and curvature [B, T] of knot velocities and
+    accelerations [B, T, 2] (ego_yaw [B]: the heading before knot 1).
 
-    velocity [B, T, 2], ego_yaw [B] -> [B, T] wrapped to (-pi, pi]. Below SPEED_FOR_HEADING the
-    heading is held at the last knot that moved faster, nudged toward the velocity's own direction by
-    v^2 / (v^2 + SPEED_FOR_HEADING^2), so a stop does not turn the car on the spot.
+    The heading is the velocity's; below hold_speed it is held at the last knot that moved faster (or
+    the ego's yaw), nudged toward the velocity's own direction by v^2 / (v^2 + hold_speed^2), so a stop
+    does not turn the car on the spot; wrapped to (-pi, pi]. Curvature (v x a) / (v^2 + 0.1^2)^1.5 is
+    regularised to 0 at standstill.
     """
-    own = np.arctan2(velocity[..., 1], velocity[..., 0])
-    v2 = velocity[..., 0] ** 2 + velocity[..., 1] ** 2
-    moving = v2 >= SPEED_FOR_HEADING**2
-    if moving.all():
-        return own
-    held = _hold_when_stopped(np.concatenate((ego_yaw[:, None], own), axis=1), moving)[:, 1:]  # knot 0: the ego
-    nudge = np.angle(np.exp(1j * (own - held))) * v2 / (v2 + SPEED_FOR_HEADING**2)
-    return np.angle(np.exp(1j * np.where(moving, own, held + nudge)))
+    B, T, _ = velocity.shape
+    h2 = hold_speed * hold_speed
+    for p in range(B):
+        held = ego_yaw[p]
+        for k in range(T):
+            vx, vy, ax, ay = velocity[p, k, 0], velocity[p, k, 1], accel[p, k, 0], accel[p, k, 1]
+            v2 = vx * vx + vy * vy
+            own = np.arctan2(vy, vx)
+            if v2 >= h2:
+                heading = own
+                held = own
+            else:
+                turn = own - held
+                nudge = np.arctan2(np.sin(turn), np.cos(turn)) * v2 / (v2 + h2)
+                heading = np.arctan2(np.sin(held + nudge), np.cos(held + nudge))
+            yaw[p, k] = heading
+            speed[p, k] = np.sqrt(v2)
+            accel_lon[p, k] = ax * np.cos(heading) + ay * np.sin(heading)
+            curvature[p, k] = (vx * ay - vy * ax) / (v2 + 0.01) ** 1.5
