@@ -51,8 +51,8 @@ from enum import Enum
 
 import numpy as np
 import osqp
-from numba import njit
 import scipy.sparse as sp
+from numba import njit
 
 from boxplan.kinematics import trajectory_derivatives
 from boxplan.kinematics.params import Limits, VehicleParams
