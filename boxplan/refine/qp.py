@@ -244,6 +244,36 @@ class _Solve:
     solver: str
 
 
+@dataclass
+class _Pass:
+    """One SQP pass over the batch: solutions [B, n], statuses [B], solvers, and the linearisation."""
+
+    x: np.ndarray
+    status: np.ndarray
+    solver: list[str]
+    theta: np.ndarray
+    coupling: np.ndarray
+    bounds: Bounds
+
+
+def _take(passes: list[_Pass], chosen: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[str], np.ndarray, np.ndarray, Bounds]:
+    """Each plan's arrays from its `chosen` [B] pass: (x, status, solver, theta, coupling, bounds)."""
+    if np.all(chosen == len(passes) - 1):  # one pass, or every plan's best is the last
+        p = passes[-1]
+        return p.x, p.status, p.solver, p.theta, p.coupling, p.bounds
+    rows = np.arange(len(chosen))
+
+    def pick(arrays: list[np.ndarray]) -> np.ndarray:
+        return np.stack(arrays)[chosen, rows]
+
+    bounds = Bounds(*(pick([getattr(p.bounds, f) for p in passes]) for f in ("lo", "hi", "beta")))
+    solver = [passes[c].solver[b] for b, c in enumerate(chosen)]
+    return (
+        pick([p.x for p in passes]), pick([p.status for p in passes]), solver,
+        pick([p.theta for p in passes]), pick([p.coupling for p in passes]), bounds,
+    )  # fmt: skip
+
+
 def _inside(limits: Limits, margin: float) -> Limits:
     """Every bound of `limits` pulled `margin` (a fraction) toward zero."""
     return replace(limits, **{f.name: getattr(limits, f.name) * (1.0 - margin) for f in fields(limits)})
@@ -506,28 +536,27 @@ class QPRefiner:
         speed = vel[..., 0] * np.cos(theta[:, 1:]) + vel[..., 1] * np.sin(theta[:, 1:])
         return _hold_when_stopped(theta, speed >= self.problem.limits.speed_floor), speed
 
-    def reference(self, raw: np.ndarray, ego: np.ndarray, base: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def reference(
+        self, raw: np.ndarray, ego: np.ndarray, base: np.ndarray | None = None, x0: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Linearisation point of the first pass: headings [B, T+1] (ego yaw first) and speeds [B, T].
 
         The heading and speed of the velocity of the cost's unconstrained optimum with the raw
         reference (`raw_reference`) in its heading term: a smoothed raw plan, one cached P^-1 product
         per plan. A network's raw heading can be far (0.3 rad and more) from where its positions go;
         limits projected on it are the wrong limits. Stopped knots, and knots that back up against the
-        raw plan's held heading (speed 0 there), hold the last heading moved with.
+        raw plan's held heading (speed 0 there), hold the last heading moved with. base, x0: the
+        warm-start points and `initial_state(ego)` when the caller has them.
         """
         pb = self.problem
-        x0 = initial_state(ego)
+        x0 = initial_state(ego) if x0 is None else x0
         if base is None:
             base = pb.base_points(raw[..., :2], x0)
         theta, vref = self.raw_reference(raw, ego, base)
         v = pb.knot_velocity(pb.unconstrained_points(raw[..., :2], x0, theta, vref, base))
-        # A raw plan that backs up (a network near a stop) moves against its own held heading: the car
-        # cannot reverse (speed >= 0), so there it is stopped, heading held, rather than turned round
-        # by pi in one step (which made the jerk rows there unmeetable: 28 m/s^3, measured).
-        along = v[..., 0] * np.cos(theta[:, 1:]) + v[..., 1] * np.sin(theta[:, 1:])
-        speed = np.where(along > 0.0, np.hypot(v[..., 0], v[..., 1]), 0.0)
-        heading = np.concatenate((ego[:, 2:3], np.arctan2(v[..., 1], v[..., 0])), axis=1)
-        return _hold_when_stopped(heading, speed >= pb.limits.speed_floor), speed
+        heading, speed = np.empty_like(theta), np.empty_like(vref)
+        _reference_headings(v, theta, pb.limits.speed_floor, heading, speed)
+        return heading, speed
 
     def refine(self, raw: np.ndarray, ego_state: np.ndarray) -> RefinedTrajectory:
         """Refine raw plans.
@@ -537,65 +566,55 @@ class QPRefiner:
         Returns a RefinedTrajectory with batch dimension B (B = 1 for a [T, 3] input).
         """
         raw, ego = _check_input(raw, ego_state, self.horizon)
-        B = raw.shape[0]
+        B, pb = raw.shape[0], self.problem
         x0 = initial_state(ego)
-        base = self.problem.base_points(raw[..., :2], x0)  # shared by the reference and every pass
-        theta, vref = self.reference(raw, ego, base)
-        iters = np.zeros(B, dtype=np.int64)
-        seconds = np.zeros(B)
-        status = np.zeros(B, dtype=np.int64)
-        ok = np.zeros(B, dtype=bool)
-        xs = np.zeros((B, self.problem.n))
-        solver = ["clamp"] * B
+        base = pb.base_points(raw[..., :2], x0)  # shared by the reference and every pass
+        theta, vref = self.reference(raw, ego, base, x0)
+        coupling = np.zeros((B, 2, self.horizon + 1))  # pass 1: the rows of a fixed heading
+        iters, seconds = np.zeros(B, dtype=np.int64), np.zeros(B)
+        first_status = np.zeros(B, dtype=np.int64)  # a plan that no pass solves reports its first
         # Each plan keeps the pass whose solution breaks its limits least when they are linearised
         # around its own heading and speed (an SQP iterate can move away: on a U-turn tighter than the
         # minimum radius the third pass's heading is 0.17 rad off its linearisation's).
-        best = np.full(B, np.inf)
-        theta_out = theta.copy()
-        coupling = np.zeros((B, 2, self.horizon + 1))  # pass 1: the rows of a fixed heading
-        coupling_out = coupling.copy()
-        last, last_ok = xs.copy(), ok.copy()
-        vals = self.problem.values(raw[..., :2], x0, theta, vref, soft=self.soft, base=base)
-        bounds_out = Bounds(vals.bounds.lo.copy(), vals.bounds.hi.copy(), vals.bounds.beta.copy())
+        passes: list[_Pass] = []
+        best, chosen = np.full(B, np.inf), np.full(B, -1)
         done = np.zeros(B, dtype=bool)  # settled (holds its own limits) or stalled (a pass did not help)
-        relinearised = (theta, vref, coupling)  # each later pass: around the last solution (its merit's)
+        last, last_ok = np.zeros((B, pb.n)), np.zeros(B, dtype=bool)
         for sqp_pass in range(self.sqp_passes):
-            if sqp_pass > 0 and np.all(done):
-                break
             if sqp_pass > 0:
-                # The warm-start points depend on (raw, x0) only: every pass shares them, so the
-                # solutions of all passes are read with the same `vals.points`.
+                if done.all():
+                    break
                 theta, vref, coupling = relinearised  # around `last`, from the merit of the pass before
-                vals = self.problem.values(raw[..., :2], x0, theta, vref, soft=self.soft, coupling=coupling, base=base)
-            prev_ok = last_ok.copy() if sqp_pass > 0 else np.zeros(B, dtype=bool)
-            last_ok[:] = False
-            pass_status = np.zeros(B, dtype=np.int64)
-            pass_solver = ["clamp"] * B
+            # The warm-start points depend on (raw, x0) only: every pass shares them, so the solutions
+            # of all passes are read with the same `vals.points`.
+            vals = pb.values(raw[..., :2], x0, theta, vref, soft=self.soft, coupling=coupling, base=base)
+            x, x_ok, status, solver = np.zeros((B, pb.n)), np.zeros(B, dtype=bool), np.zeros(B, dtype=np.int64), ["clamp"] * B
             todo = np.flatnonzero(~done)
             # Later passes start from the previous pass's solution (same warm-start points).
-            for b, r in zip(todo, self._solve_many(vals, todo, last, prev_ok)):
+            for b, r in zip(todo, self._solve_many(vals, todo, last, last_ok)):
                 iters[b] += r.iterations
                 seconds[b] += r.seconds
-                pass_status[b], pass_solver[b] = r.status, r.solver
+                status[b], solver[b] = r.status, r.solver
                 if r.x is not None:
-                    last[b], last_ok[b] = r.x, True
+                    x[b], x_ok[b] = r.x, True
                 elif sqp_pass == 0:
-                    status[b] = r.status
+                    first_status[b] = r.status
+            last, last_ok = x, x_ok
             # One pass is one QP, taken as it is; with more, each plan keeps its best pass.
             merit = np.zeros(B)
             if self.sqp_passes > 1:
-                merit, relinearised = self._self_violation(last, vals, x0, theta, vref, last_ok)
-            merit = np.where(last_ok, merit, np.inf)
-            take = last_ok & (merit <= best)
+                merit, relinearised = self._self_violation(x, vals, x0, theta, vref, x_ok)
+            merit = np.where(x_ok, merit, np.inf)
+            take = x_ok & (merit <= best)
             if sqp_pass > 0:  # re-linearising again will not help a plan whose last pass gained little
                 done |= ~take | (merit > STALL * best)
-            best[take], xs[take], ok[take], status[take] = merit[take], last[take], True, pass_status[take]
-            theta_out[take], coupling_out[take] = theta[take], coupling[take]
-            for mine, theirs in ((bounds_out.lo, vals.bounds.lo), (bounds_out.hi, vals.bounds.hi), (bounds_out.beta, vals.bounds.beta)):
-                mine[take] = theirs[take]
-            for b in np.flatnonzero(take):
-                solver[b] = pass_solver[b]
+            best[take], chosen[take] = merit[take], sqp_pass
+            passes.append(_Pass(x, status, solver, theta, coupling, vals.bounds))
             done |= best <= 1.0
+        ok = chosen >= 0
+        xs, status, solver, theta_out, coupling_out, bounds_out = _take(passes, np.where(ok, chosen, 0))
+        status = np.where(ok, status, first_status)
+        solver = [s if good else "clamp" for s, good in zip(solver, ok)]
         out = self._assemble(raw, ego, x0, xs, ok, theta_out, bounds_out, coupling_out, vals, iters, seconds, status, solver)
         if self.sqp_passes > 1:  # one pass is one QP: its status speaks of that QP's limits only
             for b in np.flatnonzero(ok & (best > 1.0)):
@@ -681,11 +700,34 @@ class QPRefiner:
 def _hold_when_stopped(theta: np.ndarray, moving: np.ndarray) -> np.ndarray:
     """Headings [B, T+1] (knot 0 first) held at the last knot that is `moving` [B, T] (knots 1..T;
     knot 0 always counts as moving)."""
-    if np.all(moving):
-        return theta
-    moved = np.concatenate((np.ones((len(theta), 1), dtype=bool), moving), axis=1)
-    last = np.maximum.accumulate(np.where(moved, np.arange(theta.shape[1]), 0), axis=1)
-    return np.take_along_axis(theta, last, axis=1)
+    out = np.empty_like(theta)
+    _hold(np.ascontiguousarray(theta, dtype=np.float64), np.ascontiguousarray(moving), out)
+    return out
+
+
+@njit(cache=True)
+def _hold(theta, moving, out) -> None:  # noqa: ANN001
+    """out [B, T+1] <- theta held at the last `moving` [B, T] knot (`_hold_when_stopped`)."""
+    B, T = moving.shape
+    for p in range(B):
+        out[p, 0] = theta[p, 0]
+        for k in range(T):
+            out[p, k + 1] = theta[p, k + 1] if moving[p, k] else out[p, k]
+
+
+@njit(cache=True)
+def _reference_headings(velocity, theta, floor, heading, speed) -> None:  # noqa: ANN001
+    """heading [B, T+1], speed [B, T] <- `QPRefiner.reference`'s from the optimum's knot velocities
+    [B, T, 2] and the raw headings theta [B, T+1]: a knot that moves against its raw heading has speed
+    0; a knot slower than `floor` holds the heading before it (knot 0: theta's)."""
+    B, T, _ = velocity.shape
+    for p in range(B):
+        heading[p, 0] = theta[p, 0]
+        for k in range(T):
+            vx, vy = velocity[p, k, 0], velocity[p, k, 1]
+            along = vx * np.cos(theta[p, k + 1]) + vy * np.sin(theta[p, k + 1])
+            speed[p, k] = np.sqrt(vx * vx + vy * vy) if along > 0.0 else 0.0
+            heading[p, k + 1] = np.arctan2(vy, vx) if speed[p, k] >= floor else heading[p, k]
 
 
 @njit(cache=True)

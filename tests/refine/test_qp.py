@@ -284,3 +284,19 @@ def test_a_raw_plan_that_backs_up_is_refined_to_a_stop_not_a_reversal(refiner80:
     measured = trajectory_derivatives(out.poses(), DT, start=ego)
     assert measured.accel_lon.min() >= LIMITS.min_lon_accel - 0.05
     assert np.abs(measured.jerk_lon).max() <= LIMITS.max_abs_lon_jerk + 0.1
+
+
+def test_each_plan_takes_the_arrays_of_its_chosen_pass() -> None:
+    """`_take` gathers every per-plan array from the pass each plan chose (here plan 0: the first)."""
+    from boxplan.refine.problem import Bounds
+    from boxplan.refine.qp import _Pass, _take
+
+    def one_pass(value: float, solver: str) -> _Pass:
+        full = np.full((2, 3, 4), value)
+        return _Pass(np.full((2, 5), value), np.full(2, int(value)), [solver] * 2, np.full((2, 4), value),
+                     np.full((2, 2, 4), value), Bounds(full, full + 1, full + 2))
+
+    x, status, solver, theta, coupling, bounds = _take([one_pass(1.0, "a"), one_pass(2.0, "b")], np.array([0, 1]))
+    for a in (x, theta, coupling, bounds.lo, bounds.hi - 1, bounds.beta - 2):
+        assert np.all(a[0] == 1.0) and np.all(a[1] == 2.0)
+    assert status.tolist() == [1, 2] and solver == ["a", "b"]
