@@ -580,6 +580,7 @@ class QPRefiner:
         best, chosen = np.full(B, np.inf), np.full(B, -1)
         done = np.zeros(B, dtype=bool)  # settled (holds its own limits) or stalled (a pass did not help)
         last, last_ok = np.zeros((B, pb.n)), np.zeros(B, dtype=bool)
+        relinearised = (theta, vref, coupling)  # set by each pass's merit before the next reads it
         for sqp_pass in range(self.sqp_passes):
             if sqp_pass > 0:
                 if done.all():
