@@ -11,7 +11,9 @@ computed when first read and are not included). The machine may be shared: compa
 
 Usage: .venv/bin/python bench/refine.py [--plans N] [--slow-plans N] [--batch 64]
 Last line: refine T=80: <ms> ms median, <X>x faster than cvxpy-DPP, max err <m> m   (the hot path:
-the default back end, the banded interior point; OSQP's own line comes before it)
+the default back end, the banded interior point; OSQP's own line comes before it). Its times come
+from refine() and the cvxpy DPP re-solve of the same first-pass QPs timed in turns, by blocks of 10
+plans, so that both see the same machine speed; the table's rows are timed one solver after another.
 """
 
 from __future__ import annotations
@@ -82,6 +84,27 @@ def time_refine(refiner: QPRefiner, raw: np.ndarray, ego: np.ndarray, tight: lis
     return times, errs, outs
 
 
+def head_to_head(refiner: QPRefiner, ref_qp: CvxpyRefineQP, raw, ego, x0, theta, vref, rounds: int = 2, block: int = 10) -> tuple[float, float]:  # noqa: ANN001
+    """Median ms of refine() and of the cvxpy DPP re-solve of the same QPs, timed in turns by blocks of
+    `block` plans (ours on a block, then cvxpy on the same block). This machine's speed drifts by up to
+    2x within minutes: in turns both see the same drift. By blocks, not plan by plan: alternating every
+    call let each evict the other's code and data from the caches (refine() measured 1.44 ms plan by
+    plan, 0.98 ms in its own loop)."""
+    ours, dpp = [], []
+    for _ in range(rounds):
+        for start in range(0, len(raw), block):
+            plans = range(start, min(start + block, len(raw)))
+            for b in plans:
+                t0 = time.perf_counter()
+                refiner.refine(raw[b], ego[b])
+                ours.append(time.perf_counter() - t0)
+            for b in plans:
+                t0 = time.perf_counter()
+                ref_qp.solve(raw[b, :, :2], x0[b], theta[b], vref[b])
+                dpp.append(time.perf_counter() - t0)
+    return stats(ours)[0], stats(dpp)[0]
+
+
 def bench_horizon(T: int, n_plans: int, n_slow: int, batch: int, seed: int) -> dict:
     rng = np.random.default_rng(seed)
     raw, ego = random_plans(rng, n_plans, T, 0.1, harsh=True)
@@ -130,7 +153,7 @@ def bench_horizon(T: int, n_plans: int, n_slow: int, batch: int, seed: int) -> d
         rows[name] = (*stats(times), max(errs))
 
     reference_rows("cvxpy DPP re-solve (clarabel)", lambda b: ref_qp.solve(raw[b, :, :2], x0[b], theta[b], vref[b]), n_slow)
-    dpp_med = rows["cvxpy DPP re-solve (clarabel)"][0]
+    headline = head_to_head(refiner, ref_qp, raw, ego, x0, theta, vref)
     reference_rows("cvxpy rebuilt per call (clarabel)", lambda b: solve_rebuilt(pb, raw[b, :, :2], x0[b], theta[b], vref[b]), max(3, n_slow // 3))
     for name in available_backends():
         times, errs = [], []
@@ -148,7 +171,7 @@ def bench_horizon(T: int, n_plans: int, n_slow: int, batch: int, seed: int) -> d
         t0 = time.perf_counter()
         bout = r.refine(braw, bego)
         batch_ms[name] = ((time.perf_counter() - t0) * 1e3, Counter(s.value for s in bout.status), Counter(bout.solver))
-    return dict(rows=rows, active=active, batch=batch_ms, dpp_med=dpp_med, **info)
+    return dict(rows=rows, active=active, batch=batch_ms, headline=headline, **info)
 
 
 def main() -> None:
@@ -186,11 +209,14 @@ def main() -> None:
     r = results[80]  # the headline: one QP, the same problem as the cvxpy reference
     med, _, _ = r["rows"]["interior point, default 3 SQP passes (error: n/a)"]
     print(f"default refiner (3 SQP passes) T=80: {med:.2f} ms median; statuses {dict(r['default_statuses'])}")
+    ours, dpp = r["headline"]
+    dpp_table = r["rows"]["cvxpy DPP re-solve (clarabel)"][0]
     for label, key in (("piqp back end", "piqp back end (ours, refine())"), ("OSQP back end", "osqp (ours, refine())")):
         med, _, e = r["rows"][key]
-        print(f"refine T=80 ({label}): {med:.2f} ms median, {r['dpp_med'] / med:.1f}x faster than cvxpy-DPP, max err {e:.2e} m")
-    med, _, e = r["rows"]["interior point (ours, refine())"]
-    print(f"refine T=80: {med:.2f} ms median, {r['dpp_med'] / med:.1f}x faster than cvxpy-DPP, max err {e:.2e} m")
+        print(f"refine T=80 ({label}): {med:.2f} ms median, {dpp_table / med:.1f}x faster than cvxpy-DPP (table rows), max err {e:.2e} m")
+    e = r["rows"]["interior point (ours, refine())"][2]
+    print(f"in turns, by blocks of 10 of the {args.plans} plans: refine() {ours:.2f} ms median, cvxpy DPP re-solve {dpp:.2f} ms median")
+    print(f"refine T=80: {ours:.2f} ms median, {dpp / ours:.1f}x faster than cvxpy-DPP, max err {e:.2e} m")
 
 
 if __name__ == "__main__":
