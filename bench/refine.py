@@ -13,7 +13,8 @@ Usage: .venv/bin/python bench/refine.py [--plans N] [--slow-plans N] [--batch 64
 Last line: refine T=80: <ms> ms median, <X>x faster than cvxpy-DPP, max err <m> m   (the hot path:
 the default back end, the banded interior point; OSQP's own line comes before it). Its times come
 from refine() and the cvxpy DPP re-solve of the same first-pass QPs timed in turns, by blocks of 10
-plans, so that both see the same machine speed; the table's rows are timed one solver after another.
+plans each after one untimed call, so that both see the same machine speed and both run warm; the
+table's rows are timed one solver after another.
 """
 
 from __future__ import annotations
@@ -86,22 +87,27 @@ def time_refine(refiner: QPRefiner, raw: np.ndarray, ego: np.ndarray, tight: lis
 
 def head_to_head(refiner: QPRefiner, ref_qp: CvxpyRefineQP, raw, ego, x0, theta, vref, rounds: int = 2, block: int = 10) -> tuple[float, float]:  # noqa: ANN001
     """Median ms of refine() and of the cvxpy DPP re-solve of the same QPs, timed in turns by blocks of
-    `block` plans (ours on a block, then cvxpy on the same block). This machine's speed drifts by up to
-    2x within minutes: in turns both see the same drift. By blocks, not plan by plan: alternating every
-    call let each evict the other's code and data from the caches (refine() measured 1.44 ms plan by
-    plan, 0.98 ms in its own loop)."""
+    `block` plans (ours on a block, then cvxpy on the same block), each block after one untimed call.
+    This machine's speed drifts by up to 2x within minutes: in turns both see the same drift. Warm:
+    after the other's block, a first call finds its code and data evicted from the caches (plan by
+    plan in turns, refine() measured 1.44 ms against 0.98 ms in its own loop), as in the table."""
     ours, dpp = [], []
+
+    def ours_on(b: int) -> None:
+        refiner.refine(raw[b], ego[b])
+
+    def dpp_on(b: int) -> None:
+        ref_qp.solve(raw[b, :, :2], x0[b], theta[b], vref[b])
+
     for _ in range(rounds):
         for start in range(0, len(raw), block):
             plans = range(start, min(start + block, len(raw)))
-            for b in plans:
-                t0 = time.perf_counter()
-                refiner.refine(raw[b], ego[b])
-                ours.append(time.perf_counter() - t0)
-            for b in plans:
-                t0 = time.perf_counter()
-                ref_qp.solve(raw[b, :, :2], x0[b], theta[b], vref[b])
-                dpp.append(time.perf_counter() - t0)
+            for solve, times in ((ours_on, ours), (dpp_on, dpp)):
+                solve(plans[0])  # untimed: reload the caches
+                for b in plans:
+                    t0 = time.perf_counter()
+                    solve(b)
+                    times.append(time.perf_counter() - t0)
     return stats(ours)[0], stats(dpp)[0]
 
 
