@@ -263,8 +263,8 @@ class PlannerNet(nn.Module):
         accumulates in float32 (on CPUs with AMX about 3 times faster than float32). Everything else
         stays float32: the input encoder (so positions keep their resolution), LayerNorms, pooling,
         attention and head (so the plan is not rounded). Training, and any forward that records
-        gradients, always computes in float32. On the fitted benchmark network plans moved by at most
-        2.2 mm (README).
+        gradients, always computes in float32. On the fitted benchmark networks plans moved by at most
+        2.2 mm and 2.8 cm (two fits; README).
         """
         if precision == "auto":
             precision = "bf16" if fast_bf16_matmul() else "fp32"
