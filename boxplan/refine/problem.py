@@ -226,10 +226,11 @@ def knot_matrix(stencil: np.ndarray, knots: np.ndarray, n_points: int) -> np.nda
 def initial_points(x0: np.ndarray, dt: float) -> np.ndarray:
     """(p_0, v_0, a_0) [B, 6] -> the fixed control points c_{-1}, c_0, c_1 [B, 3, 2]."""
     p0, v0, a0 = x0[:, 0:2], x0[:, 2:4], x0[:, 4:6]
-    c0 = p0 - a0 * (dt * dt / 6.0)
-    c1 = c0 + dt * v0 + a0 * (dt * dt / 2.0)
-    cm1 = c0 - dt * v0 + a0 * (dt * dt / 2.0)
-    return np.stack((cm1, c0, c1), axis=1)
+    out = np.empty((len(x0), 3, 2))
+    out[:, 1] = p0 - a0 * (dt * dt / 6.0)  # c_0
+    out[:, 2] = out[:, 1] + dt * v0 + a0 * (dt * dt / 2.0)  # c_1
+    out[:, 0] = out[:, 1] - dt * v0 + a0 * (dt * dt / 2.0)  # c_{-1}
+    return out
 
 
 @dataclass
@@ -572,8 +573,13 @@ class RefineProblem:
 
         raw_xy [B, T, 2]; points [B, T+3, 2] (`base_points`); theta [B, T+1]; vref [B, T].
         """
-        target_v = vref[..., None] * np.stack((np.cos(theta[:, 1:]), np.sin(theta[:, 1:])), axis=-1)  # [B, T, 2]
-        qx = self._q_all @ np.concatenate((points, raw_xy, target_v), axis=1)
+        T = self.horizon
+        stacked = np.empty((len(points), 3 * T + 3, 2))  # points, raw positions, target velocity
+        stacked[:, : T + 3] = points
+        stacked[:, T + 3 : 2 * T + 3] = raw_xy
+        stacked[:, 2 * T + 3 :, 0] = vref * np.cos(theta[:, 1:])
+        stacked[:, 2 * T + 3 :, 1] = vref * np.sin(theta[:, 1:])
+        qx = self._q_all @ stacked
         return qx.reshape(len(qx), -1)
 
     # ----------------------------------------------------------------- reading a solution

@@ -212,16 +212,17 @@ def _check_input(raw: np.ndarray, ego_state: np.ndarray, horizon: int) -> tuple[
     if raw.ndim != 3 or raw.shape[1:] != (horizon, 3):
         raise ValueError(f"raw must have shape [T, 3] or [B, T, 3] with T = {horizon} (x, y, yaw), got {np.shape(raw)}")
     if ego.ndim == 1:
-        ego = np.broadcast_to(ego, (raw.shape[0],) + ego.shape)
+        ego = np.repeat(ego[None], raw.shape[0], axis=0)  # a copy: the caller's array is never aliased
     if ego.shape != (raw.shape[0], 5):
         raise ValueError(
             f"ego_state must have shape [5] or [B, 5] = [{raw.shape[0]}, 5] (x, y, yaw, speed, lon_accel), got {np.shape(ego_state)}"
         )
-    if not np.all(np.isfinite(raw)):
+    if not np.isfinite(raw).all():
         raise ValueError("raw contains non-finite values (NaN or inf); expected finite [B, T, 3] poses")
-    if not np.all(np.isfinite(ego)):
+    if not np.isfinite(ego).all():
         raise ValueError("ego_state contains non-finite values (NaN or inf); expected finite [B, 5]")
-    return raw, np.array(ego)
+    owned = ego is not ego_state and ego.base is None  # a new array (converted or repeated), not the caller's
+    return raw, ego if owned else ego.copy()
 
 
 def initial_state(ego: np.ndarray) -> np.ndarray:
@@ -230,7 +231,11 @@ def initial_state(ego: np.ndarray) -> np.ndarray:
     The ego state carries no lateral acceleration: a_0 points along the heading.
     """
     c, s = np.cos(ego[:, 2]), np.sin(ego[:, 2])
-    return np.stack((ego[:, 0], ego[:, 1], ego[:, 3] * c, ego[:, 3] * s, ego[:, 4] * c, ego[:, 4] * s), axis=-1)
+    out = np.empty((len(ego), 6))
+    out[:, 0:2] = ego[:, 0:2]
+    out[:, 2], out[:, 3] = ego[:, 3] * c, ego[:, 3] * s
+    out[:, 4], out[:, 5] = ego[:, 4] * c, ego[:, 4] * s
+    return out
 
 
 @dataclass
@@ -443,7 +448,8 @@ class QPRefiner:
         q, Hk, bk = self._knot_rows(vals, todo)
         x_free = pb.unconstrained(q)
         holds = interior.rows_hold(Hk, self._cols, bk, x_free)
-        free = np.concatenate((x_free, np.zeros((P, pb.n_slack))), axis=1)
+        free = np.zeros((P, pb.n))
+        free[:, : pb.n_x] = x_free
         if self.backend != "interior":
             checked = (time.perf_counter() - t0) / P
             return [
@@ -451,7 +457,8 @@ class QPRefiner:
                 else self._solve_one(vals, plan, last[plan] if warm[plan] else None)
                 for i, plan in enumerate(todo)
             ]  # fmt: skip
-        start = np.where((warm[todo] & ~holds)[:, None], last[todo], free)
+        from_last = warm[todo] & ~holds
+        start = np.where(from_last[:, None], last[todo], free) if from_last.any() else free
         x, status, count = self._interior_batch(q, Hk, bk, ~holds, start)
         elapsed = time.perf_counter() - t0
         share = [elapsed] if P == 1 else elapsed * (count + 1) / (count + 1).sum()
@@ -481,15 +488,18 @@ class QPRefiner:
         others keep their start) -> solutions [P, n] (offsets, then slacks in the problem's order),
         status [P], iterations [P]."""
         pb, F, T, P = self.problem, len(FAMILIES), self.horizon, len(q)
+        out = np.empty_like(start)  # offsets, then slacks [F, T] per plan
         x = np.ascontiguousarray(start[:, : pb.n_x])
-        s = start[:, pb.n_x :].reshape(P, F, T).transpose(0, 2, 1).copy()
+        s = np.ascontiguousarray(start[:, pb.n_x :].reshape(P, F, T).transpose(0, 2, 1))  # knot-major
         status, count = np.zeros(P, dtype=np.int64), np.zeros(P, dtype=np.int64)
         interior.solve_batch(
-            self._band, np.ascontiguousarray(q[:, : pb.n_x]) / pb.cost_scale, Hk, self._cols, bk,
+            self._band, q[:, : pb.n_x] / pb.cost_scale, Hk, self._cols, bk,
             pb.weights.slack, pb.weights.slack_quadratic, x, s, self.interior_max_iter,
             INTERIOR_TOLERANCES["tol_p"], INTERIOR_TOLERANCES["tol_d"], INTERIOR_TOLERANCES["tol_gap"], active, status, count,
         )
-        return np.concatenate((x, s.transpose(0, 2, 1).reshape(P, -1)), axis=1), status, count
+        out[:, : pb.n_x] = x
+        out[:, pb.n_x :] = s.transpose(0, 2, 1).reshape(P, -1)
+        return out, status, count
 
     def _solve_one(self, vals: PlanValues, b: int, x_start: np.ndarray | None = None) -> _Solve:
         """Plan b with OSQP or piqp (the one that is not `backend` as the restart)."""
