@@ -63,15 +63,6 @@ def band_of(P: np.ndarray, kd: int = KD) -> np.ndarray:
     return band
 
 
-def knot_major(H: np.ndarray, b: np.ndarray, n_families: int) -> tuple[np.ndarray, np.ndarray]:
-    """Problem-order forms H [..., 2FT, 8] and bounds b [..., 2FT] (side, family, knot) -> knot-major
-    [..., T, 2F, 8] and [..., T, 2F] (C-contiguous copies)."""
-    lead, R2 = H.shape[:-2], 2 * n_families
-    T = H.shape[-2] // R2
-    Hk = np.swapaxes(H.reshape(lead + (R2, T, H.shape[-1])), -3, -2)
-    return np.ascontiguousarray(Hk), np.ascontiguousarray(np.swapaxes(b.reshape(lead + (R2, T)), -2, -1))
-
-
 @njit(cache=True, fastmath=FAST)
 def _band_matvec(band: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
     """out = P x for the symmetric P whose lower band is `band`."""

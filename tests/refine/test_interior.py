@@ -160,7 +160,7 @@ def test_solutions_meet_the_optimality_conditions(seed: int) -> None:
     vals = pb.values(raw[..., :2], initial_state(ego), theta, vref)
     F = len(FAMILIES)
     for b in range(len(raw)):
-        H, bounds = interior.knot_major(vals.H[b], vals.b[b], F)
+        H, bounds = vals.Hk[b], vals.bk[b]
         x = pb.unconstrained(vals.q[b : b + 1])[0]
         s = np.empty((pb.horizon, F))
         status, _ = interior.solve_one(
@@ -172,23 +172,18 @@ def test_solutions_meet_the_optimality_conditions(seed: int) -> None:
         assert res["primal"] < 1e-6 and res["stationarity"] < 1e-5, res
 
 
-def test_knot_major_is_a_reordering() -> None:
-    F, T = len(FAMILIES), 5
-    H = np.arange(2 * F * T * 8, dtype=float).reshape(2 * F * T, 8)
-    b = np.arange(2 * F * T, dtype=float)
-    Hk, bk = interior.knot_major(H, b, F)
+def test_problem_order_rows_are_the_knot_major_rows() -> None:
+    """PlanValues.H / b (side, family, knot: what OSQP and piqp read) hold the interior point's
+    knot-major rows Hk / bk, row for row."""
+    F, T = len(FAMILIES), 12
+    pb = RefineProblem(T, DT)
+    raw, ego = random_plans(np.random.default_rng(2), 3, T, DT, harsh=True)
+    theta, vref = QPRefiner(horizon=T, dt=DT).reference(raw, ego)
+    vals = pb.values(raw[..., :2], initial_state(ego), theta, vref)
+    H, b = vals.H, vals.b
     for side in range(2):
         for f in range(F):
             for k in range(T):
                 row = side * F * T + f * T + k
-                assert np.array_equal(Hk[k, side * F + f], H[row]) and bk[k, side * F + f] == b[row]
-
-
-def test_knot_major_takes_a_batch() -> None:
-    F, T = len(FAMILIES), 4
-    H = np.random.default_rng(0).normal(size=(3, 2 * F * T, 8))
-    b = np.random.default_rng(1).normal(size=(3, 2 * F * T))
-    Hk, bk = interior.knot_major(H, b, F)
-    for p in range(3):
-        one_H, one_b = interior.knot_major(H[p], b[p], F)
-        assert np.array_equal(Hk[p], one_H) and np.array_equal(bk[p], one_b)
+                assert np.array_equal(H[:, row], vals.Hk[:, k, side * F + f])
+                assert np.array_equal(b[:, row], vals.bk[:, k, side * F + f])
