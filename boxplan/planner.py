@@ -97,7 +97,8 @@ class Planner:
             scenario, t = observation
             if not isinstance(t, (int, float)) or not math.isfinite(t):
                 raise ValueError(f"observation time must be a finite number of seconds, got {t!r}")
-            return build_sample(scenario, scenario.index_at(float(t)), self.features.sample, self._index(scenario))
+            index = scenario.index_at(float(t))
+            return build_sample(scenario, index, self.features.sample, self._index(scenario), futures=False)
         raise ValueError(
             f"observation must be a PlanningSample or (Scenario, time in s), got {type(observation).__name__}"
         )

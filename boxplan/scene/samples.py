@@ -45,8 +45,8 @@ class SampleConfig:
 class PlanningSample:
     """One scenario at t0 in the ego frame at t0 (ego centre at the origin, facing +x).
 
-    H = history_steps + 1 (the last is t0), T = future_steps, N agents (nearest first), M map elements,
-    P points per element.
+    H = history_steps + 1 (the last is t0), T = future_steps (0 from `build_sample(futures=False)`),
+    N agents (nearest first), M map elements, P points per element.
     """
 
     scenario_id: str
@@ -173,11 +173,19 @@ def check_dt(scenario: Scenario, config: SampleConfig) -> None:
 
 
 def build_sample(
-    scenario: Scenario, t0_index: int, config: SampleConfig = SampleConfig(), map_index: MapIndex | None = None
+    scenario: Scenario,
+    t0_index: int,
+    config: SampleConfig = SampleConfig(),
+    map_index: MapIndex | None = None,
+    futures: bool = True,
 ) -> PlanningSample:
-    """The planning sample of `scenario` at step `t0_index` (needs a valid ego there)."""
+    """The planning sample of `scenario` at step `t0_index` (needs a valid ego there).
+
+    futures=False leaves the logged futures (the agents' and the expert's) empty, T = 0: planning
+    needs only the past, and a closed loop builds a sample every step.
+    """
     check_dt(scenario, config)
-    h, f = config.history_steps, config.future_steps
+    h, f = config.history_steps, (config.future_steps if futures else 0)
     if not (0 <= t0_index < scenario.num_steps) or not scenario.ego_valid[t0_index]:
         raise ScenarioError(
             f"scenario {scenario.scenario_id!r}: t0 index {t0_index} is outside [0, {scenario.num_steps}) "

@@ -215,3 +215,14 @@ def test_ego_fit_window_round_trips_and_is_checked():
     assert FeatureConfig.from_dict(config.to_dict()) == config
     with pytest.raises(ValueError, match="ego_fit_window"):
         FeatureConfig(ego_fit_window=0.0)
+
+
+def test_a_sample_without_futures_has_the_same_past():
+    """build_sample(futures=False), the planner's: T = 0, every past field as with futures."""
+    s = straight_scenario()
+    full, past = build_sample(s, 20), build_sample(s, 20, futures=False)
+    assert past.agents_future.shape[1] == 0 and past.expert_future.shape == (0, 3)
+    for name in ("ego_history", "agents_history", "agents_history_valid", "map_polylines", "map_valid"):
+        np.testing.assert_array_equal(getattr(past, name), getattr(full, name))
+    b = collate([past])
+    assert b.target.shape == (1, 0, 3) and b.agents_future.shape[2] == 0
