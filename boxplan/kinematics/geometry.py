@@ -1,7 +1,7 @@
 """Small pose helpers shared by the kinematics modules: angle wrapping and the centre/rear-axle shift.
 
-Every formula is written once in torch; numpy callers pass arrays and get arrays back (zero-copy
-through `torch.from_numpy` on CPU).
+Every formula is written once. `wrap_angle` and the centre/rear-axle shift run over an array
+namespace `xp`, torch or numpy (torch takes numpy's names such as `axis=`): numpy in, numpy out.
 """
 
 from __future__ import annotations
@@ -35,6 +35,11 @@ def as_tensor(x: np.ndarray | torch.Tensor, name: str) -> tuple[torch.Tensor, bo
     raise TypeError(f"{name} must be a numpy array or a torch tensor, got {type(x).__name__}")
 
 
+def as_float_array(x: np.ndarray) -> np.ndarray:
+    """A numpy array as floating point (integers promoted to float64; float arrays shared, not copied)."""
+    return x if np.issubdtype(x.dtype, np.floating) else x.astype(np.float64)
+
+
 def to_numpy(x: torch.Tensor) -> np.ndarray:
     """Detach a torch result and hand it back as numpy (the inverse of `as_tensor` for numpy callers)."""
     return x.detach().cpu().numpy()
@@ -59,20 +64,21 @@ def wrap_angle(angle: np.ndarray | torch.Tensor | float) -> np.ndarray | torch.T
     return np.asarray(_wrap(np.asarray(angle, dtype=np.float64), np))  # one definition, no torch round trip
 
 
-def _check_poses(poses: torch.Tensor, name: str) -> None:
+def _check_poses(poses: np.ndarray | torch.Tensor, name: str) -> None:
     if poses.ndim < 1 or poses.shape[-1] != 3:
         raise ValueError(f"{name} must have shape [..., 3] (x, y, yaw), got {tuple(poses.shape)}")
 
 
 def _shift_along_heading(poses: ArrayT, distance: float, name: str) -> ArrayT:
     """Move (x, y) by `distance` along each pose's heading; yaw unchanged.  [..., 3] -> [..., 3]."""
-    t, was_numpy = as_tensor(poses, name)
+    if isinstance(poses, np.ndarray):
+        t, xp = as_float_array(poses), np
+    else:
+        t, xp = as_tensor(poses, name)[0], torch
     _check_poses(t, name)
     yaw = t[..., 2]
-    out = torch.stack(
-        (t[..., 0] + distance * torch.cos(yaw), t[..., 1] + distance * torch.sin(yaw), yaw), dim=-1
-    )
-    return cast(ArrayT, to_numpy(out) if was_numpy else out)
+    out = xp.stack((t[..., 0] + distance * xp.cos(yaw), t[..., 1] + distance * xp.sin(yaw), yaw), axis=-1)
+    return cast(ArrayT, out)
 
 
 def rear_axle_from_center(poses: ArrayT, params: VehicleParams | None = None) -> ArrayT:
