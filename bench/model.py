@@ -10,7 +10,9 @@
    evaluation of every circle-box pair, the baseline);
 4. the whole Planner.plan cycle on a real log (features, network, refiner, controls), against nuPlan's
    1 s planning budget per step, with a network fitted to the logs (`_common.fitted_checkpoint`, or
-   `--checkpoint`): an untrained one plans impossible stops, which no working planner does.
+   `--checkpoint`): an untrained one plans impossible stops, which no working planner does. Timed on
+   a second pass over the log's times, after a first (printed too) in which oneDNN compiles its bf16
+   kernels for each new element count.
 Last line: `plan cycle: <ms> ms median (network <ms>, refine <ms>)`.
 """
 
@@ -117,22 +119,28 @@ def bench_collision(repeats: int) -> dict[str, tuple[float, float]]:
     return out
 
 
-def bench_plan_cycle(planner, logs: list, repeats: int) -> tuple[dict[str, float], str]:  # noqa: ANN001
+def bench_plan_cycle(planner, logs: list, repeats: int) -> tuple[dict[str, float], dict[str, float], str]:  # noqa: ANN001
+    """Median stage times of Planner.plan over `repeats` times of a real log: a first pass, then the
+    timed pass over the same times (warm). oneDNN compiles its bf16 kernels once per new matrix shape
+    (the element count changes from step to step: 19 counts in 60 steps of scene-0061, about 7 ms each
+    the first time), a one-off cost per process that the first pass shows and a running stack pays once."""
     from boxplan.scene.readers import read_scenarios
 
     scenario = read_scenarios(SHARED / "nuscenes_0")[0] if SHARED.exists() else logs[0]
     where = f"{scenario.scenario_id} ({scenario.num_agents} agents), network precision {planner.model.inference_precision}"
     times = np.arange(2.0, min(scenario.timestamps[-1] - scenario.timestamps[0] - 8.0, 12.0), 0.1) + scenario.timestamps[0]
-    stages: dict[str, list[float]] = {"features": [], "network": [], "refine": [], "control": [], "total": []}
+    times = [float(times[k % len(times)]) for k in range(repeats)]
     statuses: dict[str, int] = {}
-    for k in range(repeats + 3):
-        t = float(times[k % len(times)])
-        plan = planner.plan((scenario, t))
-        if k >= 3:
+    passes = []
+    for _ in range(2):
+        stages: dict[str, list[float]] = {"features": [], "network": [], "refine": [], "control": [], "total": []}
+        for t in times:
+            plan = planner.plan((scenario, t))
             for key in stages:
                 stages[key].append(plan.timings[key])
             statuses[plan.status] = statuses.get(plan.status, 0) + 1
-    return {k: statistics.median(v) * 1e3 for k, v in stages.items()}, f"{where}; refiner status {statuses}"
+        passes.append({k: statistics.median(v) * 1e3 for k, v in stages.items()})
+    return passes[1], passes[0], f"{where}; refiner status {statuses}"
 
 
 def main() -> int:
@@ -160,8 +168,9 @@ def main() -> int:
     print(f"{'collision loss fwd+bwd B64 T80 N64':<44}{col['auto'][0]:8.2f} ms median, p90 {col['auto'][1]:.2f} ms   (target <= 20 ms)")
     print(f"{'  baseline: dense, every pair':<44}{col['dense'][0]:8.2f} ms median   ({col['dense'][0] / col['auto'][0]:.1f}x slower)")
     planner.model.set_inference_precision("auto")  # the Planner's default
-    cycle, where = bench_plan_cycle(planner, logs, args.repeats)
+    cycle, first, where = bench_plan_cycle(planner, logs, args.repeats)
     print(f"plan cycle on {where}")
+    print(f"{'  first pass over the times (new shapes)':<44}{first['total']:8.2f} ms median (network {first['network']:.2f}); then warm:")
     for key in ("features", "network", "refine", "control"):
         print(f"  {key:<42}{cycle[key]:8.2f} ms median")
     print(f"{'  total':<44}{cycle['total']:8.2f} ms median   ({1000.0 / cycle['total']:.0f}x inside nuPlan's 1 s step)")
