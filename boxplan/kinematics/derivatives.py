@@ -66,6 +66,18 @@ def curvature_of(yaw_rate: ArrayT, speed: ArrayT, speed_eps: float = DEFAULT_SPE
     return yaw_rate * speed / (speed * speed + speed_eps * speed_eps)
 
 
+def step_along(poses: ArrayT, yaw: ArrayT) -> ArrayT:
+    """Each step's displacement projected on its mid-step heading, metres (numpy or torch).
+
+    poses [..., T, 2+] (x, y first); yaw [..., T] continuous (unwrapped) -> [..., T-1]. A circle at
+    constant speed gives every step the same value (the chord), so no spurious acceleration appears.
+    """
+    xp = torch if isinstance(poses, torch.Tensor) else np
+    mid = 0.5 * (yaw[..., 1:] + yaw[..., :-1])
+    dx, dy = poses[..., 1:, 0] - poses[..., :-1, 0], poses[..., 1:, 1] - poses[..., :-1, 1]
+    return dx * xp.cos(mid) + dy * xp.sin(mid)
+
+
 def to_steps(mid: torch.Tensor) -> torch.Tensor:
     """Values at the T - 1 midpoints between steps -> values at the T steps.  [..., T-1] -> [..., T].
 
@@ -130,12 +142,8 @@ def _derivatives_torch(
 ) -> Derivatives[torch.Tensor]:
     if start is not None:  # the start pose becomes step -1 and is dropped at the end
         poses = torch.cat((start[..., None, :3], poses), dim=-2)
-    x, y, yaw = poses[..., 0], poses[..., 1], unwrap(poses[..., 2])
-    # Each step's displacement projected on the mid-step heading: a circle at constant speed gives
-    # the same chord speed on every step, so no spurious acceleration appears at the ends.
-    mid_yaw = 0.5 * (yaw[..., 1:] + yaw[..., :-1])
-    mid_speed = ((x[..., 1:] - x[..., :-1]) * torch.cos(mid_yaw) + (y[..., 1:] - y[..., :-1]) * torch.sin(mid_yaw)) / dt
-    speed = to_steps(mid_speed)
+    yaw = unwrap(poses[..., 2])
+    speed = to_steps(step_along(poses, yaw) / dt)
     if start is not None:
         speed = _replace_first(speed, start[..., 3])
     accel = time_derivative(speed, dt)

@@ -21,7 +21,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-from boxplan.kinematics.derivatives import curvature_of
+from boxplan.kinematics.derivatives import curvature_of, step_along
 from boxplan.perception.noise import NoiseConfig
 from boxplan.scene.batch import Batch
 from boxplan.scene.samples import PlanningSample, SampleConfig
@@ -116,10 +116,7 @@ def ego_state(sample: PlanningSample, dt: float, window: float = EGO_FIT_WINDOW)
         return np.array([speed, 0.0, 0.0, 0.0])
     poses = sample.ego_history[len(valid) - n :, :3]
     yaw = np.unwrap(poses[:, 2])
-    mid = 0.5 * (yaw[1:] + yaw[:-1])
-    step = np.diff(poses[:, :2], axis=0)
-    step_speed = (step[:, 0] * np.cos(mid) + step[:, 1] * np.sin(mid)) / dt
-    speed, accel = _line_at_end(step_speed, dt, 0.5)
+    speed, accel = _line_at_end(step_along(poses, yaw) / dt, dt, 0.5)
     _, yaw_rate = _line_at_end(yaw, dt, 0.0)
     return np.array([speed, accel, yaw_rate, curvature_of(yaw_rate, speed)], dtype=np.float64)
 
