@@ -732,13 +732,16 @@ def _reference_headings(velocity, theta, floor, heading, speed) -> None:  # noqa
     [B, T, 2] and the raw headings theta [B, T+1]: a knot that moves against its raw heading has speed
     0; a knot slower than `floor` holds the heading before it (knot 0: theta's)."""
     B, T, _ = velocity.shape
+    own, moving = np.empty_like(heading), np.empty((B, T), dtype=np.bool_)
     for p in range(B):
-        heading[p, 0] = theta[p, 0]
+        own[p, 0] = theta[p, 0]
         for k in range(T):
             vx, vy = velocity[p, k, 0], velocity[p, k, 1]
             along = vx * np.cos(theta[p, k + 1]) + vy * np.sin(theta[p, k + 1])
             speed[p, k] = np.sqrt(vx * vx + vy * vy) if along > 0.0 else 0.0
-            heading[p, k + 1] = np.arctan2(vy, vx) if speed[p, k] >= floor else heading[p, k]
+            own[p, k + 1] = np.arctan2(vy, vx)
+            moving[p, k] = speed[p, k] >= floor
+    _hold(own, moving, heading)
 
 
 @njit(cache=True)
