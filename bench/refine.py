@@ -111,7 +111,7 @@ def head_to_head(refiner: QPRefiner, ref_qp: CvxpyRefineQP, raw, ego, x0, theta,
     return stats(ours)[0], stats(dpp)[0]
 
 
-def bench_horizon(T: int, n_plans: int, n_slow: int, batch: int, seed: int) -> dict:
+def bench_horizon(T: int, n_plans: int, n_slow: int, batch: int, seed: int, headline: bool = False) -> dict:
     rng = np.random.default_rng(seed)
     raw, ego = random_plans(rng, n_plans, T, 0.1, harsh=True)
     # Like for like: one QP (sqp_passes=1), the problem cvxpy and qpsolvers solve too; the default
@@ -159,7 +159,7 @@ def bench_horizon(T: int, n_plans: int, n_slow: int, batch: int, seed: int) -> d
         rows[name] = (*stats(times), max(errs))
 
     reference_rows("cvxpy DPP re-solve (clarabel)", lambda b: ref_qp.solve(raw[b, :, :2], x0[b], theta[b], vref[b]), n_slow)
-    headline = head_to_head(refiner, ref_qp, raw, ego, x0, theta, vref)
+    in_turns = head_to_head(refiner, ref_qp, raw, ego, x0, theta, vref) if headline else None  # the last line's
     reference_rows("cvxpy rebuilt per call (clarabel)", lambda b: solve_rebuilt(pb, raw[b, :, :2], x0[b], theta[b], vref[b]), max(3, n_slow // 3))
     for name in available_backends():
         times, errs = [], []
@@ -177,7 +177,7 @@ def bench_horizon(T: int, n_plans: int, n_slow: int, batch: int, seed: int) -> d
         t0 = time.perf_counter()
         bout = r.refine(braw, bego)
         batch_ms[name] = ((time.perf_counter() - t0) * 1e3, Counter(s.value for s in bout.status), Counter(bout.solver))
-    return dict(rows=rows, active=active, batch=batch_ms, headline=headline, **info)
+    return dict(rows=rows, active=active, batch=batch_ms, headline=in_turns, **info)
 
 
 def main() -> None:
@@ -191,7 +191,7 @@ def main() -> None:
     print(pin_one_core())
     results = {}
     for T in (16, 80):
-        r = bench_horizon(T, args.plans, min(args.slow_plans, args.plans), args.batch, args.seed)
+        r = bench_horizon(T, args.plans, min(args.slow_plans, args.plans), args.batch, args.seed, headline=T == 80)
         results[T] = r
         a, it = r["active"], r["iters"]
         print(
