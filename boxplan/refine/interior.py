@@ -23,7 +23,9 @@ Why our own solver: OSQP (the issue's first choice, still a back end) needs 130-
 on this QP with 30+ active limits, 5-7 ms at T = 80 (`bench/refine.py`); piqp's generic sparse
 interior point spends 4-5 ms on its generic KKT system. `../shared/reference/qp-solvers.md` puts the
 floating-point floor at tens of microseconds. numba compiles these loops to machine code (cached on
-disk after the first use, which compiles for about 10 s).
+disk after the first use, which compiles for about 10 s). The factor and the solves are chains of
+dependent multiply-adds, so their speed is latency: fixed trip counts (unrolled), the newest unknown
+last in every sum, and a right-looking factor (1.4x in all with the paired rows below, measured).
 
 Statuses: SOLVED (1), MAX_ITER (7), NUMERICAL (10: the Newton matrix lost positive definiteness
 in rounding, or an iterate went non-finite). The caller restarts failures with another solver.
@@ -36,6 +38,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+COLS = 8
+"""Columns of a knot's rows: four consecutive control points, interleaved (x, y)."""
 KD = 7
 """Half-bandwidth of the Newton matrix in the interleaved (x, y) per control point order."""
 SOLVED, MAX_ITER, NUMERICAL = 1, 7, 10
@@ -80,15 +84,17 @@ def _cholesky(M: np.ndarray, inv_diag: np.ndarray) -> bool:
     """In place: lower band of SPD M -> its Cholesky factor's band (inv_diag [n] <- 1 / its diagonal).
     False if not positive definite.
 
+    Right-looking: each column, once scaled, updates the entries below and right of it, so the next
+    pivot waits on one product only (a left-looking dot product would make it wait on kd).
     A pivot lost to rounding (below PIVOT_FLOOR of its diagonal: near the end the row weights reach
     1e12 and more) is set huge, which drops that direction from the step (as PCx and LIPSOL do).
     """
     n, kd1 = M.shape
     for j in range(n):
+        inv_diag[j] = M[j, 0]  # the pivot floors' scale, until overwritten below
+    for j in range(n):
         acc = M[j, 0]
-        floor = PIVOT_FLOOR * acc
-        for k in range(1, min(kd1, j + 1)):
-            acc -= M[j, k] * M[j, k]
+        floor = PIVOT_FLOOR * inv_diag[j]
         if not acc > floor:
             if not floor > 0.0:
                 return False
@@ -97,12 +103,21 @@ def _cholesky(M: np.ndarray, inv_diag: np.ndarray) -> bool:
         M[j, 0] = ljj
         inv = 1.0 / ljj
         inv_diag[j] = inv
-        for i in range(j + 1, min(n, j + kd1)):
-            # L[i, j] = (M[i, j] - sum_k L[i, k] L[j, k]) / L[j, j] over k in both rows' bands
-            acc = M[i, i - j]
-            for k in range(max(0, i - kd1 + 1), j):
-                acc -= M[i, i - k] * M[j, j - k]
-            M[i, i - j] = acc * inv
+        if j + KD < n and kd1 == KD + 1:  # a full band: fixed trip counts, unrolled by the compiler
+            for i in range(1, KD + 1):
+                M[j + i, i] *= inv  # L[j + i, j]
+            for i in range(1, KD + 1):
+                lij = M[j + i, i]
+                for m in range(1, i + 1):
+                    M[j + i, i - m] -= lij * M[j + m, m]  # A[j+i, j+m] -= L[j+i, j] L[j+m, j]
+            continue
+        last = min(n, j + kd1)
+        for i in range(j + 1, last):
+            M[i, i - j] *= inv
+        for i in range(j + 1, last):
+            lij = M[i, i - j]
+            for m in range(j + 1, i + 1):
+                M[i, i - m] -= lij * M[m, m - j]
     return True
 
 
@@ -110,46 +125,85 @@ def _cholesky(M: np.ndarray, inv_diag: np.ndarray) -> bool:
 def _cho_solve(L: np.ndarray, inv_diag: np.ndarray, r: np.ndarray) -> None:
     """In place: r <- (L L')^-1 r for the banded factor L (inv_diag: 1 / its diagonal)."""
     n, kd1 = L.shape
+    # The newest unknown enters each sum last, so that the next one waits on one product, not kd.
+    full = kd1 == KD + 1  # then the band's interior has fixed trip counts (unrolled by the compiler)
     for i in range(n):
         acc = r[i]
-        for d in range(1, min(kd1, i + 1)):
-            acc -= L[i, d] * r[i - d]
+        if full and i >= KD:
+            for d in range(KD, 0, -1):
+                acc -= L[i, d] * r[i - d]
+        else:
+            for d in range(min(kd1, i + 1) - 1, 0, -1):
+                acc -= L[i, d] * r[i - d]
         r[i] = acc * inv_diag[i]
     for i in range(n - 1, -1, -1):
         acc = r[i]
-        for d in range(1, min(kd1, n - i)):
-            acc -= L[i + d, d] * r[i + d]
+        if full and i + KD < n:
+            for d in range(KD, 0, -1):
+                acc -= L[i + d, d] * r[i + d]
+        else:
+            for d in range(min(kd1, n - i) - 1, 0, -1):
+                acc -= L[i + d, d] * r[i + d]
         r[i] = acc * inv_diag[i]
 
 
 @njit(cache=True, fastmath=FAST)
-def _rows(H: np.ndarray, cols: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
-    """out[k, r] = H[k, r] . x[cols[k]]."""
-    T, R, C = H.shape
-    xk = np.empty(C)
+def _rows(H: np.ndarray, cols: np.ndarray, paired: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
+    """out[k, r] = H[k, r] . x[cols[k]] (a paired lower row: minus its upper row's)."""
+    T, R, _ = H.shape
+    F = R // 2
+    xk = np.empty(COLS)
     for k in range(T):
-        for c in range(C):
+        for c in range(COLS):
             xk[c] = x[cols[k, c]]
-        for r in range(R):
+        for f in range(F):
             acc = 0.0
-            for c in range(C):
-                acc += H[k, r, c] * xk[c]
-            out[k, r] = acc
+            for c in range(COLS):
+                acc += H[k, f, c] * xk[c]
+            out[k, f] = acc
+            if paired[k, f]:
+                out[k, f + F] = -acc
+            else:
+                acc = 0.0
+                for c in range(COLS):
+                    acc += H[k, f + F, c] * xk[c]
+                out[k, f + F] = acc
 
 
 @njit(cache=True, fastmath=FAST)
-def _rows_t(H: np.ndarray, cols: np.ndarray, v: np.ndarray, out: np.ndarray) -> None:
+def _rows_t(H: np.ndarray, cols: np.ndarray, paired: np.ndarray, v: np.ndarray, out: np.ndarray) -> None:
     """out += G' v, v [T, 2F]."""
-    T, R, C = H.shape
-    acc = np.empty(C)
+    T, R, _ = H.shape
+    F = R // 2
+    acc = np.empty(COLS)
     for k in range(T):
         acc[:] = 0.0
-        for r in range(R):
-            vr = v[k, r]
-            for c in range(C):
-                acc[c] += H[k, r, c] * vr
-        for c in range(C):
+        for f in range(F):
+            if paired[k, f]:
+                vr = v[k, f] - v[k, f + F]
+                for c in range(COLS):
+                    acc[c] += H[k, f, c] * vr
+            else:
+                v1, v2 = v[k, f], v[k, f + F]
+                for c in range(COLS):
+                    acc[c] += H[k, f, c] * v1 + H[k, f + F, c] * v2
+        for c in range(COLS):
             out[cols[k, c]] += acc[c]
+
+
+@njit(cache=True)
+def _paired(H: np.ndarray) -> np.ndarray:
+    """[T, F]: is knot k's lower row of family f its upper row negated (one two-sided row)?"""
+    T, R, C = H.shape
+    F = R // 2
+    out = np.ones((T, F), dtype=np.bool_)
+    for k in range(T):
+        for f in range(F):
+            for c in range(C):
+                if H[k, f + F, c] != -H[k, f, c]:
+                    out[k, f] = False
+                    break
+    return out
 
 
 @njit(cache=True)
@@ -157,15 +211,13 @@ def _max_step(v: np.ndarray, dv: np.ndarray, alpha: float) -> float:
     """The largest step <= alpha that keeps v + step * dv >= 0 (any shape)."""
     vf, df = v.ravel(), dv.ravel()
     for i in range(vf.shape[0]):
-        if df[i] < 0.0:
-            a = -vf[i] / df[i]
-            if a < alpha:
-                alpha = a
+        if vf[i] + alpha * df[i] < 0.0:  # crosses zero before alpha (a test, not a division, per entry)
+            alpha = -vf[i] / df[i]
     return alpha
 
 
 @njit(cache=True, fastmath=FAST)
-def _newton_matrix(band: np.ndarray, H: np.ndarray, cols: np.ndarray, d: np.ndarray, c: np.ndarray, inv_D: np.ndarray, M: np.ndarray) -> None:
+def _newton_matrix(band: np.ndarray, H: np.ndarray, cols: np.ndarray, paired: np.ndarray, d: np.ndarray, c: np.ndarray, inv_D: np.ndarray, M: np.ndarray) -> None:
     """M <- lower band of P plus the eliminated rows and slacks (module docstring).
 
     A pair whose lower row is its upper row negated (g2 = -g1: every family but the lateral lines)
@@ -181,12 +233,7 @@ def _newton_matrix(band: np.ndarray, H: np.ndarray, cols: np.ndarray, d: np.ndar
             d1, d2, cf = d[k, f], d[k, f + F], c[k, f]
             if d1 + d2 < NEGLIGIBLE:
                 continue  # far from its bounds: its term is below rounding next to P's (unit-compliance rows)
-            paired = True
-            for a in range(C):
-                if H[k, f + F, a] != -H[k, f, a]:
-                    paired = False
-                    break
-            if paired:
+            if paired[k, f]:
                 w = (cf * (d1 + d2) + 4.0 * d1 * d2) * inv_D[k, f]
                 for a in range(C):
                     ga = w * H[k, f, a]
@@ -217,7 +264,7 @@ def _newton_matrix(band: np.ndarray, H: np.ndarray, cols: np.ndarray, d: np.ndar
 
 
 @njit(cache=True, fastmath=FAST)
-def _direction(L, inv_diag, H, cols, x_res, s_res, p_res, lam, mu, rc, rcs, d, inv_z, inv_s, inv_D, dx, ds, dz, dlam, dmu, e, f, gdx) -> None:  # noqa: ANN001
+def _direction(L, inv_diag, H, cols, paired, x_res, s_res, p_res, lam, mu, rc, rcs, d, inv_z, inv_s, inv_D, dx, ds, dz, dlam, dmu, e, f, gdx) -> None:  # noqa: ANN001
     """One Newton direction for complementarity right-hand sides rc [T, 2F] (rows) and rcs [T, F]."""
     T, R = lam.shape
     F = R // 2
@@ -234,11 +281,11 @@ def _direction(L, inv_diag, H, cols, x_res, s_res, p_res, lam, mu, rc, rcs, d, i
             gdx[k, j] = e[k, j] - d[k, j] * fD
             gdx[k, j + F] = e[k, j + F] - d[k, j + F] * fD
     dx[:] = 0.0
-    _rows_t(H, cols, gdx, dx)
+    _rows_t(H, cols, paired, gdx, dx)
     for i in range(dx.shape[0]):
         dx[i] = -x_res[i] - dx[i]
     _cho_solve(L, inv_diag, dx)
-    _rows(H, cols, dx, gdx)
+    _rows(H, cols, paired, dx, gdx)
     for k in range(T):
         for j in range(F):
             ds[k, j] = (f[k, j] + d[k, j] * gdx[k, j] + d[k, j + F] * gdx[k, j + F]) * inv_D[k, j]
@@ -250,16 +297,15 @@ def _direction(L, inv_diag, H, cols, x_res, s_res, p_res, lam, mu, rc, rcs, d, i
 
 
 @njit(cache=True, fastmath=FAST)
-def _residuals(band, q, H, cols, b, w, rho, x, s, z, lam, mu, x_res, s_res, p_res, gx) -> tuple[float, float, float]:  # noqa: ANN001
-    """Fill the three residuals (gx = G x on the way). -> (largest row residual, largest dual
-    residual, mean complementarity)."""
+def _residuals(band, q, H, cols, paired, b, w, rho, x, s, z, lam, mu, x_res, s_res, p_res, gx) -> tuple[float, float, float]:  # noqa: ANN001
+    """Fill the three residuals (gx = G x, kept up to date by the caller). -> (largest row residual,
+    largest dual residual, mean complementarity)."""
     T, R = z.shape
     F = R // 2
     _band_matvec(band, x, x_res)
     for i in range(x.shape[0]):
         x_res[i] += q[i]
-    _rows_t(H, cols, lam, x_res)
-    _rows(H, cols, x, gx)
+    _rows_t(H, cols, paired, lam, x_res)
     worst_p, worst_d, gap = 0.0, 0.0, 0.0
     for i in range(x.shape[0]):
         worst_d = max(worst_d, abs(x_res[i]))
@@ -339,8 +385,11 @@ def solve_one(band, q, H, cols, b, w, rho, x, s, max_iter, tol_p, tol_d, tol_gap
     n = x.shape[0]
     T, R = b.shape
     F = R // 2
+    if H.shape[2] != COLS or band.shape[1] != KD + 1:
+        raise ValueError("interior.solve_one: H must have 8 columns per row and band KD + 1")
     gx = np.empty((T, R))
-    _rows(H, cols, x, gx)
+    paired = _paired(H)  # two-sided rows: one product serves both
+    _rows(H, cols, paired, x, gx)
     # Start: slacks small with their bound's multiplier at the slack weight (its value wherever the
     # limit can be met), rows at unit slack and multiplier (they are compliance-scaled). Measured on
     # the harsh benchmark plans: 7 iterations median against 11 from unit slacks.
@@ -359,7 +408,7 @@ def solve_one(band, q, H, cols, b, w, rho, x, s, max_iter, tol_p, tol_d, tol_gap
     q_scale = max(1.0, np.max(np.abs(q)))
     status, iters = MAX_ITER, max_iter
     for it in range(max_iter):
-        worst_p, worst_d, gap = _residuals(band, q, H, cols, b, w, rho, x, s, z, lam, mu, x_res, s_res, p_res, gx)
+        worst_p, worst_d, gap = _residuals(band, q, H, cols, paired, b, w, rho, x, s, z, lam, mu, x_res, s_res, p_res, gx)
         if worst_p <= tol_p and worst_d <= tol_d * q_scale and gap <= tol_gap:
             status, iters = SOLVED, it
             break
@@ -367,23 +416,24 @@ def solve_one(band, q, H, cols, b, w, rho, x, s, max_iter, tol_p, tol_d, tol_gap
             status, iters = NUMERICAL, it
             break
         _scalings(z, lam, s, mu, rho, inv_z, inv_s, d, c, inv_D)
-        _newton_matrix(band, H, cols, d, c, inv_D, M)
+        _newton_matrix(band, H, cols, paired, d, c, inv_D, M)
         if not _cholesky(M, inv_diag):
             status, iters = NUMERICAL, it
             break
         # Predictor (affine scaling): complementarity driven to zero.
         _complementarity(z, lam, s, mu, 0.0, None, None, None, None, rc, rcs)
-        _direction(M, inv_diag, H, cols, x_res, s_res, p_res, lam, mu, rc, rcs, d, inv_z, inv_s, inv_D, ax, as_, az, alam, amu, e, f, gdx)
+        _direction(M, inv_diag, H, cols, paired, x_res, s_res, p_res, lam, mu, rc, rcs, d, inv_z, inv_s, inv_D, ax, as_, az, alam, amu, e, f, gdx)
         alpha = _max_step(mu, amu, _max_step(s, as_, _max_step(lam, alam, _max_step(z, az, 1.0))))
         sigma = (_affine_gap(z, lam, s, mu, az, alam, as_, amu, alpha) / gap) ** 3
         # Corrector: centring plus the predictor's second-order term.
         _complementarity(z, lam, s, mu, sigma * gap, az, alam, as_, amu, rc, rcs)
-        _direction(M, inv_diag, H, cols, x_res, s_res, p_res, lam, mu, rc, rcs, d, inv_z, inv_s, inv_D, dx, ds, dz, dlam, dmu, e, f, gdx)
+        _direction(M, inv_diag, H, cols, paired, x_res, s_res, p_res, lam, mu, rc, rcs, d, inv_z, inv_s, inv_D, dx, ds, dz, dlam, dmu, e, f, gdx)
         alpha = _max_step(mu, dmu, _max_step(s, ds, _max_step(lam, dlam, _max_step(z, dz, 1.0 / 0.99))))
         alpha = min(0.99 * alpha, 1.0)
         for v, dv in ((z, dz), (lam, dlam), (s, ds), (mu, dmu)):
             _axpy(alpha, dv.ravel(), v.ravel())
         _axpy(alpha, dx, x)
+        _axpy(alpha, gdx.ravel(), gx.ravel())  # G x, updated: gdx holds G dx of the step taken
     return status, iters
 
 
@@ -393,7 +443,7 @@ def rows_hold(H: np.ndarray, cols: np.ndarray, b: np.ndarray, x: np.ndarray) -> 
     out = np.empty(H.shape[0], dtype=np.bool_)
     gx = np.empty(b.shape[1:])
     for p in range(H.shape[0]):
-        _rows(H[p], cols, x[p], gx)
+        _rows(H[p], cols, _paired(H[p]), x[p], gx)
         out[p] = np.all(gx <= b[p])
     return out
 

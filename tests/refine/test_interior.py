@@ -81,7 +81,7 @@ def test_newton_matrix_is_the_dense_elimination_of_rows_and_slacks() -> None:
     c = rng.uniform(0.1, 5.0, size=(T, F))
     inv_D = 1.0 / (c + d[:, :F] + d[:, F:])
     M = np.empty_like(band)
-    interior._newton_matrix(band, H, cols, d, c, inv_D, M)
+    interior._newton_matrix(band, H, cols, interior._paired(H), d, c, inv_D, M)
     G = np.zeros((T, 2 * F, n))
     for k in range(T):
         np.add.at(G[k], (slice(None), cols[k]), H[k])
@@ -93,6 +93,30 @@ def test_newton_matrix_is_the_dense_elimination_of_rows_and_slacks() -> None:
             u = d1 * g1 + d2 * g2
             expected += d1 * np.outer(g1, g1) + d2 * np.outer(g2, g2) - np.outer(u, u) * inv_D[k, f]
     np.testing.assert_allclose(dense(M), expected, atol=1e-9 * np.abs(expected).max())
+
+
+def test_rows_and_their_transpose_are_the_dense_products_paired_or_not() -> None:
+    """G x and G' v from the knot-major rows, with two-sided rows (lower = -upper) computed once."""
+    rng = np.random.default_rng(1)
+    pb = RefineProblem(12, DT)
+    T, F, n = pb.horizon, len(FAMILIES), pb.n_x
+    cols = np.ascontiguousarray(pb.form_cols[:T], dtype=np.int64)
+    H = rng.normal(size=(T, 2 * F, 8)) * pb._form_free[:, None, :]
+    for f in (0, 2, 5):
+        H[:, F + f] = -H[:, f]
+    H[3, F + 2, 4] += 1e-3  # one knot of a paired family that is not
+    paired = interior._paired(H)
+    assert paired[:, [0, 5]].all() and not paired[3, 2] and paired[np.arange(T) != 3, 2].all()
+    assert not paired[:, [1, 3, 4]].any()
+    G = np.zeros((T, 2 * F, n))
+    for k in range(T):
+        np.add.at(G[k], (slice(None), cols[k]), H[k])
+    x, v = rng.normal(size=n), rng.normal(size=(T, 2 * F))
+    gx, out = np.empty((T, 2 * F)), np.zeros(n)
+    interior._rows(H, cols, paired, x, gx)
+    interior._rows_t(H, cols, paired, v, out)
+    np.testing.assert_allclose(gx, G @ x, atol=1e-12)
+    np.testing.assert_allclose(out, np.einsum("krn,kr->n", G, v), atol=1e-12)
 
 
 def one_row(w: float, rho: float) -> tuple:
