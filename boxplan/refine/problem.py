@@ -289,6 +289,40 @@ class PlanValues:
         return self._sparse_form()[2]
 
 
+@dataclass(frozen=True)
+class _Rows:
+    """A fixed sparse matrix [M, N] in compressed rows, applied to batches of 2D points [B, N, 2]."""
+
+    indptr: np.ndarray
+    indices: np.ndarray
+    data: np.ndarray
+
+    @classmethod
+    def of(cls, dense: np.ndarray) -> _Rows:
+        m = sp.csr_matrix(dense)
+        m.sort_indices()
+        return cls(m.indptr.astype(np.int64), m.indices.astype(np.int64), m.data.astype(np.float64))
+
+    def apply(self, X: np.ndarray) -> np.ndarray:
+        """[B, N, 2] -> [B, M, 2]."""
+        out = np.empty((X.shape[0], len(self.indptr) - 1, 2))
+        _sparse_rows(self.indptr, self.indices, self.data, np.ascontiguousarray(X, dtype=np.float64), out)
+        return out
+
+
+@njit(cache=True)
+def _sparse_rows(indptr, indices, data, X, out) -> None:  # noqa: ANN001
+    """out[p, i] = sum_e data[e] X[p, indices[e]] over row i's entries (`_Rows.apply`)."""
+    for p in range(X.shape[0]):
+        for i in range(indptr.shape[0] - 1):
+            ax, ay = 0.0, 0.0
+            for e in range(indptr[i], indptr[i + 1]):
+                j, w = indices[e], data[e]
+                ax += w * X[p, j, 0]
+                ay += w * X[p, j, 1]
+            out[p, i, 0], out[p, i, 1] = ax, ay
+
+
 class RefineProblem:
     """The refiner's QP for one horizon: pattern, P and its inverse built once; values per plan (batched).
 
@@ -351,16 +385,17 @@ class RefineProblem:
         )
         free = slice(3, self.n_points)
         self.P_scalar = full[free, free]  # [T, T], the same for x and y
-        # q_x = full[free] @ c_bar - q_raw @ raw - q_vel @ target velocity, as one matmul over the three
+        # q_x = full[free] @ c_bar - q_raw @ raw - q_vel @ target velocity, as one product over the three
         # stacked (`tracking_gradient`); likewise the knot signals (four small matmuls cost 4x the calls).
         q_raw = 2.0 * (w_pos[:, None] * self.G_pos[:, free]).T  # [T, T]
         q_vel = 2.0 * w.heading * self.G_vel[:, free].T  # [T, T]
-        self._q_all = np.concatenate((full[free, :], -q_raw, -q_vel), axis=1)  # [T, 3T+3]
-        self._G_all = np.concatenate((self.G_pos, self.G_vel, self.G_acc, self.G_jerk))  # [4T, T+3]
+        # Both are banded (about 5 % non-zero): applied as sparse rows they stream 20x fewer bytes
+        # than as dense matrices, which evicted the solver's data from the caches on every call.
+        self._q_all = _Rows.of(np.concatenate((full[free, :], -q_raw, -q_vel), axis=1))  # [T, 3T+3]
+        self._G_all = _Rows.of(np.concatenate((self.G_pos, self.G_vel, self.G_acc, self.G_jerk)))  # [4T, T+3]
         self.Q_scalar = np.linalg.inv(self.P_scalar)
         self.Q_scalar = 0.5 * (self.Q_scalar + self.Q_scalar.T)
-        # Interleaved (x, y) per point: P_x = kron(P_scalar, I2).
-        self.Q = np.kron(self.Q_scalar, np.eye(2))
+        # Interleaved (x, y) per point: P_x = kron(P_scalar, I2); P^-1 is applied per axis (Q_scalar).
         self.P_x = np.kron(self.P_scalar, np.eye(2))
 
     def _build_scaling(self) -> None:
@@ -465,7 +500,12 @@ class RefineProblem:
 
     def unconstrained(self, q: np.ndarray) -> np.ndarray:
         """The minimiser of the tracking cost alone, delta [B, 2T], for q [B, n] (P^-1 is cached)."""
-        return -(q[:, : self.n_x] @ self.Q.T) / self.cost_scale
+        return self._solve_cost(q[:, : self.n_x], -1.0 / self.cost_scale)
+
+    def _solve_cost(self, grad: np.ndarray, factor: float) -> np.ndarray:
+        """factor P^-1 grad for interleaved gradients grad [B, 2T] (P = kron(P_scalar, I2)) -> [B, 2T]."""
+        B = grad.shape[0]
+        return (np.matmul(self.Q_scalar, grad.reshape(B, self.horizon, 2)) * factor).reshape(B, self.n_x)
 
     def unconstrained_points(
         self, raw_xy: np.ndarray, x0: np.ndarray, theta: np.ndarray, vref: np.ndarray, base: np.ndarray | None = None
@@ -473,7 +513,7 @@ class RefineProblem:
         """Control points [B, T+3, 2] of the tracking cost's minimiser (no limits): a smoothed raw plan.
         base: `base_points(raw_xy, x0)` when the caller has them."""
         points = (self.base_points(raw_xy, x0) if base is None else base).copy()
-        delta = -(self.tracking_gradient(raw_xy, points, theta, vref) @ self.Q.T)
+        delta = self._solve_cost(self.tracking_gradient(raw_xy, points, theta, vref), -1.0)
         points[:, 3:] += delta.reshape(len(points), self.horizon, 2)
         return points
 
@@ -579,8 +619,7 @@ class RefineProblem:
         stacked[:, T + 3 : 2 * T + 3] = raw_xy
         stacked[:, 2 * T + 3 :, 0] = vref * np.cos(theta[:, 1:])
         stacked[:, 2 * T + 3 :, 1] = vref * np.sin(theta[:, 1:])
-        qx = self._q_all @ stacked
-        return qx.reshape(len(qx), -1)
+        return self._q_all.apply(stacked).reshape(len(points), -1)
 
     # ----------------------------------------------------------------- reading a solution
     def control_points(self, x: np.ndarray, base: np.ndarray) -> np.ndarray:
@@ -592,7 +631,7 @@ class RefineProblem:
     def knot_signals(self, points: np.ndarray) -> dict[str, np.ndarray]:
         """Control points [B, T+3, 2] -> positions, velocity, accel, jerk [B, T, 2] at knots 1..T."""
         T = self.horizon
-        out = self._G_all @ points
+        out = self._G_all.apply(points)
         return {"positions": out[:, :T], "velocity": out[:, T : 2 * T], "accel": out[:, 2 * T : 3 * T], "jerk": out[:, 3 * T :]}
 
     def slacks(self, x: np.ndarray) -> np.ndarray:
