@@ -719,8 +719,9 @@ class RefineProblem:
 
 
 @njit(cache=True)
-def _knot_forms(theta, beta, coupling, k, vel, acc, accp, velp, dt, lateral, out) -> None:  # noqa: ANN001
-    """out [2, F, 4, 2] <- one plan's limit rows at knot k + 1 (theta [T+1], beta [F, T], coupling [2, T+1]).
+def _knot_forms(cos_t, sin_t, beta, coupling, k, vel, acc, accp, velp, dt, lateral, out) -> None:  # noqa: ANN001
+    """out [2, F, 4, 2] <- one plan's limit rows at knot k + 1 (cos_t, sin_t [T+1]: its headings' cosines
+    and sines; beta [F, T], coupling [2, T+1]).
 
     With unit heading t_k, normal n_k and coupling (w_lon, w_lat) at k:
       speed     vel . t_k
@@ -730,8 +731,8 @@ def _knot_forms(theta, beta, coupling, k, vel, acc, accp, velp, dt, lateral, out
       jerk_lat  (acc - accp) . n_k / dt
     Families other than the lateral lines have the same row on both sides.
     """
-    ck, sk = np.cos(theta[k + 1]), np.sin(theta[k + 1])
-    cq, sq = np.cos(theta[k]), np.sin(theta[k])
+    ck, sk = cos_t[k + 1], sin_t[k + 1]
+    cq, sq = cos_t[k], sin_t[k]
     wl_k, wl_q, wt_k = coupling[0, k + 1], coupling[0, k], coupling[1, k + 1]
     for d in range(2):
         t_k = ck if d == 0 else sk
@@ -761,8 +762,9 @@ def _forms(theta, beta, coupling, vel, acc, accp, velp, dt, lateral, W) -> None:
     B, T1 = theta.shape
     out = np.empty((2, W.shape[2], 4, 2))
     for p in range(B):
+        cos_t, sin_t = np.cos(theta[p]), np.sin(theta[p])
         for k in range(T1 - 1):
-            _knot_forms(theta[p], beta[p], coupling[p], k, vel, acc, accp, velp, dt, lateral, out)
+            _knot_forms(cos_t, sin_t, beta[p], coupling[p], k, vel, acc, accp, velp, dt, lateral, out)
             W[p, :, :, k] = out
 
 
@@ -777,13 +779,16 @@ def _one_sided_rows(theta, beta, coupling, vel, acc, accp, velp, dt, lateral, sc
     B, T1 = theta.shape
     F = scale.shape[0]
     out = np.empty((2, F, 4, 2))
+    one_row = np.ones(F, dtype=np.bool_)  # the same row on both sides: all but the lateral lines
+    one_row[lateral] = False
     for p in range(B):
+        cos_t, sin_t = np.cos(theta[p]), np.sin(theta[p])
         for k in range(T1 - 1):
-            _knot_forms(theta[p], beta[p], coupling[p], k, vel, acc, accp, velp, dt, lateral, out)
-            for side in range(2):
-                sign = 1.0 if side == 0 else -1.0
-                for f in range(F):
-                    sc = scale[f, k]
+            _knot_forms(cos_t, sin_t, beta[p], coupling[p], k, vel, acc, accp, velp, dt, lateral, out)
+            for f in range(F):
+                sc = scale[f, k]
+                for side in range(1 if one_row[f] else 2):
+                    sign = 1.0 if side == 0 else -1.0
                     r0 = 0.0
                     for j in range(4):
                         for d in range(2):
@@ -794,6 +799,10 @@ def _one_sided_rows(theta, beta, coupling, vel, acc, accp, velp, dt, lateral, sc
                         b[p, k, f] = hi[p, f, k] * sc - r0
                     else:
                         b[p, k, F + f] = r0 - lo[p, f, k] * sc
+                if one_row[f]:
+                    for c in range(8):
+                        H[p, k, F + f, c] = -H[p, k, f, c]
+                    b[p, k, F + f] = r0 - lo[p, f, k] * sc
 
 
 @njit(cache=True)
