@@ -717,6 +717,22 @@ class RefineProblem:
         r_up, r_lo = self.limit_values(velocity, accel, x0, theta, bounds.beta, coupling)
         return np.maximum(np.maximum(r_up - bounds.hi, bounds.lo - r_lo), 0.0)
 
+    def worst_violations(
+        self,
+        velocity: np.ndarray,
+        accel: np.ndarray,
+        x0: np.ndarray,
+        theta: np.ndarray,
+        bounds: Bounds,
+        coupling: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """`model_violations` reduced in one compiled pass: (the largest per family [B, F], physical units;
+        the largest over families and knots in compliance-scaled row units [B])."""
+        r_up, r_lo = self.limit_values(velocity, accel, x0, theta, bounds.beta, coupling)
+        worst, worst_scaled = np.empty(r_up.shape[:2]), np.empty(len(r_up))
+        _worst_excess(r_up, r_lo, bounds.lo, bounds.hi, self.scale, worst, worst_scaled)
+        return worst, worst_scaled
+
 
 @njit(cache=True)
 def _knot_forms(cos_t, sin_t, beta, coupling, k, vel, acc, accp, velp, dt, lateral, out) -> None:  # noqa: ANN001
@@ -834,6 +850,22 @@ def _limit_rows(velocity, accel, x0, theta, beta, coupling, dt, r_up, r_lo) -> N
                 r_up[p, f, k] = rows[f] - shift
                 r_lo[p, f, k] = rows[f] + shift
             lon_prev, ax, ay = a_lon, bx, by
+
+
+@njit(cache=True)
+def _worst_excess(r_up, r_lo, lo, hi, scale, worst, worst_scaled) -> None:  # noqa: ANN001
+    """worst [B, F], worst_scaled [B] <- `RefineProblem.worst_violations` from rows and bounds [B, F, T]."""
+    B, F, T = r_up.shape
+    for p in range(B):
+        top = 0.0
+        for f in range(F):
+            w = 0.0
+            for k in range(T):
+                over = max(r_up[p, f, k] - hi[p, f, k], lo[p, f, k] - r_lo[p, f, k], 0.0)
+                w = max(w, over)
+                top = max(top, over * scale[f, k])
+            worst[p, f] = w
+        worst_scaled[p] = top
 
 
 @njit(cache=True)

@@ -466,7 +466,7 @@ class QPRefiner:
         for i, plan in enumerate(todo):
             if holds[i]:
                 out.append(_Solve(x[i], 0, NOT_CALLED, float(share[i]), "none"))
-            elif status[i] == interior.SOLVED and np.all(np.isfinite(x[i])):
+            elif status[i] == interior.SOLVED and np.isfinite(x[i]).all():
                 out.append(_Solve(x[i], int(count[i]), int(status[i]), float(share[i]), "interior"))
             else:  # the one restart: piqp on the same QP
                 t1 = time.perf_counter()
@@ -664,9 +664,8 @@ class QPRefiner:
         pos, vel, acc = sig["positions"], sig["velocity"], sig["accel"]
         yaw, speed, accel_lon, curvature = (np.empty(vel.shape[:2]) for _ in range(4))
         _driven(vel, acc, ego[:, 2].copy(), SPEED_FOR_HEADING, yaw, speed, accel_lon, curvature)
-        excess = pb.model_violations(vel, acc, x0, theta, bounds, coupling)  # [B, F, T]
-        relaxed = np.any(excess * pb.scale > RELAXED_TOLERANCE, axis=(1, 2))
-        model = excess.max(axis=2)  # [B, F]
+        model, scaled = pb.worst_violations(vel, acc, x0, theta, bounds, coupling)  # [B, F], [B]
+        relaxed = scaled > RELAXED_TOLERANCE
         statuses = [RefineStatus.SOLVED_RELAXED if relaxed[b] else RefineStatus.SOLVED for b in range(len(ok))]
         bad = np.flatnonzero(~ok)
         if len(bad):

@@ -132,6 +132,22 @@ def test_model_violations_are_the_linearised_limits_at_the_solution(refiner30: Q
     np.testing.assert_allclose(out.model_violations["speed"], v_over, atol=1e-9)
 
 
+def test_worst_violations_reduce_the_model_violations(refiner30: QPRefiner) -> None:
+    """The compiled reduction is the per-family maximum and the largest compliance-scaled excess."""
+    rng = np.random.default_rng(8)
+    pb = refiner30.problem
+    raw, ego = random_plans(rng, 4, 30, DT, harsh=True)
+    theta, vref = refiner30.reference(raw, ego)
+    bounds = pb.limits.bounds(vref)
+    vel, acc = rng.normal(0, 8, (4, 30, 2)), rng.normal(0, 6, (4, 30, 2))  # limits broken here and there
+    x0 = initial_state(ego)
+    excess = pb.model_violations(vel, acc, x0, theta, bounds)
+    worst, scaled = pb.worst_violations(vel, acc, x0, theta, bounds)
+    assert (excess > 0).any() and (excess == 0).any()
+    np.testing.assert_array_equal(worst, excess.max(axis=2))
+    np.testing.assert_array_equal(scaled, (excess * pb.scale).max(axis=(1, 2)))
+
+
 def test_reference_heading_is_held_where_the_raw_plan_stops(refiner30: QPRefiner) -> None:
     """At a stop the raw heading is noise: the linearisation keeps the last heading driven with."""
     T = 30
