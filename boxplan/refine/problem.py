@@ -225,12 +225,34 @@ def knot_matrix(stencil: np.ndarray, knots: np.ndarray, n_points: int) -> np.nda
 
 def initial_points(x0: np.ndarray, dt: float) -> np.ndarray:
     """(p_0, v_0, a_0) [B, 6] -> the fixed control points c_{-1}, c_0, c_1 [B, 3, 2]."""
-    p0, v0, a0 = x0[:, 0:2], x0[:, 2:4], x0[:, 4:6]
+    x0 = np.ascontiguousarray(x0, dtype=np.float64)
     out = np.empty((len(x0), 3, 2))
-    out[:, 1] = p0 - a0 * (dt * dt / 6.0)  # c_0
-    out[:, 2] = out[:, 1] + dt * v0 + a0 * (dt * dt / 2.0)  # c_1
-    out[:, 0] = out[:, 1] - dt * v0 + a0 * (dt * dt / 2.0)  # c_{-1}
+    for p in range(len(x0)):
+        _fixed_points(x0[p], dt, out[p])
     return out
+
+
+@njit(cache=True)
+def _fixed_points(x0, dt, out) -> None:  # noqa: ANN001
+    """out [3, 2] <- c_{-1}, c_0, c_1 of one plan's (p_0, v_0, a_0) x0 [6]."""
+    for d in range(2):
+        p0, v0, a0 = x0[d], x0[2 + d], x0[4 + d]
+        c0 = p0 - a0 * (dt * dt / 6.0)
+        out[1, d] = c0
+        out[2, d] = c0 + dt * v0 + a0 * (dt * dt / 2.0)
+        out[0, d] = c0 - dt * v0 + a0 * (dt * dt / 2.0)
+
+
+@njit(cache=True)
+def _base_points(raw_xy, x0, dt, out) -> None:  # noqa: ANN001
+    """out [B, T+3, 2] <- `RefineProblem.base_points` of raw_xy [B, T, 2] and x0 [B, 6]."""
+    B, T, _ = raw_xy.shape
+    for p in range(B):
+        _fixed_points(x0[p], dt, out[p, 0:3])
+        for k in range(1, T):
+            out[p, k + 2, 0], out[p, k + 2, 1] = raw_xy[p, k, 0], raw_xy[p, k, 1]
+        for d in range(2):
+            out[p, T + 2, d] = 2.0 * raw_xy[p, T - 1, d] - raw_xy[p, T - 2, d]
 
 
 @dataclass
@@ -519,11 +541,8 @@ class RefineProblem:
 
     def base_points(self, raw_xy: np.ndarray, x0: np.ndarray) -> np.ndarray:
         """Warm-start control points [B, T+3, 2]: fixed c_{-1..1} from x0, c_j = raw_j, c_{T+1} extrapolated."""
-        T = self.horizon
         out = np.empty((raw_xy.shape[0], self.n_points, 2))
-        out[:, 0:3] = initial_points(x0, self.dt)
-        out[:, 3 : T + 2] = raw_xy[:, 1:T]
-        out[:, T + 2] = 2.0 * raw_xy[:, T - 1] - raw_xy[:, T - 2]
+        _base_points(np.ascontiguousarray(raw_xy, dtype=np.float64), np.ascontiguousarray(x0, dtype=np.float64), self.dt, out)
         return out
 
     def knot_velocity(self, points: np.ndarray) -> np.ndarray:

@@ -539,12 +539,15 @@ class QPRefiner:
         stopped (speed below the limits' speed floor) its heading is noise: the reference holds the last
         heading it moved with (the ego's yaw before it first moves).
         """
-        theta = np.concatenate((ego[:, 2:3], raw[..., 2]), axis=1)
         if base is None:
             base = self.problem.base_points(raw[..., :2], initial_state(ego))
         vel = self.problem.knot_velocity(base)
-        speed = vel[..., 0] * np.cos(theta[:, 1:]) + vel[..., 1] * np.sin(theta[:, 1:])
-        return _hold_when_stopped(theta, speed >= self.problem.limits.speed_floor), speed
+        B, T = raw.shape[:2]
+        theta, speed = np.empty((B, T + 1)), np.empty((B, T))
+        _raw_reference(
+            np.ascontiguousarray(ego[:, 2]), np.ascontiguousarray(raw[..., 2]), vel, self.problem.limits.speed_floor, theta, speed
+        )
+        return theta, speed
 
     def reference(
         self, raw: np.ndarray, ego: np.ndarray, base: np.ndarray | None = None, x0: np.ndarray | None = None
@@ -707,22 +710,30 @@ class QPRefiner:
         accel_lon[bad], curvature[bad] = d.accel_lon, d.curvature
 
 
-def _hold_when_stopped(theta: np.ndarray, moving: np.ndarray) -> np.ndarray:
-    """Headings [B, T+1] (knot 0 first) held at the last knot that is `moving` [B, T] (knots 1..T;
-    knot 0 always counts as moving)."""
-    out = np.empty_like(theta)
-    _hold(np.ascontiguousarray(theta, dtype=np.float64), np.ascontiguousarray(moving), out)
-    return out
-
-
 @njit(cache=True)
 def _hold(theta, moving, out) -> None:  # noqa: ANN001
-    """out [B, T+1] <- theta held at the last `moving` [B, T] knot (`_hold_when_stopped`)."""
+    """out [B, T+1] <- theta [B, T+1] held at the last `moving` [B, T] knot (knots 1..T; knot 0 always
+    counts as moving)."""
     B, T = moving.shape
     for p in range(B):
         out[p, 0] = theta[p, 0]
         for k in range(T):
             out[p, k + 1] = theta[p, k + 1] if moving[p, k] else out[p, k]
+
+
+@njit(cache=True)
+def _raw_reference(ego_yaw, raw_yaw, velocity, floor, theta, speed) -> None:  # noqa: ANN001
+    """theta [B, T+1], speed [B, T] <- `QPRefiner.raw_reference` of the ego yaw [B], raw yaw [B, T] and
+    knot velocities [B, T, 2]: the speed along the raw heading, which is held below `floor`."""
+    B, T = raw_yaw.shape
+    own, moving = np.empty((B, T + 1)), np.empty((B, T), dtype=np.bool_)
+    for p in range(B):
+        own[p, 0] = ego_yaw[p]
+        for k in range(T):
+            own[p, k + 1] = raw_yaw[p, k]
+            speed[p, k] = velocity[p, k, 0] * np.cos(raw_yaw[p, k]) + velocity[p, k, 1] * np.sin(raw_yaw[p, k])
+            moving[p, k] = speed[p, k] >= floor
+    _hold(own, moving, theta)
 
 
 @njit(cache=True)
