@@ -25,7 +25,9 @@ interior point spends 4-5 ms on its generic KKT system. `../shared/reference/qp-
 floating-point floor at tens of microseconds. numba compiles these loops to machine code (cached on
 disk after the first use, which compiles for about 10 s). The factor and the solves are chains of
 dependent multiply-adds, so their speed is latency: fixed trip counts (unrolled), the newest unknown
-last in every sum, and a right-looking factor (1.4x in all with the paired rows below, measured).
+last in every sum, and a right-looking factor (1.4x in all with two-sided rows computed once, measured).
+Families far from their bounds are screened out of the solve and put back if the answer breaks them
+(`solve_one`): on the harsh benchmark plans that keeps about half of them, 1.2x faster at the median.
 
 Statuses: SOLVED (1), MAX_ITER (7), NUMERICAL (10: the Newton matrix lost positive definiteness
 in rounding, or an iterate went non-finite). The caller restarts failures with another solver.
@@ -43,6 +45,9 @@ COLS = 8
 KD = 7
 """Half-bandwidth of the Newton matrix in the interleaved (x, y) per control point order."""
 SOLVED, MAX_ITER, NUMERICAL = 1, 7, 10
+LEFT_OUT, TWO_SIDED, ONE_SIDED = 0, 1, 2
+"""A knot's family (a pair of rows with one slack): left out of the solve (far from its bounds), a
+two-sided row (its lower row is its upper row negated: one product serves both), or two rows."""
 PIVOT_FLOOR = 1e-13
 """Relative size below which a Cholesky pivot counts as lost to rounding."""
 NEGLIGIBLE = 1e-10
@@ -148,8 +153,8 @@ def _cho_solve(L: np.ndarray, inv_diag: np.ndarray, r: np.ndarray) -> None:
 
 
 @njit(cache=True, fastmath=FAST)
-def _rows(H: np.ndarray, cols: np.ndarray, paired: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
-    """out[k, r] = H[k, r] . x[cols[k]] (a paired lower row: minus its upper row's)."""
+def _rows(H: np.ndarray, cols: np.ndarray, kind: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
+    """out[k, r] = H[k, r] . x[cols[k]] for the rows of `kind` [T, F] not LEFT_OUT (the others keep theirs)."""
     T, R, _ = H.shape
     F = R // 2
     xk = np.empty(COLS)
@@ -157,11 +162,13 @@ def _rows(H: np.ndarray, cols: np.ndarray, paired: np.ndarray, x: np.ndarray, ou
         for c in range(COLS):
             xk[c] = x[cols[k, c]]
         for f in range(F):
+            if kind[k, f] == LEFT_OUT:
+                continue
             acc = 0.0
             for c in range(COLS):
                 acc += H[k, f, c] * xk[c]
             out[k, f] = acc
-            if paired[k, f]:
+            if kind[k, f] == TWO_SIDED:
                 out[k, f + F] = -acc
             else:
                 acc = 0.0
@@ -171,15 +178,17 @@ def _rows(H: np.ndarray, cols: np.ndarray, paired: np.ndarray, x: np.ndarray, ou
 
 
 @njit(cache=True, fastmath=FAST)
-def _rows_t(H: np.ndarray, cols: np.ndarray, paired: np.ndarray, v: np.ndarray, out: np.ndarray) -> None:
-    """out += G' v, v [T, 2F]."""
+def _rows_t(H: np.ndarray, cols: np.ndarray, kind: np.ndarray, v: np.ndarray, out: np.ndarray) -> None:
+    """out += G' v, v [T, 2F], over the rows of `kind` [T, F] not LEFT_OUT."""
     T, R, _ = H.shape
     F = R // 2
     acc = np.empty(COLS)
     for k in range(T):
         acc[:] = 0.0
         for f in range(F):
-            if paired[k, f]:
+            if kind[k, f] == LEFT_OUT:
+                continue
+            if kind[k, f] == TWO_SIDED:
                 vr = v[k, f] - v[k, f + F]
                 for c in range(COLS):
                     acc[c] += H[k, f, c] * vr
@@ -192,16 +201,16 @@ def _rows_t(H: np.ndarray, cols: np.ndarray, paired: np.ndarray, v: np.ndarray, 
 
 
 @njit(cache=True)
-def _paired(H: np.ndarray) -> np.ndarray:
-    """[T, F]: is knot k's lower row of family f its upper row negated (one two-sided row)?"""
+def _kinds(H: np.ndarray) -> np.ndarray:
+    """[T, F] int8: TWO_SIDED where knot k's lower row of family f is its upper row negated, else ONE_SIDED."""
     T, R, C = H.shape
     F = R // 2
-    out = np.ones((T, F), dtype=np.bool_)
+    out = np.full((T, F), TWO_SIDED, dtype=np.int8)
     for k in range(T):
         for f in range(F):
             for c in range(C):
                 if H[k, f + F, c] != -H[k, f, c]:
-                    out[k, f] = False
+                    out[k, f] = ONE_SIDED
                     break
     return out
 
@@ -217,7 +226,7 @@ def _max_step(v: np.ndarray, dv: np.ndarray, alpha: float) -> float:
 
 
 @njit(cache=True, fastmath=FAST)
-def _newton_matrix(band: np.ndarray, H: np.ndarray, cols: np.ndarray, paired: np.ndarray, d: np.ndarray, c: np.ndarray, inv_D: np.ndarray, M: np.ndarray) -> None:
+def _newton_matrix(band: np.ndarray, H: np.ndarray, cols: np.ndarray, kind: np.ndarray, d: np.ndarray, c: np.ndarray, inv_D: np.ndarray, M: np.ndarray) -> None:
     """M <- lower band of P plus the eliminated rows and slacks (module docstring).
 
     A pair whose lower row is its upper row negated (g2 = -g1: every family but the lateral lines)
@@ -231,9 +240,9 @@ def _newton_matrix(band: np.ndarray, H: np.ndarray, cols: np.ndarray, paired: np
         block[:, :] = 0.0
         for f in range(F):
             d1, d2, cf = d[k, f], d[k, f + F], c[k, f]
-            if d1 + d2 < NEGLIGIBLE:
+            if kind[k, f] == LEFT_OUT or d1 + d2 < NEGLIGIBLE:
                 continue  # far from its bounds: its term is below rounding next to P's (unit-compliance rows)
-            if paired[k, f]:
+            if kind[k, f] == TWO_SIDED:
                 w = (cf * (d1 + d2) + 4.0 * d1 * d2) * inv_D[k, f]
                 for a in range(C):
                     ga = w * H[k, f, a]
@@ -264,53 +273,57 @@ def _newton_matrix(band: np.ndarray, H: np.ndarray, cols: np.ndarray, paired: np
 
 
 @njit(cache=True, fastmath=FAST)
-def _direction(L, inv_diag, H, cols, paired, x_res, s_res, p_res, lam, mu, rc, rcs, d, inv_z, inv_s, inv_D, dx, ds, dz, dlam, dmu, e, f, gdx) -> None:  # noqa: ANN001
-    """One Newton direction for complementarity right-hand sides rc [T, 2F] (rows) and rcs [T, F]."""
+def _direction(L, inv_diag, H, cols, kind, x_res, s_res, p_res, lam, mu, rc, rcs, d, inv_z, inv_s, inv_D, dx, ds, dz, dlam, dmu, e, f, gdx) -> None:  # noqa: ANN001
+    """One Newton direction for complementarity right-hand sides rc [T, 2F] (rows) and rcs [T, F].
+    Families LEFT_OUT keep their (zero) entries of ds, dz, dlam, dmu and gdx."""
     T, R = lam.shape
     F = R // 2
-    for k in range(T):
-        for r in range(R):
-            e[k, r] = (rc[k, r] + lam[k, r] * p_res[k, r]) * inv_z[k, r]
-        for j in range(F):
-            f[k, j] = -s_res[k, j] + e[k, j] + e[k, j + F] + rcs[k, j] * inv_s[k, j]
     # (P + G'dG - sum u u'/D) dx = -r_d - G'e + sum u f / D, u = d1 g1 + d2 g2 per pair,
     # that is -r_d - G'(e - d * (f / D) per row); gdx holds that row vector for the moment.
     for k in range(T):
         for j in range(F):
+            if kind[k, j] == LEFT_OUT:
+                continue
+            for r in (j, j + F):
+                e[k, r] = (rc[k, r] + lam[k, r] * p_res[k, r]) * inv_z[k, r]
+            f[k, j] = -s_res[k, j] + e[k, j] + e[k, j + F] + rcs[k, j] * inv_s[k, j]
             fD = f[k, j] * inv_D[k, j]
             gdx[k, j] = e[k, j] - d[k, j] * fD
             gdx[k, j + F] = e[k, j + F] - d[k, j + F] * fD
     dx[:] = 0.0
-    _rows_t(H, cols, paired, gdx, dx)
+    _rows_t(H, cols, kind, gdx, dx)
     for i in range(dx.shape[0]):
         dx[i] = -x_res[i] - dx[i]
     _cho_solve(L, inv_diag, dx)
-    _rows(H, cols, paired, dx, gdx)
+    _rows(H, cols, kind, dx, gdx)
     for k in range(T):
         for j in range(F):
+            if kind[k, j] == LEFT_OUT:
+                continue
             ds[k, j] = (f[k, j] + d[k, j] * gdx[k, j] + d[k, j + F] * gdx[k, j + F]) * inv_D[k, j]
             dmu[k, j] = (rcs[k, j] - mu[k, j] * ds[k, j]) * inv_s[k, j]
-        for r in range(R):
-            j = r if r < F else r - F
-            dlam[k, r] = e[k, r] + d[k, r] * (gdx[k, r] - ds[k, j])
-            dz[k, r] = -p_res[k, r] - gdx[k, r] + ds[k, j]
+            for r in (j, j + F):
+                dlam[k, r] = e[k, r] + d[k, r] * (gdx[k, r] - ds[k, j])
+                dz[k, r] = -p_res[k, r] - gdx[k, r] + ds[k, j]
 
 
 @njit(cache=True, fastmath=FAST)
-def _residuals(band, q, H, cols, paired, b, w, rho, x, s, z, lam, mu, x_res, s_res, p_res, gx) -> tuple[float, float, float]:  # noqa: ANN001
-    """Fill the three residuals (gx = G x, kept up to date by the caller). -> (largest row residual,
-    largest dual residual, mean complementarity)."""
+def _residuals(band, q, H, cols, kind, b, w, rho, x, s, z, lam, mu, x_res, s_res, p_res, gx, count) -> tuple[float, float, float]:  # noqa: ANN001
+    """Fill the three residuals of the families not LEFT_OUT (gx = G x, kept up to date by the caller).
+    -> (largest row residual, largest dual residual, mean complementarity over `count` products)."""
     T, R = z.shape
     F = R // 2
     _band_matvec(band, x, x_res)
     for i in range(x.shape[0]):
         x_res[i] += q[i]
-    _rows_t(H, cols, paired, lam, x_res)
+    _rows_t(H, cols, kind, lam, x_res)
     worst_p, worst_d, gap = 0.0, 0.0, 0.0
     for i in range(x.shape[0]):
         worst_d = max(worst_d, abs(x_res[i]))
     for k in range(T):
         for j in range(F):
+            if kind[k, j] == LEFT_OUT:
+                continue
             for r in (j, j + F):
                 p_res[k, r] = gx[k, r] - s[k, j] + z[k, r] - b[k, r]
                 worst_p = max(worst_p, abs(p_res[k, r]))
@@ -318,7 +331,7 @@ def _residuals(band, q, H, cols, paired, b, w, rho, x, s, z, lam, mu, x_res, s_r
             s_res[k, j] = w + rho * s[k, j] - lam[k, j] - lam[k, j + F] - mu[k, j]
             worst_d = max(worst_d, abs(s_res[k, j]))
             gap += s[k, j] * mu[k, j]
-    return worst_p, worst_d, gap / (3 * T * F)
+    return worst_p, worst_d, gap / count
 
 
 @njit(cache=True, fastmath=FAST)
@@ -362,8 +375,8 @@ def _axpy(alpha: float, dv: np.ndarray, v: np.ndarray) -> None:
 
 
 @njit(cache=True)
-def _affine_gap(z, lam, s, mu, dz, dlam, ds, dmu, alpha) -> float:  # noqa: ANN001
-    """Mean complementarity after a step alpha."""
+def _affine_gap(z, lam, s, mu, dz, dlam, ds, dmu, alpha, count) -> float:  # noqa: ANN001
+    """Mean complementarity after a step alpha, over `count` products (a family left out adds 0)."""
     total = 0.0
     zf, lf, dzf, dlf = z.ravel(), lam.ravel(), dz.ravel(), dlam.ravel()
     for i in range(zf.shape[0]):
@@ -371,44 +384,90 @@ def _affine_gap(z, lam, s, mu, dz, dlam, ds, dmu, alpha) -> float:  # noqa: ANN0
     sf, mf, dsf, dmf = s.ravel(), mu.ravel(), ds.ravel(), dmu.ravel()
     for i in range(sf.shape[0]):
         total += (sf[i] + alpha * dsf[i]) * (mf[i] + alpha * dmf[i])
-    return total / (zf.shape[0] + sf.shape[0])
+    return total / count
 
 
 @njit(cache=True)
-def solve_one(band, q, H, cols, b, w, rho, x, s, max_iter, tol_p, tol_d, tol_gap):  # noqa: ANN001
+def solve_one(band, q, H, cols, b, w, rho, x, s, max_iter, tol_p, tol_d, tol_gap, margin):  # noqa: ANN001
     """Solve one plan's QP in place: x [n] holds the start (any point; its row values seed the row
     slacks) and comes back as the solution, s [T, F] the slacks.
 
     band [n, KD+1] lower band of P; q [n]; H [T, 2F, 8] knot-major row forms over cols [T, 8];
     b [T, 2F]; w, rho: the slacks' linear and quadratic weights. -> (status, iterations).
+
+    Screening: a family whose rows both have more than `margin` (scaled units) to spare at the start
+    is left out. The solution of the rest is the whole QP's when it holds the rows left out (they
+    relax it, and its slacks there are 0); the ones it breaks are put back and the solve goes on from
+    it, so the answer is the whole QP's whatever the margin (inf: no screening).
     """
-    n = x.shape[0]
     T, R = b.shape
     F = R // 2
     if H.shape[2] != COLS or band.shape[1] != KD + 1:
         raise ValueError("interior.solve_one: H must have 8 columns per row and band KD + 1")
+    every = _kinds(H)
     gx = np.empty((T, R))
-    paired = _paired(H)  # two-sided rows: one product serves both
-    _rows(H, cols, paired, x, gx)
+    _rows(H, cols, every, x, gx)
+    kind = every.copy()
+    for k in range(T):
+        for j in range(F):
+            if b[k, j] - gx[k, j] > margin and b[k, j + F] - gx[k, j + F] > margin:
+                kind[k, j] = LEFT_OUT
+    total = 0
+    while True:
+        status, iters = _solve_kept(band, q, H, cols, kind, b, w, rho, x, s, max_iter - total, tol_p, tol_d, tol_gap)
+        total += iters
+        if status != SOLVED:
+            return status, total
+        _rows(H, cols, every, x, gx)
+        broken = False
+        for k in range(T):
+            for j in range(F):
+                if kind[k, j] == LEFT_OUT:
+                    s[k, j] = 0.0
+                    broken |= gx[k, j] > b[k, j] + tol_p or gx[k, j + F] > b[k, j + F] + tol_p
+        if not broken:
+            return SOLVED, total
+        for k in range(T):  # put back what broke, and what is now within the margin
+            for j in range(F):
+                if kind[k, j] == LEFT_OUT and (b[k, j] - gx[k, j] <= margin or b[k, j + F] - gx[k, j + F] <= margin):
+                    kind[k, j] = every[k, j]
+
+
+@njit(cache=True)
+def _solve_kept(band, q, H, cols, kind, b, w, rho, x, s, max_iter, tol_p, tol_d, tol_gap):  # noqa: ANN001
+    """`solve_one` over the families of `kind` [T, F] not LEFT_OUT (their slacks and multipliers are
+    held at 1 and 0, which keeps them out of every product and step)."""
+    n = x.shape[0]
+    T, R = b.shape
+    F = R // 2
+    gx = np.empty((T, R))
+    _rows(H, cols, kind, x, gx)
     # Start: slacks small with their bound's multiplier at the slack weight (its value wherever the
     # limit can be met), rows at unit slack and multiplier (they are compliance-scaled). Measured on
     # the harsh benchmark plans: 7 iterations median against 11 from unit slacks.
-    z, lam, mu = np.empty((T, R)), np.ones((T, R)), np.full((T, F), w)
-    s[:, :] = START_SLACK
+    z, lam, mu = np.ones((T, R)), np.zeros((T, R)), np.zeros((T, F))
+    s[:, :] = 1.0
+    kept = 0
     for k in range(T):
-        for r in range(R):
-            z[k, r] = max(b[k, r] - gx[k, r] + START_SLACK, 1.0)
-    x_res, s_res, p_res = np.empty(n), np.empty((T, F)), np.empty((T, R))
+        for j in range(F):
+            if kind[k, j] == LEFT_OUT:
+                continue
+            kept += 1
+            s[k, j], mu[k, j] = START_SLACK, w
+            for r in (j, j + F):
+                z[k, r], lam[k, r] = max(b[k, r] - gx[k, r] + START_SLACK, 1.0), 1.0
+    count = max(3 * kept, 1)
+    x_res, s_res, p_res = np.empty(n), np.zeros((T, F)), np.zeros((T, R))
     rc, rcs, d, c = np.empty((T, R)), np.empty((T, F)), np.empty((T, R)), np.empty((T, F))
     inv_z, inv_s, inv_D = np.empty((T, R)), np.empty((T, F)), np.empty((T, F))
-    dx, ds, dz, dlam, dmu = np.empty(n), np.empty((T, F)), np.empty((T, R)), np.empty((T, R)), np.empty((T, F))
-    ax, as_, az, alam, amu = np.empty(n), np.empty((T, F)), np.empty((T, R)), np.empty((T, R)), np.empty((T, F))
-    e, f, gdx = np.empty((T, R)), np.empty((T, F)), np.empty((T, R))
+    dx, ds, dz, dlam, dmu = np.zeros(n), np.zeros((T, F)), np.zeros((T, R)), np.zeros((T, R)), np.zeros((T, F))
+    ax, as_, az, alam, amu = np.zeros(n), np.zeros((T, F)), np.zeros((T, R)), np.zeros((T, R)), np.zeros((T, F))
+    e, f, gdx = np.zeros((T, R)), np.zeros((T, F)), np.zeros((T, R))
     M, inv_diag = np.empty_like(band), np.empty(n)
     q_scale = max(1.0, np.max(np.abs(q)))
     status, iters = MAX_ITER, max_iter
     for it in range(max_iter):
-        worst_p, worst_d, gap = _residuals(band, q, H, cols, paired, b, w, rho, x, s, z, lam, mu, x_res, s_res, p_res, gx)
+        worst_p, worst_d, gap = _residuals(band, q, H, cols, kind, b, w, rho, x, s, z, lam, mu, x_res, s_res, p_res, gx, count)
         if worst_p <= tol_p and worst_d <= tol_d * q_scale and gap <= tol_gap:
             status, iters = SOLVED, it
             break
@@ -416,18 +475,18 @@ def solve_one(band, q, H, cols, b, w, rho, x, s, max_iter, tol_p, tol_d, tol_gap
             status, iters = NUMERICAL, it
             break
         _scalings(z, lam, s, mu, rho, inv_z, inv_s, d, c, inv_D)
-        _newton_matrix(band, H, cols, paired, d, c, inv_D, M)
+        _newton_matrix(band, H, cols, kind, d, c, inv_D, M)
         if not _cholesky(M, inv_diag):
             status, iters = NUMERICAL, it
             break
         # Predictor (affine scaling): complementarity driven to zero.
         _complementarity(z, lam, s, mu, 0.0, None, None, None, None, rc, rcs)
-        _direction(M, inv_diag, H, cols, paired, x_res, s_res, p_res, lam, mu, rc, rcs, d, inv_z, inv_s, inv_D, ax, as_, az, alam, amu, e, f, gdx)
+        _direction(M, inv_diag, H, cols, kind, x_res, s_res, p_res, lam, mu, rc, rcs, d, inv_z, inv_s, inv_D, ax, as_, az, alam, amu, e, f, gdx)
         alpha = _max_step(mu, amu, _max_step(s, as_, _max_step(lam, alam, _max_step(z, az, 1.0))))
-        sigma = (_affine_gap(z, lam, s, mu, az, alam, as_, amu, alpha) / gap) ** 3
+        sigma = (_affine_gap(z, lam, s, mu, az, alam, as_, amu, alpha, count) / gap) ** 3 if gap > 0.0 else 0.0
         # Corrector: centring plus the predictor's second-order term.
         _complementarity(z, lam, s, mu, sigma * gap, az, alam, as_, amu, rc, rcs)
-        _direction(M, inv_diag, H, cols, paired, x_res, s_res, p_res, lam, mu, rc, rcs, d, inv_z, inv_s, inv_D, dx, ds, dz, dlam, dmu, e, f, gdx)
+        _direction(M, inv_diag, H, cols, kind, x_res, s_res, p_res, lam, mu, rc, rcs, d, inv_z, inv_s, inv_D, dx, ds, dz, dlam, dmu, e, f, gdx)
         alpha = _max_step(mu, dmu, _max_step(s, ds, _max_step(lam, dlam, _max_step(z, dz, 1.0 / 0.99))))
         alpha = min(0.99 * alpha, 1.0)
         for v, dv in ((z, dz), (lam, dlam), (s, ds), (mu, dmu)):
@@ -443,15 +502,15 @@ def rows_hold(H: np.ndarray, cols: np.ndarray, b: np.ndarray, x: np.ndarray) -> 
     out = np.empty(H.shape[0], dtype=np.bool_)
     gx = np.empty(b.shape[1:])
     for p in range(H.shape[0]):
-        _rows(H[p], cols, _paired(H[p]), x[p], gx)
+        _rows(H[p], cols, _kinds(H[p]), x[p], gx)
         out[p] = np.all(gx <= b[p])
     return out
 
 
 @njit(cache=True)
-def solve_batch(band, q, H, cols, b, w, rho, x, s, max_iter, tol_p, tol_d, tol_gap, active, status, iters):  # noqa: ANN001
+def solve_batch(band, q, H, cols, b, w, rho, x, s, max_iter, tol_p, tol_d, tol_gap, margin, active, status, iters):  # noqa: ANN001
     """`solve_one` for each plan p of a batch with active[p], in one call: q [P, n], H [P, T, 2F, 8],
     b [P, T, 2F], x [P, n] (starts in, solutions out), s [P, T, F] out, status and iters [P] out."""
     for p in range(q.shape[0]):
         if active[p]:
-            status[p], iters[p] = solve_one(band, q[p], H[p], cols, b[p], w, rho, x[p], s[p], max_iter, tol_p, tol_d, tol_gap)
+            status[p], iters[p] = solve_one(band, q[p], H[p], cols, b[p], w, rho, x[p], s[p], max_iter, tol_p, tol_d, tol_gap, margin)

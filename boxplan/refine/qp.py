@@ -72,6 +72,11 @@ PIQP_FAILED = 11
 """osqp_status of a plan that piqp (as the primary back end) did not solve (OSQP's "unsolved")."""
 BACKENDS = ("interior", "osqp", "piqp")
 """The primary solvers `QPRefiner(backend=...)` takes; the restart after a failure is piqp (OSQP for piqp)."""
+INTERIOR_SCREEN_MARGIN = 4.0
+"""A limit family whose rows have more than this to spare at the interior point's start (compliance-scaled
+units) is left out of the solve, and put back if the solution breaks it (`interior.solve_one`: the
+answer is the whole QP's either way). On the 60 harsh benchmark plans at T = 80: 56 % of the families
+kept, 1.22x faster at the median and 1.12x in total (2: 1.31x and 1.02x, more re-solves; 8: 1.06x)."""
 INTERIOR_TOLERANCES = dict(tol_p=1e-5, tol_d=1e-6, tol_gap=1e-4)
 """Stopping rule of the interior-point back end (`interior.solve_one`). On 60 harsh benchmark plans at
 T = 80, against a 1e-10 Clarabel solve: positions within 1.7 mm, 6 iterations median (1e-7 / 1e-7 /
@@ -495,7 +500,8 @@ class QPRefiner:
         interior.solve_batch(
             self._band, q[:, : pb.n_x] / pb.cost_scale, Hk, self._cols, bk,
             pb.weights.slack, pb.weights.slack_quadratic, x, s, self.interior_max_iter,
-            INTERIOR_TOLERANCES["tol_p"], INTERIOR_TOLERANCES["tol_d"], INTERIOR_TOLERANCES["tol_gap"], active, status, count,
+            INTERIOR_TOLERANCES["tol_p"], INTERIOR_TOLERANCES["tol_d"], INTERIOR_TOLERANCES["tol_gap"], INTERIOR_SCREEN_MARGIN,
+            active, status, count,
         )
         out[:, : pb.n_x] = x
         out[:, pb.n_x :] = s.transpose(0, 2, 1).reshape(P, -1)

@@ -81,7 +81,7 @@ def test_newton_matrix_is_the_dense_elimination_of_rows_and_slacks() -> None:
     c = rng.uniform(0.1, 5.0, size=(T, F))
     inv_D = 1.0 / (c + d[:, :F] + d[:, F:])
     M = np.empty_like(band)
-    interior._newton_matrix(band, H, cols, interior._paired(H), d, c, inv_D, M)
+    interior._newton_matrix(band, H, cols, interior._kinds(H), d, c, inv_D, M)
     G = np.zeros((T, 2 * F, n))
     for k in range(T):
         np.add.at(G[k], (slice(None), cols[k]), H[k])
@@ -105,17 +105,28 @@ def test_rows_and_their_transpose_are_the_dense_products_paired_or_not() -> None
     for f in (0, 2, 5):
         H[:, F + f] = -H[:, f]
     H[3, F + 2, 4] += 1e-3  # one knot of a paired family that is not
-    paired = interior._paired(H)
-    assert paired[:, [0, 5]].all() and not paired[3, 2] and paired[np.arange(T) != 3, 2].all()
-    assert not paired[:, [1, 3, 4]].any()
+    kind = interior._kinds(H)
+    two = kind == interior.TWO_SIDED
+    assert two[:, [0, 5]].all() and not two[3, 2] and two[np.arange(T) != 3, 2].all()
+    assert (kind[:, [1, 3, 4]] == interior.ONE_SIDED).all() and kind[3, 2] == interior.ONE_SIDED
     G = np.zeros((T, 2 * F, n))
     for k in range(T):
         np.add.at(G[k], (slice(None), cols[k]), H[k])
     x, v = rng.normal(size=n), rng.normal(size=(T, 2 * F))
     gx, out = np.empty((T, 2 * F)), np.zeros(n)
-    interior._rows(H, cols, paired, x, gx)
-    interior._rows_t(H, cols, paired, v, out)
+    interior._rows(H, cols, kind, x, gx)
+    interior._rows_t(H, cols, kind, v, out)
     np.testing.assert_allclose(gx, G @ x, atol=1e-12)
+    np.testing.assert_allclose(out, np.einsum("krn,kr->n", G, v), atol=1e-12)
+    # A family left out: its rows are neither computed nor summed.
+    kind[:, 1] = interior.LEFT_OUT
+    gx[:] = 7.0
+    out[:] = 0.0
+    interior._rows(H, cols, kind, x, gx)
+    interior._rows_t(H, cols, kind, v, out)
+    assert (gx[:, [1, F + 1]] == 7.0).all()
+    np.testing.assert_allclose(gx[:, [0, 2, F]], (G @ x)[:, [0, 2, F]], atol=1e-12)
+    v[:, [1, F + 1]] = 0.0
     np.testing.assert_allclose(out, np.einsum("krn,kr->n", G, v), atol=1e-12)
 
 
@@ -127,7 +138,7 @@ def one_row(w: float, rho: float) -> tuple:
     b = np.array([[-1.0, 10.0]])
     cols = np.arange(8, dtype=np.int64)[None]
     x, s = np.zeros(8), np.empty((1, 1))
-    status, iters = interior.solve_one(band, np.zeros(8), H, cols, b, w, rho, x, s, 60, **TOL)
+    status, iters = interior.solve_one(band, np.zeros(8), H, cols, b, w, rho, x, s, 60, **TOL, margin=np.inf)
     return status, x, s
 
 
@@ -175,8 +186,11 @@ def kkt_residuals(pb: RefineProblem, vals, b: int, x: np.ndarray, s: np.ndarray)
     return {"primal": float(max(excess.max(), (-s).max(), 0.0)), "stationarity": float(resid / max(1.0, np.abs(q).max()))}
 
 
+@pytest.mark.parametrize("margin", [np.inf, 4.0, 0.0])
 @pytest.mark.parametrize("seed", [0, 1])
-def test_solutions_meet_the_optimality_conditions(seed: int) -> None:
+def test_solutions_meet_the_optimality_conditions(seed: int, margin: float) -> None:
+    """The whole QP's conditions, whatever the screening margin (0: every family with room to spare at
+    the start is left out, and the ones the answer breaks are put back)."""
     refiner = QPRefiner(horizon=30, dt=DT, sqp_passes=1)
     pb = refiner.problem
     raw, ego = random_plans(np.random.default_rng(seed), 4, 30, DT, harsh=True)
@@ -189,8 +203,8 @@ def test_solutions_meet_the_optimality_conditions(seed: int) -> None:
         s = np.empty((pb.horizon, F))
         status, _ = interior.solve_one(
             refiner._band, vals.q[b, : pb.n_x] / pb.cost_scale, H, refiner._cols, bounds,
-            pb.weights.slack, pb.weights.slack_quadratic, x, s, 60, **TOL,
-        )
+            pb.weights.slack, pb.weights.slack_quadratic, x, s, 200, **TOL, margin=margin,
+        )  # margin 0 takes up to 64 iterations here, in several rounds
         assert status == interior.SOLVED
         res = kkt_residuals(pb, vals, b, x, s.T.ravel())
         assert res["primal"] < 1e-6 and res["stationarity"] < 1e-5, res
