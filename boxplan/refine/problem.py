@@ -499,7 +499,6 @@ class RefineProblem:
         self._form_free = np.broadcast_to((pts >= 2)[:, :, None], (T, 4, 2)).reshape(T, 8)
         self._form_free_f = np.ascontiguousarray(self._form_free, dtype=np.float64)
         self._vel_prev = np.array([-1.0, 0.0, 1.0, 0.0]) / (2.0 * self.dt)  # v_{k-1} over c_{k-2..k+1}
-        self._lateral = np.asarray(LATERAL, dtype=np.int64)
         cols8 = (2 * var[:, :, None] + np.arange(2)[None, None, :]).reshape(T, 8)
         self.form_cols = np.tile(cols8, (2 * F, 1))  # [2FT, 8]
 
@@ -565,7 +564,7 @@ class RefineProblem:
         _forms(
             np.ascontiguousarray(theta, dtype=np.float64), np.ascontiguousarray(beta, dtype=np.float64),
             np.ascontiguousarray(coupling, dtype=np.float64), st.vel, st.acc, st.acc_prev, self._vel_prev, self.dt,
-            self._lateral, W,
+            W,
         )
         return W
 
@@ -597,7 +596,7 @@ class RefineProblem:
         H, b = np.empty((B, T, 2 * F, 8)), np.empty((B, T, 2 * F))
         _one_sided_rows(
             np.ascontiguousarray(theta, dtype=np.float64), bnd.beta, np.ascontiguousarray(coupling, dtype=np.float64),
-            st.vel, st.acc, st.acc_prev, self._vel_prev, self.dt, self._lateral, self.scale, self._form_free_f,
+            st.vel, st.acc, st.acc_prev, self._vel_prev, self.dt, self.scale, self._form_free_f,
             np.ascontiguousarray(pts, dtype=np.float64), bnd.lo, bnd.hi, H, b,
         )
         q = np.empty((B, self.n))
@@ -754,7 +753,7 @@ class RefineProblem:
 
 
 @njit(cache=True)
-def _knot_forms(cos_t, sin_t, beta, coupling, k, vel, acc, accp, velp, dt, lateral, out) -> None:  # noqa: ANN001
+def _knot_forms(cos_t, sin_t, beta, coupling, k, vel, acc, accp, velp, dt, out) -> None:  # noqa: ANN001
     """out [2, F, 4, 2] <- one plan's limit rows at knot k + 1 (cos_t, sin_t [T+1]: its headings' cosines
     and sines; beta [F, T], coupling [2, T+1]).
 
@@ -785,26 +784,26 @@ def _knot_forms(cos_t, sin_t, beta, coupling, k, vel, acc, accp, velp, dt, later
                 out[side, 1, j, d] = a_lon
                 out[side, 2, j, d] = (a_lon - a_lon_prev) / dt
                 out[side, 5, j, d] = jerk_lat
-            for f in lateral:
+            for f in LATERAL:  # a constant tuple: unrolled (iterating an array argument cost 2.5x the function)
                 shift = beta[f, k] * along_v
                 out[0, f, j, d] = across - shift
                 out[1, f, j, d] = across + shift
 
 
 @njit(cache=True)
-def _forms(theta, beta, coupling, vel, acc, accp, velp, dt, lateral, W) -> None:  # noqa: ANN001
+def _forms(theta, beta, coupling, vel, acc, accp, velp, dt, W) -> None:  # noqa: ANN001
     """W [B, 2, F, T, 4, 2] <- the limit rows of `RefineProblem.forms`, per plan and knot (`_knot_forms`)."""
     B, T1 = theta.shape
     out = np.empty((2, W.shape[2], 4, 2))
     for p in range(B):
         cos_t, sin_t = np.cos(theta[p]), np.sin(theta[p])
         for k in range(T1 - 1):
-            _knot_forms(cos_t, sin_t, beta[p], coupling[p], k, vel, acc, accp, velp, dt, lateral, out)
+            _knot_forms(cos_t, sin_t, beta[p], coupling[p], k, vel, acc, accp, velp, dt, out)
             W[p, :, :, k] = out
 
 
 @njit(cache=True)
-def _one_sided_rows(theta, beta, coupling, vel, acc, accp, velp, dt, lateral, scale, free, points, lo, hi, H, b) -> None:  # noqa: ANN001
+def _one_sided_rows(theta, beta, coupling, vel, acc, accp, velp, dt, scale, free, points, lo, hi, H, b) -> None:  # noqa: ANN001
     """The rows of `RefineProblem.values` in one pass, knot-major: H [B, T, 2F, 8], b [B, T, 2F].
 
     Per knot, the rows of `_knot_forms` times their compliance scale [F, T], evaluated at the warm-start
@@ -815,11 +814,12 @@ def _one_sided_rows(theta, beta, coupling, vel, acc, accp, velp, dt, lateral, sc
     F = scale.shape[0]
     out = np.empty((2, F, 4, 2))
     one_row = np.ones(F, dtype=np.bool_)  # the same row on both sides: all but the lateral lines
-    one_row[lateral] = False
+    for f in LATERAL:
+        one_row[f] = False
     for p in range(B):
         cos_t, sin_t = np.cos(theta[p]), np.sin(theta[p])
         for k in range(T1 - 1):
-            _knot_forms(cos_t, sin_t, beta[p], coupling[p], k, vel, acc, accp, velp, dt, lateral, out)
+            _knot_forms(cos_t, sin_t, beta[p], coupling[p], k, vel, acc, accp, velp, dt, out)
             for f in range(F):
                 sc = scale[f, k]
                 for side in range(1 if one_row[f] else 2):
