@@ -333,6 +333,21 @@ class _Rows:
 
 
 @njit(cache=True)
+def _stack_targets(points, raw_xy, theta, vref, out) -> None:  # noqa: ANN001
+    """out [B, 3T+3, 2] <- the warm-start points [B, T+3, 2], the raw positions [B, T, 2] and the target
+    velocities vref (cos, sin)(theta[1:]) [B, T]: what `tracking_gradient`'s rows read."""
+    B, T = vref.shape
+    n = points.shape[1]
+    for p in range(B):
+        for i in range(n):
+            out[p, i, 0], out[p, i, 1] = points[p, i, 0], points[p, i, 1]
+        for k in range(T):
+            out[p, n + k, 0], out[p, n + k, 1] = raw_xy[p, k, 0], raw_xy[p, k, 1]
+            out[p, n + T + k, 0] = vref[p, k] * np.cos(theta[p, k + 1])
+            out[p, n + T + k, 1] = vref[p, k] * np.sin(theta[p, k + 1])
+
+
+@njit(cache=True)
 def _sparse_rows(indptr, indices, data, X, out) -> None:  # noqa: ANN001
     """out[p, i] = sum_e data[e] X[p, indices[e]] over row i's entries (`_Rows.apply`)."""
     for p in range(X.shape[0]):
@@ -631,12 +646,11 @@ class RefineProblem:
 
         raw_xy [B, T, 2]; points [B, T+3, 2] (`base_points`); theta [B, T+1]; vref [B, T].
         """
-        T = self.horizon
-        stacked = np.empty((len(points), 3 * T + 3, 2))  # points, raw positions, target velocity
-        stacked[:, : T + 3] = points
-        stacked[:, T + 3 : 2 * T + 3] = raw_xy
-        stacked[:, 2 * T + 3 :, 0] = vref * np.cos(theta[:, 1:])
-        stacked[:, 2 * T + 3 :, 1] = vref * np.sin(theta[:, 1:])
+        stacked = np.empty((len(points), 3 * self.horizon + 3, 2))  # points, raw positions, target velocity
+        _stack_targets(
+            np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(raw_xy, dtype=np.float64),
+            np.ascontiguousarray(theta, dtype=np.float64), np.ascontiguousarray(vref, dtype=np.float64), stacked,
+        )
         return self._q_all.apply(stacked).reshape(len(points), -1)
 
     # ----------------------------------------------------------------- reading a solution

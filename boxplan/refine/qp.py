@@ -235,12 +235,19 @@ def initial_state(ego: np.ndarray) -> np.ndarray:
 
     The ego state carries no lateral acceleration: a_0 points along the heading.
     """
-    c, s = np.cos(ego[:, 2]), np.sin(ego[:, 2])
     out = np.empty((len(ego), 6))
-    out[:, 0:2] = ego[:, 0:2]
-    out[:, 2], out[:, 3] = ego[:, 3] * c, ego[:, 3] * s
-    out[:, 4], out[:, 5] = ego[:, 4] * c, ego[:, 4] * s
+    _initial_state(np.ascontiguousarray(ego, dtype=np.float64), out)
     return out
+
+
+@njit(cache=True)
+def _initial_state(ego, out) -> None:  # noqa: ANN001
+    """out [B, 6] <- `initial_state` of ego [B, 5]."""
+    for p in range(ego.shape[0]):
+        c, s = np.cos(ego[p, 2]), np.sin(ego[p, 2])
+        out[p, 0], out[p, 1] = ego[p, 0], ego[p, 1]
+        out[p, 2], out[p, 3] = ego[p, 3] * c, ego[p, 3] * s
+        out[p, 4], out[p, 5] = ego[p, 4] * c, ego[p, 4] * s
 
 
 @dataclass
