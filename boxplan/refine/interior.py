@@ -335,15 +335,17 @@ def _residuals(band, q, H, cols, kind, b, w, rho, x, s, z, lam, mu, x_res, s_res
 
 
 @njit(cache=True, fastmath=FAST)
-def _scalings(z, lam, s, mu, rho, inv_z, inv_s, d, c, inv_D) -> None:  # noqa: ANN001
-    """The Newton system's diagonal scalings, in one sweep (no temporaries)."""
+def _scalings(kind, z, lam, s, mu, rho, inv_z, inv_s, d, c, inv_D) -> None:  # noqa: ANN001
+    """The Newton system's diagonal scalings, in one sweep (no temporaries), over the families kept."""
     T, R = z.shape
     F = R // 2
     for k in range(T):
-        for r in range(R):
-            inv_z[k, r] = 1.0 / z[k, r]
-            d[k, r] = lam[k, r] * inv_z[k, r]
         for j in range(F):
+            if kind[k, j] == LEFT_OUT:
+                continue
+            for r in (j, j + F):
+                inv_z[k, r] = 1.0 / z[k, r]
+                d[k, r] = lam[k, r] * inv_z[k, r]
             inv_s[k, j] = 1.0 / s[k, j]
             c[k, j] = rho + mu[k, j] * inv_s[k, j]
             inv_D[k, j] = 1.0 / (c[k, j] + d[k, j] + d[k, j + F])
@@ -458,8 +460,8 @@ def _solve_kept(band, q, H, cols, kind, b, w, rho, x, s, max_iter, tol_p, tol_d,
                 z[k, r], lam[k, r] = max(b[k, r] - gx[k, r] + START_SLACK, 1.0), 1.0
     count = max(3 * kept, 1)
     x_res, s_res, p_res = np.empty(n), np.zeros((T, F)), np.zeros((T, R))
-    rc, rcs, d, c = np.empty((T, R)), np.empty((T, F)), np.empty((T, R)), np.empty((T, F))
-    inv_z, inv_s, inv_D = np.empty((T, R)), np.empty((T, F)), np.empty((T, F))
+    rc, rcs, d, c = np.empty((T, R)), np.empty((T, F)), np.zeros((T, R)), np.full((T, F), rho)
+    inv_z, inv_s, inv_D = np.ones((T, R)), np.ones((T, F)), np.full((T, F), 1.0 / rho)
     dx, ds, dz, dlam, dmu = np.zeros(n), np.zeros((T, F)), np.zeros((T, R)), np.zeros((T, R)), np.zeros((T, F))
     ax, as_, az, alam, amu = np.zeros(n), np.zeros((T, F)), np.zeros((T, R)), np.zeros((T, R)), np.zeros((T, F))
     e, f, gdx = np.zeros((T, R)), np.zeros((T, F)), np.zeros((T, R))
@@ -474,7 +476,7 @@ def _solve_kept(band, q, H, cols, kind, b, w, rho, x, s, max_iter, tol_p, tol_d,
         if not (np.isfinite(gap) and np.isfinite(worst_p) and np.isfinite(worst_d)):
             status, iters = NUMERICAL, it
             break
-        _scalings(z, lam, s, mu, rho, inv_z, inv_s, d, c, inv_D)
+        _scalings(kind, z, lam, s, mu, rho, inv_z, inv_s, d, c, inv_D)
         _newton_matrix(band, H, cols, kind, d, c, inv_D, M)
         if not _cholesky(M, inv_diag):
             status, iters = NUMERICAL, it
