@@ -399,7 +399,7 @@ class QPRefiner:
         """Load (or, in a fresh checkout, compile: about 10 s) the interior point's machine code now, so
         that the first plan of a control loop does not wait for it: the set-up plan through the batch call."""
         rows = self._knot_rows(vals, np.zeros(1, dtype=np.int64))
-        self._interior_batch(*rows, np.ones(1, dtype=bool), np.zeros((1, self.problem.n)))
+        self._interior_batch(*rows, np.ones(1, dtype=bool), np.zeros((1, self.problem.n_x)))
 
     def check_pattern(self, P: sp.spmatrix | None = None, A: sp.spmatrix | None = None) -> None:
         """Raise PatternMismatch unless P / A have exactly the set-up pattern (OSQP would not notice)."""
@@ -460,9 +460,9 @@ class QPRefiner:
         q, Hk, bk = self._knot_rows(vals, todo)
         x_free = pb.unconstrained(q)
         holds = interior.rows_hold(Hk, self._cols, bk, x_free)
-        free = np.zeros((P, pb.n))
-        free[:, : pb.n_x] = x_free
         if self.backend != "interior":
+            free = np.zeros((P, pb.n))
+            free[:, : pb.n_x] = x_free
             checked = (time.perf_counter() - t0) / P
             return [
                 _Solve(free[i], 0, NOT_CALLED, checked, "none") if holds[i]
@@ -470,7 +470,7 @@ class QPRefiner:
                 for i, plan in enumerate(todo)
             ]  # fmt: skip
         from_last = warm[todo] & ~holds
-        start = np.where(from_last[:, None], last[todo], free) if from_last.any() else free
+        start = np.where(from_last[:, None], last[todo, : pb.n_x], x_free) if from_last.any() else x_free
         x, status, count = self._interior_batch(q, Hk, bk, ~holds, start)
         elapsed = time.perf_counter() - t0
         share = [elapsed] if P == 1 else elapsed * (count + 1) / (count + 1).sum()
@@ -496,13 +496,12 @@ class QPRefiner:
     def _interior_batch(
         self, q: np.ndarray, Hk: np.ndarray, bk: np.ndarray, active: np.ndarray, start: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The interior point on the `active` plans [P] in one compiled call, from `start` [P, n] (the
-        others keep their start) -> solutions [P, n] (offsets, then slacks in the problem's order),
-        status [P], iterations [P]."""
+        """The interior point on the `active` plans [P] in one compiled call, from offsets `start` [P, 2T]
+        (it sets its own slacks; the others keep their start and zero slacks) -> solutions [P, n]
+        (offsets, then slacks in the problem's order), status [P], iterations [P]."""
         pb, F, T, P = self.problem, len(FAMILIES), self.horizon, len(q)
-        out = np.empty_like(start)  # offsets, then slacks [F, T] per plan
-        x = np.ascontiguousarray(start[:, : pb.n_x])
-        s = np.ascontiguousarray(start[:, pb.n_x :].reshape(P, F, T).transpose(0, 2, 1))  # knot-major
+        x = np.array(start, dtype=np.float64, order="C")  # a copy: solved in place
+        s = np.zeros((P, T, F))  # knot-major
         status, count = np.zeros(P, dtype=np.int64), np.zeros(P, dtype=np.int64)
         interior.solve_batch(
             self._band, q[:, : pb.n_x] / pb.cost_scale, Hk, self._cols, bk,
@@ -510,6 +509,7 @@ class QPRefiner:
             INTERIOR_TOLERANCES["tol_p"], INTERIOR_TOLERANCES["tol_d"], INTERIOR_TOLERANCES["tol_gap"], INTERIOR_SCREEN_MARGIN,
             active, status, count,
         )
+        out = np.empty((P, pb.n))
         out[:, : pb.n_x] = x
         out[:, pb.n_x :] = s.transpose(0, 2, 1).reshape(P, -1)
         return out, status, count
