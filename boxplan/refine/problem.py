@@ -747,22 +747,15 @@ class RefineProblem:
     ) -> np.ndarray:
         """How far each linearised limit is broken (0 when held), physical units.  -> [B, F, T]."""
         r_up, r_lo = self.limit_values(velocity, accel, x0, theta, bounds.beta, coupling)
-        return np.maximum(np.maximum(r_up - bounds.hi, bounds.lo - r_lo), 0.0)
+        out = np.empty_like(r_up)
+        _excess_rows(r_up, r_lo, bounds.lo, bounds.hi, out)
+        return out
 
-    def worst_violations(
-        self,
-        velocity: np.ndarray,
-        accel: np.ndarray,
-        x0: np.ndarray,
-        theta: np.ndarray,
-        bounds: Bounds,
-        coupling: np.ndarray | None = None,
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """`model_violations` reduced in one compiled pass: (the largest per family [B, F], physical units;
-        the largest over families and knots in compliance-scaled row units [B])."""
-        r_up, r_lo = self.limit_values(velocity, accel, x0, theta, bounds.beta, coupling)
-        worst, worst_scaled = np.empty(r_up.shape[:2]), np.empty(len(r_up))
-        _worst_excess(r_up, r_lo, bounds.lo, bounds.hi, self.scale, worst, worst_scaled)
+    def worst_violations(self, excess: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`model_violations` excess [B, F, T] reduced in one compiled pass: (the largest per family
+        [B, F], physical units; the largest over families and knots in compliance-scaled row units [B])."""
+        worst, worst_scaled = np.empty(excess.shape[:2]), np.empty(len(excess))
+        _worst_excess(excess, self.scale, worst, worst_scaled)
         return worst, worst_scaled
 
 
@@ -886,17 +879,32 @@ def _limit_rows(velocity, accel, x0, theta, beta, coupling, dt, r_up, r_lo) -> N
 
 
 @njit(cache=True)
-def _worst_excess(r_up, r_lo, lo, hi, scale, worst, worst_scaled) -> None:  # noqa: ANN001
-    """worst [B, F], worst_scaled [B] <- `RefineProblem.worst_violations` from rows and bounds [B, F, T]."""
+def _over(r_up: float, r_lo: float, lo: float, hi: float) -> float:
+    """How far a limit's row pair is outside [lo, hi] (0 when held): max(r_up - hi, lo - r_lo, 0)."""
+    return max(r_up - hi, lo - r_lo, 0.0)
+
+
+@njit(cache=True)
+def _excess_rows(r_up, r_lo, lo, hi, out) -> None:  # noqa: ANN001
+    """out [B, F, T] <- `_over` of the rows and bounds [B, F, T]."""
     B, F, T = r_up.shape
+    for p in range(B):
+        for f in range(F):
+            for k in range(T):
+                out[p, f, k] = _over(r_up[p, f, k], r_lo[p, f, k], lo[p, f, k], hi[p, f, k])
+
+
+@njit(cache=True)
+def _worst_excess(excess, scale, worst, worst_scaled) -> None:  # noqa: ANN001
+    """worst [B, F], worst_scaled [B] <- `RefineProblem.worst_violations` of excess [B, F, T]."""
+    B, F, T = excess.shape
     for p in range(B):
         top = 0.0
         for f in range(F):
             w = 0.0
             for k in range(T):
-                over = max(r_up[p, f, k] - hi[p, f, k], lo[p, f, k] - r_lo[p, f, k], 0.0)
-                w = max(w, over)
-                top = max(top, over * scale[f, k])
+                w = max(w, excess[p, f, k])
+                top = max(top, excess[p, f, k] * scale[f, k])
             worst[p, f] = w
         worst_scaled[p] = top
 
@@ -969,6 +977,6 @@ def _relinearise(velocity, accel, x0, theta, vref, ok, moving_speed, tolerance, 
         for f in range(F):
             inv_tol = 1.0 / tolerance[f]
             for k in range(T):
-                over = max(r_up[p, f, k] - hi[p, f, k], lo[p, f, k] - r_lo[p, f, k], 0.0) * inv_tol
+                over = _over(r_up[p, f, k], r_lo[p, f, k], lo[p, f, k], hi[p, f, k]) * inv_tol
                 worst = max(worst, over)
         excess[p] = worst

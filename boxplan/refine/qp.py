@@ -680,7 +680,7 @@ class QPRefiner:
         pos, vel, acc = sig["positions"], sig["velocity"], sig["accel"]
         yaw, speed, accel_lon, curvature = (np.empty(vel.shape[:2]) for _ in range(4))
         _driven(vel, acc, ego[:, 2].copy(), SPEED_FOR_HEADING, yaw, speed, accel_lon, curvature)
-        model, scaled = pb.worst_violations(vel, acc, x0, theta, bounds, coupling)  # [B, F], [B]
+        model, scaled = pb.worst_violations(pb.model_violations(vel, acc, x0, theta, bounds, coupling))  # [B, F], [B]
         relaxed = scaled > RELAXED_TOLERANCE
         statuses = [RefineStatus.SOLVED_RELAXED if relaxed[b] else RefineStatus.SOLVED for b in range(len(ok))]
         bad = np.flatnonzero(~ok)

@@ -142,7 +142,9 @@ def test_worst_violations_reduce_the_model_violations(refiner30: QPRefiner) -> N
     vel, acc = rng.normal(0, 8, (4, 30, 2)), rng.normal(0, 6, (4, 30, 2))  # limits broken here and there
     x0 = initial_state(ego)
     excess = pb.model_violations(vel, acc, x0, theta, bounds)
-    worst, scaled = pb.worst_violations(vel, acc, x0, theta, bounds)
+    worst, scaled = pb.worst_violations(excess)
+    r_up, r_lo = pb.limit_values(vel, acc, x0, theta, bounds.beta)
+    np.testing.assert_array_equal(excess, np.maximum(np.maximum(r_up - bounds.hi, bounds.lo - r_lo), 0.0))
     assert (excess > 0).any() and (excess == 0).any()
     np.testing.assert_array_equal(worst, excess.max(axis=2))
     np.testing.assert_array_equal(scaled, (excess * pb.scale).max(axis=(1, 2)))
