@@ -33,6 +33,7 @@ from typing import Protocol
 
 import numpy as np
 import torch
+from numba import njit
 from scipy.linalg import solveh_banded
 
 from boxplan.kinematics.bicycle import ACCEL, ACCEL_TIME_CONSTANT, SPEED, STEER, YAW, X, Y, step
@@ -195,18 +196,28 @@ def step_back(pose: np.ndarray, speed: float, curvature: float, dt: float) -> np
                      float(wrap_angle(pose[2] - turn))])
 
 
-def riccati_gain(a: list[np.ndarray], b: list[np.ndarray], q: np.ndarray, r: np.ndarray) -> np.ndarray:
+def riccati_gain(a: np.ndarray | list[np.ndarray], b: np.ndarray | list[np.ndarray], q: np.ndarray, r: np.ndarray) -> np.ndarray:
     """First feedback gain K_0 of the finite-horizon LQR x_{k+1} = A_k x_k + B_k u_k, u_k = -K_k x_k.
 
-    a: H matrices [n, n]; b: H matrices [n, m]; stage and terminal cost x^T q x, input cost u^T r u.
-    Returns K_0 [m, n] (backward Riccati recursion).
+    a: H matrices [H, n, n]; b: H matrices [H, n, m]; stage and terminal cost x^T q x, input cost
+    u^T r u. Returns K_0 [m, n] (backward Riccati recursion, compiled: the tracker runs it every step).
     """
-    p = q
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if a.ndim != 3 or b.ndim != 3 or len(a) != len(b) or a.shape[1:] != (len(q), len(q)) or b.shape[1:] != (len(q), len(r)):
+        raise ValueError(f"riccati_gain: a must be [H, n, n] and b [H, n, m] with n = {len(q)}, m = {len(r)}; got {a.shape}, {b.shape}")
+    return _riccati(a, b, np.asarray(q, dtype=np.float64), np.asarray(r, dtype=np.float64))
+
+
+@njit(cache=True)
+def _riccati(a, b, q, r):  # noqa: ANN001, ANN202
+    """`riccati_gain`'s recursion over a [H, n, n], b [H, n, m] -> K_0 [m, n]."""
+    p = q.copy()
     gain = np.zeros((r.shape[0], q.shape[0]))
-    for a_k, b_k in zip(reversed(a), reversed(b), strict=True):
+    for k in range(a.shape[0] - 1, -1, -1):
+        a_k, b_k = a[k], b[k]
         pb = p @ b_k
         lhs, rhs = r + b_k.T @ pb, pb.T @ a_k
-        gain = rhs / lhs if lhs.shape == (1, 1) else np.linalg.solve(lhs, rhs)
+        gain = rhs / lhs[0, 0] if lhs.shape[0] == 1 else np.linalg.solve(lhs, rhs)
         p = q + a_k.T @ p @ (a_k - b_k @ gain)
         p = 0.5 * (p + p.T)
     return gain
@@ -392,6 +403,8 @@ class LQRTracker(_TrackerBase):
         self.r_lateral = float(r_lateral)
         self.jerk_penalty = float(jerk_penalty)
         self.curvature_rate_penalty = float(curvature_rate_penalty)
+        self._lateral_b = np.zeros((self.horizon, 3, 1))
+        self._lateral_b[:, 2, 0] = self.dt  # the steering rate drives the steering angle
         # the longitudinal error model is time-invariant: its gain is fixed
         a = np.array([[1.0, self.dt], [0.0, 1.0]])
         b = np.array([[0.0], [self.dt]])
@@ -450,14 +463,11 @@ class LQRTracker(_TrackerBase):
         # below zero (the tracker stops, it does not reverse) unless the ego already rolls backwards,
         # where the signed speed keeps the error model, and so the gain, right (stable either sign)
         speeds = np.maximum(v + ref.speed[:-1] - ref.speed[0], min(v, 0.0))
-        a = []
-        for v_k in speeds:  # 10 tiny 3x3 matrices
-            a_k = np.eye(3)
-            a_k[0, 1] = v_k * dt
-            a_k[1, 2] = v_k * dt / wheelbase
-            a.append(a_k)
-        b = [np.array([[0.0], [0.0], [dt]])] * self.horizon
-        gain = riccati_gain(a, b, self.q_lateral, np.array([[self.r_lateral]]))[0]
+        a = np.zeros((self.horizon, 3, 3))
+        a[:, [0, 1, 2], [0, 1, 2]] = 1.0
+        a[:, 0, 1] = speeds * dt
+        a[:, 1, 2] = speeds * dt / wheelbase
+        gain = riccati_gain(a, self._lateral_b, self.q_lateral, np.array([[self.r_lateral]]))[0]
         error = np.array([lateral, heading, float(wrap_angle(state[STEER] - steer_ref[0]))])
         return float((steer_ref[1] - steer_ref[0]) / dt - gain @ error)
 

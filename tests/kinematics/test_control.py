@@ -131,6 +131,14 @@ def test_riccati_gain_converges_to_the_infinite_horizon_gain() -> None:
     np.testing.assert_allclose(riccati_gain([a], [b], q, r), np.linalg.solve(r + b.T @ q @ b, b.T @ q @ a))
 
 
+
+def test_riccati_gain_refuses_mismatched_shapes() -> None:
+    q, r = np.eye(2), np.eye(1)
+    with pytest.raises(ValueError, match=r"a must be \[H, n, n\]"):
+        riccati_gain(np.zeros((3, 3, 3)), np.zeros((3, 2, 1)), q, r)
+    with pytest.raises(ValueError, match="n = 2, m = 1"):
+        riccati_gain(np.zeros((3, 2, 2)), np.zeros((4, 2, 1)), q, r)
+
 def test_extend_reference_continues_at_constant_speed_and_yaw_rate() -> None:
     arc = arc_reference(30.0, 8.0)
     extended = extend_reference(arc[:50], 30)
