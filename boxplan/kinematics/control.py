@@ -34,7 +34,7 @@ from typing import Protocol
 import numpy as np
 import torch
 from numba import njit
-from scipy.linalg import solveh_banded
+from scipy.linalg.lapack import dpbsv
 
 from boxplan.kinematics.bicycle import ACCEL, ACCEL_TIME_CONSTANT, SPEED, STEER, YAW, X, Y, step
 from boxplan.kinematics.derivatives import time_derivative, trajectory_derivatives
@@ -104,7 +104,11 @@ def _smooth_fit(weights_sq: np.ndarray, rhs: np.ndarray, order: int, penalty: fl
     m = len(rhs)
     bands = penalty * _difference_gram(order, m)
     bands[-1] += weights_sq
-    return solveh_banded(bands, rhs, check_finite=False)
+    # LAPACK's banded Cholesky solve directly: scipy's solveh_banded wrapper doubled the cost (every step)
+    _, z, info = dpbsv(bands, rhs, lower=0, overwrite_ab=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"profile fit: the banded system is not positive definite (LAPACK dpbsv info {info})")
+    return z
 
 
 CURVATURE_RIDGE = 1e-9
@@ -215,10 +219,11 @@ def _riccati(a, b, q, r):  # noqa: ANN001, ANN202
     gain = np.zeros((r.shape[0], q.shape[0]))
     for k in range(a.shape[0] - 1, -1, -1):
         a_k, b_k = a[k], b[k]
+        a_t, b_t = np.ascontiguousarray(a_k.T), np.ascontiguousarray(b_k.T)  # '@' wants contiguous operands
         pb = p @ b_k
-        lhs, rhs = r + b_k.T @ pb, pb.T @ a_k
-        gain = rhs / lhs[0, 0] if lhs.shape[0] == 1 else np.linalg.solve(lhs, rhs)
-        p = q + a_k.T @ p @ (a_k - b_k @ gain)
+        lhs, rhs = r + b_t @ pb, np.ascontiguousarray(pb.T) @ a_k
+        gain = rhs / lhs[0, 0] if lhs.shape[0] == 1 else np.ascontiguousarray(np.linalg.solve(lhs, rhs))
+        p = q + a_t @ p @ (a_k - b_k @ gain)
         p = 0.5 * (p + p.T)
     return gain
 

@@ -129,7 +129,11 @@ def test_riccati_gain_converges_to_the_infinite_horizon_gain() -> None:
     np.testing.assert_allclose(riccati_gain([a] * 2000, [b] * 2000, q, r), k_inf, rtol=1e-8)
     # one step by hand: K = (r + b' q b)^-1 b' q a
     np.testing.assert_allclose(riccati_gain([a], [b], q, r), np.linalg.solve(r + b.T @ q @ b, b.T @ q @ a))
-
+    # two inputs (the matrix solve, not the scalar division)
+    b2, r2 = np.array([[DT, 0.0], [0.0, DT]]), np.diag([1.0, 2.0])
+    p2 = scipy.linalg.solve_discrete_are(a, b2, q, r2)
+    k2 = np.linalg.solve(r2 + b2.T @ p2 @ b2, b2.T @ p2 @ a)
+    np.testing.assert_allclose(riccati_gain(np.stack([a] * 2000), np.stack([b2] * 2000), q, r2), k2, rtol=1e-8)
 
 
 def test_riccati_gain_refuses_mismatched_shapes() -> None:
