@@ -80,7 +80,8 @@ kept, 1.22x faster at the median and 1.12x in total (2: 1.31x and 1.02x, more re
 INTERIOR_TOLERANCES = dict(tol_p=1e-5, tol_d=1e-6, tol_gap=1e-4)
 """Stopping rule of the interior-point back end (`interior.solve_one`). On 60 harsh benchmark plans at
 T = 80, against a 1e-10 Clarabel solve: positions within 1.7 mm, 6 iterations median (1e-7 / 1e-7 /
-1e-6: 0.18 mm and 8 iterations; the issue asks for 1 cm)."""
+1e-6: 0.18 mm and 8 iterations; the issue asks for 1 cm). With screening (`INTERIOR_SCREEN_MARGIN`), which
+moves where the solve stops within these tolerances: 3.8 mm."""
 
 RELAXED_TOLERANCE = 1e-3
 """A linearised limit broken by more than this at the solution (compliance-scaled row units, about the
