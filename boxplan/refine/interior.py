@@ -416,7 +416,7 @@ def solve_one(band, q, H, cols, b, w, rho, x, s, max_iter, tol_p, tol_d, tol_gap
                 kind[k, j] = LEFT_OUT
     total = 0
     while True:
-        status, iters = _solve_kept(band, q, H, cols, kind, b, w, rho, x, s, max_iter - total, tol_p, tol_d, tol_gap)
+        status, iters = _solve_kept(band, q, H, cols, kind, b, w, rho, x, s, gx, max_iter - total, tol_p, tol_d, tol_gap)
         total += iters
         if status != SOLVED:
             return status, total
@@ -436,14 +436,13 @@ def solve_one(band, q, H, cols, b, w, rho, x, s, max_iter, tol_p, tol_d, tol_gap
 
 
 @njit(cache=True)
-def _solve_kept(band, q, H, cols, kind, b, w, rho, x, s, max_iter, tol_p, tol_d, tol_gap):  # noqa: ANN001
+def _solve_kept(band, q, H, cols, kind, b, w, rho, x, s, gx_start, max_iter, tol_p, tol_d, tol_gap):  # noqa: ANN001
     """`solve_one` over the families of `kind` [T, F] not LEFT_OUT (their slacks and multipliers are
-    held at 1 and 0, which keeps them out of every product and step)."""
+    held at 1 and 0, which keeps them out of every product and step), from x with rows G x = gx_start."""
     n = x.shape[0]
     T, R = b.shape
     F = R // 2
-    gx = np.empty((T, R))
-    _rows(H, cols, kind, x, gx)
+    gx = gx_start.copy()  # solve_one has just computed every row at x
     # Start: slacks small with their bound's multiplier at the slack weight (its value wherever the
     # limit can be met), rows at unit slack and multiplier (they are compliance-scaled). Measured on
     # the harsh benchmark plans: 7 iterations median against 11 from unit slacks.

@@ -829,22 +829,22 @@ def _one_sided_rows(theta, beta, coupling, vel, acc, accp, velp, dt, scale, free
             _knot_forms(cos_t, sin_t, beta[p], coupling[p], k, vel, acc, accp, velp, dt, out)
             for f in range(F):
                 sc = scale[f, k]
-                for side in range(1 if one_row[f] else 2):
-                    sign = 1.0 if side == 0 else -1.0
-                    r0 = 0.0
-                    for j in range(4):
-                        for d in range(2):
-                            h = out[side, f, j, d] * sc
-                            r0 += h * points[p, k + j, d]  # knot k + 1 uses c_{k-1 .. k+2}: index k .. k+3
-                            H[p, k, side * F + f, 2 * j + d] = sign * h * free[k, 2 * j + d]
+                for side in range(2):
+                    if side == 1 and one_row[f]:  # the upper row negated; r0 is the upper row's
+                        for c in range(8):
+                            H[p, k, F + f, c] = -H[p, k, f, c]
+                    else:
+                        sign = 1.0 if side == 0 else -1.0
+                        r0 = 0.0
+                        for j in range(4):
+                            for d in range(2):
+                                h = out[side, f, j, d] * sc
+                                r0 += h * points[p, k + j, d]  # knot k + 1 uses c_{k-1 .. k+2}: index k .. k+3
+                                H[p, k, side * F + f, 2 * j + d] = sign * h * free[k, 2 * j + d]
                     if side == 0:
                         b[p, k, f] = hi[p, f, k] * sc - r0
                     else:
                         b[p, k, F + f] = r0 - lo[p, f, k] * sc
-                if one_row[f]:
-                    for c in range(8):
-                        H[p, k, F + f, c] = -H[p, k, f, c]
-                    b[p, k, F + f] = r0 - lo[p, f, k] * sc
 
 
 @njit(cache=True)
