@@ -5,6 +5,9 @@ and steering rate for highway-env's vehicle, whose kinematic bicycle is referenc
 with the 5 m length as wheelbase (so its rear axle sits 2.5 m behind the centre); the steering angle is
 integrated from the rate and sent through highway-env's continuous action. The `expert` policy is
 highway-env's own IDM + MOBIL vehicle.
+
+Every episode starts with the same warm-up driven by that expert, whatever the policy: all policies,
+the expert included, take over from the same state with the same history.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ from boxplan.eval.policies import Policy
 from boxplan.kinematics import VehicleParams, rear_axle_from_center
 from boxplan.kinematics.control import LQRTracker
 from boxplan.scene.frames import transform_poses, world_from_pose
-from boxplan.scene.highway_env_world import HighwayWorld
+from boxplan.scene.highway_env_world import ACCELERATION_RANGE, STEP_S, HighwayWorld
 from boxplan.scene.scenario import Scenario
 
 HIGHWAY_VEHICLE = VehicleParams(
@@ -57,38 +60,50 @@ def run_highway(
 ) -> HighwayRun:
     """One episode of `env_name` (reset with `seed`); `policy=None` lets highway-env's expert drive.
 
-    For the first `warmup_s` the ego holds its initial speed and heading (no acceleration, no steering),
-    so the policy starts, as in nuPlan, with a history to plan from (planners are trained on samples
-    with 2 s of history); then the policy drives for `duration_s`."""
+    highway-env's expert (IDM + MOBIL) drives the first `warmup_s` of every episode, so the policy
+    starts, as in nuPlan, with a history to plan from (planners are trained on samples with 2 s of
+    history), and every policy starts from the same state and history; then the policy, or the
+    expert itself, drives for `duration_s`. `first_step` is the take-over step. An episode that ends
+    during the warm-up ends alike for every policy, with nothing driven by it."""
     start = time.perf_counter()
-    warmup = 0 if policy is None else int(round(warmup_s / 0.1))
-    world = HighwayWorld(env_name, expert=policy is None, duration_s=duration_s + warmup * 0.1)
+    warmup = int(round(warmup_s / STEP_S))
+    world = HighwayWorld(env_name, expert=True, duration_s=duration_s + warmup * STEP_S)
     try:
         world.reset(seed)
-        if policy is None:
-            world.run_expert()
-            return _result(world, "expert", [], [], [], [], start, 0)
-        tracker = LQRTracker(HIGHWAY_VEHICLE, 0.1)
-        steering = 0.0
-        plans, raws, statuses, seconds = [], [], [], []
-        while not world.done and world.scenario().num_steps <= warmup:
-            world.step_controls(0.0, 0.0)
-        while not world.done:
-            scene = world.scenario()
-            k = scene.num_steps - 1
-            out = policy.plan(scene, k)
-            world_from_ego = world_from_pose(*scene.ego[k, :3])
-            plan_world = transform_poses(world_from_ego, out.trajectory)
-            plans.append(plan_world)
-            raws.append(transform_poses(world_from_ego, out.raw))
-            statuses.append(out.status)
-            seconds.append(out.seconds)
-            accel, rate = _controls(tracker, scene, plan_world, steering)
-            steering = float(np.clip(steering + rate * 0.1, -HIGHWAY_VEHICLE.max_steering_angle, HIGHWAY_VEHICLE.max_steering_angle))
-            world.step_controls(float(np.clip(accel, -5.0, 5.0)), steering)
-        return _result(world, policy.name, plans, raws, statuses, seconds, start, warmup)
+        while not world.done and world.steps < warmup:
+            world.step()
+        first = world.steps
+        if policy is None or world.done:
+            world.run_expert()  # the expert keeps driving; nothing is left if the warm-up ended it
+            return _result(world, "expert" if policy is None else policy.name, [], [], [], [], start, first)
+        world.hand_over()
+        plans, raws, statuses, seconds = _drive(world, policy)
+        return _result(world, policy.name, plans, raws, statuses, seconds, start, first)
     finally:
         world.close()
+
+
+def _drive(world: HighwayWorld, policy: Policy) -> tuple[list, list, list, list]:
+    """`policy` plans every step and the LQR tracker follows it until the episode ends; the steering
+    starts where the expert left it. Returns the world-frame plans, raw plans, statuses and seconds."""
+    tracker = LQRTracker(HIGHWAY_VEHICLE, STEP_S)
+    limit = HIGHWAY_VEHICLE.max_steering_angle
+    steering = float(np.clip(world.steering, -limit, limit))
+    plans, raws, statuses, seconds = [], [], [], []
+    while not world.done:
+        scene = world.scenario()
+        k = scene.num_steps - 1
+        out = policy.plan(scene, k)
+        world_from_ego = world_from_pose(*scene.ego[k, :3])
+        plan_world = transform_poses(world_from_ego, out.trajectory)
+        plans.append(plan_world)
+        raws.append(transform_poses(world_from_ego, out.raw))
+        statuses.append(out.status)
+        seconds.append(out.seconds)
+        accel, rate = _controls(tracker, scene, plan_world, steering)
+        steering = float(np.clip(steering + rate * STEP_S, -limit, limit))
+        world.step_controls(float(np.clip(accel, *ACCELERATION_RANGE)), steering)
+    return plans, raws, statuses, seconds
 
 
 def _controls(tracker: LQRTracker, scene: Scenario, plan_world: np.ndarray, steering: float) -> np.ndarray:

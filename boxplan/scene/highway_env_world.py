@@ -13,7 +13,8 @@ Control. The env is always configured with `ContinuousAction`: an action in [-1,
 to acceleration in [-5, 5] m/s^2 and front-wheel steering in [-pi/4, pi/4] rad, applied for one
 0.1 s step (simulation frequency = policy frequency = 10 Hz). In expert mode the ego is replaced by
 highway-env's `IDMVehicle` (IDM car following + MOBIL lane changes, with a route where the env
-defines one) and is stepped with no action.
+defines one) and is stepped with no action; a hand-over puts a plain `Vehicle` back in its place,
+and the continuous action drives it from there.
 
 Two highway-env quirks handled here, never by editing the package:
 - merge-v0 and roundabout-v0 evaluate `action in [0, 2]` in their reward, which raises for an
@@ -185,10 +186,27 @@ def install_expert(env: AbstractEnv) -> IDMVehicle:
     destination = _expert_destination(env)
     if destination is not None:
         expert.plan_route_to(destination)
-    index = next(i for i, v in enumerate(env.road.vehicles) if v is ego)
-    env.road.vehicles[index] = expert
-    env.controlled_vehicles = [expert]
+    _replace_ego(env, expert)
     return expert
+
+
+def install_controlled(env: AbstractEnv) -> Vehicle:
+    """Replace the ego by the continuous action's plain `Vehicle` at the same state, holding the
+    steering and acceleration it last drove with (in place, like `install_expert`); returns it."""
+    ego = env.vehicle
+    vehicle = env.action_type.vehicle_class(
+        env.road, ego.position.copy(), heading=float(ego.heading), speed=float(ego.speed)
+    )
+    vehicle.action = {k: float(ego.action[k]) for k in ("steering", "acceleration")}
+    _replace_ego(env, vehicle)
+    return vehicle
+
+
+def _replace_ego(env: AbstractEnv, vehicle: Vehicle) -> None:
+    ego = env.vehicle
+    index = next(i for i, v in enumerate(env.road.vehicles) if v is ego)
+    env.road.vehicles[index] = vehicle
+    env.controlled_vehicles = [vehicle]
 
 
 def _expert_destination(env: AbstractEnv) -> str | None:
@@ -504,7 +522,8 @@ class StepInfo:
 class HighwayWorld:
     """One highway-env env, reset per episode, stepped at 0.1 s and recorded into a Scenario.
 
-    expert=True: the ego is highway-env's IDMVehicle and `step()` takes no action.
+    expert=True: the ego is highway-env's IDMVehicle and `step()` takes no action; `hand_over()` then
+    gives the ego to external control for the rest of the episode (until the next reset).
     expert=False: the ego is a plain kinematic bicycle driven by `step(action)` or `step_controls(a, delta)`.
     An episode ends on an ego crash, when the ego leaves the road or reaches a dead end
     (`stop_off_road`), or after `duration_s`; the env's own terminations (merge-v0 past x = 370 m,
@@ -523,7 +542,9 @@ class HighwayWorld:
         stop_off_road: bool = True,
     ) -> None:
         self.env_name = env_name
-        self.expert = expert
+        self.expert = expert  # whether highway-env's expert drives the ego now; reset restores it
+        self._starts_expert = expert
+        self._handed_over_at: int | None = None
         self.duration_s = float(duration_s)
         self.map_margin_m = float(map_margin_m)
         self.stop_off_road = stop_off_road
@@ -540,6 +561,8 @@ class HighwayWorld:
         """Start an episode from `seed` and record its first state."""
         self.seed = int(seed)
         self._idm = reset_env(self.env, self.seed)
+        self.expert = self._starts_expert
+        self._handed_over_at = None
         if self.expert:
             install_expert(self.env)
         self._recorder = TrackRecorder()
@@ -559,8 +582,23 @@ class HighwayWorld:
         return self.env.vehicle
 
     @property
+    def steps(self) -> int:
+        """Steps taken since the last reset."""
+        return self._steps
+
+    @property
     def time_s(self) -> float:
         return self._steps / FREQUENCY_HZ
+
+    @property
+    def steering(self) -> float:
+        """The front-wheel steering angle (rad) the ego drove its last step with (no steering lag)."""
+        return float(self.ego.action["steering"])
+
+    @property
+    def handed_over_at(self) -> int | None:
+        """The step at which `hand_over()` took the ego from the expert, None if it has not."""
+        return self._handed_over_at
 
     @property
     def done(self) -> bool:
@@ -588,6 +626,18 @@ class HighwayWorld:
         self._recorder.record(self.env)
         self._end_reason = self._why_over()
         return self._info()
+
+    def hand_over(self) -> Vehicle:
+        """From now on the ego takes actions: highway-env's expert, which drove it since the reset, is
+        replaced by a plain kinematic bicycle at the same state (same place in the update order), so
+        the episode goes on from where the expert left it. Returns the new ego."""
+        if not self.expert:
+            raise RuntimeError("HighwayWorld.hand_over: the ego is not driven by the expert")
+        if self.seed is None or self.done:
+            raise RuntimeError("HighwayWorld.hand_over: no episode is running (call reset(seed) first)")
+        self.expert = False
+        self._handed_over_at = self._steps
+        return install_controlled(self.env)
 
     def step_controls(self, acceleration: float, steering: float) -> StepInfo:
         """Advance 0.1 s with acceleration (m/s^2) and front-wheel steering (rad) for the ego."""
@@ -639,7 +689,8 @@ class HighwayWorld:
         info = {
             "env": self.env_name,
             "reset_seed": self.seed,
-            "expert": "highway_env IDMVehicle" if self.expert else None,
+            "expert": "highway_env IDMVehicle" if self._starts_expert else None,
+            "expert_until_step": self._handed_over_at,
             "end_reason": self._end_reason,
             "crashed": bool(self.ego.crashed),
             "highway_env_version": highway_env.__version__,
