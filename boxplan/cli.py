@@ -96,6 +96,30 @@ def simulate_command(args: argparse.Namespace) -> int:
     return 0 if summary["ok"] else 1
 
 
+@command("evaluate")
+def evaluate_command(args: argparse.Namespace) -> int:
+    from boxplan.eval.evaluate import HORIZONS, last_line, run_evaluation
+    from boxplan.eval.runner import PolicySpec
+
+    spec = PolicySpec(args.planner, refine=not args.no_refine)
+    if spec.is_planner and not Path(args.planner).exists():
+        raise FileNotFoundError(f"--planner {args.planner}: no such checkpoint (or use expert, constant-velocity, idm)")
+    rows, summary = run_evaluation(spec, args.scenarios, args.out, progress=not args.quiet)
+    print(f"evaluate: {summary['policy']} on {args.scenarios}: {summary['ok']} ok, {summary['failed']} failed")
+    for row in rows:
+        if row["status"] == "failed":
+            print(f"  failed: {row['scenario_id']}: {row['error']}")
+    for h in HORIZONS:
+        name = f"{h:g}s"
+        parts = [f"{k} {summary[f'{k}_{name}']:.3f}" for k in ("ade", "fde", "miss_rate") if summary.get(f"{k}_{name}") is not None]
+        print(f"  @{name:<4}{summary.get(f'samples_{name}', 0):5d} samples  " + ", ".join(parts))
+    if summary.get("ols") is not None:
+        print(f"  OLS {summary['ols']:.3f} over {summary['ols_scenarios']} scenarios")
+    print(f"results: {Path(args.out) / 'results.csv'}")
+    print(last_line(summary))
+    return 0 if summary["ok"] else 1
+
+
 @command("ablate")
 def ablate_cmd(args: argparse.Namespace) -> int:
     from boxplan.eval.ablation import ablate_command
@@ -186,6 +210,13 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--duration", type=float, default=15.0, help="simulated seconds per scenario")
     sim.add_argument("--reactive", action="store_true", help="IDM agents along their logged paths")
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    ev = sub.add_parser("evaluate", help="open loop: plans from the logged past against the logged expert future")
+    ev.add_argument("--planner", required=True, help="a checkpoint, or expert | constant-velocity | idm")
+    ev.add_argument("--no-refine", action="store_true", help="score the raw network plan (no QP)")
+    ev.add_argument("--scenarios", required=True, help="a log file or folder, or highway-env:<env>:<episodes>")
+    ev.add_argument("--out", required=True, type=Path, help="folder for results.csv / results.json / summary.json")
+    ev.add_argument("--quiet", action="store_true", help="no progress bar")
 
     ab = sub.add_parser("ablate", help="train and compare the variants of a loss-ablation grid")
     ab.add_argument("--grid", required=True, type=Path, help="TOML with [base] and [[variant]] tables")

@@ -11,7 +11,7 @@ from typing import Protocol
 import numpy as np
 
 from boxplan.kinematics.control import extend_reference
-from boxplan.scene.frames import ego_from_world, transform_points, transform_poses
+from boxplan.scene.frames import ego_from_world, transform_points, transform_poses, transform_vectors
 from boxplan.scene.scenario import MapType, Scenario
 
 
@@ -66,17 +66,37 @@ class ExpertPolicy:
 
 
 class ConstantVelocityPolicy:
-    """Straight ahead at the current speed."""
+    """A straight line at constant velocity, the heading held.
+
+    window_s None (closed loop, where the simulator's state is exact): straight ahead along the ego's
+    heading at the current step's speed |(vx, vy)|.
+    window_s > 0 (open loop on logs, `boxplan evaluate`): the velocity of the last `window_s` of the ego
+    track, (position(t0) - position(t0 - window_s)) / window_s, along that displacement's direction; the
+    current step's (vx, vy) where that stretch of track is not all valid.
+    """
 
     name = "constant-velocity"
 
-    def __init__(self, horizon: int = 80, dt: float = 0.1):
-        self.horizon, self.dt = horizon, dt
+    def __init__(self, horizon: int = 80, dt: float = 0.1, window_s: float | None = None):
+        if window_s is not None and not window_s > 0:
+            raise ValueError(f"window_s: expected seconds > 0 or None, got {window_s!r}")
+        self.horizon, self.dt, self.window_s = horizon, dt, window_s
+
+    def velocity(self, scene: Scenario, step: int) -> np.ndarray:
+        """[2] the ego's velocity at `step` in its own frame (x ahead)."""
+        x, y, yaw = scene.ego[step, :3]
+        if self.window_s is None:
+            return np.array([float(np.hypot(*scene.ego[step, 3:5])), 0.0])
+        first = step - max(1, int(round(self.window_s / scene.dt)))
+        if first >= 0 and scene.ego_valid[first : step + 1].all():
+            world = (scene.ego[step, :2] - scene.ego[first, :2]) / (scene.timestamps[step] - scene.timestamps[first])
+        else:
+            world = scene.ego[step, 3:5]
+        return transform_vectors(ego_from_world(x, y, yaw), world)
 
     def plan(self, scene: Scenario, step: int) -> PolicyOutput:
-        speed = float(np.hypot(*scene.ego[step, 3:5]))
-        s = speed * self.dt * np.arange(1, self.horizon + 1)
-        plan = np.column_stack([s, np.zeros_like(s), np.zeros_like(s)])
+        t = self.dt * np.arange(1, self.horizon + 1)
+        plan = np.column_stack([np.outer(t, self.velocity(scene, step)), np.zeros_like(t)])
         return PolicyOutput(plan, plan, "ok")
 
 
