@@ -147,6 +147,12 @@ def test_types_use_the_fine_category_when_known(toy: Scenario) -> None:
         ("PEDESTRIAN", "human.pedestrian.adult", AgentType.PEDESTRIAN),
         ("TRAFFIC_CONE", "movable_object.trafficcone", AgentType.TRAFFIC_CONE),
         ("VEHICLE", "vehicle.carriage", AgentType.CAR),  # not 'vehicle.car' + '.': coarse type
+        ("VEHICLE", "bus", AgentType.BUS),  # Lyft Level 5's flat names
+        ("VEHICLE", "truck", AgentType.TRUCK),
+        ("CYCLIST", "motorcycle", AgentType.MOTORCYCLE),
+        ("VEHICLE", "other_vehicle", AgentType.CAR),
+        ("VEHICLE", "VEHICLE", AgentType.CAR),  # Waymo, nuPlan and AV2 repeat the coarse type
+        ("OTHER", "OTHER", AgentType.UNKNOWN),
         ("VEHICLE", None, AgentType.CAR),
         ("PEDESTRIAN", None, AgentType.PEDESTRIAN),
         ("TRAFFIC_CONE", None, AgentType.TRAFFIC_CONE),
@@ -406,13 +412,24 @@ SCENES = {
     "nuscenes_2": ["scene-0757", "scene-0796"],  # bare files 0.pkl, 1.pkl
     "nuscenes_4": ["scene-1094", "scene-1100"],  # both index files
 }
+WAYMO = ["2a1e44d405a6833f", "8a346109094cd5aa", "c403d5992cab9e0"]  # bare files, no index
+
+
+def _read_all(*folders: str) -> list[tuple[Path, dict, Scenario]]:
+    root = shared_data("scenarionet")
+    files = [f for folder in folders for f in scenarionet_files(root / folder)]
+    return [(f, safe_load(f), read_scenarionet_file(f)) for f in files]
 
 
 @pytest.fixture(scope="module")
 def real() -> list[tuple[Path, dict, Scenario]]:
-    root = shared_data("scenarionet")
-    files = scenarionet_files(root)
-    return [(f, safe_load(f), read_scenarionet_file(f)) for f in files]
+    """The nuScenes-mini databases."""
+    return _read_all(*sorted(SCENES))
+
+
+@pytest.fixture(scope="module")
+def waymo() -> list[tuple[Path, dict, Scenario]]:
+    return _read_all("waymo")
 
 
 @pytest.mark.parametrize("folder", sorted(SCENES))
@@ -421,8 +438,9 @@ def test_real_database_layouts(folder: str) -> None:
     assert sorted(s.scenario_id for s in scenarios) == SCENES[folder]
 
 
-def test_real_folder_of_databases(real) -> None:
-    assert sorted(s.scenario_id for _, _, s in real) == sorted(sum(SCENES.values(), []))
+def test_real_folder_of_databases() -> None:
+    scenarios = read_scenarionet(shared_data("scenarionet"))
+    assert sorted(s.scenario_id for s in scenarios) == sorted(sum(SCENES.values(), WAYMO))
 
 
 def test_real_counts_match_the_files(real) -> None:
@@ -505,3 +523,53 @@ def test_real_world_ego_world_round_trip(real) -> None:
                                    rtol=0, atol=1e-9)  # fmt: skip
         # The ego itself lands at the origin facing +x.
         np.testing.assert_allclose(transform_poses(ego_from, s.ego[t0, :3]), [0.0, 0.0, 0.0], atol=1e-9)
+
+
+# ----------------------------------------------------------------------------- the real Waymo scenarios
+
+
+def test_real_waymo_tracks_match_the_files(waymo) -> None:
+    assert sorted(s.scenario_id for _, _, s in waymo) == WAYMO
+    for _, raw, s in waymo:
+        tracks, sdc = raw["tracks"], raw["metadata"]["sdc_id"]
+        ego = tracks[sdc]["state"]
+        assert s.num_steps == raw["length"] == 91 and s.num_agents == len(tracks) - 1
+        np.testing.assert_array_equal(s.timestamps, raw["metadata"]["ts"])  # logged clock, about 10 Hz
+        assert abs(s.dt - 0.1) < 1e-3
+        assert s.ego_valid.all() and ego["valid"].all()
+        np.testing.assert_array_equal(s.ego[:, :2], ego["position"][:, :2])
+        np.testing.assert_array_equal(s.ego[:, 3:5], ego["velocity"])
+        np.testing.assert_allclose(s.ego_size, [np.median(ego["length"]), np.median(ego["width"])])
+        assert s.metadata["ego_size_swapped"] is False
+        path = np.linalg.norm(np.diff(s.ego[:, :2], axis=0), axis=1).sum()
+        assert 80.0 < path < 125.0, (s.scenario_id, path)  # the README's 84-122 m
+        coarse = Counter(t["type"] for k, t in tracks.items() if k != sdc)
+        got = Counter(AgentType(t).name for t in s.agents_type)
+        assert (got["CAR"], got["PEDESTRIAN"], got["BICYCLE"]) == (
+            coarse["VEHICLE"], coarse["PEDESTRIAN"], coarse["CYCLIST"])  # fmt: skip
+        assert s.agents_valid.sum() == sum(
+            int(t["state"]["valid"].sum()) for k, t in tracks.items() if k != sdc
+        )
+        assert np.all(np.isfinite(s.agents)) and np.all(np.isfinite(s.ego))
+
+
+def test_real_waymo_map_and_lights_match_the_files(waymo) -> None:
+    for _, raw, s in waymo:
+        features = raw["map_features"]
+        assert len(s.map_features) == len(features) and s.metadata["skipped_map_features"] == 0
+        assert Counter(f.type for f in s.map_features) == Counter(
+            map_type(f["type"]) for f in features.values()
+        )
+        kinds = Counter(MapType(f.type).name for f in s.map_features)
+        assert (
+            kinds["LANE"] >= 182 and kinds["ROAD_EDGE"] > 0 and kinds["DRIVEWAY"] > 0
+        )  # README: 182-438 lanes
+        assert s.drivable_areas == ()  # Waymo lanes carry no polygon
+        lights = {light.lane_id: light for light in s.traffic_lights}
+        assert len(lights) == len(raw["dynamic_map_states"])
+        for key, raw_light in raw["dynamic_map_states"].items():
+            states = raw_light["state"]["object_state"]
+            light = lights[str(raw_light["lane"])]
+            go = sum(x in ("LANE_STATE_GO", "LANE_STATE_ARROW_GO") for x in states)
+            assert int((light.state == TrafficLightState.GREEN).sum()) == go, key
+            np.testing.assert_allclose(light.position, raw_light["stop_point"][:2])

@@ -11,8 +11,8 @@ Every file goes through the restricted unpickler of `safe_pickle`. Conversion ch
 - the ego is the track `metadata["sdc_id"]` (not among the agents); an ego box logged with
   length < width (ScenarioNet's nuScenes converter swaps them) is swapped back, and
   `metadata['ego_size_swapped']` says so;
-- agent types come from the per-track fine category (nuScenes `vehicle.bus.rigid`, ...) where it
-  is one we know, else from the coarse track type (`VEHICLE`, `CYCLIST`, ...);
+- agent types come from the per-track fine category (nuScenes `vehicle.bus.rigid`, Lyft `bus`, ...)
+  where it is one we know, else from the coarse track type (`VEHICLE`, `CYCLIST`, ...);
 - sizes are per-track medians over valid steps (defaults by type when a track has none); z is
   dropped everywhere;
 - velocities are the logged ones (differenced from positions when a track has none);
@@ -69,8 +69,10 @@ TRACK_TYPES: dict[str, AgentType] = {
     "UNSET": AgentType.UNKNOWN,
 }
 
-# Fine categories (nuScenes taxonomy) in track metadata['type'], matched as a dotted prefix; the
-# first match wins, so specific entries come before general ones.
+# Fine categories in track metadata['type'], matched as a dotted prefix; the first match wins, so
+# specific entries come before general ones. The nuScenes taxonomy, then Lyft Level 5's flat names
+# (ScenarioNet converts Lyft with its nuScenes converter) where they say more than the coarse type;
+# Lyft's car, other_vehicle, emergency_vehicle, pedestrian and bicycle get the coarse type.
 FINE_CATEGORIES: tuple[tuple[str, AgentType], ...] = (
     ("vehicle.car", AgentType.CAR),
     ("vehicle.truck", AgentType.TRUCK),
@@ -87,6 +89,9 @@ FINE_CATEGORIES: tuple[tuple[str, AgentType], ...] = (
     ("movable_object", AgentType.STATIC_OBJECT),
     ("static_object", AgentType.STATIC_OBJECT),
     ("animal", AgentType.UNKNOWN),
+    ("bus", AgentType.BUS),
+    ("truck", AgentType.TRUCK),
+    ("motorcycle", AgentType.MOTORCYCLE),
 )
 
 # Traffic-light states (Waymo-style lane states and MetaDrive's simplified ones).
