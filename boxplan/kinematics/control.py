@@ -355,6 +355,9 @@ class LQRTracker(_TrackerBase):
     errors to that pose separately over `horizon` steps of dt; near standstill nuPlan's stopping
     rule takes over.
 
+    The lateral-error weight is 5 where nuPlan's is 1 (weights (1, 10, 0)): with nuPlan's, the logged
+    expert replayed through the tracker cuts a right turn at 7 m/s across the kerb.
+
     method="riccati" (default): finite-horizon LQR by Riccati recursion on the error to the fitted
         reference, with feed-forward of its acceleration and steering rate; receding horizon (the first
         input is applied). Longitudinal state (station error, speed error), stage weights
@@ -382,7 +385,7 @@ class LQRTracker(_TrackerBase):
         q_longitudinal: float = 10.0,
         r_longitudinal: float = 1.0,
         q_station: float = 10.0,
-        q_lateral: tuple[float, float, float] = (1.0, 10.0, 0.0),
+        q_lateral: tuple[float, float, float] = (5.0, 10.0, 0.0),
         r_lateral: float = 1.0,
         jerk_penalty: float = 1e-4,
         curvature_rate_penalty: float = 1e-2,

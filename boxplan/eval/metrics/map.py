@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import shapely
 
+from boxplan.scene.drivable import dedup_points, drivable_area
 from boxplan.scene.scenario import MapType, Scenario
 
 _POINT_CHUNK = 16384
@@ -52,7 +53,7 @@ class _Lane:
 
 
 def _lane_geometry(line: np.ndarray) -> _Lane:
-    pts = _dedup(line)
+    pts = dedup_points(line)
     if pts.shape[0] == 1:  # a degenerate lane: one tiny segment
         pts = np.vstack([pts, pts + 1e-6])
     delta = np.diff(pts, axis=0)
@@ -68,10 +69,14 @@ def _as_polyline(a: object, name: str, min_points: int) -> np.ndarray:
     return arr
 
 
-def _union(polygons: tuple[np.ndarray, ...]) -> shapely.Geometry | None:
+def _union(polygons: tuple[np.ndarray, ...], holes: tuple[np.ndarray, ...] = ()) -> shapely.Geometry | None:
+    """The union of the outlines less the union of the holes, prepared for fast queries."""
     if not polygons:
         return None
     geom = shapely.union_all(shapely.make_valid(np.array([shapely.Polygon(p) for p in polygons], dtype=object)))
+    if holes:
+        cut = shapely.union_all(shapely.make_valid(np.array([shapely.Polygon(p) for p in holes], dtype=object)))
+        geom = shapely.difference(geom, cut)
     shapely.prepare(geom)
     return geom
 
@@ -85,7 +90,8 @@ class MetricMap:
     lane_speed_limits: [L] m/s, NaN where a lane has none.
     lane_connections: [L, L] bool, True where lane j follows or precedes lane i (symmetric; the
         diagonal is True).
-    drivable_polygons: outlines [Q, 2] whose union is the drivable area.
+    drivable_polygons: outlines [Q, 2] whose union is the drivable area...
+    drivable_holes: ...less the union of these outlines [Q, 2] (islands that are not drivable).
     intersection_polygons: outlines [Q, 2] of intersections (may be empty).
     lane_match_distance: m, the farthest a point may be from a centre line to belong to its lane
         (maps without lane polygons).
@@ -101,6 +107,7 @@ class MetricMap:
     intersection_polygons: tuple[np.ndarray, ...] = ()
     lane_match_distance: float = 2.0
     lane_heading_weight: float = 2.0
+    drivable_holes: tuple[np.ndarray, ...] = ()
     _lanes: tuple[_Lane, ...] = field(init=False, repr=False, compare=False)
     _lane_shapes: tuple = field(init=False, repr=False, compare=False)
     _drivable: object = field(init=False, repr=False, compare=False)
@@ -128,7 +135,9 @@ class MetricMap:
         inter = tuple(
             _as_polyline(p, f"intersection_polygons[{i}]", 3) for i, p in enumerate(self.intersection_polygons)
         )
+        holes = tuple(_as_polyline(p, f"drivable_holes[{i}]", 3) for i, p in enumerate(self.drivable_holes))
         object.__setattr__(self, "drivable_polygons", drivable)
+        object.__setattr__(self, "drivable_holes", holes)
         object.__setattr__(self, "intersection_polygons", inter)
         if not self.lane_match_distance > 0:
             raise ValueError(f"lane_match_distance must be positive metres, got {self.lane_match_distance}")
@@ -139,7 +148,7 @@ class MetricMap:
             for s in shapes:
                 shapely.prepare(s)
         object.__setattr__(self, "_lane_shapes", shapes)
-        object.__setattr__(self, "_drivable", _union(drivable))
+        object.__setattr__(self, "_drivable", _union(drivable, holes))
         object.__setattr__(self, "_intersections", _union(inter))
 
     # ----------------------------------------------------------------- construction
@@ -156,6 +165,7 @@ class MetricMap:
         lane_match_distance: float = 2.0,
         lane_heading_weight: float = 2.0,
         drivable_includes_lanes: bool = True,
+        drivable_holes: list[np.ndarray] | tuple[np.ndarray, ...] = (),
     ) -> MetricMap:
         """A map from plain arrays. `connections` are (i, j) lane index pairs, lane j following lane i.
 
@@ -181,37 +191,28 @@ class MetricMap:
             intersection_polygons=tuple(intersection_polygons),
             lane_match_distance=lane_match_distance,
             lane_heading_weight=lane_heading_weight,
+            drivable_holes=tuple(drivable_holes),
         )
 
     @classmethod
-    def from_scenario(
-        cls, scenario: Scenario, lane_match_distance: float = 2.0, lane_half_width: float = 1.8
-    ) -> MetricMap:
+    def from_scenario(cls, scenario: Scenario, lane_match_distance: float = 2.0) -> MetricMap:
         """Lanes (MapType.LANE centre lines, their polygons when every lane has one, speed limits and
-        entry/exit links) and the drivable area of a Scenario.
-
-        Drivable area: the scenario's drivable polygons, the lane polygons, and every lane without a
-        polygon as its centre line widened by `lane_half_width` m on each side (ScenarioNet's nuScenes
-        conversion has polygons for fewer than half of its lanes; the lane connectors through
-        intersections have none, and the drivable area would otherwise have holes there).
-        """
+        entry/exit links) and the drivable area of a Scenario (`boxplan.scene.drivable`: drivable
+        polygons, the outline rings some converters draw, lane polygons, centre-line-only lanes at
+        their measured widths, and junctions)."""
         lanes = [f for f in scenario.map_features if f.type == MapType.LANE and f.polyline.shape[0] >= 1]
         index = {f.id: i for i, f in enumerate(lanes)}
         pairs = [(index[e], i) for i, f in enumerate(lanes) for e in f.entry_lanes if e in index]
         pairs += [(i, index[x]) for i, f in enumerate(lanes) for x in f.exit_lanes if x in index]
         polygons = [f.polygon for f in lanes] if lanes and all(f.polygon is not None for f in lanes) else None
-        drivable = list(scenario.drivable_areas) + [f.polygon for f in lanes if f.polygon is not None]
-        for f in lanes:
-            if f.polygon is None and lane_half_width > 0:
-                line = _dedup(f.polyline)
-                geom = shapely.LineString(line) if line.shape[0] > 1 else shapely.Point(line[0])
-                drivable.extend(_outlines(geom.buffer(lane_half_width)))
+        area = drivable_area(scenario)
         return cls.build(
             [f.polyline for f in lanes],
             lane_polygons=polygons,
             lane_speed_limits=[f.speed_limit for f in lanes],
             connections=pairs,
-            drivable_polygons=drivable,
+            drivable_polygons=area.polygons,
+            drivable_holes=area.holes,
             lane_match_distance=lane_match_distance,
             drivable_includes_lanes=False,
         )
@@ -337,7 +338,7 @@ class MetricMap:
             rest = geom.points[geom.stations > s0 + 1e-6]
             if rest.shape[0]:
                 coords.append(np.vstack([geom.point_at(s0)[None], rest]))
-        return _dedup(np.vstack(coords))
+        return dedup_points(np.vstack(coords))
 
     @staticmethod
     def _contained(shape: shapely.Geometry, flat: np.ndarray, sorted_points: _SortedPoints) -> np.ndarray:
@@ -364,17 +365,6 @@ class _SortedPoints:
         j = int(np.searchsorted(self.xs, hi[0], side="right"))
         ys = self.ys[i:j]
         return self.order[i:j][(ys >= lo[1]) & (ys <= hi[1])]
-
-
-def _outlines(geom: shapely.Geometry) -> list[np.ndarray]:
-    """Exterior rings [Q, 2] of a polygon or multipolygon (empty for anything else)."""
-    parts = getattr(geom, "geoms", [geom])
-    return [np.asarray(g.exterior.coords)[:, :2] for g in parts if g.geom_type == "Polygon" and not g.is_empty]
-
-
-def _dedup(line: np.ndarray) -> np.ndarray:
-    keep = np.concatenate(([True], np.any(np.abs(np.diff(line, axis=0)) > 1e-9, axis=1)))
-    return line[keep]
 
 
 def _project(points: np.ndarray, lane: _Lane, with_segment: bool = False):

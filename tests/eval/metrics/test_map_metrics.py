@@ -3,7 +3,6 @@ and the MetricMap queries under them."""
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
@@ -209,17 +208,3 @@ def test_heading_picks_the_lane_driven_along_where_lanes_overlap() -> None:
     assert m.nearest_lane(point, np.array([math.pi]))[0].tolist() == [2]  # driving -x
     alone = MetricMap.build([np.array([[10.0, 0.0], [-10.0, 0.0]])])  # only an opposing lane
     assert alone.nearest_lane(point, np.array([0.0]))[0].tolist() == [0]
-
-
-def test_scenario_lanes_without_polygons_widen_the_drivable_area() -> None:
-    from tests.conftest import straight_scenario
-
-    s = straight_scenario(steps=20)
-    bare = dataclasses.replace(s, drivable_areas=())
-    m = MetricMap.from_scenario(bare, lane_half_width=1.8)
-    assert m.has_drivable_area
-    lane = s.map_features[0].polyline
-    normal = np.array([-(lane[1] - lane[0])[1], (lane[1] - lane[0])[0]]) / np.hypot(*(lane[1] - lane[0]))
-    mid = lane[len(lane) // 2]
-    np.testing.assert_allclose(m.drivable_distance(np.stack([mid + 1.7 * normal, mid + 2.3 * normal])), [0.0, 0.5],
-                               atol=1e-6)  # fmt: skip

@@ -1,0 +1,272 @@
+"""The drivable area of a Scenario, from what its map really has.
+
+Maps describe the road surface in different ways, and a metric that asks "is the car on the road?"
+needs all of them:
+
+- explicit drivable polygons (`Scenario.drivable_areas`: Argoverse 2's `drivable_areas`, lane
+  surfaces a reader already knows);
+- the outline of the drivable area drawn as closed road lines: ScenarioNet's nuScenes and nuPlan
+  converters write the boundary of the map's drivable-area layer as closed solid lines. The rings do
+  not cross, so the surface is their even-odd fill: a ring inside an outer one is a hole (a block
+  enclosed by roads, a roundabout's island), a ring inside that hole is road again;
+- closed road edges with no lane inside (Waymo's kerbed medians and islands) are cut out;
+- lane polygons, and driveways and other area features a vehicle may enter;
+- lanes with a centre line only (lane connectors, Waymo's lanes): each gets a surface of its own
+  width, taken from the lanes it joins (the mean width of their polygons), else from the distance
+  to the boundary lines beside it (the median over its points, so a crossing line does not narrow
+  it), else from the widths measured on the rest of the map;
+- junctions: where several centre-line-only lanes cross each other (an intersection's connectors),
+  the convex hull of their surfaces, as the junction area they span.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+
+from boxplan.scene.scenario import MapFeature, MapType, Scenario
+
+RING_CLOSURE = 0.05
+"""m: a road line whose ends are this close is a closed ring."""
+MIN_RING_AREA = 1.0
+"""m^2: smaller rings are drawing artefacts, not surfaces."""
+DEFAULT_HALF_WIDTH = 1.75
+"""m: half a lane's width where the map measures none (a 3.5 m lane)."""
+HALF_WIDTH_RANGE = (1.2, 3.0)
+"""m: half-widths measured outside this range are not a lane's own (a kerb across a junction, a
+line two lanes away) and are clipped into it."""
+BOUNDARY_REACH = 4.0
+"""m: how far beside a centre line a boundary line is looked for."""
+JUNCTION_CROSSING_ANGLE = np.deg2rad(20.0)
+"""rad: centre lines meeting at less than this merge or split, they do not cross."""
+JUNCTION_MAX_LANE_LENGTH = 80.0
+"""m: longer lanes that cross are roads passing over each other, not a junction's connectors."""
+
+AREA_TYPES = frozenset({MapType.DRIVEWAY})
+"""Area features a vehicle may drive on (crosswalks and speed bumps lie on lanes already)."""
+
+
+@dataclass(frozen=True)
+class DrivableArea:
+    """The drivable surface as outlines: drivable = union(polygons) - union(holes).
+
+    polygons: outlines [Q, 2] (world frame, m), none with a hole; holes: outlines [Q, 2] of kerbed
+    islands that are not drivable.
+    """
+
+    polygons: tuple[np.ndarray, ...]
+    holes: tuple[np.ndarray, ...]
+
+
+def drivable_area(scenario: Scenario) -> DrivableArea:
+    """The drivable area of `scenario`'s map (see the module doc)."""
+    features = scenario.map_features
+    lanes = [f for f in features if f.type == MapType.LANE and f.polyline.shape[0] >= 1]
+    outline = [r for f in features if f.type == MapType.ROAD_LINE for r in [_ring(f.polyline)] if r is not None]
+    kerbs = [r for f in features if f.type == MapType.ROAD_EDGE for r in [_ring(f.polyline)] if r is not None]
+    polygons = list(scenario.drivable_areas) + _even_odd(outline)
+    polygons += [f.polygon for f in lanes if f.polygon is not None]
+    polygons += [f.polygon for f in features if f.type in AREA_TYPES and f.polygon is not None]
+    surfaces = lane_surfaces(features)
+    polygons += [s for s in surfaces if s is not None]
+    polygons += junction_areas(lanes, surfaces)
+    return DrivableArea(tuple(polygons), tuple(_islands(kerbs, lanes)))
+
+
+def lane_surfaces(features: tuple[MapFeature, ...] | list[MapFeature]) -> list[np.ndarray | None]:
+    """One surface outline [Q, 2] per LANE feature without a polygon (None for lanes with one),
+    in the order of the lanes among `features`."""
+    lanes = [f for f in features if f.type == MapType.LANE and f.polyline.shape[0] >= 1]
+    own = {f.id: _polygon_half_width(f) for f in lanes if f.polygon is not None}
+    boundaries = _boundary_lines(features)
+    measured = {f.id: _boundary_half_widths(f.polyline, boundaries) for f in lanes if f.polygon is None}
+    known = list(own.values()) + [w for pair in measured.values() for w in pair if w is not None]
+    fallback = float(np.median(known)) if known else DEFAULT_HALF_WIDTH
+    out: list[np.ndarray | None] = []
+    for f in lanes:
+        if f.polygon is not None:
+            out.append(None)
+            continue
+        joined = [own[i] for i in (*f.entry_lanes, *f.exit_lanes) if i in own]
+        if joined:
+            left = right = float(np.mean(joined))
+        else:
+            left, right = (fallback if w is None else w for w in measured[f.id])
+        out.append(_offset_surface(f.polyline, left, right))
+    return out
+
+
+def junction_areas(lanes: list[MapFeature], surfaces: list[np.ndarray | None]) -> list[np.ndarray]:
+    """Convex hulls [Q, 2] of the groups of centre-line-only lanes that cross each other."""
+    short = [
+        i for i, (f, s) in enumerate(zip(lanes, surfaces))
+        if s is not None and f.polyline.shape[0] >= 2 and _length(f.polyline) <= JUNCTION_MAX_LANE_LENGTH
+    ]  # fmt: skip
+    if len(short) < 2:
+        return []
+    lines = np.array([shapely.LineString(dedup_points(lanes[i].polyline[:, :2])) for i in short], dtype=object)
+    tree = shapely.STRtree(lines)
+    pairs = tree.query(lines, predicate="crosses")
+    parent = list(range(len(short)))
+
+    def root(k: int) -> int:
+        while parent[k] != k:
+            parent[k] = parent[parent[k]]
+            k = parent[k]
+        return k
+
+    for a, b in pairs.T:
+        if a < b and _crossing_angle(lines[a], lines[b]) >= JUNCTION_CROSSING_ANGLE:
+            parent[root(a)] = root(b)
+    groups: dict[int, list[int]] = {}
+    for k in range(len(short)):
+        groups.setdefault(root(k), []).append(k)
+    hulls = []
+    for members in groups.values():
+        if len(members) < 2:
+            continue
+        points = np.concatenate([surfaces[short[k]] for k in members])
+        hull = shapely.convex_hull(shapely.multipoints(points))
+        if hull.geom_type == "Polygon":
+            hulls.append(np.asarray(hull.exterior.coords)[:, :2])
+    return hulls
+
+
+# ----------------------------------------------------------------------------- rings
+def _ring(line: np.ndarray) -> np.ndarray | None:
+    """The line [P, 2] as a closed ring, or None when it is open or encloses (almost) nothing."""
+    if line.shape[0] < 4 or np.hypot(*(line[0, :2] - line[-1, :2])) > RING_CLOSURE:
+        return None
+    polygon = shapely.Polygon(line[:, :2])
+    return line[:, :2] if abs(polygon.area) >= MIN_RING_AREA else None
+
+
+def _even_odd(rings: list[np.ndarray]) -> list[np.ndarray]:
+    """Non-crossing rings -> hole-free outlines of their even-odd fill (a ring inside an odd number
+    of others bounds a hole, inside an even number road again)."""
+    if not rings:
+        return []
+    area = shapely.Polygon()
+    for ring in rings:
+        area = shapely.symmetric_difference(area, shapely.make_valid(shapely.Polygon(ring)))
+    return [np.asarray(p.exterior.coords)[:, :2] for p in _hole_free(area)]
+
+
+def _hole_free(geom: shapely.Geometry) -> list[shapely.Polygon]:
+    """Polygons without holes whose union is `geom`: a polygon with a hole is cut in two along the
+    vertical line through the hole's centre, until no piece has one."""
+    out, todo = [], [g for g in getattr(geom, "geoms", [geom]) if g.geom_type == "Polygon" and not g.is_empty]
+    while todo:
+        polygon = todo.pop()
+        if not polygon.interiors:
+            out.append(polygon)
+            continue
+        x = shapely.Polygon(polygon.interiors[0]).centroid.x
+        _, y0, _, y1 = polygon.bounds
+        halves = shapely.box(polygon.bounds[0] - 1, y0 - 1, x, y1 + 1), shapely.box(x, y0 - 1, polygon.bounds[2] + 1, y1 + 1)
+        for half in halves:
+            piece = shapely.intersection(polygon, half)
+            todo += [g for g in getattr(piece, "geoms", [piece]) if g.geom_type == "Polygon" and g.area > 1e-9]
+    return out
+
+
+def _islands(rings: list[np.ndarray], lanes: list[MapFeature]) -> list[np.ndarray]:
+    """The closed road-edge rings with no lane centre line point inside: kerbed islands."""
+    if not rings or not lanes:
+        return rings
+    points = np.concatenate([f.polyline[:, :2] for f in lanes])
+    return [r for r in rings if not shapely.contains_xy(shapely.Polygon(r), points[:, 0], points[:, 1]).any()]
+
+
+# ----------------------------------------------------------------------------- lane widths
+def _polygon_half_width(lane: MapFeature) -> float:
+    """Half a lane polygon's mean width (area / centre-line length / 2), clipped to HALF_WIDTH_RANGE."""
+    area = shapely.make_valid(shapely.Polygon(lane.polygon)).area
+    length = max(_length(lane.polyline), 1e-6)
+    return float(np.clip(area / length / 2.0, *HALF_WIDTH_RANGE))
+
+
+def _boundary_lines(features) -> shapely.STRtree | None:
+    kinds = (MapType.ROAD_EDGE, MapType.ROAD_LINE, MapType.LANE_BOUNDARY)
+    lines = [dedup_points(f.polyline[:, :2]) for f in features if f.type in kinds and f.polyline.shape[0] >= 2]
+    lines = [ln for ln in lines if ln.shape[0] >= 2]
+    if not lines:
+        return None
+    return shapely.STRtree([shapely.LineString(ln) for ln in lines])
+
+
+def _boundary_half_widths(line: np.ndarray, tree: shapely.STRtree | None) -> tuple[float | None, float | None]:
+    """The median distance from the centre line [P, 2] to the nearest boundary line on its left and
+    on its right, within BOUNDARY_REACH (None for a side with no boundary in reach), clipped."""
+    pts = dedup_points(line[:, :2])
+    if tree is None or pts.shape[0] < 2:
+        return None, None
+    normal = _normals(pts)
+    out: list[float | None] = []
+    for side in (1.0, -1.0):
+        ends = pts + side * BOUNDARY_REACH * normal
+        rays = shapely.linestrings(np.stack([pts, ends], axis=1))
+        hit_rows, hit_lines = tree.query(rays, predicate="intersects")
+        if hit_rows.size == 0:
+            out.append(None)
+            continue
+        crossings = shapely.intersection(rays[hit_rows], tree.geometries[hit_lines])
+        d = shapely.distance(shapely.points(pts[hit_rows]), crossings)
+        nearest = np.full(pts.shape[0], np.inf)
+        np.minimum.at(nearest, hit_rows, d)
+        found = nearest[np.isfinite(nearest) & (nearest > 0.1)]
+        # A side counts as bounded where most of the lane has a line beside it.
+        out.append(float(np.clip(np.median(found), *HALF_WIDTH_RANGE)) if found.size >= 0.5 * pts.shape[0] else None)
+    return out[0], out[1]
+
+
+def _offset_surface(line: np.ndarray, left: float, right: float) -> np.ndarray | None:
+    """The centre line [P, 2] widened by `left` m on its left and `right` m on its right, as an outline."""
+    pts = dedup_points(line[:, :2])
+    if pts.shape[0] < 2:
+        circle = shapely.Point(pts[0]).buffer(max(left, right))
+        return np.asarray(circle.exterior.coords)[:, :2]
+    centre = shapely.LineString(pts)
+    if abs(left - right) < 1e-9:
+        surface = centre.buffer(left, cap_style="flat")
+    else:
+        normal = _normals(pts)
+        outline = np.vstack([pts + left * normal, (pts - right * normal)[::-1]])
+        surface = shapely.make_valid(shapely.Polygon(outline))
+    parts = [g for g in getattr(surface, "geoms", [surface]) if g.geom_type == "Polygon" and not g.is_empty]
+    if not parts:
+        return None
+    return np.asarray(max(parts, key=lambda g: g.area).exterior.coords)[:, :2]
+
+
+def _normals(pts: np.ndarray) -> np.ndarray:
+    """Unit left normals [P, 2] of a polyline [P, 2] (central differences, one-sided at the ends)."""
+    tangent = np.gradient(pts, axis=0)
+    tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
+    return np.column_stack([-tangent[:, 1], tangent[:, 0]])
+
+
+def _crossing_angle(a: shapely.LineString, b: shapely.LineString) -> float:
+    """The angle (rad, in [0, pi/2]) between two lines' directions where they cross."""
+    where = shapely.intersection(a, b)
+    point = shapely.get_coordinates(where)[0]
+    angles = []
+    for line in (a, b):
+        s = line.project(shapely.Point(point))
+        p0 = np.asarray(line.interpolate(max(s - 0.5, 0.0)).coords[0])
+        p1 = np.asarray(line.interpolate(min(s + 0.5, line.length)).coords[0])
+        angles.append(np.arctan2(p1[1] - p0[1], p1[0] - p0[0]))
+    diff = abs((angles[0] - angles[1] + np.pi) % (2 * np.pi) - np.pi)
+    return float(min(diff, np.pi - diff))
+
+
+def _length(line: np.ndarray) -> float:
+    return float(np.hypot(*np.diff(line[:, :2], axis=0).T).sum()) if line.shape[0] > 1 else 0.0
+
+
+def dedup_points(line: np.ndarray) -> np.ndarray:
+    """The polyline [P, F] without consecutive repeated points."""
+    keep = np.concatenate(([True], np.any(np.abs(np.diff(line, axis=0)) > 1e-9, axis=1)))
+    return line[keep]

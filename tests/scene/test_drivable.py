@@ -1,0 +1,157 @@
+"""The drivable area from what a map has: rings, lane polygons, measured widths, junctions, islands."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from boxplan.eval.metrics import MetricMap
+from boxplan.eval.metrics.direction import driving_direction_compliance
+from boxplan.eval.metrics.drivable import drivable_area_compliance
+from boxplan.kinematics import VehicleParams
+from boxplan.scene.drivable import DEFAULT_HALF_WIDTH, drivable_area
+from boxplan.scene.scenario import MapFeature, MapType
+from tests.conftest import shared_data, straight_scenario
+
+
+def _square(cx: float, cy: float, half: float) -> np.ndarray:
+    ring = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1], [-1, -1]], dtype=np.float64) * half
+    return ring + [cx, cy]
+
+
+def _scene(*features: MapFeature):
+    return dataclasses.replace(straight_scenario(steps=20), map_features=tuple(features), drivable_areas=())
+
+
+def _distance(scene, points) -> np.ndarray:
+    return MetricMap.from_scenario(scene).drivable_distance(np.asarray(points, dtype=np.float64))
+
+
+def _line(x0: float, x1: float, y: float, n: int = 41) -> np.ndarray:
+    x = np.linspace(x0, x1, n)
+    return np.column_stack([x, np.full(n, y)])
+
+
+def test_a_lone_centre_line_gets_the_default_width() -> None:
+    scene = _scene(MapFeature("l", MapType.LANE, _line(0.0, 100.0, 0.0)))
+    d = _distance(scene, [[50.0, DEFAULT_HALF_WIDTH - 0.05], [50.0, DEFAULT_HALF_WIDTH + 0.5], [50.0, -2.25]])
+    np.testing.assert_allclose(d, [0.0, 0.5, 0.5], atol=1e-6)
+
+
+def test_a_centre_line_is_widened_to_the_boundaries_beside_it() -> None:
+    # kerb 2.6 m to the left, lane line 1.6 m to the right: the lane's own surface stops at each
+    scene = _scene(
+        MapFeature("l", MapType.LANE, _line(0.0, 100.0, 0.0)),
+        MapFeature("kerb", MapType.ROAD_EDGE, _line(-10.0, 110.0, 2.6)),
+        MapFeature("line", MapType.ROAD_LINE, _line(-10.0, 110.0, -1.6)),
+    )
+    d = _distance(scene, [[50.0, 2.5], [50.0, 3.0], [50.0, -1.5], [50.0, -2.0]])
+    np.testing.assert_allclose(d, [0.0, 0.4, 0.0, 0.4], atol=1e-6)
+
+
+def test_a_connector_takes_the_width_of_the_lanes_it_joins() -> None:
+    # two lanes 3.0 m wide (polygons), joined by a centre-line-only connector
+    before = MapFeature("a", MapType.LANE, _line(0.0, 40.0, 0.0),
+                        polygon=np.array([[0, -1.5], [40, -1.5], [40, 1.5], [0, 1.5]], float))  # fmt: skip
+    after = MapFeature("c", MapType.LANE, _line(60.0, 100.0, 0.0),
+                       polygon=np.array([[60, -1.5], [100, -1.5], [100, 1.5], [60, 1.5]], float))  # fmt: skip
+    connector = MapFeature("b", MapType.LANE, _line(40.0, 60.0, 0.0), entry_lanes=("a",), exit_lanes=("c",))
+    d = _distance(_scene(before, connector, after), [[50.0, 1.45], [50.0, 1.9], [50.0, -1.9]])
+    np.testing.assert_allclose(d, [0.0, 0.4, 0.4], atol=1e-6)
+
+
+def test_outline_rings_fill_even_odd() -> None:
+    # the drivable area's outline as closed road lines: a block (hole) with a parking lot (island) inside
+    scene = _scene(
+        MapFeature("lane", MapType.LANE, _line(-45.0, 45.0, -45.0)),
+        MapFeature("boundary_0", MapType.ROAD_LINE, _square(0.0, 0.0, 50.0)),
+        MapFeature("boundary_1", MapType.ROAD_LINE, _square(0.0, 0.0, 30.0)),
+        MapFeature("boundary_2", MapType.ROAD_LINE, _square(0.0, 0.0, 10.0)),
+    )
+    d = _distance(scene, [[0.0, -40.0], [0.0, 20.0], [0.0, 0.0], [0.0, 12.0], [0.0, 55.0]])
+    np.testing.assert_allclose(d, [0.0, 10.0, 0.0, 2.0, 5.0], atol=1e-6)
+
+
+def test_closed_kerbs_without_a_lane_are_islands() -> None:
+    lane = _line(0.0, 100.0, 0.0)
+    base = dataclasses.replace(straight_scenario(steps=20), map_features=(MapFeature("l", MapType.LANE, lane),),
+                               drivable_areas=(np.array([[0, -20], [100, -20], [100, 20], [0, 20]], float),))  # fmt: skip
+    median = MapFeature("median", MapType.ROAD_EDGE, _square(50.0, 10.0, 3.0))
+    around_lane = MapFeature("kerb", MapType.ROAD_EDGE, _square(50.0, 0.0, 3.0))  # encloses the lane: not an island
+    scene = dataclasses.replace(base, map_features=base.map_features + (median, around_lane))
+    d = _distance(scene, [[50.0, 10.0], [50.0, 0.0], [50.0, 15.0]])
+    np.testing.assert_allclose(d, [3.0, 0.0, 0.0], atol=1e-6)
+
+
+def test_crossing_connectors_span_their_junction() -> None:
+    # four short connectors through a 20 m junction, no polygons: the corner between two of them
+    # (outside both lane surfaces) is inside the junction area
+    lanes = [
+        MapFeature("we", MapType.LANE, _line(-10.0, 10.0, -1.75)),
+        MapFeature("ew", MapType.LANE, _line(10.0, -10.0, 1.75)),
+        MapFeature("sn", MapType.LANE, _line(-10.0, 10.0, 0.0)[:, ::-1] * [1, 1] + [1.75, 0]),
+        MapFeature("ns", MapType.LANE, (_line(-10.0, 10.0, 0.0)[:, ::-1] + [-1.75, 0])[::-1]),
+    ]
+    area = drivable_area(_scene(*lanes))
+    assert len(area.polygons) == len(lanes) + 1  # one surface per lane and the junction
+    d = _distance(_scene(*lanes), [[5.0, 5.0], [0.0, 0.0], [15.0, 15.0]])
+    assert d[0] == 0.0 and d[1] == 0.0 and d[2] > 3.0
+    apart = _distance(_scene(*lanes[:1], dataclasses.replace(lanes[1], polyline=lanes[1].polyline + [0, 3.0])), [[0.0, 9.0]])
+    assert apart[0] > 0.5  # parallel lanes never cross: no junction between them
+
+
+# ----------------------------------------------------------------------------- real logs
+LOGS = ("scenarionet", "av2")
+
+
+def _logs():
+    from boxplan.scene.readers import read_scenarios
+
+    return [s for part in LOGS for s in read_scenarios(shared_data(part))]
+
+
+def _travel(poses: np.ndarray) -> float:
+    return float(np.hypot(*np.diff(poses[:, :2], axis=0).T).sum())
+
+
+def _shifted(poses: np.ndarray, metres: float) -> np.ndarray:
+    out = poses.copy()
+    out[:, 0] -= metres * np.sin(poses[:, 2])
+    out[:, 1] += metres * np.cos(poses[:, 2])
+    return out
+
+
+@pytest.mark.slow
+def test_the_logged_expert_is_on_the_road_and_a_shifted_one_is_not() -> None:
+    params = VehicleParams()
+    wide = 0
+    for log in _logs():
+        road = MetricMap.from_scenario(log)
+        poses = log.ego[log.ego_valid, :3]
+        result = drivable_area_compliance(poses, road, params=params)
+        assert result.passed[0], f"{log.scenario_id}: logged expert {result.max_distance.max():.2f} m off the road"
+        if _travel(poses) < 30.0:
+            continue  # a car standing on a wide road: 4 m sideways can still be road
+        # 4 m sideways puts it on a kerb or beyond the road on at least one side; in the middle lane
+        # of a three-lane road (Waymo c403d5992cab9e0) one more lane width does
+        off = {metres: any(not drivable_area_compliance(_shifted(poses, side * metres), road, params=params).passed[0]
+                           for side in (1.0, -1.0)) for metres in (4.0, 7.5)}  # fmt: skip
+        assert off[4.0] or off[7.5], f"{log.scenario_id}: the expert shifted 4 m and 7.5 m either way is still on the road"
+        wide += not off[4.0]
+    assert wide <= 1  # the one three-lane road among the shared logs
+
+
+@pytest.mark.slow
+def test_the_expert_driven_backwards_along_its_path_is_wrong_way() -> None:
+    for log in _logs():
+        poses = log.ego[log.ego_valid, :3]
+        if _travel(poses) < 30.0:
+            continue  # a standing ego has no direction to reverse
+        reverse = poses[::-1].copy()
+        reverse[:, 2] = np.arctan2(np.sin(reverse[:, 2] + math.pi), np.cos(reverse[:, 2] + math.pi))
+        road = MetricMap.from_scenario(log)
+        assert driving_direction_compliance(poses, log.dt, road).score[0] == 1.0, log.scenario_id
+        assert driving_direction_compliance(reverse, log.dt, road).score[0] < 1.0, log.scenario_id
