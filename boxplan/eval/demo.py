@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import shutil
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -106,7 +107,7 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False, data: str | Pat
         env = source.split(":")[1]
         for policy in POLICIES:
             run_dir = out / "highway" / env / policy
-            rows, s = run_simulations(_spec(policy, checkpoint), source, run_dir, sim, progress=progress)
+            rows, s = _simulate(policy, checkpoint, source, run_dir, sim, progress)
             summary["highway"][f"{env}/{policy}"] = _headline(s, ("crashed", "off_road", "progress_m", "ego_is_comfortable"))
             if policy in ("planner", "planner-raw"):
                 runs.append(run_dir)
@@ -118,7 +119,7 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False, data: str | Pat
         subset = _log_subset(logs, plan.log_scenarios, out / "logs")
         for policy in ("planner", "expert"):
             run_dir = out / "log_replay" / policy
-            rows, s = run_simulations(_spec(policy, checkpoint), str(subset), run_dir, sim, progress=progress)
+            rows, s = _simulate(policy, checkpoint, str(subset), run_dir, sim, progress)
             summary["log_replay"][policy] = _headline(s, ("score", "no_ego_at_fault_collisions", "drivable_area_compliance", "ego_is_comfortable"))
             runs.append(run_dir)
     else:
@@ -140,6 +141,14 @@ def _spec(policy: str, checkpoint: Path) -> PolicySpec:
     if policy == "planner-raw":
         return PolicySpec(str(checkpoint), refine=False)
     return PolicySpec(policy)
+
+
+def _simulate(policy: str, checkpoint: Path, source: str, run_dir: Path, sim: SimConfig, progress: bool) -> tuple[list, dict]:
+    """A simulate run that replaces the demo's own earlier one in `run_dir` (which `simulate` refuses
+    when it ran on other scenarios: --quick and full demos drive different episodes)."""
+    if (run_dir / "run.json").is_file():
+        shutil.rmtree(run_dir)
+    return run_simulations(_spec(policy, checkpoint), source, run_dir, sim, progress=progress)
 
 
 def _headline(summary: dict, keys: tuple[str, ...]) -> dict:

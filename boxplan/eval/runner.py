@@ -2,9 +2,16 @@
 
 Output folder::
 
+    run.json                    what ran: policy, refine flag, scenarios source, simulation config
     results.csv, results.json   one row per scenario (status ok | failed, scores, counts, timings)
     summary.json                the aggregate printed at the end
-    rollouts/<n>.npz            what the report draws: ego track, tracked and raw plans, expert, agents, map
+    rollouts/<n>_<id>.npz       what the report draws: ego track, tracked and raw plans, expert, agents,
+                                map, and the row (index, scenario id) it belongs to
+
+Scenarios are listed first and read one at a time inside their own row, so a corrupt log fails its row
+and the others still run. The out folder must be missing, empty, or an earlier run of the same policy,
+refine flag and scenarios source (its run.json says so): that one is overwritten, its rows and
+rollouts removed first, so a folder never mixes two runs. Anything else is refused (`RunFolderError`).
 """
 
 from __future__ import annotations
@@ -18,23 +25,30 @@ import time
 import traceback
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from boxplan.eval.highway import HIGHWAY_VEHICLE, HighwayRun, run_highway
 from boxplan.eval.metrics import MetricMap, evaluate_closed_loop, mean_score
 from boxplan.eval.policies import ConstantVelocityPolicy, ExpertPolicy, IDMPolicy, PlannerPolicy, Policy
-from boxplan.eval.simulate import Rollout, SimConfig, simulate
+from boxplan.eval.report.data import rollout_name
+from boxplan.eval.simulate import Rollout, SimConfig, check_sample_rate, simulate
 from boxplan.kinematics import VehicleParams
 from boxplan.scene.cache import write_bytes_atomic, write_json_atomic
 from boxplan.scene.readers.highway import episode_seed
 from boxplan.scene.scenario import MapType, Scenario
 from boxplan.scene.sources import parse_highway
 
+if TYPE_CHECKING:
+    from boxplan.scene.readers import ScenarioFile
+
 BASELINES = ("expert", "constant-velocity", "idm")
+RUN_FILE = "run.json"
+ROW_FILES = ("results.csv", "results.json", "summary.json")
+ROLLOUTS = "rollouts"
 
 
 @dataclass(frozen=True)
@@ -116,10 +130,11 @@ def highway_row(run: HighwayRun) -> dict[str, Any]:
 
 def save_rollout(
     path: Path, log: Scenario, steps: np.ndarray, ego: np.ndarray, plans: np.ndarray, raw: np.ndarray,
-    statuses: list[str], params: VehicleParams, expert: Scenario | None,
+    statuses: list[str], params: VehicleParams, expert: Scenario | None, index: int,
 ) -> None:
     """Everything the report draws for one run, as plain arrays (no pickles).
 
+    index and scenario_id (scalars): the row the rollout belongs to, which the report checks;
     steps [S]: scene steps of the run; ego [S, 5] the driven ego; plans / raw [S-1, T, 3] world-frame plans
     (tracked / before refinement); expert_track [L, 5] with expert_valid [L]: the logged ego over the whole
     log (has_expert False in highway-env, where nobody logged one); agents [N, S, 5] over the run's steps.
@@ -130,6 +145,8 @@ def save_rollout(
     buffer = io.BytesIO()
     np.savez_compressed(
         buffer,
+        index=np.array(index, dtype=np.int64),
+        scenario_id=np.array(log.scenario_id, dtype=np.str_),
         steps=steps,
         timestamps=log.timestamps[steps],
         ego=ego,
@@ -150,30 +167,51 @@ def save_rollout(
     write_bytes_atomic(path, buffer.getvalue())
 
 
-def _safe_name(text: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_.-]+", "_", text)[:80]
-
-
 def _status_counts(statuses: list[str]) -> str:
     return ";".join(f"{k}={v}" for k, v in sorted(Counter(statuses).items()))
 
 
+@dataclass(frozen=True)
+class ScenarioSource:
+    """One scenario, not yet loaded. where: its log file or folder, or its highway-env episode, known
+    before it is read so that a row that fails to load still says what it was; load (or calling it):
+    ('log', Scenario) or ('highway', (env, seed))."""
+
+    where: str
+    load: Callable[[], tuple[str, Any]]
+
+    def __call__(self) -> tuple[str, Any]:
+        return self.load()
+
+
+def _error_text(error: Exception, where: str) -> str:
+    """'Type: message', led by the scenario's file when the message does not name it."""
+    text = f"{type(error).__name__}: {error}"
+    return text if not where or where in text else f"{where}: {text}"
+
+
 def run_one(index: int, spec: PolicySpec, scenario_source: Callable[[], tuple[str, Any]], out: Path, config: SimConfig, planner_cache: dict) -> dict[str, Any]:
-    """One scenario; any exception becomes a failed row, never an aborted run."""
-    row: dict[str, Any] = {"index": index, "scenario_id": "", "policy": spec.name if not spec.is_planner else ("planner" if spec.refine else "planner-raw")}
+    """One scenario; any exception (reading the log included) becomes a failed row, never an aborted run.
+
+    scenario_source: a ScenarioSource (its `where` becomes the row's source), or any zero-argument loader.
+    """
+    where = getattr(scenario_source, "where", "")
+    row: dict[str, Any] = {"index": index, "scenario_id": "", "source": where, "policy": spec.name if not spec.is_planner else ("planner" if spec.refine else "planner-raw")}
     wall = time.perf_counter()
     try:
         kind, item = scenario_source()
         if kind == "log":
             log: Scenario = item
             row["scenario_id"] = log.scenario_id
+            check_sample_rate(log, config.dt)  # before any policy is built: every policy is refused alike
             policy = make_policy(spec, log, planner_cache)
             params = VehicleParams()
             rollout = simulate(log, policy, config, params)
             row.update(log_replay_row(log, rollout, params))
             row["steps"] = len(rollout.steps) - 1
             plans, raw, statuses, seconds = rollout.plans, rollout.raw, rollout.statuses, rollout.plan_seconds
-            save_rollout(out / "rollouts" / f"{index:04d}_{_safe_name(log.scenario_id)}.npz", rollout.scene, rollout.steps, rollout.ego, plans, raw, statuses, params, log)
+            path = out / ROLLOUTS / rollout_name(index, log.scenario_id)
+            save_rollout(path, rollout.scene, rollout.steps, rollout.ego, plans, raw, statuses, params, log, index)
         else:
             env, seed = item
             policy = make_policy(spec, None, planner_cache)
@@ -183,31 +221,36 @@ def run_one(index: int, spec: PolicySpec, scenario_source: Callable[[], tuple[st
             row["steps"] = len(run.steps) - 1
             plans, raw, statuses, seconds = run.plans, run.raw, run.statuses, run.plan_seconds
             if len(plans):
-                name = f"{index:04d}_{_safe_name(run.scenario_id)}.npz"
-                save_rollout(out / "rollouts" / name, run.scene, run.steps, run.scene.ego[run.steps], plans, raw, statuses, HIGHWAY_VEHICLE, None)
+                path = out / ROLLOUTS / rollout_name(index, run.scenario_id)
+                save_rollout(path, run.scene, run.steps, run.scene.ego[run.steps], plans, raw, statuses, HIGHWAY_VEHICLE, None, index)
         row["plan_status"] = _status_counts(statuses)
         row["plan_ms_mean"] = float(np.mean(seconds) * 1e3) if len(seconds) else None
         row["status"] = "ok"
     except Exception as e:  # a failing scenario is recorded, the run goes on
         row["status"] = "failed"
-        row["error"] = f"{type(e).__name__}: {e}"
+        row["error"] = _error_text(e, where)
         row["traceback"] = traceback.format_exc(limit=6)
     row["wall_s"] = time.perf_counter() - wall
     return row
 
 
-def scenario_sources(scenarios: str) -> list[Callable[[], tuple[str, Any]]]:
-    """One zero-argument loader per scenario (so a broken file fails its own row, late)."""
+def _highway_source(env: str, seed: int) -> ScenarioSource:
+    return ScenarioSource(f"highway-env:{env} seed {seed}", lambda: ("highway", (env, seed)))
+
+
+def _log_source(entry: ScenarioFile) -> ScenarioSource:
+    return ScenarioSource(str(entry.path), lambda: ("log", entry.read()))
+
+
+def scenario_sources(scenarios: str) -> list[ScenarioSource]:
+    """One loader per scenario, in a deterministic order: the logs are listed, not read, so a broken
+    file fails its own row, late. Raises ScenarioError (ValueError) for a source that holds no logs."""
     highway = parse_highway(scenarios)
     if highway is not None:
-        return [
-            (lambda k=k: ("highway", (highway.env, episode_seed(highway.seed, k))))
-            for k in range(highway.episodes)
-        ]
-    from boxplan.scene.readers import read_scenarios
+        return [_highway_source(highway.env, episode_seed(highway.seed, k)) for k in range(highway.episodes)]
+    from boxplan.scene.readers import list_scenarios
 
-    logs = read_scenarios(scenarios)
-    return [(lambda log=log: ("log", log)) for log in logs]
+    return [_log_source(entry) for entry in list_scenarios(scenarios)]
 
 
 AGGREGATE_KEYS = (
@@ -241,15 +284,116 @@ def write_rows(out: Path, rows: list[dict[str, Any]], summary: dict[str, Any]) -
     write_json_atomic(out / "summary.json", summary)
 
 
+class RunFolderError(ValueError):
+    """An out folder that holds something other than an earlier run of the same policy and source."""
+
+
+def run_identity(spec: PolicySpec, scenarios: str) -> dict[str, Any]:
+    """What makes a folder this run's own: the policy, the refine flag and the scenarios source."""
+    return {"policy": spec.name, "refine": spec.refine, "scenarios": scenarios}
+
+
+def _comparable(key: str, value: Any) -> Any:
+    """Paths compared resolved (runs/x and ./runs/x are one checkpoint); names and flags as they are."""
+    if key == "refine" or not isinstance(value, str) or value in BASELINES or value.startswith("highway-env:"):
+        return value
+    return str(Path(value).resolve())
+
+
+def _written_name(name: str, written: Callable[[str], bool]) -> bool:
+    """`written(name)`, or `name` is the temporary of such a file (write_bytes_atomic: .<name>.<x>.tmp)."""
+    temporary = re.fullmatch(r"\.(.+)\.[^.]+\.tmp", name)
+    return written(name) or (temporary is not None and written(temporary.group(1)))
+
+
+def _strangers(out: Path) -> list[str]:
+    """What in `out` a run did not write (names relative to `out`): a run writes its run.json, row files
+    and rollouts/*.npz, each through a temporary."""
+    top = [p for p in out.iterdir() if p.name != ROLLOUTS]
+    found = [p.name for p in top if not (p.is_file() and _written_name(p.name, lambda n: n in (RUN_FILE, *ROW_FILES)))]
+    rollouts = out / ROLLOUTS
+    if rollouts.is_dir():
+        found += [
+            f"{ROLLOUTS}/{p.name}"
+            for p in rollouts.iterdir()
+            if not (p.is_file() and _written_name(p.name, lambda n: n.endswith(".npz")))
+        ]
+    elif rollouts.exists():
+        found.append(ROLLOUTS)
+    return sorted(found)
+
+
+def _listing(names: list[str], limit: int = 6) -> str:
+    """The first `limit` names, and how many more."""
+    return ", ".join(names[:limit]) + (f" and {len(names) - limit} more" if len(names) > limit else "")
+
+
+def _earlier_run(out: Path) -> dict[str, Any] | None:
+    """The folder's run.json, or None where it has none or one that is not a run description."""
+    try:
+        info = json.loads((out / RUN_FILE).read_text())
+    except (OSError, ValueError):
+        return None
+    return info if isinstance(info, dict) else None
+
+
+def _describe(run: dict[str, Any]) -> str:
+    refine = "" if run.get("policy") in BASELINES else (" with the refiner" if run.get("refine") else " without the refiner")
+    return f"{run.get('policy')!s}{refine} on {run.get('scenarios')!s}"
+
+
+def prepare_out_folder(out: Path, identity: dict[str, Any]) -> None:
+    """Make `out` ready for a run of `identity`: create it, or clear an earlier run of the same identity
+    (its run.json, rows and rollouts; nothing else is touched). Raise RunFolderError, naming the folder
+    and what is in it, for a file, for a folder of anything else, or for another run's folder."""
+    if out.exists() and not out.is_dir():
+        raise RunFolderError(f"--out {out}: is a file, not a folder")
+    if not out.exists() or not any(out.iterdir()):
+        out.mkdir(parents=True, exist_ok=True)
+        return
+    earlier = _earlier_run(out)
+    if earlier is None:
+        raise RunFolderError(
+            f"--out {out}: not empty and not a boxplan simulate run (no readable {RUN_FILE}; it holds "
+            f"{_listing(sorted(p.name + ('/' if p.is_dir() else '') for p in out.iterdir()))}); "
+            "pass a new or empty folder"
+        )
+    keys = [k for k in identity if not (k == "refine" and identity["policy"] in BASELINES)]  # no refiner there
+    differs = [k for k in keys if _comparable(k, earlier.get(k)) != _comparable(k, identity[k])]
+    if differs:
+        raise RunFolderError(
+            f"--out {out}: holds a run of {_describe(earlier)}, not of {_describe(identity)} "
+            f"(differs in {', '.join(differs)}); pass another folder, or remove that one to replace it"
+        )
+    strangers = _strangers(out)
+    if strangers:
+        raise RunFolderError(
+            f"--out {out}: an earlier run of {_describe(identity)}, but it also holds {_listing(strangers)}, "
+            "which a rerun would not replace; move them away or pass another folder"
+        )
+    rollouts = list((out / ROLLOUTS).iterdir()) if (out / ROLLOUTS).is_dir() else []
+    for path in [*rollouts, *out.iterdir()]:
+        if path.is_file():  # all of them the earlier run's (_strangers found nothing else)
+            path.unlink()
+
+
 def run_simulations(
     spec: PolicySpec, scenarios: str, out: str | Path, config: SimConfig = SimConfig(), progress: bool = True
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """Run `spec` on every scenario of `scenarios`; write results to `out` as they come."""
+    """Run `spec` on every scenario of `scenarios`; write results to `out` as they come.
+
+    `out` is missing, empty, or an earlier run of the same policy, refine flag and source, which is
+    replaced (see the module doc); anything else raises RunFolderError before a scenario runs. run.json
+    is written first, so a folder left by an interrupted run is still known as this run's.
+    """
     from tqdm import tqdm
 
     out = Path(out)
-    (out / "rollouts").mkdir(parents=True, exist_ok=True)
     sources = scenario_sources(scenarios)
+    identity = run_identity(spec, scenarios)
+    prepare_out_folder(out, identity)
+    write_json_atomic(out / RUN_FILE, {**identity, "config": asdict(config)})
+    (out / ROLLOUTS).mkdir(exist_ok=True)
     rows: list[dict[str, Any]] = []
     cache: dict = {}
     bar = tqdm(sources, desc=f"simulate {spec.name}", unit="scenario", disable=not progress)
@@ -261,5 +405,4 @@ def run_simulations(
     summary = aggregate(rows)
     summary.update({"policy": rows[0]["policy"] if rows else spec.name, "scenarios_source": scenarios, "reactive": config.reactive})
     write_rows(out, rows, summary)
-    (out / "run.json").write_text(json.dumps({"policy": spec.name, "refine": spec.refine, "scenarios": scenarios}))
     return rows, summary

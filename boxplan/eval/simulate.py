@@ -3,7 +3,8 @@
 Every 0.1 s the policy plans from the simulated past; the plan (ego-frame centre poses) goes to the rear
 axle, the LQR tracker turns it into (acceleration, steering rate), and the kinematic bicycle model with
 nuPlan's actuator lags moves the ego one step. Agents are replayed from the log, or, in the reactive
-setting, vehicles follow their logged paths at IDM speeds.
+setting, vehicles follow their logged paths at IDM speeds. A log must be sampled at the simulation's
+step (`check_sample_rate`): the policies read the log step by step as the simulated clock.
 """
 
 from __future__ import annotations
@@ -35,6 +36,24 @@ class SimConfig:
     lags: bool = True
 
 
+RATE_TOLERANCE = 0.05
+"""A log step may differ from the simulation's step by this share of it (logged clocks jitter)."""
+
+
+def check_sample_rate(log: Scenario, dt: float) -> None:
+    """Refuse a log whose steps are not `dt`: replayed at `dt` per step, a 2 Hz log's future would
+    come five times too fast for every policy, the expert included."""
+    steps = np.diff(log.timestamps)
+    if len(steps) == 0 or np.all(np.abs(steps - dt) <= RATE_TOLERANCE * dt):
+        return
+    median, low, high = float(np.median(steps)), float(steps.min()), float(steps.max())
+    spread = f"{median:.3g} s" if high - low <= RATE_TOLERANCE * dt else f"{low:.3g} to {high:.3g} s"
+    raise ScenarioError(
+        f"scenario {log.scenario_id!r} (from {log.source}): logged at {1.0 / median:.3g} Hz (steps of {spread}), "
+        f"but closed-loop simulation steps at {1.0 / dt:.3g} Hz ({dt:g} s); resample the log to {dt:g} s steps"
+    )
+
+
 @dataclass
 class Rollout:
     """A closed-loop run. ego: [S, 5] (x, y, yaw, vx, vy) centre in the world at each simulated step,
@@ -53,7 +72,10 @@ class Rollout:
 
 
 def simulate(log: Scenario, policy: Policy, config: SimConfig = SimConfig(), params: VehicleParams = VehicleParams()) -> Rollout:
-    """Run `policy` closed loop on `log` from `config.start_s` for `config.duration_s`."""
+    """Run `policy` closed loop on `log` from `config.start_s` for `config.duration_s`.
+
+    Raises ScenarioError for a log not sampled at `config.dt` or too short to simulate."""
+    check_sample_rate(log, config.dt)
     start = log.index_at(log.timestamps[0] + config.start_s)
     stop = min(log.num_steps - 1, start + int(round(config.duration_s / config.dt)))
     if stop <= start or not log.ego_valid[start]:

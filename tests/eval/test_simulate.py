@@ -14,7 +14,7 @@ from boxplan.eval.policies import (
 )
 from boxplan.eval.runner import PolicySpec, aggregate, run_simulations
 from boxplan.eval.simulate import SimConfig, simulate
-from boxplan.scene.readers import read_scenarios
+from boxplan.scene.readers import list_scenarios, read_scenarios
 from tests.conftest import shared_data, straight_scenario
 
 
@@ -108,10 +108,11 @@ def test_aggregate_means_over_ok_rows():
     assert s["score"] == pytest.approx(0.75) and s["failed"] == 1
 
 
+@pytest.mark.slow
 def test_expert_closed_loop_score_on_shared_logs(tmp_path, capsys):
     data = shared_data("scenarionet")
     rows, summary = run_simulations(PolicySpec("expert"), str(data), tmp_path, SimConfig(tracker="perfect"), progress=False)
-    assert summary["failed"] == 0 and summary["ok"] == 8
+    assert summary["failed"] == 0 and summary["ok"] == len(list_scenarios(data)) == 11  # nuScenes 8, Waymo 3
     with capsys.disabled():
         print(f"\nexpert CLS-NR on the shared ScenarioNet logs (perfect tracker): {summary['score']:.3f}")
         for r in rows:

@@ -10,7 +10,9 @@ writes, atomically, into the output folder:
     pass_rates.csv    one row per run, plan kind and check (passed, plans, rate)
 
 Raw, refined and expert plans are checked side by side (nuPlan comfort and kinematic feasibility,
-vectorised over each scenario's plans); see `analysis` for how each plan is measured.
+vectorised over each scenario's plans); see `analysis` for how each plan is measured. Each run is
+named by its policy and its source ('planner · roundabout-v0', 'expert · nuscenes_0'); runs that share
+a name are told apart by their folders.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ from boxplan.scene.cache import write_bytes_atomic, write_json_atomic
 
 from .aggregate import RunReport, ScenarioReport, analyse_run, finite_or_none, one_thread
 from .analysis import CHECK_BY_KEY, CHECKS, KINDS, OVERALL, bounds
-from .data import ReportError, load_rollout, load_run
+from .data import ReportError, RunInput, load_rollout, load_run
 
 __all__ = ["ReportError", "ReportSummary", "RunHeadline", "build_report", "report_command"]
 
@@ -79,7 +81,8 @@ def scenario_row(r: RunReport, s: ScenarioReport) -> dict[str, Any]:
     row: dict[str, Any] = {
         "run": r.key,
         "run_dir": str(r.run.path),
-        "policy": r.label,
+        "label": r.label,
+        "policy": r.run.policy,
         "index": s.index,
         "scenario_id": s.scenario_id,
         "status": s.status,
@@ -115,7 +118,7 @@ def pass_rate_rows(r: RunReport) -> list[dict[str, Any]]:
             lower, upper = bounds(check, r.params, r.limits) if check else (None, None)
             rows.append(
                 {
-                    "run": r.key, "policy": r.label, "kind": kind, "check": key,
+                    "run": r.key, "label": r.label, "policy": r.run.policy, "kind": kind, "check": key,
                     "lower": lower, "upper": upper, "passed": passed, "plans": total, "rate": r.pass_rate(kind, key),
                 }
             )  # fmt: skip
@@ -126,7 +129,8 @@ def run_json(r: RunReport) -> dict[str, Any]:
     return {
         "key": r.key,
         "dir": str(r.run.path),
-        "policy": r.label,
+        "label": r.label,
+        "policy": r.run.policy,
         "run": r.run.info,
         "source": r.run.source,
         "scenarios": len(r.scenarios),
@@ -154,6 +158,27 @@ def _csv_bytes(rows: list[dict[str, Any]]) -> bytes:
     writer.writeheader()
     writer.writerows([{k: ("" if v is None else v) for k, v in row.items()} for row in rows])
     return text.getvalue().encode()
+
+
+def _distinct_tail(path: Path, others: list[Path]) -> str:
+    """The fewest trailing parts of `path` that no other of `others` ends with."""
+    parts = path.resolve().parts
+    for k in range(1, len(parts) + 1):
+        tail = parts[-k:]
+        if sum(p.resolve().parts[-k:] == tail for p in others) == 1:
+            return "/".join(tail)
+    return str(path)
+
+
+def run_labels(runs: list[RunInput]) -> list[str]:
+    """Each run's name (policy · source); a name two runs share gets the shortest folder tail that
+    tells them apart: 'planner · logs (a/planner)' beside 'planner · logs (b/planner)'."""
+    names = [r.name for r in runs]
+    labels = []
+    for run, name in zip(runs, names):
+        twins = [r.path for r, n in zip(runs, names) if n == name]
+        labels.append(name if len(twins) == 1 else f"{name} ({_distinct_tail(run.path, twins)})")
+    return labels
 
 
 def _figures(
@@ -212,10 +237,8 @@ def build_report(
     out.mkdir(parents=True, exist_ok=True)
     inputs = [load_run(p) for p in run_dirs]
     reports = [analyse_run(run, f"run{i + 1}", limits, progress=progress) for i, run in enumerate(inputs)]
-    policies = [r.run.policy for r in reports]
-    for r in reports:  # two runs of one policy: tell them apart by folder
-        if policies.count(r.run.policy) > 1:
-            r.title = f"{r.run.policy} ({r.run.path.name})"
+    for r, label in zip(reports, run_labels(inputs)):
+        r.title = label
     sections = []
     with one_thread():
         for r in reports:

@@ -30,7 +30,15 @@ from .analysis import (
     is_number,
     rate,
 )
-from .data import ReportError, RunInput, find_rollout, load_rollout, row_index
+from .data import (
+    ReportError,
+    RunInput,
+    find_rollout,
+    load_rollout,
+    rollout_name,
+    rollout_owner_error,
+    row_index,
+)
 
 
 @dataclass
@@ -94,11 +102,12 @@ class RunReport:
     refined_present: bool
     expert_present: bool
     title: str = ""
-    """Shown instead of the policy name when set (runs of one policy are told apart by folder)."""
+    """Shown instead of the run's name (policy · source) when set: `build_report` adds the folder to
+    names that two runs share."""
 
     @property
     def label(self) -> str:
-        return self.title or self.run.policy
+        return self.title or self.run.name
 
     @property
     def kinds(self) -> tuple[str, ...]:
@@ -245,16 +254,21 @@ def _scenario(
     limits: Limits,
     acc: _Accumulator,
 ) -> ScenarioReport:
-    """One row: a failed row, a missing or unreadable rollout become failed scenario rows."""
+    """One row: a failed row, a missing or unreadable rollout, or one written for another row become
+    failed scenario rows."""
     index = row_index(row, position)
     sid = str(row.get("scenario_id", "") or "")
     if row.get("status", "ok") != "ok":
         return _failed(index, sid, row, f"simulation failed: {row.get('error') or 'no error recorded'}")
-    path = find_rollout(run.path, index)
+    path = find_rollout(run.path, index, sid)
     if path is None:
-        return _failed(index, sid, row, f"rollout missing (no rollouts/{index:04d}_*.npz)")
+        return _failed(index, sid, row, f"rollout missing (no rollouts/{rollout_name(index, sid)})")
     try:
-        checks = check_rollout(load_rollout(path), params, limits)
+        rollout = load_rollout(path)
+        mismatch = rollout_owner_error(rollout, index, sid)
+        if mismatch:
+            return _failed(index, sid, row, f"rollout of another row: {mismatch}", path.name)
+        checks = check_rollout(rollout, params, limits)
     except (ReportError, ValueError) as err:
         return _failed(index, sid, row, f"rollout unreadable: {err}", path.name)
     acc.add(checks)

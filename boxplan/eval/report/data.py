@@ -1,8 +1,9 @@
 """Reading a `boxplan simulate` output folder: its rows, summary, run description and rollouts.
 
 A run folder holds results.json (or results.csv), summary.json, run.json and rollouts/<index>_<id>.npz
-(see `boxplan.eval.runner.save_rollout`). Everything read here is checked at this boundary: a bad
-folder raises `ReportError` naming the file; a bad rollout raises it naming the file and the field.
+(`rollout_name`; see `boxplan.eval.runner.save_rollout`). Everything read here is checked at this
+boundary: a bad folder raises `ReportError` naming the file; a bad rollout raises it naming the file and
+the field. A rollout records its row's index and scenario id, and `rollout_owner_error` holds it to them.
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import re
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -58,9 +60,30 @@ class RunInput:
         return str(self.info.get("scenarios", self.summary.get("scenarios_source", "")))
 
     @property
+    def source_name(self) -> str:
+        """The source in a word: the env of a highway-env source, else the last part of the path."""
+        return source_name(self.source)
+
+    @property
+    def name(self) -> str:
+        """The run by policy and source, e.g. 'planner · roundabout-v0' or 'expert · nuscenes_0'."""
+        return f"{self.policy} · {self.source_name}" if self.source_name else self.policy
+
+    @property
     def is_highway(self) -> bool:
         ids = [str(r.get("scenario_id", "")) for r in self.rows]
         return self.source.startswith("highway-env") or any(i.startswith("highway-env/") for i in ids)
+
+
+def source_name(source: str) -> str:
+    """'highway-env:merge-v0:5:1000' -> 'merge-v0'; '../shared/data/scenarionet/nuscenes_0' -> 'nuscenes_0'."""
+    if source.startswith("highway-env:"):
+        return source.split(":")[1] or source
+    return Path(source).name or source
+
+
+TEXT_COLUMNS = frozenset({"scenario_id", "source", "policy", "status", "error", "plan_status", "end_reason"})
+"""results.csv columns kept as text: a scenario id such as '0061' names its rollout file as written."""
 
 
 def _number(text: str) -> Any:
@@ -91,7 +114,7 @@ def read_rows(path: Path) -> list[dict[str, Any]]:
         return rows
     if (path / "results.csv").is_file():
         with (path / "results.csv").open(newline="") as f:
-            return [{k: _number(v) for k, v in r.items()} for r in csv.DictReader(f)]
+            return [{k: v if k in TEXT_COLUMNS else _number(v) for k, v in r.items()} for r in csv.DictReader(f)]
     raise ReportError(f"{path}: no results.json or results.csv (is it a `boxplan simulate --out` folder?)")
 
 
@@ -117,10 +140,28 @@ def row_index(row: dict[str, Any], position: int) -> int:
     return position
 
 
-def find_rollout(run_dir: Path, index: int) -> Path | None:
-    """rollouts/<index:04d>_*.npz of a run folder, or None."""
-    found = sorted((run_dir / "rollouts").glob(f"{index:04d}_*.npz"))
-    return found[0] if found else None
+def rollout_name(index: int, scenario_id: str) -> str:
+    """The file name of a row's rollout: <index:04d>_<scenario id, file-name safe>.npz."""
+    return f"{index:04d}_{re.sub(r'[^A-Za-z0-9_.-]+', '_', scenario_id)[:80]}.npz"
+
+
+def find_rollout(run_dir: Path, index: int, scenario_id: str) -> Path | None:
+    """The row's rollouts/<index:04d>_<scenario id>.npz, or None (a file of the same index but another
+    scenario id is another scenario's, never this row's)."""
+    path = run_dir / "rollouts" / rollout_name(index, scenario_id)
+    return path if path.is_file() else None
+
+
+def rollout_owner_error(rollout: Rollout, index: int, scenario_id: str) -> str:
+    """Why `rollout` is not the row's (index, scenario id), or '' when it is (or records neither)."""
+    if rollout.scenario_id is None or rollout.index is None:
+        return ""  # written before rollouts recorded their row: the file name is all there is
+    if rollout.scenario_id == scenario_id and rollout.index == index:
+        return ""
+    return (
+        f"{rollout.path.name} records scenario {rollout.scenario_id!r} (row {rollout.index}), not this "
+        f"row's {scenario_id!r} (row {index})"
+    )
 
 
 @dataclass
@@ -132,6 +173,7 @@ class Rollout:
     expert_track [L, 5] + expert_valid [L] the logged ego over the whole log (L = 0 without one);
     agents [N, S, 5], agents_valid [N, S], agents_size [N, 2], agents_type [N] (only with scene=True);
     lanes: map polylines, each [K_i, 2] (only with scene=True); ego_size [2] (length, width).
+    scenario_id, index: the row it was written for (None in rollouts written before they recorded it).
     """
 
     path: Path
@@ -149,6 +191,8 @@ class Rollout:
     agents_size: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     agents_type: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     lanes: list[np.ndarray] = field(default_factory=list)
+    scenario_id: str | None = None
+    index: int | None = None
 
     @property
     def num_plans(self) -> int:
@@ -244,9 +288,24 @@ def _rollout_from(z: Any, path: Path, scene: bool) -> Rollout:
         else np.array([VehicleParams().length, VehicleParams().width])
     )
     out = Rollout(path, steps, timestamps, ego, plans, raw, statuses, expert, expert_valid, ego_size)
+    out.scenario_id, out.index = _owner(z, path)
     if scene:
         _read_scene(z, path, out)
     return out
+
+
+def _owner(z: Any, path: Path) -> tuple[str | None, int | None]:
+    """The (scenario id, row index) a rollout records, or (None, None) when it records neither."""
+    if "scenario_id" not in z.files and "index" not in z.files:
+        return None, None
+    scenario_id = _field(z, path, "scenario_id", 0, dtype=None)
+    index = _field(z, path, "index", 0, dtype=None)
+    if scenario_id.dtype.kind != "U" or index.dtype.kind not in "iu":
+        raise ReportError(
+            f"{path}: fields 'scenario_id' (a string) and 'index' (an integer) must be scalars, got dtypes "
+            f"{scenario_id.dtype} and {index.dtype}"
+        )
+    return str(scenario_id), int(index)
 
 
 def _read_scene(z: Any, path: Path, out: Rollout) -> None:

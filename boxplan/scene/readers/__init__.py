@@ -6,10 +6,16 @@
 - Argoverse 2: motion-forecasting scenario folders / parquet files and sensor-log folders
   (`av2.read_av2`);
 - a folder holding any mix of the above is searched recursively, in sorted order.
+
+`list_scenarios(source)` finds the same scenarios without reading them: one `ScenarioFile` per
+scenario (a pickle, a motion-forecasting parquet, a sensor-log folder), each read on its own, so that a
+caller going through many logs (`boxplan simulate`) can let a corrupt one fail alone.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 from boxplan.scene.readers.av2 import (
@@ -22,6 +28,7 @@ from boxplan.scene.readers.av2 import (
 )
 from boxplan.scene.readers.safe_pickle import UnsafePickleError, safe_load, safe_loads
 from boxplan.scene.readers.scenarionet import (
+    INDEX_FILES,
     is_scenarionet_database,
     iter_scenarionet,
     read_scenarionet,
@@ -32,8 +39,10 @@ from boxplan.scene.readers.scenarionet import (
 from boxplan.scene.scenario import Scenario, ScenarioError
 
 __all__ = [
+    "ScenarioFile",
     "UnsafePickleError",
     "iter_scenarionet",
+    "list_scenarios",
     "read_av2",
     "read_av2_map",
     "read_av2_motion_forecasting",
@@ -49,22 +58,75 @@ __all__ = [
 
 HIGHWAY_ENV_PREFIX = "highway-env:"
 
+SCENARIONET = "scenarionet"
+AV2_MOTION_FORECASTING = "av2-motion-forecasting"
+AV2_SENSOR_LOG = "av2-sensor-log"
+UNLISTED = "unlisted"
 
-def _read_folder(folder: Path) -> list[Scenario]:
+_READERS: dict[str, Callable[[Path], Scenario]] = {
+    SCENARIONET: read_scenarionet_file,
+    AV2_MOTION_FORECASTING: read_av2_motion_forecasting,
+    AV2_SENSOR_LOG: read_av2_sensor_log,
+}
+
+
+@dataclass(frozen=True)
+class ScenarioFile:
+    """One scenario's file or folder, found but not read; `read()` loads it and raises for it alone.
+
+    kind: 'scenarionet' (a pickle), 'av2-motion-forecasting' (a scenario parquet), 'av2-sensor-log' (a
+    log folder), or 'unlisted': a ScenarioNet database whose index could not be read or names a missing
+    file, so its scenarios are unknown; `read()` raises `error` (which names the index file).
+    """
+
+    path: Path
+    kind: str
+    error: str = ""
+
+    def read(self) -> Scenario:
+        if self.kind == UNLISTED:
+            raise ScenarioError(self.error)
+        return _READERS[self.kind](self.path)
+
+
+def _database_entries(folder: Path) -> list[ScenarioFile]:
+    """The pickles a ScenarioNet database lists; one 'unlisted' entry when its index is unusable."""
+    try:
+        return [ScenarioFile(p, SCENARIONET) for p in scenarionet_files(folder)]
+    except ScenarioError as err:  # the index fails this database only, not its neighbours
+        return [ScenarioFile(folder, UNLISTED, str(err))]
+
+
+def _list_folder(folder: Path) -> list[ScenarioFile]:
     if is_scenarionet_database(folder):
-        return read_scenarionet(folder)
-    if is_av2_motion_forecasting(folder) or is_av2_sensor_log(folder):
-        return read_av2(folder)
-    out: list[Scenario] = []
+        return _database_entries(folder)
+    if is_av2_motion_forecasting(folder):
+        return [ScenarioFile(p, AV2_MOTION_FORECASTING) for p in sorted(folder.glob("scenario_*.parquet"))]
+    if is_av2_sensor_log(folder):
+        return [ScenarioFile(folder, AV2_SENSOR_LOG)]
+    out: list[ScenarioFile] = []
     for sub in sorted(p for p in folder.iterdir() if p.is_dir()):
-        out.extend(_read_folder(sub))
+        out.extend(_list_folder(sub))
     return out
 
 
-def read_scenarios(source: str | Path) -> list[Scenario]:
-    """All scenarios at `source` (a path; see the module doc), in a deterministic order.
+def _list_file(path: Path) -> list[ScenarioFile]:
+    if path.suffix == ".pkl":
+        return _database_entries(path.parent) if path.name in INDEX_FILES else [ScenarioFile(path, SCENARIONET)]
+    if path.suffix == ".parquet":
+        return [ScenarioFile(path, AV2_MOTION_FORECASTING)]
+    if path.suffix == ".feather":
+        if is_av2_sensor_log(path.parent):
+            return [ScenarioFile(path.parent, AV2_SENSOR_LOG)]
+        raise ScenarioError(f"{path}: not an Argoverse 2 scenario parquet or sensor-log feather file")
+    raise ScenarioError(f"{path}: unknown scenario file type (expected .pkl, .parquet or an AV2 .feather)")
 
-    Raises `ScenarioError` for a path that does not exist or holds no data in a known format.
+
+def list_scenarios(source: str | Path) -> list[ScenarioFile]:
+    """Every scenario at `source` (a path; see the module doc), unread, in a deterministic order.
+
+    Raises `ScenarioError` for a path that does not exist or holds no data in a known format; a file
+    that is there but corrupt raises only when its entry is read.
     """
     text = str(source)
     if text.startswith(HIGHWAY_ENV_PREFIX):
@@ -73,19 +135,22 @@ def read_scenarios(source: str | Path) -> list[Scenario]:
         raise ScenarioError(f"{text!r}: highway-env sources are not wired into read_scenarios yet")
     path = Path(source)
     if path.is_file():
-        if path.suffix == ".pkl":
-            return read_scenarionet(path)
-        if path.suffix in (".parquet", ".feather"):
-            return read_av2(path)
-        raise ScenarioError(
-            f"{path}: unknown scenario file type (expected .pkl, .parquet or an AV2 .feather)"
-        )
+        return _list_file(path)
     if not path.is_dir():
         raise ScenarioError(f"{path}: no such file or folder (nor a 'highway-env:<env>:<episodes>' source)")
-    scenarios = _read_folder(path)
-    if not scenarios:
+    found = _list_folder(path)
+    if not found:
         raise ScenarioError(
             f"{path}: no scenarios found (expected ScenarioNet *.pkl databases, Argoverse 2 scenario_*.parquet "
             "folders or sensor-log folders with city_SE3_egovehicle.feather)"
         )
-    return scenarios
+    return found
+
+
+def read_scenarios(source: str | Path) -> list[Scenario]:
+    """All scenarios at `source` (a path; see the module doc), in a deterministic order.
+
+    Raises `ScenarioError` for a path that does not exist or holds no data in a known format, and for
+    the first file that cannot be read (`list_scenarios` lets each fail on its own).
+    """
+    return [entry.read() for entry in list_scenarios(source)]

@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import io
 import json
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from boxplan.eval.report.data import rollout_name
 
 DT = 0.1
 SPEED = 10.0
@@ -84,12 +85,8 @@ class FakeScenario:
     row: dict[str, Any] = field(default_factory=dict)
 
 
-def _safe(text: str) -> str:
-    """The runner's file-name form of a scenario id."""
-    return re.sub(r"[^A-Za-z0-9_.-]+", "_", text)[:80]
-
-
-def write_rollout(path: Path, s: FakeScenario) -> None:
+def write_rollout(path: Path, s: FakeScenario, index: int) -> None:
+    """The rollout of row `index` (recording its index and scenario id, as the runner does)."""
     log = logged_ego()
     steps = np.arange(FIRST_STEP, FIRST_STEP + RUN_STEPS)
     ego = log[steps]
@@ -104,6 +101,8 @@ def write_rollout(path: Path, s: FakeScenario) -> None:
     buffer = io.BytesIO()
     np.savez_compressed(
         buffer,
+        index=np.array(index),
+        scenario_id=np.array(s.scenario_id, dtype=np.str_),
         steps=steps,
         timestamps=DT * steps,
         ego=ego,
@@ -140,7 +139,7 @@ def write_run(
         if s.status == "ok":
             row.update(steps=RUN_STEPS - 1, plan_ms_mean=12.5)
             if s.rollout:
-                write_rollout(root / "rollouts" / f"{i:04d}_{_safe(s.scenario_id)}.npz", s)
+                write_rollout(root / "rollouts" / rollout_name(i, s.scenario_id), s, i)
         else:
             row["error"] = "RuntimeError: the tracker diverged"
         row.update(s.row)

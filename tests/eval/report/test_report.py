@@ -9,9 +9,9 @@ from html.parser import HTMLParser
 import numpy as np
 import pytest
 
-from boxplan.eval.report import build_report, report_command
+from boxplan.eval.report import build_report, report_command, run_labels
 from boxplan.eval.report.analysis import check_plans, expert_plans, start_states
-from boxplan.eval.report.data import ReportError, load_rollout
+from boxplan.eval.report.data import ReportError, load_rollout, load_run, rollout_name
 from boxplan.kinematics import Limits, VehicleParams
 from tests.eval.report.fake_runs import (
     FIRST_STEP,
@@ -306,7 +306,7 @@ def test_two_runs_get_a_comparison_and_a_section_each(tmp_path):
     summary = build_report([planner, baseline], tmp_path / "report", figures=False)
     page, rows, data, _ = read(summary)
     assert {"comparison", "run-run1", "run-run2", "headline-run1", "headline-run2"} <= page.ids
-    assert page.header("compare")[1:] == ["planner", "idm"]
+    assert page.header("compare")[1:] == ["planner · fake-logs", "idm · fake-logs"]
     assert page.row("compare", "data-metric", "score")[1:] == ["0.750", "0.250"]
     assert page.row("compare", "data-metric", "progress_m")[1:] == ["123.5", "—"]
     assert page.row("compare", "data-metric", "comfortable")[1:] == ["100.0%", "100.0%"]
@@ -331,8 +331,8 @@ def test_report_command_prints_where_the_report_is(tmp_path, capsys):
 def test_results_csv_is_read_when_there_is_no_json(tmp_path):
     run = write_run(
         tmp_path / "run",
-        [FakeScenario("s", raw=accelerating_plans(EGO, 3.0), plans=constant_speed_plans(EGO))],
-    )
+        [FakeScenario("0061", raw=accelerating_plans(EGO, 3.0), plans=constant_speed_plans(EGO))],
+    )  # a numeric-looking id stays the text its rollout is named by
     rows = json.loads((run / "results.json").read_text())
     with (run / "results.csv").open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
@@ -396,10 +396,7 @@ def test_highway_runs_are_checked_against_highway_envs_vehicle(tmp_path):
     assert data["runs"][0]["pass_rates"]["raw"]["feasibility.curvature"] == 0.0
     assert data["runs"][1]["pass_rates"]["raw"]["feasibility.curvature"] == 1.0
     assert page.row("checks-run1", "data-check", "feasibility.curvature")[2] == "|x| ≤ 0.2 1/m"
-    assert page.header("compare")[1:] == [
-        "planner (hw)",
-        "planner (logs)",
-    ]  # one policy: told apart by folder
+    assert page.header("compare")[1:] == ["planner · roundabout-v0", "planner · fake-logs"]
 
 
 def test_worst_scenarios_by_closed_loop_score(tmp_path):
@@ -443,3 +440,52 @@ def test_plan_checks_agree_with_the_nuplan_metrics_one_plan_at_a_time():
     np.testing.assert_array_equal(c.passed["comfortable"], comfort)
     np.testing.assert_array_equal(c.passed["feasible"], feasible)
     assert 0 < comfort.sum() < len(plans) and 0 < feasible.sum() < len(plans)  # the comparison is not vacuous
+
+
+def test_runs_are_named_by_policy_and_source(tmp_path):
+    # the demo's layout: one folder per env, each with a run folder named after its policy
+    roundabout = write_run(tmp_path / "roundabout-v0" / "planner", [FakeScenario("a")], source="highway-env:roundabout-v0:5:1000")
+    merge = write_run(tmp_path / "merge-v0" / "planner", [FakeScenario("a")], source="highway-env:merge-v0:5:1000")
+    expert = write_run(tmp_path / "expert", [FakeScenario("a")], policy="expert", source="../shared/data/scenarionet/nuscenes_0")
+    summary = build_report([roundabout, merge, expert], tmp_path / "report", figures=False)
+    page, rows, data, rates = read(summary)
+    names = ["planner · roundabout-v0", "planner · merge-v0", "expert · nuscenes_0"]
+    assert page.header("compare")[1:] == names
+    assert [r.label for r in summary.runs] == names
+    assert [r["label"] for r in rows] == names and [r["policy"] for r in rows] == ["planner", "planner", "expert"]
+    assert [r["label"] for r in data["runs"]] == names
+    assert {r["label"] for r in rates} == set(names)
+
+
+def test_runs_sharing_a_name_are_told_apart_by_their_folders(tmp_path):
+    a = write_run(tmp_path / "a" / "planner", [FakeScenario("s")])
+    b = write_run(tmp_path / "b" / "planner", [FakeScenario("s")])
+    c = write_run(tmp_path / "c", [FakeScenario("s")], policy="idm")
+    labels = run_labels([load_run(a), load_run(b), load_run(c)])
+    assert labels == ["planner · fake-logs (a/planner)", "planner · fake-logs (b/planner)", "idm · fake-logs"]
+
+
+def test_a_rollout_of_another_row_is_never_reported_as_this_one(tmp_path):
+    # row 1 ("b") finds a file under its own name that another run wrote for "c" at row 2
+    run = write_run(tmp_path / "run", [FakeScenario("a"), FakeScenario("b"), FakeScenario("c")])
+    rollouts = run / "rollouts"
+    (rollouts / rollout_name(1, "b")).write_bytes((rollouts / rollout_name(2, "c")).read_bytes())
+    # row 2 ("c") has only a stale file of its index for another scenario, as a reused folder had
+    (rollouts / rollout_name(2, "c")).rename(rollouts / rollout_name(2, "stale"))
+    summary = build_report([run], tmp_path / "report", figures=False)
+    _, rows, data, _ = read(summary)
+    assert [r["status"] for r in rows] == ["ok", "failed", "failed"]
+    assert "rollout of another row" in rows[1]["error"] and "'c' (row 2)" in rows[1]["error"]
+    assert "rollout missing" in rows[2]["error"] and rollout_name(2, "c") in rows[2]["error"]
+    assert data["runs"][0]["plans"]["raw"] == PLANS  # only row 0's plans are counted
+
+
+def test_rollouts_without_a_recorded_row_are_matched_by_name(tmp_path):
+    run = write_run(tmp_path / "run", [FakeScenario("a")])
+    path = run / "rollouts" / rollout_name(0, "a")
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files if k not in ("index", "scenario_id")}
+    np.savez_compressed(path, **arrays)  # as rollouts were written before they recorded their row
+    assert load_rollout(path).scenario_id is None
+    summary = build_report([run], tmp_path / "report", figures=False)
+    assert read(summary)[1][0]["status"] == "ok"
