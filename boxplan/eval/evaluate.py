@@ -19,17 +19,28 @@ figure is the mean over all samples of all scenarios (the OLS: the mean over sce
 The constant-velocity baseline here is `ConstantVelocityPolicy(window_s=CV_WINDOW_S)`: the velocity of
 the last 0.5 s of the logged ego track, straight on along that displacement, heading held.
 
+Logs are listed first and read one at a time inside their own row (`runner.scenario_sources`), so a
+corrupt file, or a log whose steps are not the samples' 0.1 s (`simulate.check_sample_rate`: the
+samples count steps), fails its row and the others are still scored. A highway-env source is recorded
+first, as a whole, with highway-env's expert driving.
+
 Output folder::
 
+    evaluation.json             what ran: policy, refine flag, scenarios source (written first)
     results.csv, results.json   one row per scenario (status ok | failed and its error, figures, counts)
     summary.json                the overall figures, printed at the end
     samples.csv                 one row per sample (scenario, t0, future reached, errors per horizon)
+
+The out folder must be missing, empty, or an earlier evaluation of the same policy, refine flag and
+scenarios source (its evaluation.json says so), whose files are replaced. Anything else is refused
+(`RunFolderError`), a `boxplan simulate` folder (run.json) by name: the two never share a folder.
 """
 
 from __future__ import annotations
 
 import csv
 import io
+import json
 import math
 import time
 import traceback
@@ -42,11 +53,27 @@ import numpy as np
 
 from boxplan.eval.metrics.open_loop import SAMPLE_PERIOD, open_loop_metrics
 from boxplan.eval.policies import ConstantVelocityPolicy, Policy
-from boxplan.eval.runner import PolicySpec, make_policy, write_rows
-from boxplan.scene.cache import write_bytes_atomic
-from boxplan.scene.samples import MapIndex, SampleConfig, build_sample, check_dt
+from boxplan.eval.runner import (
+    BASELINES,
+    PolicySpec,
+    RunFolderError,
+    ScenarioSource,
+    _comparable,
+    _describe,
+    _earlier_run,
+    _error_text,
+    _listing,
+    _written_name,
+    make_policy,
+    run_identity,
+    scenario_sources,
+    write_rows,
+)
+from boxplan.eval.simulate import check_sample_rate
+from boxplan.scene.cache import write_bytes_atomic, write_json_atomic
+from boxplan.scene.samples import MapIndex, SampleConfig, build_sample
 from boxplan.scene.scenario import Scenario
-from boxplan.scene.sources import HIGHWAY_PREFIX, load_scenarios
+from boxplan.scene.sources import HIGHWAY_PREFIX, load_scenarios, parse_highway
 
 HORIZONS = (1.0, 3.0, 5.0, 8.0)
 MISS_THRESHOLDS = (2.0, 6.0, 8.0, 16.0)
@@ -56,6 +83,9 @@ CV_WINDOW_S = 0.5
 SAMPLE = SampleConfig()
 """History (2 s), future (8 s) and step (0.1 s) of the scored samples and their expert futures (a
 checkpoint planner builds its own inputs from its checkpoint's feature config)."""
+EVALUATION_FILE = "evaluation.json"
+WRITTEN_FILES = (EVALUATION_FILE, "results.csv", "results.json", "summary.json", "samples.csv")
+"""Everything an evaluation writes into its out folder (each through a temporary)."""
 
 
 @dataclass
@@ -157,8 +187,9 @@ def scenario_ols(plans: np.ndarray, expert: np.ndarray, reach: np.ndarray, dt: f
 
 
 def evaluate_scenario(policy: Policy, scenario: Scenario, config: SampleConfig = SAMPLE) -> ScenarioErrors:
-    """Open-loop errors of `policy` on every sampled t0 of `scenario` (raises on a scenario it cannot score)."""
-    check_dt(scenario, config)
+    """Open-loop errors of `policy` on every sampled t0 of `scenario` (raises on a scenario it cannot score:
+    one whose steps are not `config.dt`, since samples count steps, or one with no t0 to sample)."""
+    check_sample_rate(scenario, config.dt)
     steps = candidate_steps(scenario, config)
     if not len(steps):
         raise ValueError(
@@ -203,13 +234,24 @@ def figures(errors: list[ScenarioErrors]) -> dict[str, Any]:
     return out
 
 
-def run_one(index: int, spec: PolicySpec, scenario: Scenario, planner_cache: dict) -> tuple[dict[str, Any], ScenarioErrors | None]:
-    """One scenario's row (and its errors); any exception becomes a failed row, never an aborted run."""
-    row: dict[str, Any] = {"index": index, "scenario_id": scenario.scenario_id, "source": scenario.source}
+def _logged(source: ScenarioSource) -> Scenario:
+    """The scenario a source loads; evaluate scores logs (and recordings), never live episodes."""
+    kind, item = source()
+    if kind != "log":
+        raise ValueError(f"{source.where}: open loop needs a log or a recording, not a {kind} episode")
+    return item
+
+
+def run_one(index: int, spec: PolicySpec, source: ScenarioSource, planner_cache: dict) -> tuple[dict[str, Any], ScenarioErrors | None]:
+    """One scenario's row (and its errors); any exception, reading the log included, becomes a failed
+    row, never an aborted run."""
+    row: dict[str, Any] = {"index": index, "scenario_id": "", "source": source.where}
     row["policy"] = spec.name if not spec.is_planner else ("planner" if spec.refine else "planner-raw")
     wall = time.perf_counter()
     errors = None
     try:
+        scenario = _logged(source)
+        row["scenario_id"] = scenario.scenario_id
         errors = evaluate_scenario(open_loop_policy(spec, scenario, planner_cache), scenario)
         row.update(figures([errors]))
         row["ols"] = errors.ols
@@ -218,7 +260,7 @@ def run_one(index: int, spec: PolicySpec, scenario: Scenario, planner_cache: dic
         row["status"] = "ok"
     except Exception as e:  # a failing scenario is recorded, the run goes on
         row["status"] = "failed"
-        row["error"] = f"{type(e).__name__}: {e}"
+        row["error"] = _error_text(e, source.where)
         row["traceback"] = traceback.format_exc(limit=6)
     row["wall_s"] = time.perf_counter() - wall
     return row, errors
@@ -252,10 +294,16 @@ def write_samples(path: Path, rows: list[dict[str, Any]], errors: list[ScenarioE
     write_bytes_atomic(path, text.getvalue().encode())
 
 
-def evaluate_scenarios(
-    spec: PolicySpec, scenarios: list[Scenario], out: str | Path, progress: bool = True, label: str = ""
+def loaded(scenario: Scenario) -> ScenarioSource:
+    """A source for a scenario already in memory (named by its `source`)."""
+    return ScenarioSource(scenario.source, lambda: ("log", scenario))
+
+
+def evaluate_sources(
+    spec: PolicySpec, sources: list[ScenarioSource], out: str | Path, progress: bool = True, label: str = ""
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """Evaluate `spec` open loop on every scenario; write results to `out` as they come."""
+    """Evaluate `spec` open loop on every source, each read inside its own row; write results to `out`
+    as they come (the folder as it is: `run_evaluation` applies the out-folder rule)."""
     from tqdm import tqdm
 
     out = Path(out)
@@ -263,9 +311,9 @@ def evaluate_scenarios(
     rows: list[dict[str, Any]] = []
     per_scenario: list[ScenarioErrors | None] = []
     cache: dict = {}
-    bar = tqdm(scenarios, desc=f"evaluate {spec.name}", unit="scenario", disable=not progress)
-    for i, scenario in enumerate(bar):
-        row, errors = run_one(i, spec, scenario, cache)
+    bar = tqdm(sources, desc=f"evaluate {spec.name}", unit="scenario", disable=not progress)
+    for i, source in enumerate(bar):
+        row, errors = run_one(i, spec, source, cache)
         rows.append(row)
         per_scenario.append(errors)
         summary = summarise(rows, [e for e in per_scenario if e is not None])
@@ -280,12 +328,99 @@ def evaluate_scenarios(
     return rows, summary
 
 
+def evaluate_scenarios(
+    spec: PolicySpec, scenarios: list[Scenario], out: str | Path, progress: bool = True, label: str = ""
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """`evaluate_sources` over scenarios already in memory."""
+    return evaluate_sources(spec, [loaded(s) for s in scenarios], out, progress, label)
+
+
+def _json_object(path: Path) -> dict[str, Any] | None:
+    """The JSON object in `path`, or None where it is missing, unreadable or not an object."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def _not_an_evaluation(out: Path) -> RunFolderError:
+    """The refusal of a non-empty folder without a readable evaluation.json."""
+    simulated = _earlier_run(out)
+    if simulated is not None:
+        return RunFolderError(
+            f"--out {out}: holds a boxplan simulate run ({_describe(simulated)}; run.json), not an "
+            "evaluation; pass another folder for evaluate"
+        )
+    held = _listing(sorted(p.name + ("/" if p.is_dir() else "") for p in out.iterdir()))
+    return RunFolderError(
+        f"--out {out}: not empty and not a boxplan evaluate run (no readable {EVALUATION_FILE}; it holds "
+        f"{held}); pass a new or empty folder"
+    )
+
+
+def _differences(earlier: dict[str, Any], identity: dict[str, Any]) -> list[str]:
+    """The identity keys in which an earlier evaluation differs (the refine flag only for the planner)."""
+    keys = [k for k in identity if not (k == "refine" and identity["policy"] in BASELINES)]
+    return [k for k in keys if _comparable(k, earlier.get(k)) != _comparable(k, identity[k])]
+
+
+def _strangers(out: Path) -> list[str]:
+    """What in `out` an evaluation did not write."""
+    return sorted(
+        p.name + ("/" if p.is_dir() else "")
+        for p in out.iterdir()
+        if not (p.is_file() and _written_name(p.name, lambda n: n in WRITTEN_FILES))
+    )
+
+
+def prepare_evaluation_folder(out: Path, identity: dict[str, Any]) -> None:
+    """Make `out` ready for the evaluation `identity`: create it, or clear an earlier evaluation of the
+    same identity (its files only). Raise RunFolderError, naming the folder and what is in it, for a
+    file, a simulate run, another evaluation, or a folder of anything else."""
+    if out.exists() and not out.is_dir():
+        raise RunFolderError(f"--out {out}: is a file, not a folder")
+    if not out.exists() or not any(out.iterdir()):
+        out.mkdir(parents=True, exist_ok=True)
+        return
+    earlier = _json_object(out / EVALUATION_FILE)
+    if earlier is None:
+        raise _not_an_evaluation(out)
+    differs = _differences(earlier, identity)
+    if differs:
+        raise RunFolderError(
+            f"--out {out}: holds an evaluation of {_describe(earlier)}, not of {_describe(identity)} "
+            f"(differs in {', '.join(differs)}); pass another folder, or remove that one to replace it"
+        )
+    strangers = _strangers(out)
+    if strangers:
+        raise RunFolderError(
+            f"--out {out}: an earlier evaluation of {_describe(identity)}, but it also holds "
+            f"{_listing(strangers)}, which a rerun would not replace; move them away or pass another folder"
+        )
+    for path in out.iterdir():
+        path.unlink()  # all of them the earlier evaluation's (_strangers found nothing else)
+
+
 def run_evaluation(
     spec: PolicySpec, scenarios: str, out: str | Path, progress: bool = True
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """Read (or, for highway-env:<env>:<episodes>, record with the expert driving) `scenarios` and
-    evaluate `spec` on them."""
-    return evaluate_scenarios(spec, load_scenarios(scenarios, progress=progress), out, progress, label=scenarios)
+    """Evaluate `spec` on `scenarios`: logs listed and read one per row, or, for
+    highway-env:<env>:<episodes>, episodes recorded first with the expert driving.
+
+    `out` is missing, empty, or an earlier evaluation of the same policy, refine flag and source, which
+    is replaced (see the module doc); anything else raises RunFolderError before a scenario is read or
+    recorded.
+    """
+    out = Path(out)
+    recorded = parse_highway(scenarios) is not None
+    sources = [] if recorded else scenario_sources(scenarios)
+    identity = run_identity(spec, scenarios)  # what makes a folder this evaluation's own
+    prepare_evaluation_folder(out, identity)
+    write_json_atomic(out / EVALUATION_FILE, identity)
+    if recorded:
+        sources = [loaded(s) for s in load_scenarios(scenarios, progress=progress)]
+    return evaluate_sources(spec, sources, out, progress, label=scenarios)
 
 
 def last_line(summary: dict[str, Any]) -> str:

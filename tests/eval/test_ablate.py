@@ -16,18 +16,22 @@ import pytest
 
 from boxplan.eval.ablation import GridError, ablate, ablate_command, build_table, grid_from_dict, load_grid
 from boxplan.eval.ablation.ablate import plan_runs
-from boxplan.eval.ablation.data import closed_loop_plan, source_specs
-from boxplan.eval.ablation.grid import DataConfig
+from boxplan.eval.ablation.data import ClosedLoopPlan, closed_loop_plan, source_specs
+from boxplan.eval.ablation.grid import DataConfig, EvalConfig
 from boxplan.eval.ablation.page import to_html
+from boxplan.eval.ablation.runs import RunTask, closed_loop_eval, held_out_logs
 from boxplan.eval.ablation.stats import paired_difference, t_interval
 from boxplan.eval.ablation.table import to_csv, to_markdown
 from boxplan.eval.open_loop import open_loop_summary
-from boxplan.model.train import split_indices
+from boxplan.model.train import TrainConfig, split_indices
 from boxplan.scene.cache import CacheError, FeatureCache, build_cache
 from boxplan.scene.features import FeatureConfig
+from boxplan.scene.readers import read_scenarios
 from boxplan.scene.samples import SampleConfig
+from boxplan.scene.scenario import ScenarioError
 from boxplan.scene.sources import load_scenarios
 from tests.conftest import shared_data
+from tests.eval.test_runner import log_pickle, write
 
 REPO = Path(__file__).resolve().parents[2]
 T_975_2DOF = 4.302652729911275  # Student t, 97.5% quantile, 2 degrees of freedom (tables: 4.303)
@@ -437,3 +441,56 @@ def test_log_cache_replays_its_validation_scenarios(tmp_path):
     assert len(rows) == 1 and rows[0]["scenario_id"] in held_out  # never a training scenario
     assert rows[0]["status"] == "ok" and 0.0 <= record["metrics"]["cl_score"] <= 1.0
     assert "cl_drivable_area_compliance" in record["metrics"]
+
+
+# --- closed loop on logs: a log that cannot be read fails only its own row ------------------------
+
+
+def _log_task(tmp_path: Path, logs: Path, cache: Path) -> RunTask:
+    scenarios = 3
+    return RunTask(
+        variant="l1", seed=0, train=TrainConfig(), features=FeatureConfig().to_dict(), cache=cache,
+        run_dir=tmp_path / "run", train_hash="train", config_hash="config",
+        eval=EvalConfig(closed_loop_scenarios=scenarios, duration_s=1.0, refine=False),
+        closed_loop=ClosedLoopPlan((), (str(logs),), scenarios),
+    )  # fmt: skip
+
+
+def test_a_corrupt_log_fails_only_its_own_closed_loop_row(tmp_path):
+    from boxplan.model import ModelConfig, PlannerNet, save_checkpoint
+
+    logs = tmp_path / "logs"
+    good = {name: write(logs / f"{name}.pkl", log_pickle(f"scene-{name}", steps=120)).read_bytes() for name in "abcd"}
+    cache_path = tmp_path / "cache"
+    build_cache(read_scenarios(logs), cache_path, FeatureConfig(sample=SampleConfig(window_stride=10)), progress=False)
+    cache = FeatureCache(cache_path)
+    assert cache.scenario_ids == ["scene-a", "scene-b", "scene-c", "scene-d"]
+    held_out = np.flatnonzero(np.isin(cache.sample_keys()[:, 0], [1, 2]))  # scene-b and scene-c
+    config = ModelConfig(hidden=32, context=32, heads=2)
+    checkpoint = tmp_path / "planner.pt"
+    save_checkpoint(checkpoint, PlannerNet(config), {"model": config.to_dict(), "features": FeatureConfig().to_dict()})
+    task = _log_task(tmp_path, logs, cache_path)
+
+    def closed_loop_rows() -> tuple[list[dict], list[tuple[str, str]]]:
+        closed_loop_eval(task, cache, held_out, checkpoint)
+        rows = json.loads((task.run_dir / "closed_loop" / "results.json").read_text())
+        return rows, [(r["scenario_id"], r["status"]) for r in rows]
+
+    write(logs / "a.pkl", b"not a pickle")  # a training log: no row of the closed loop is its
+    _, result = closed_loop_rows()
+    assert result == [("scene-b", "ok"), ("scene-c", "ok")]
+
+    write(logs / "a.pkl", good["a"])
+    write(logs / "b.pkl", good["b"][:1500])  # a held-out log, truncated since the cache was built
+    rows, result = closed_loop_rows()
+    assert result == [("scene-b", "failed"), ("scene-c", "ok")]
+    assert rows[0]["source"] == str(logs / "b.pkl")
+    assert "held-out scenario 'scene-b' is in no readable log" in rows[0]["error"] and str(logs / "b.pkl") in rows[0]["error"]
+    assert rows[1]["steps"] == 10 and (logs / "b.pkl").stat().st_size == 1500  # 1 s driven; b left as it was
+    summary = json.loads((task.run_dir / "closed_loop" / "summary.json").read_text())
+    assert (summary["ok"], summary["failed"]) == (1, 1)
+
+    (logs / "b.pkl").unlink()  # gone, nothing unreadable: the row says so
+    [(scenario_id, source)] = held_out_logs((str(logs),), ["scene-b"])
+    with pytest.raises(ScenarioError, match=rf"'scene-b' is in none of the log sources {logs}"):
+        source()

@@ -3,17 +3,20 @@
 import json
 import re
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
 from boxplan import cli
-from boxplan.eval.evaluate import HORIZONS, candidate_steps, evaluate_scenarios
+from boxplan.eval.evaluate import HORIZONS, candidate_steps, evaluate_scenarios, run_evaluation
 from boxplan.eval.policies import ConstantVelocityPolicy
-from boxplan.eval.runner import PolicySpec
+from boxplan.eval.runner import PolicySpec, RunFolderError, run_simulations
+from boxplan.eval.simulate import SimConfig
 from boxplan.scene.readers import read_scenarios
 from tests.conftest import shared_data, straight_scenario
+from tests.eval.test_runner import log_pickle, write
 
 LAST_LINE = re.compile(r"^open loop: ADE@8s (\d+\.\d{3}) m, FDE@8s (\d+\.\d{3}) m over (\d+) samples$")
 
@@ -95,12 +98,104 @@ def test_a_failing_scenario_is_a_row_not_the_end_of_the_run(tmp_path):
     short = replace(straight_scenario(steps=25, agents=0), scenario_id="short")
     rows, summary = run("constant-velocity", [slow, good, short], tmp_path)
     assert [r["status"] for r in rows] == ["failed", "ok", "failed"]
-    assert "dt = 0.1" in rows[0]["error"] and "no t0" in rows[2]["error"]
+    assert "logged at 5 Hz" in rows[0]["error"] and "no t0" in rows[2]["error"]
     assert (summary["ok"], summary["failed"], summary["samples"]) == (1, 2, 17)
     written = json.loads((tmp_path / "results.json").read_text())
     assert [r["scenario_id"] for r in written] == ["two-hz", "straight", "short"]
     assert "status" in (tmp_path / "results.csv").read_text().splitlines()[0]
     assert json.loads((tmp_path / "summary.json").read_text())["failed"] == 2
+
+
+def test_a_log_off_the_samples_step_is_refused_by_every_policy(tmp_path, checkpoint):
+    # Steps of 0.05 and 0.15 s average 0.1 s, but a sample counts steps: its "2 s" of history would not be 2 s.
+    good = straight_scenario(steps=120, agents=0)
+    uneven = replace(good, scenario_id="uneven", timestamps=np.cumsum(np.r_[0.0, np.tile([0.05, 0.15], 60)[:119]]))
+    assert uneven.dt == pytest.approx(0.1, abs=1e-3)
+    for k, name in enumerate(["expert", "constant-velocity", "idm", str(checkpoint)]):
+        rows, _ = evaluate_scenarios(PolicySpec(name, refine=False), [uneven, good], tmp_path / str(k), progress=False)
+        assert [r["status"] for r in rows] == ["failed", "ok"], name
+        assert "uneven" in rows[0]["error"] and "0.05 to 0.15 s" in rows[0]["error"], name
+
+
+# ----------------------------------------------------------------------------- logs read one per row
+
+
+def test_a_corrupt_pickle_fails_its_own_row_and_the_good_ones_are_scored(tmp_path):
+    logs = tmp_path / "logs"
+    write(logs / "a.pkl", log_pickle("scene-a", steps=120))
+    bad = write(logs / "b.pkl", np.random.default_rng(1).bytes(4096))
+    write(logs / "c.pkl", log_pickle("scene-c", steps=120))
+    half = write(logs / "d.pkl", log_pickle("scene-d", steps=120)[:2000])
+    out = tmp_path / "eval"
+    rows, summary = run_evaluation(PolicySpec("constant-velocity"), str(logs), out, progress=False)
+    assert [r["status"] for r in rows] == ["ok", "failed", "ok", "failed"]
+    assert [r["scenario_id"] for r in rows] == ["scene-a", "", "scene-c", ""]
+    assert [r["source"] for r in rows] == [str(logs / n) for n in ("a.pkl", "b.pkl", "c.pkl", "d.pkl")]
+    assert f"{bad}: not a readable pickle" in rows[1]["error"] and str(half) in rows[3]["error"]
+    # 12 s logs: t0 = 2, 3, ..., 10 s, two of them with the full 8 s; the ego drives at constant speed
+    assert [r.get("samples") for r in rows] == [9, None, 9, None] and summary["samples_8s"] == 4
+    assert summary["ade_8s"] == pytest.approx(0.0, abs=1e-9) and (summary["ok"], summary["failed"]) == (2, 2)
+    assert [r["status"] for r in json.loads((out / "results.json").read_text())] == ["ok", "failed", "ok", "failed"]
+    sampled = [line.split(",")[0] for line in (out / "samples.csv").read_text().splitlines()[1:]]
+    assert sampled == ["scene-a"] * 9 + ["scene-c"] * 9
+
+
+# ----------------------------------------------------------------------------- the out folder
+
+
+@pytest.fixture()
+def logs(tmp_path) -> Path:
+    folder = tmp_path / "logs"
+    for name in ("a", "b"):
+        write(folder / f"{name}.pkl", log_pickle(f"scene-{name}"))
+    return folder
+
+
+def files(folder) -> dict:
+    return {p.relative_to(folder): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+
+def test_a_simulate_folder_given_to_evaluate_is_refused_in_one_line_and_left_as_it_was(tmp_path, logs, capsys):
+    out = tmp_path / "run"
+    run_simulations(PolicySpec("idm"), str(logs), out, SimConfig(duration_s=1.0), progress=False)
+    before = files(out)
+    code = cli.main(["evaluate", "--planner", "idm", "--scenarios", str(logs), "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 1 and err.count("\n") == 1 and "Traceback" not in err
+    assert err.startswith(f"boxplan evaluate: error: --out {out}: holds a boxplan simulate run (idm on {logs}; run.json)")
+    assert files(out) == before
+
+
+def test_an_evaluation_folder_given_to_simulate_is_refused_and_left_as_it_was(tmp_path, logs):
+    out = tmp_path / "eval"
+    run_evaluation(PolicySpec("idm"), str(logs), out, progress=False)
+    before = files(out)
+    assert "evaluation.json" in {str(p) for p in before} and "run.json" not in {str(p) for p in before}
+    with pytest.raises(RunFolderError, match=rf"{out}: not empty and not a boxplan simulate run .*evaluation.json"):
+        run_simulations(PolicySpec("idm"), str(logs), out, SimConfig(duration_s=1.0), progress=False)
+    assert files(out) == before
+
+
+def test_a_rerun_replaces_its_own_evaluation_and_nothing_else_is_overwritten(tmp_path, logs):
+    out = tmp_path / "eval"
+    run_evaluation(PolicySpec("constant-velocity"), str(logs), out, progress=False)
+    (logs / "a.pkl").unlink()
+    rows, _ = run_evaluation(PolicySpec("constant-velocity"), str(logs), out, progress=False)
+    assert [r["scenario_id"] for r in rows] == ["scene-b"] and len(json.loads((out / "results.json").read_text())) == 1
+    assert {line.split(",")[0] for line in (out / "samples.csv").read_text().splitlines()[1:]} == {"scene-b"}
+    before = files(out)
+    with pytest.raises(RunFolderError, match=rf"{out}: holds an evaluation of constant-velocity on .* not of idm .*differs in policy"):
+        run_evaluation(PolicySpec("idm"), str(logs), out, progress=False)
+    write(out / "notes.txt", b"mine")
+    with pytest.raises(RunFolderError, match=r"also holds notes.txt"):
+        run_evaluation(PolicySpec("constant-velocity"), str(logs), out, progress=False)
+    assert files(out) == {**before, Path("notes.txt"): b"mine"}
+    other = write(tmp_path / "other" / "todo.txt", b"keep me")
+    with pytest.raises(RunFolderError, match=r"not empty and not a boxplan evaluate run .*todo.txt"):
+        run_evaluation(PolicySpec("idm"), str(logs), other.parent, progress=False)
+    with pytest.raises(RunFolderError, match="is a file, not a folder"):
+        run_evaluation(PolicySpec("idm"), str(logs), other, progress=False)
+    assert other.read_bytes() == b"keep me"
 
 
 def hand_constant_velocity(scenarios) -> tuple[float, float, int]:

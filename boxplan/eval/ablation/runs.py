@@ -4,7 +4,9 @@ Run folder ``<out>/runs/<variant>/seed<k>/``::
 
     last.pt, epoch_*.pt, history.json   the training run (boxplan.model.train)
     run.json                            the train hash the checkpoints belong to
-    closed_loop/                        results.csv / results.json / summary.json / rollouts
+    closed_loop/                        results.csv / results.json / summary.json / rollouts; held-out
+                                        logs are listed, then read one at a time, and a log that
+                                        cannot be read fails only its own row
     metrics.json                        written last (atomically): the run is finished when it exists
                                         and its config hash is the run's
 
@@ -20,16 +22,20 @@ import shutil
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
-from boxplan.eval.ablation.data import ClosedLoopPlan
+from boxplan.eval.ablation.data import HIGHWAY_ID, ClosedLoopPlan
 from boxplan.eval.ablation.grid import EvalConfig
 from boxplan.eval.open_loop import open_loop_eval
 from boxplan.model.train import LAST, TrainConfig, split_indices, train
 from boxplan.scene.cache import FeatureCache, write_json_atomic
+from boxplan.scene.scenario import Scenario, ScenarioError
+
+if TYPE_CHECKING:
+    from boxplan.eval.runner import ScenarioSource
 
 METRICS = "metrics.json"
 RUN = "run.json"
@@ -91,20 +97,80 @@ def _val_scenario_ids(cache: FeatureCache, val_idx: np.ndarray) -> list[str]:
     return [ids[s] for s in order]
 
 
+def _is_recording(scenario_id: str) -> bool:
+    """A highway-env recording's id: such a scenario is in no log source."""
+    return HIGHWAY_ID.match(scenario_id) is not None
+
+
+def _not_found(scenario_id: str, unreadable: dict[str, str], log_sources: tuple[str, ...]) -> tuple[str, str]:
+    """(where, error) of a held-out scenario that no readable log holds: the logs that could not be
+    read (path -> error) are named, since one of them may be it."""
+    if not unreadable:
+        where = ", ".join(log_sources)
+        return where, f"held-out scenario {scenario_id!r} is in none of the log sources {where}"
+    where = next(iter(unreadable)) if len(unreadable) == 1 else ", ".join(log_sources)
+    return where, f"held-out scenario {scenario_id!r} is in no readable log; unreadable: {'; '.join(unreadable.values())}"
+
+
+def _read_wanted(log_sources: tuple[str, ...], wanted: list[str]) -> tuple[dict[str, Scenario], dict[str, str]]:
+    """The wanted scenarios by id, and the logs that could not be read (path -> error): the logs are
+    listed, then read one at a time until every wanted one is found. Raises ScenarioError for a source
+    that holds no logs."""
+    from boxplan.eval.runner import _error_text
+    from boxplan.scene.readers import list_scenarios
+
+    entries = [entry for source in log_sources for entry in list_scenarios(source)]
+    found: dict[str, Scenario] = {}
+    unreadable: dict[str, str] = {}
+    for entry in entries:
+        if len(found) == len(set(wanted)):
+            break
+        try:
+            scenario = entry.read()
+        except Exception as e:  # noted: it fails only a row whose scenario no other log holds
+            unreadable[str(entry.path)] = _error_text(e, str(entry.path))
+            continue
+        if scenario.scenario_id in wanted:
+            found.setdefault(scenario.scenario_id, scenario)
+    return found, unreadable
+
+
+def held_out_logs(log_sources: tuple[str, ...], wanted: list[str]) -> list[tuple[str, ScenarioSource]]:
+    """(scenario id, source) for each id of `wanted`, in that order. A wanted scenario that no readable
+    log holds gets a source that raises, naming the logs that could not be read, so a corrupt log fails
+    only its own row."""
+    from boxplan.eval.runner import ScenarioSource
+
+    found, unreadable = _read_wanted(log_sources, wanted)
+    out = []
+    for scenario_id in wanted:
+        if scenario_id in found:
+            scenario = found[scenario_id]
+            out.append((scenario_id, ScenarioSource(scenario.source, lambda s=scenario: ("log", s))))
+            continue
+        where, error = _not_found(scenario_id, unreadable, log_sources)
+
+        def fail(error: str = error) -> tuple[str, Any]:
+            raise ScenarioError(error)
+
+        out.append((scenario_id, ScenarioSource(where, fail)))
+    return out
+
+
 def closed_loop_eval(task: RunTask, cache: FeatureCache, val_idx: np.ndarray, checkpoint: Path) -> dict[str, Any]:
     """Drive the checkpoint (with the refiner unless eval.refine is off) on the task's held-out
-    highway-env episodes and on its validation split's logs; write results under closed_loop/."""
+    highway-env episodes and on its validation split's logs; write results under closed_loop/.
+
+    The logs replayed are the first `closed_loop.scenarios` of the validation split's scenarios that
+    are not highway-env recordings, one row each (failed where its log could not be read)."""
     from boxplan.eval.runner import PolicySpec, aggregate, run_one, scenario_sources, write_rows
     from boxplan.eval.simulate import SimConfig
 
     plan = task.closed_loop
-    loaders = [("highway", load) for spec in plan.highway for load in scenario_sources(spec)]
+    runs = [("highway", "", load) for spec in plan.highway for load in scenario_sources(spec)]
     if plan.log_sources:
-        from boxplan.scene.readers import read_scenarios
-
-        wanted = _val_scenario_ids(cache, val_idx)[: plan.scenarios]
-        found = {s.scenario_id: s for src in plan.log_sources for s in read_scenarios(src) if s.scenario_id in wanted}
-        loaders += [("log", lambda s=found[i]: ("log", s)) for i in wanted if i in found]
+        wanted = [i for i in _val_scenario_ids(cache, val_idx) if not _is_recording(i)][: plan.scenarios]
+        runs += [("log", scenario_id, load) for scenario_id, load in held_out_logs(plan.log_sources, wanted)]
     out = task.run_dir / CLOSED_LOOP
     if out.exists():
         shutil.rmtree(out)
@@ -112,7 +178,11 @@ def closed_loop_eval(task: RunTask, cache: FeatureCache, val_idx: np.ndarray, ch
     spec = PolicySpec(str(checkpoint), refine=task.eval.refine)
     config = SimConfig(duration_s=float(task.eval.duration_s), reactive=task.eval.reactive)
     planners: dict[str, dict] = {"highway": {}, "log": {}}  # vehicle parameters differ per kind
-    rows = [run_one(i, spec, load, out, config, planners[kind]) for i, (kind, load) in enumerate(loaders)]
+    rows = []
+    for i, (kind, scenario_id, load) in enumerate(runs):
+        row = run_one(i, spec, load, out, config, planners[kind])
+        row["scenario_id"] = row["scenario_id"] or scenario_id  # a log not read: the id it stood for
+        rows.append(row)
     summary = aggregate(rows)
     write_rows(out, rows, summary)
     return summary
@@ -178,4 +248,4 @@ def run_task(task: RunTask) -> dict[str, Any]:
     return record
 
 
-__all__ = ["METRICS", "RunTask", "closed_loop_eval", "finished_record", "run_task"]
+__all__ = ["METRICS", "RunTask", "closed_loop_eval", "finished_record", "held_out_logs", "run_task"]
