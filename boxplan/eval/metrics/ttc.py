@@ -132,7 +132,7 @@ def time_to_collision_within_bound(
         k = first_overlap_step(ego[bi, ti], ego_size, ego_step[part][bi, ti], track[:, :3], size[ni], track_step, k_max)
         pair = np.full(dx.shape, np.inf)
         pair[bi, ni, ti] = np.where(k > 0, times[np.maximum(k - 1, 0)], np.inf)
-        ttc[part] = pair.min(axis=1)
+        ttc[part] = pair.min(axis=1, initial=np.inf)  # no tracks: no collision to come
     ttc[np.abs(speed) <= stopped_speed] = np.inf
     ttc[collisions.new_at_fault > 0] = 0.0
     within = ttc > least_min_ttc

@@ -179,3 +179,13 @@ def test_ttc_is_zero_when_an_at_fault_collision_starts() -> None:
     first = math.ceil((20.0 - TOUCH) / 10.0 / DT)  # 16
     assert r.ttc[0, first] == 0.0
     assert np.isinf(r.ttc[0, first + 1 :]).all()  # the collided track leaves the analysis
+
+
+def test_a_scene_without_tracks_has_no_collision_to_come() -> None:
+    from boxplan.eval.metrics import time_to_collision_within_bound
+
+    t = np.arange(30) * 0.1
+    poses = np.column_stack([8.0 * t, np.zeros(30), np.zeros(30)])
+    result = time_to_collision_within_bound(poses, 0.1, np.zeros((0, 30, 5)), np.zeros((0, 30), bool),
+                                            np.zeros((0, 2)), np.zeros(0, np.int64))  # fmt: skip
+    assert np.isinf(result.ttc).all() and result.passed[0]
