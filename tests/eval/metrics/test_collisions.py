@@ -182,8 +182,6 @@ def test_ttc_is_zero_when_an_at_fault_collision_starts() -> None:
 
 
 def test_a_scene_without_tracks_has_no_collision_to_come() -> None:
-    from boxplan.eval.metrics import time_to_collision_within_bound
-
     t = np.arange(30) * 0.1
     poses = np.column_stack([8.0 * t, np.zeros(30), np.zeros(30)])
     result = time_to_collision_within_bound(poses, 0.1, np.zeros((0, 30, 5)), np.zeros((0, 30), bool),
