@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -10,6 +11,39 @@ from pathlib import Path
 import numpy as np
 
 COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {}
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1 (0 and negatives are refused, never taken as the default)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0 (nan, inf and negatives are refused)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return value
+
+
+def non_negative_float(text: str) -> float:
+    """argparse type: a finite number >= 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
+    return value
 
 
 def command(name: str) -> Callable:
@@ -29,7 +63,7 @@ def feature_config_from(args: argparse.Namespace):
     config = FeatureConfig.from_toml(args.config) if getattr(args, "config", None) else FeatureConfig()
     if getattr(args, "agent_repr", None):
         config = replace(config, agent_repr=args.agent_repr)
-    if getattr(args, "stride", None):
+    if getattr(args, "stride", None) is not None:
         config = replace(config, sample=replace(config.sample, window_stride=args.stride))
     return config
 
@@ -64,7 +98,7 @@ def train_command(args: argparse.Namespace) -> int:
     features = cache.config
     model = replace(config.model, agent_features=features.agent_features, agent_repr=features.agent_repr)
     config = replace(config, model=model)
-    if args.epochs:
+    if args.epochs is not None:
         config = replace(config, epochs=args.epochs)
     print(describe(PlannerNet(config.model)))
     print(f"data: {args.data} ({len(cache)} samples, agents as {features.agent_repr})")
@@ -158,6 +192,9 @@ def perception_render(args: argparse.Namespace) -> int:
         if not scenarios:
             raise ValueError(f"{args.scenario}: no scenario with id {args.scenario_id!r}")
     scenario = scenarios[0]
+    span = float(scenario.timestamps[-1] - scenario.timestamps[0])
+    if args.t0 > span + 1e-6:
+        raise ValueError(f"{args.scenario}: --t0 {args.t0} s is after the log's end ({span:.1f} s from its start)")
     index = scenario.index_at(scenario.timestamps[0] + args.t0)
     if not scenario.ego_valid[index]:
         raise ValueError(f"{args.scenario}: the ego is not valid at t0 = {args.t0} s")
@@ -181,6 +218,7 @@ def perception_render(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="boxplan", description=__doc__)
     parser.add_argument("--version", action="store_true", help="print the version and exit")
+    parser.add_argument("--debug", action="store_true", help=DEBUG_HELP)
     sub = parser.add_subparsers(dest="command")
 
     data = sub.add_parser("data", help="read driving logs and build feature caches")
@@ -190,8 +228,8 @@ def build_parser() -> argparse.ArgumentParser:
     cache.add_argument("--out", required=True, type=Path, help="the cache folder to write")
     cache.add_argument("--config", type=Path, help="TOML with a [features] table (and [features.sample])")
     cache.add_argument("--agent-repr", choices=("bev", "image_boxes"), help="agent representation")
-    cache.add_argument("--stride", type=int, help="steps between sliding-window t0s")
-    cache.add_argument("--shard-size", type=int, default=512)
+    cache.add_argument("--stride", type=positive_int, help="steps between sliding-window t0s")
+    cache.add_argument("--shard-size", type=positive_int, default=512, help="samples per shard")
     cache.add_argument("--quiet", action="store_true", help="no progress bar")
 
     tr = sub.add_parser("train", help="train the planner network on a feature cache")
@@ -199,7 +237,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--data", required=True, type=Path, help="a feature cache (boxplan data cache)")
     tr.add_argument("--out", required=True, type=Path, help="the run folder (checkpoints, history)")
     tr.add_argument("--resume", action="store_true", help="continue from the run folder's last checkpoint")
-    tr.add_argument("--epochs", type=int, help="override [train] epochs")
+    tr.add_argument("--epochs", type=positive_int, help="override [train] epochs")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
 
     sim = sub.add_parser("simulate", help="closed-loop runs: log replay or highway-env")
@@ -207,7 +245,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--no-refine", action="store_true", help="drive the raw network plan (no QP)")
     sim.add_argument("--scenarios", required=True, help="a log file or folder, or highway-env:<env>:<episodes>")
     sim.add_argument("--out", required=True, type=Path, help="folder for results.csv / results.json")
-    sim.add_argument("--duration", type=float, default=15.0, help="simulated seconds per scenario")
+    sim.add_argument("--duration", type=positive_float, default=15.0, help="simulated seconds per scenario")
     sim.add_argument("--reactive", action="store_true", help="IDM agents along their logged paths")
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -221,9 +259,9 @@ def build_parser() -> argparse.ArgumentParser:
     ab = sub.add_parser("ablate", help="train and compare the variants of a loss-ablation grid")
     ab.add_argument("--grid", required=True, type=Path, help="TOML with [base] and [[variant]] tables")
     ab.add_argument("--data", required=True, type=Path, help="a feature cache (boxplan data cache)")
-    ab.add_argument("--seeds", type=int, default=3, help="training seeds per variant")
+    ab.add_argument("--seeds", type=positive_int, default=3, help="training seeds per variant")
     ab.add_argument("--out", required=True, type=Path, help="runs, tables and the HTML page")
-    ab.add_argument("--jobs", type=int, default=1, help="runs in parallel processes")
+    ab.add_argument("--jobs", type=positive_int, default=1, help="runs in parallel processes")
     ab.add_argument("--quiet", action="store_true", help="no progress bar")
 
     rep = sub.add_parser("report", help="the comfort and feasibility report of simulate runs")
@@ -241,10 +279,23 @@ def build_parser() -> argparse.ArgumentParser:
     render = perception_sub.add_parser("render", help="draw the projected boxes on the blank mosaic")
     render.add_argument("--scenario", required=True, help="a log file or folder (its first scenario is used)")
     render.add_argument("--scenario-id", help="which scenario of the file or folder")
-    render.add_argument("--t0", type=float, required=True, help="seconds from the scenario's start")
+    render.add_argument("--t0", type=non_negative_float, required=True, help="seconds from the scenario's start")
     render.add_argument("--out", required=True, type=Path, help="PNG to write")
-    render.add_argument("--radius", type=float, default=80.0, help="agents within this many metres")
+    render.add_argument("--radius", type=positive_float, default=80.0, help="agents within this many metres")
+    _add_debug_flag(sub)
     return parser
+
+
+DEBUG_HELP = "on an error, show the Python traceback"
+
+
+def _add_debug_flag(subparsers: argparse._SubParsersAction) -> None:
+    """--debug after any (sub-)command too; SUPPRESS keeps a flag given before the command."""
+    for parser in subparsers.choices.values():
+        parser.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=DEBUG_HELP)
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                _add_debug_flag(action)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -262,9 +313,28 @@ def main(argv: Sequence[str] | None = None) -> int:
     name = " ".join(x for x in (args.command, sub_command) if x)
     try:
         return COMMANDS[name](args)
-    except (ValueError, FileNotFoundError, OSError) as e:
-        print(f"boxplan {name}: error: {e}", file=sys.stderr)
+    except Exception as e:
+        if args.debug:
+            raise
+        print(f"boxplan {name}: error: {error_text(e)}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        if args.debug:
+            raise
+        print(f"boxplan {name}: interrupted", file=sys.stderr)
+        return 130
+
+
+# Errors that report bad input (files, configs, arguments): their message is the whole story.
+INPUT_ERRORS = (ValueError, OSError)
+
+
+def error_text(e: Exception) -> str:
+    """One line for the user: the message of an input error; for anything else also its kind, and
+    where to look further (a traceback is for --debug)."""
+    if isinstance(e, INPUT_ERRORS):
+        return str(e) or type(e).__name__
+    return f"{type(e).__name__}: {e} (run with --debug for the traceback)"
 
 
 if __name__ == "__main__":

@@ -3,15 +3,11 @@
 from __future__ import annotations
 
 import math
-import sys
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any, TypeVar
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+from boxplan.checks import float_field, read_toml
 
 
 @dataclass(frozen=True)
@@ -26,6 +22,13 @@ class VehicleParams:
     rear_axle_to_center: float = 1.461
     wheelbase: float = 3.089
     max_steering_angle: float = math.pi / 3
+
+    def __post_init__(self) -> None:
+        for name in ("width", "front_length", "wheelbase"):
+            float_field(self, name, above=0.0)
+        for name in ("rear_length", "rear_axle_to_center"):
+            float_field(self, name, low=0.0)
+        float_field(self, "max_steering_angle", above=0.0, below=math.pi / 2)
 
     @property
     def length(self) -> float:
@@ -52,6 +55,13 @@ class Limits:
     max_steering_rate: float = 0.7
     """rad/s at the road wheels (nuPlan sets none; 0.7 rad/s is a typical passenger-car actuator cap)."""
 
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            if f.name == "min_lon_accel":
+                float_field(self, f.name, below=0.0)  # a braking bound: negative
+            else:
+                float_field(self, f.name, above=0.0)
+
 
 T = TypeVar("T", VehicleParams, Limits)
 
@@ -62,17 +72,15 @@ def from_dict(cls: type[T], values: dict[str, Any], where: str = "config") -> T:
     unknown = sorted(set(values) - known)
     if unknown:
         raise ValueError(f"{where}: unknown {cls.__name__} field(s) {unknown}; known: {sorted(known)}")
-    for key, value in values.items():
-        if not isinstance(value, (int, float)) or isinstance(value, bool):
-            raise ValueError(f"{where}: {cls.__name__}.{key} must be a number, got {value!r}")
-    return replace(cls(), **{k: float(v) for k, v in values.items()})
+    try:
+        return replace(cls(), **values)
+    except ValueError as e:
+        raise ValueError(f"{where}: {e}") from e
 
 
 def load_toml(path: str | Path) -> tuple[VehicleParams, Limits]:
     """Read `[vehicle]` and `[limits]` tables from a TOML file; missing tables keep the defaults."""
-    path = Path(path)
-    with path.open("rb") as f:
-        data = tomllib.load(f)
+    data = read_toml(path)
     vehicle = from_dict(VehicleParams, data.get("vehicle", {}), f"{path} [vehicle]")
     limits = from_dict(Limits, data.get("limits", {}), f"{path} [limits]")
     return vehicle, limits

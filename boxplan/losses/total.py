@@ -7,6 +7,7 @@ from dataclasses import dataclass, field, fields
 import torch
 from torch import Tensor
 
+from boxplan.checks import float_field, int_field
 from boxplan.kinematics.params import Limits, VehicleParams
 from boxplan.losses.collision import PENALTIES, REDUCTIONS, collision_loss
 from boxplan.losses.common import MODES, plan_derivatives
@@ -47,9 +48,7 @@ class LossWeights:
 
     def __post_init__(self) -> None:
         for name in TERMS + ("imitation_xy_weight", "imitation_yaw_weight", "time_decay", "collision_margin"):
-            value = getattr(self, name)
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or not value >= 0:
-                raise ValueError(f"LossWeights.{name} must be a number >= 0, got {value!r}")
+            float_field(self, name, low=0.0)
         choices = {
             "jerk_mode": MODES,
             "curvature_mode": MODES,
@@ -59,8 +58,7 @@ class LossWeights:
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"LossWeights.{name} must be one of {allowed}, got {getattr(self, name)!r}")
-        if not isinstance(self.ego_circles, int) or isinstance(self.ego_circles, bool) or self.ego_circles < 1:
-            raise ValueError(f"LossWeights.ego_circles must be an int >= 1, got {self.ego_circles!r}")
+        int_field(self, "ego_circles", low=1)
 
     @classmethod
     def from_dict(cls, values: dict[str, object], where: str = "config") -> LossWeights:

@@ -17,6 +17,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
+from boxplan.checks import choice_field, float_field, int_field
 from boxplan.scene.features import AGENT_REPRS, BEV_FEATURES, IMAGE_BOX_FEATURES
 
 POSITION_SCALE = 50.0
@@ -65,19 +66,16 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         for name in ("hidden", "gnn_layers", "heads", "context", "horizon", "agent_features", "box_classes"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"ModelConfig.{name} must be a positive integer, got {value!r}")
+            int_field(self, name, low=1)
         if self.hidden % 2:
             raise ValueError(f"ModelConfig.hidden must be even (node and aggregate halves), got {self.hidden}")
-        if self.readout not in READOUTS:
-            raise ValueError(f"ModelConfig.readout must be one of {READOUTS}, got {self.readout!r}")
+        choice_field(self, "readout", READOUTS)
+        choice_field(self, "agent_repr", AGENT_REPRS)
+        float_field(self, "dropout", low=0.0, below=1.0)
         if self.context % self.heads:
             raise ValueError(
                 f"ModelConfig.heads ({self.heads}) must divide ModelConfig.context ({self.context})"
             )
-        if self.agent_repr not in AGENT_REPRS:
-            raise ValueError(f"ModelConfig.agent_repr must be one of {AGENT_REPRS}, got {self.agent_repr!r}")
         if self.agent_repr == "bev" and self.agent_features < len(BEV_SCALES):
             raise ValueError(
                 f"ModelConfig.agent_features must be at least {len(BEV_SCALES)} for `bev` agents "
@@ -89,8 +87,6 @@ class ModelConfig:
                 f"ModelConfig.agent_features must be {IMAGE_BOX_FEATURES} for `image_boxes` agents "
                 f"(class, x_tl, y_tl, w, h), got {self.agent_features}"
             )
-        if not 0.0 <= float(self.dropout) < 1.0:
-            raise ValueError(f"ModelConfig.dropout must be in [0, 1), got {self.dropout!r}")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain types only (safe for torch.load(weights_only=True) and JSON)."""
@@ -99,6 +95,8 @@ class ModelConfig:
     @staticmethod
     def from_dict(d: dict[str, Any], where: str = "model config") -> ModelConfig:
         """From `to_dict`'s layout; unknown keys are refused by name."""
+        if not isinstance(d, dict):
+            raise ValueError(f"{where} must be a table, got {d!r}")
         known = {f.name for f in fields(ModelConfig)}
         unknown = sorted(set(d) - known)
         if unknown:
@@ -106,4 +104,7 @@ class ModelConfig:
         d = dict(d)
         if d.get("agent_repr") == "image_boxes" and "agent_features" not in d:
             d["agent_features"] = IMAGE_BOX_FEATURES
-        return ModelConfig(**d)
+        try:
+            return ModelConfig(**d)
+        except ValueError as e:
+            raise ValueError(f"{where}: {e}") from e

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -34,13 +33,15 @@ import torch
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
-
+from boxplan.checks import choice_field, float_field, int_field, read_toml
 from boxplan.losses import LossWeights, PlanningLoss
-from boxplan.model.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
+from boxplan.model.checkpoint import (
+    CheckpointError,
+    check_finite,
+    check_weight_shapes,
+    read_checkpoint,
+    save_checkpoint,
+)
 from boxplan.model.config import ModelConfig
 from boxplan.model.distributed import (
     DistContext,
@@ -95,24 +96,18 @@ class TrainConfig:
     loss: LossWeights = field(default_factory=LossWeights)
 
     def __post_init__(self) -> None:
-        for name in ("epochs", "batch_size"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"TrainConfig.{name} must be a positive integer, got {value!r}")
-        for name in ("seed", "num_workers"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-                raise ValueError(f"TrainConfig.{name} must be an integer >= 0, got {value!r}")
+        for name, low in (("epochs", 1), ("batch_size", 1), ("seed", 0), ("num_workers", 0)):
+            int_field(self, name, low)
         for name in ("lr", "dt"):
-            if not float(getattr(self, name)) > 0:
-                raise ValueError(f"TrainConfig.{name} must be > 0, got {getattr(self, name)!r}")
+            float_field(self, name, above=0.0)
         for name in ("weight_decay", "grad_clip"):
-            if not float(getattr(self, name)) >= 0:
-                raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)!r}")
-        if not 0.0 <= float(self.val_fraction) < 1.0:
-            raise ValueError(f"TrainConfig.val_fraction must be in [0, 1), got {self.val_fraction!r}")
-        if self.device not in ("auto", "cpu", "cuda"):
-            raise ValueError(f"TrainConfig.device must be 'auto', 'cpu' or 'cuda', got {self.device!r}")
+            float_field(self, name, low=0.0)
+        float_field(self, "val_fraction", low=0.0, below=1.0)
+        choice_field(self, "device", ("auto", "cpu", "cuda"))
+        if not isinstance(self.model, ModelConfig):
+            raise ValueError(f"TrainConfig.model must be a ModelConfig, got {self.model!r}")
+        if not isinstance(self.loss, LossWeights):
+            raise ValueError(f"TrainConfig.loss must be a LossWeights, got {self.loss!r}")
 
     def train_dict(self) -> dict[str, Any]:
         """The [train] table: every field but model and loss."""
@@ -125,26 +120,33 @@ class TrainConfig:
     @staticmethod
     def from_dict(d: dict[str, Any], where: str = "train config") -> TrainConfig:
         """From `to_dict`'s layout (all tables optional); unknown tables and keys are refused by name."""
+        if not isinstance(d, dict):
+            raise ValueError(f"{where} must be a table, got {d!r}")
         unknown = sorted(set(d) - {"model", "train", "loss"})
         if unknown:
             raise ValueError(f"{where}: unknown table(s) {unknown}; known: ['loss', 'model', 'train']")
+        for table in ("model", "train", "loss"):
+            if not isinstance(d.get(table, {}), dict):
+                raise ValueError(f"{where} [{table}] must be a table, got {d[table]!r}")
         train = dict(d.get("train", {}))
         known = {f.name for f in fields(TrainConfig)} - {"model", "loss"}
         bad = sorted(set(train) - known)
         if bad:
             raise ValueError(f"{where} [train]: unknown field(s) {bad}; known: {sorted(known)}")
-        return TrainConfig(
-            model=ModelConfig.from_dict(d.get("model", {}), where=f"{where} [model]"),
-            loss=LossWeights.from_dict(d.get("loss", {}), where=f"{where} [loss]"),
-            **train,
-        )
+        model = ModelConfig.from_dict(d.get("model", {}), where=f"{where} [model]")
+        try:
+            loss = LossWeights.from_dict(d.get("loss", {}), where=f"{where} [loss]")
+        except ValueError as e:
+            raise ValueError(str(e) if where in str(e) else f"{where} [loss]: {e}") from e
+        try:
+            return TrainConfig(model=model, loss=loss, **train)
+        except ValueError as e:
+            raise ValueError(f"{where} [train]: {e}") from e
 
     @staticmethod
     def from_toml(path: str | Path) -> TrainConfig:
         """From a TOML file with tables [model], [train], [loss]."""
-        with open(path, "rb") as f:
-            data = tomllib.load(f)
-        return TrainConfig.from_dict(data, where=str(path))
+        return TrainConfig.from_dict(read_toml(path), where=str(path))
 
 
 @dataclass
@@ -346,7 +348,8 @@ def _train(
     history: list[dict[str, Any]] = []
     start_epoch = 0
     if resume:
-        start_epoch, history = _restore(out / LAST, config, model, optimizer, scheduler, ctx, features)
+        start_epoch, history = _restore(out / LAST, config, model, optimizer, scheduler, ctx, features,
+                                        steps_per_epoch)
     elif ctx.is_main:
         out.mkdir(parents=True, exist_ok=True)
     if progress and ctx.is_main:
@@ -447,9 +450,13 @@ def _checkpoint_config(config: TrainConfig, features: dict[str, Any] | None) -> 
 
 def _restore(
     path: Path, config: TrainConfig, model: PlannerNet, optimizer: torch.optim.Optimizer, scheduler: Any,
-    ctx: DistContext, features: dict[str, Any] | None = None,
+    ctx: DistContext, features: dict[str, Any] | None = None, steps_per_epoch: int = 0,
 ) -> tuple[int, list[dict[str, Any]]]:
-    """Load `last.pt` into model, optimizer and scheduler -> (epochs done, history)."""
+    """Load `last.pt` into model, optimizer and scheduler -> (epochs done, history).
+
+    Everything is checked before it is loaded, naming the file and field: the config, the epoch against
+    the run's epochs and the history, the weights' shapes, and the optimizer's and scheduler's state
+    against the ones this run builds (same hyper-parameters, one step per batch so far, finite)."""
     state = read_checkpoint(path, map_location=ctx.device)
     diff = [d for d in _config_differences(state["config"], _checkpoint_config(config, features))
             if d.split(":")[0] not in RESUME_MAY_DIFFER]
@@ -458,10 +465,78 @@ def _restore(
     for key in ("optimizer_state", "scheduler_state", "history"):
         if key not in state:
             raise CheckpointError(f"{path}: not a training checkpoint (no {key}), cannot resume")
+    epoch, history = state["epoch"], state["history"]
+    if epoch > config.epochs:
+        raise CheckpointError(f"{path}: field 'epoch' is {epoch}, but the run has {config.epochs} epochs")
+    if len(history) != epoch or not all(isinstance(r, dict) and r.get("epoch") == i + 1 for i, r in enumerate(history)):
+        raise CheckpointError(f"{path}: field 'history' must hold one record per epoch done ({epoch}), "
+                              f"got {len(history)}")
+    check_weight_shapes(model, state["model_state"], path)
     model.load_state_dict(state["model_state"])
-    optimizer.load_state_dict(state["optimizer_state"])
-    scheduler.load_state_dict(state["scheduler_state"])
-    return int(state["epoch"]), list(state["history"])
+    steps = epoch * steps_per_epoch
+    _load_optimizer(optimizer, state["optimizer_state"], steps, path)
+    _load_scheduler(scheduler, state["scheduler_state"], steps, path)
+    return epoch, list(history)
+
+
+def _load_optimizer(optimizer: torch.optim.Optimizer, saved: dict[str, Any], steps: int, path: Path) -> None:
+    """Load the optimizer's state once it matches this run's optimizer: same hyper-parameters (the
+    learning rate follows the schedule), moments of the parameters' shapes, `steps` steps, finite."""
+    where = f"{path}: optimizer_state"
+    check_finite(saved, path, "optimizer_state")
+    fresh = optimizer.state_dict()
+    groups, moments = saved.get("param_groups"), saved.get("state")
+    if not isinstance(groups, list) or not isinstance(moments, dict) or len(groups) != len(fresh["param_groups"]):
+        raise CheckpointError(f"{where} must hold 'param_groups' ({len(fresh['param_groups'])}) and 'state'")
+    for i, (got, want) in enumerate(zip(groups, fresh["param_groups"])):
+        if not isinstance(got, dict) or set(got) != set(want):
+            raise CheckpointError(f"{where}.param_groups[{i}] must have the keys {sorted(want)}")
+        for key in set(want) - {"lr", "params"}:
+            if got[key] != want[key] or type(got[key]) is not type(want[key]):
+                raise CheckpointError(f"{where}.param_groups[{i}].{key} is {got[key]!r}, this run has {want[key]!r}")
+        if not isinstance(got["lr"], float):
+            raise CheckpointError(f"{where}.param_groups[{i}].lr must be a number, got {got['lr']!r}")
+    params = [p for g in optimizer.param_groups for p in g["params"]]
+    ids = [i for g in groups for i in (g["params"] if isinstance(g["params"], list) else [])]
+    if len(ids) != len(params):
+        raise CheckpointError(f"{where} lists {len(ids)} parameters, the model has {len(params)}")
+    shapes = dict(zip(ids, (p.shape for p in params)))
+    for pid, moment in moments.items():
+        _check_moment(moment, shapes.get(pid), steps, f"{where}.state[{pid!r}]")
+    try:
+        optimizer.load_state_dict(saved)
+    except (KeyError, TypeError, ValueError, RuntimeError, IndexError) as e:
+        raise CheckpointError(f"{where} does not fit this run's optimizer ({e})") from e
+
+
+def _check_moment(moment: Any, shape: torch.Size | None, steps: int, where: str) -> None:
+    """One parameter's AdamW state: step count `steps`, moments of the parameter's shape."""
+    if shape is None or not isinstance(moment, dict) or set(moment) != {"step", "exp_avg", "exp_avg_sq"}:
+        raise CheckpointError(f"{where} must be one parameter's AdamW state (step, exp_avg, exp_avg_sq)")
+    if not all(isinstance(v, torch.Tensor) for v in moment.values()):
+        raise CheckpointError(f"{where}: step, exp_avg and exp_avg_sq must be tensors")
+    if moment["step"].numel() != 1 or float(moment["step"]) != steps:
+        raise CheckpointError(f"{where}.step is {moment['step'].tolist()}, expected {steps} (one per batch so far)")
+    for key in ("exp_avg", "exp_avg_sq"):
+        if moment[key].shape != shape:
+            raise CheckpointError(f"{where}.{key} has shape {list(moment[key].shape)}, the parameter {list(shape)}")
+
+
+def _load_scheduler(scheduler: Any, saved: dict[str, Any], steps: int, path: Path) -> None:
+    """Load the schedule's state once it matches this run's: same settings, `steps` steps taken."""
+    where = f"{path}: scheduler_state"
+    check_finite(saved, path, "scheduler_state")
+    fresh = scheduler.state_dict()
+    if set(saved) != set(fresh):
+        raise CheckpointError(f"{where} must have the keys {sorted(fresh)}, got {sorted(saved)}")
+    expected = {**fresh, "last_epoch": steps, "_step_count": steps + 1}
+    for key in set(fresh) - {"_last_lr"}:
+        if saved[key] != expected[key] or type(saved[key]) is not type(expected[key]):
+            raise CheckpointError(f"{where}.{key} is {saved[key]!r}, this run expects {expected[key]!r}")
+    last = saved["_last_lr"]
+    if not isinstance(last, list) or len(last) != len(fresh["_last_lr"]) or not all(isinstance(v, float) for v in last):
+        raise CheckpointError(f"{where}._last_lr must be {len(fresh['_last_lr'])} learning rate(s), got {last!r}")
+    scheduler.load_state_dict(saved)
 
 
 __all__ = ["TrainConfig", "TrainResult", "displacement_errors", "evaluate", "split_indices", "train"]

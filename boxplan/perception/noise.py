@@ -16,6 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from boxplan.checks import float_field
+
 
 @dataclass(frozen=True)
 class NoiseConfig:
@@ -27,11 +29,10 @@ class NoiseConfig:
     min_size_px: float = 1.0
 
     def __post_init__(self) -> None:
-        if self.box_sigma_px < 0:
-            raise ValueError(f"NoiseConfig.box_sigma_px must be >= 0, got {self.box_sigma_px}")
+        float_field(self, "box_sigma_px", low=0.0)
         for name in ("drop_rate", "id_switch_rate"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"NoiseConfig.{name} must be in [0, 1], got {getattr(self, name)}")
+            float_field(self, name, low=0.0, high=1.0)
+        float_field(self, "min_size_px", above=0.0)
 
 
 @dataclass(frozen=True)

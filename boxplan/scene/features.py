@@ -8,7 +8,6 @@ Two agent representations:
 
 from __future__ import annotations
 
-import sys
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -16,11 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
-
+from boxplan.checks import choice_field, float_field, int_field, read_toml
 from boxplan.kinematics.derivatives import curvature_of, step_along
 from boxplan.perception.noise import NoiseConfig
 from boxplan.scene.batch import Batch
@@ -47,12 +42,15 @@ class FeatureConfig:
     """Seconds of valid ego history behind the ego state's speed, acceleration and yaw rate (`ego_state`)."""
 
     def __post_init__(self) -> None:
-        if self.agent_repr not in AGENT_REPRS:
-            raise ValueError(f"FeatureConfig.agent_repr must be one of {AGENT_REPRS}, got {self.agent_repr!r}")
+        if not isinstance(self.sample, SampleConfig):
+            raise ValueError(f"FeatureConfig.sample must be a SampleConfig, got {self.sample!r}")
+        if not isinstance(self.noise, NoiseConfig):
+            raise ValueError(f"FeatureConfig.noise must be a NoiseConfig, got {self.noise!r}")
+        choice_field(self, "agent_repr", AGENT_REPRS)
         if self.noise != NoiseConfig() and self.agent_repr != "image_boxes":
             raise ValueError("FeatureConfig.noise applies to agent_repr 'image_boxes' only")
-        if not self.ego_fit_window > 0:
-            raise ValueError(f"FeatureConfig.ego_fit_window must be > 0 seconds, got {self.ego_fit_window!r}")
+        int_field(self, "noise_seed", low=0)
+        float_field(self, "ego_fit_window", above=0.0)
 
     @property
     def agent_features(self) -> int:
@@ -66,29 +64,34 @@ class FeatureConfig:
 
     @staticmethod
     def from_dict(d: dict[str, Any], where: str = "feature config") -> FeatureConfig:
-        """From `to_dict`'s layout ({"sample": {...}, "agent_repr": ...}); unknown keys are refused."""
+        """From `to_dict`'s layout ({"sample": {...}, "agent_repr": ...}); unknown keys are refused, and a
+        bad value is refused naming `where` and the field."""
+        tables = {"": d, "sample": d.get("sample", {}) if isinstance(d, dict) else None}
+        tables["noise"] = d.get("noise", {}) if isinstance(d, dict) else None
+        for name, table in tables.items():
+            if not isinstance(table, dict):
+                raise ValueError(f"{where}{' ' + name if name else ''} must be a table, got {table!r}")
+        sample, noise = tables["sample"], tables["noise"]
         unknown = sorted(set(d) - {"sample", "agent_repr", "noise", "noise_seed", "ego_fit_window"})
-        sample, noise = dict(d.get("sample", {})), dict(d.get("noise", {}))
         unknown += [f"sample.{k}" for k in sorted(set(sample) - {f.name for f in fields(SampleConfig)})]
         unknown += [f"noise.{k}" for k in sorted(set(noise) - {f.name for f in fields(NoiseConfig)})]
         if unknown:
             raise ValueError(f"{where}: unknown field(s) {unknown}")
-        if "map_types" in sample:
-            sample["map_types"] = tuple(int(t) for t in sample["map_types"])
-        return FeatureConfig(
-            sample=SampleConfig(**sample),
-            agent_repr=d.get("agent_repr", "bev"),
-            noise=NoiseConfig(**noise),
-            noise_seed=int(d.get("noise_seed", 0)),
-            ego_fit_window=float(d.get("ego_fit_window", EGO_FIT_WINDOW)),
-        )
+        try:
+            return FeatureConfig(
+                sample=SampleConfig(**sample),
+                agent_repr=d.get("agent_repr", "bev"),
+                noise=NoiseConfig(**noise),
+                noise_seed=d.get("noise_seed", 0),
+                ego_fit_window=d.get("ego_fit_window", EGO_FIT_WINDOW),
+            )
+        except ValueError as e:
+            raise ValueError(f"{where}: {e}") from e
 
     @staticmethod
     def from_toml(path: str | Path) -> FeatureConfig:
         """From the `[features]` table of a TOML file (`agent_repr`, and a `[features.sample]` table)."""
-        with open(path, "rb") as f:
-            data = tomllib.load(f)
-        return FeatureConfig.from_dict(data.get("features", {}), f"{path} [features]")
+        return FeatureConfig.from_dict(read_toml(path).get("features", {}), f"{path} [features]")
 
 
 def ego_features(sample: PlanningSample) -> np.ndarray:

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from boxplan.checks import float_field, int_field
 from boxplan.scene.frames import ego_from_world, transform_points, transform_states
 from boxplan.scene.scenario import MapType, Scenario, ScenarioError
 
@@ -36,9 +37,26 @@ class SampleConfig:
         MapType.SPEED_BUMP,
     )
 
+    def __post_init__(self) -> None:
+        for name, low in (("history_steps", 1), ("future_steps", 1), ("max_agents", 1),
+                          ("max_map_elements", 1), ("map_points", 2), ("window_stride", 1)):
+            int_field(self, name, low)
+        for name in ("dt", "agent_radius", "map_radius"):
+            float_field(self, name, above=0.0)
+        types = self.map_types
+        if not isinstance(types, (tuple, list)) or not all(
+            isinstance(t, int) and not isinstance(t, bool) and t in _MAP_TYPE_VALUES for t in types
+        ):
+            raise ValueError(f"SampleConfig.map_types must be a list of MapType values {sorted(_MAP_TYPE_VALUES)}, "
+                             f"got {types!r}")
+        object.__setattr__(self, "map_types", tuple(types))
+
     @property
     def window(self) -> int:
         return self.history_steps + 1 + self.future_steps
+
+
+_MAP_TYPE_VALUES = frozenset(int(t) for t in MapType)
 
 
 @dataclass(frozen=True)

@@ -171,8 +171,18 @@ class Scenario:
         return float((self.timestamps[-1] - self.timestamps[0]) / (self.num_steps - 1))
 
     def index_at(self, t: float) -> int:
-        """The step whose timestamp is nearest `t` (seconds, same clock as `timestamps`)."""
-        return int(np.argmin(np.abs(self.timestamps - t)))
+        """The step whose timestamp is nearest `t` (seconds, same clock as `timestamps`).
+
+        Raises ScenarioError for a time outside the log (over half a step before its first or after its
+        last step): a plan or a picture asked for another time is never moved to the log's end."""
+        ts = self.timestamps
+        half = 0.5 * float(np.min(np.diff(ts))) if len(ts) > 1 else 0.0
+        if not (np.isfinite(t) and ts[0] - half <= t <= ts[-1] + half):
+            raise ScenarioError(
+                f"scenario {self.scenario_id!r} (from {self.source}): time {t!r} s is outside the log "
+                f"({ts[0]:.2f} to {ts[-1]:.2f} s)"
+            )
+        return int(np.argmin(np.abs(ts - t)))
 
 
 def _fail(scenario: Scenario, name: str, expected: str, got: object) -> None:

@@ -59,7 +59,7 @@ def test_unknown_key_is_refused_by_name(tmp_path: Path) -> None:
 
 
 def test_non_numeric_value_is_refused() -> None:
-    with pytest.raises(ValueError, match=r"VehicleParams.width must be a number"):
+    with pytest.raises(ValueError, match=r"VehicleParams.width must be a finite number"):
         from_dict(VehicleParams, {"width": "wide"})
-    with pytest.raises(ValueError, match=r"Limits.max_speed must be a number"):
+    with pytest.raises(ValueError, match=r"Limits.max_speed must be a finite number"):
         from_dict(Limits, {"max_speed": True})

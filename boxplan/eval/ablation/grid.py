@@ -19,6 +19,7 @@ features, so `model.agent_repr` and `model.agent_features` are refused too.
 
 from __future__ import annotations
 
+import math
 import re
 import sys
 from dataclasses import dataclass, field, fields, replace
@@ -74,8 +75,9 @@ class EvalConfig:
             low = 0 if name == "closed_loop_scenarios" else 1
             if not isinstance(value, int) or isinstance(value, bool) or value < low:
                 raise GridError(f"[eval] {name} must be an integer >= {low}, got {value!r}")
-        if isinstance(self.duration_s, bool) or not isinstance(self.duration_s, (int, float)) or not self.duration_s > 0:
-            raise GridError(f"[eval] duration_s must be a number > 0 (seconds), got {self.duration_s!r}")
+        d = self.duration_s
+        if isinstance(d, bool) or not isinstance(d, (int, float)) or not 0 < d < math.inf:
+            raise GridError(f"[eval] duration_s must be a finite number > 0 (seconds), got {d!r}")
         for name in ("refine", "reactive"):
             if not isinstance(getattr(self, name), bool):
                 raise GridError(f"[eval] {name} must be true or false, got {getattr(self, name)!r}")
@@ -98,8 +100,8 @@ class DataConfig:
         if not all(isinstance(s, str) and s for s in self.sources):
             raise GridError(f"[data] sources must be a list of non-empty strings, got {list(self.sources)!r}")
         d = self.highway_duration_s
-        if isinstance(d, bool) or not isinstance(d, (int, float)) or not d > 0:
-            raise GridError(f"[data] highway_duration_s must be a number > 0 (seconds), got {d!r}")
+        if isinstance(d, bool) or not isinstance(d, (int, float)) or not 0 < d < math.inf:
+            raise GridError(f"[data] highway_duration_s must be a finite number > 0 (seconds), got {d!r}")
 
 
 @dataclass(frozen=True)
