@@ -3,11 +3,16 @@
     planner = Planner.from_checkpoint("runs/a/checkpoint.pt", refiner=QPRefiner())
     plan = planner.plan(sample)                    # a PlanningSample
     plan = planner.plan((scenario, 3.0))           # or a Scenario and a time in seconds
-    plan.trajectory, plan.controls, plan.status, plan.timings
+    plan = planner.plan(sample, EgoState(speed=12.0, accel=0.5, steering=0.02))  # the car's own state
+    plan.trajectory, plan.controls, plan.status, plan.start, plan.start_source, plan.timings
 
 Plans are [T, 3] (x, y, yaw) of the ego's box centre in the ego frame at t0, at `dt` steps after t0.
-`plan` raises on a malformed observation (ValueError naming the field) and never on a bad solve: the
-refiner reports a status and falls back to a clamped raw plan; the controls track whatever is returned.
+The refiner and the tracker start from the vehicle's current state when the caller gives it (a vehicle
+or a simulator knows it); otherwise from the state the features estimate off the pose history
+(`boxplan.scene.features.ego_state`), which lags and smooths the real one.
+`plan` raises on a malformed observation or ego state (ValueError naming the field) and never on a bad
+solve: the refiner reports a status and falls back to a clamped raw plan; the controls track whatever
+is returned.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from boxplan.checks import float_field
 from boxplan.kinematics import LQRTracker, VehicleParams, rear_axle_from_center
 from boxplan.model import PlannerNet, load_checkpoint
 from boxplan.refine import QPRefiner, RefinedTrajectory
@@ -33,6 +39,60 @@ Observation = PlanningSample | tuple[Scenario, float]
 RAW = "raw"
 """Status of a plan from a planner without a refiner."""
 
+GIVEN = "given"
+"""Plan.start_source: the caller's EgoState."""
+ESTIMATED = "estimated"
+"""Plan.start_source: estimated from the observation's pose history (no EgoState was given)."""
+
+
+@dataclass(frozen=True)
+class EgoState:
+    """The vehicle's current motion at t0, as the vehicle or a simulator knows it.
+
+    speed: m/s, the velocity's component along the heading. On a rigid body that component is the same
+        at every point of the longitudinal axis (in a turn the centre's extra velocity is sideways), so
+        this is both the rear axle's speed in the bicycle model and the along-heading speed that the
+        refiner and the feasibility checks measure at the box centre: no frame conversion is needed.
+    accel: m/s^2, the rate of change of `speed` (longitudinal acceleration, as applied, after any
+        actuator lag).
+    steering: rad, the front-wheel steering angle (positive turns left), where the tracker starts.
+    """
+
+    speed: float
+    accel: float
+    steering: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("speed", "accel", "steering"):
+            float_field(self, name)  # finite; numpy scalars are kept as plain floats
+
+    @staticmethod
+    def from_array(values: np.ndarray | Sequence[float], name: str = "ego_state") -> EgoState:
+        """From [3] (speed m/s, accel m/s^2, steering rad); ValueError naming `name` otherwise."""
+        a = np.asarray(values, dtype=np.float64) if _numeric(values) else None
+        if a is None or a.shape != (3,):
+            shape = "not numeric" if a is None else f"shape {list(a.shape)}"
+            raise ValueError(f"{name}: expected an EgoState or [3] (speed m/s, accel m/s^2, steering rad), got {shape}")
+        if not np.isfinite(a).all():
+            raise ValueError(f"{name}: expected finite [3] (speed, accel, steering), got {a.tolist()}")
+        return EgoState(float(a[0]), float(a[1]), float(a[2]))
+
+    def as_array(self) -> np.ndarray:
+        """[3] (speed, accel, steering)."""
+        return np.array([self.speed, self.accel, self.steering])
+
+
+def _numeric(values: object) -> bool:
+    try:
+        return np.asarray(values).dtype.kind in "iuf"
+    except (TypeError, ValueError):  # ragged sequences
+        return False
+
+
+def as_ego_state(value: EgoState | np.ndarray | Sequence[float], name: str = "ego_state") -> EgoState:
+    """An EgoState, or one made from [3] (speed, accel, steering); ValueError naming `name` otherwise."""
+    return value if isinstance(value, EgoState) else EgoState.from_array(value, name)
+
 
 @dataclass
 class Plan:
@@ -43,7 +103,9 @@ class Plan:
     controls: [2] (acceleration m/s^2, steering rate rad/s) for the next step, at the rear axle; None
     when the caller tracks the trajectory itself (`plan(..., controls=False)`, as the simulator does
     from its exact vehicle state).
-    status: the refiner's status name, or "raw". timings: seconds per stage (features, network,
+    status: the refiner's status name, or "raw".
+    start: the ego state at t0 the refiner and the tracker started from; start_source: GIVEN (the
+    caller's) or ESTIMATED (off the pose history). timings: seconds per stage (features, network,
     refine, control, total).
     """
 
@@ -52,6 +114,8 @@ class Plan:
     trajectory: np.ndarray
     controls: np.ndarray | None
     status: str
+    start: EgoState
+    start_source: str
     timings: dict[str, float] = field(default_factory=dict)
 
 
@@ -111,14 +175,22 @@ class Planner:
             self._map_index = (features, MapIndex.build(scenario, self.features.sample.map_types))
         return self._map_index[1]
 
-    def plan(self, observation: Observation, controls: bool = True) -> Plan:
-        return self.plan_batch([observation], controls)[0]
+    def plan(self, observation: Observation, ego_state: EgoState | None = None, controls: bool = True) -> Plan:
+        """Plan for one observation; `ego_state` is the vehicle's current state (None: estimate it)."""
+        return self.plan_batch([observation], controls, [ego_state])[0]
 
-    def plan_batch(self, observations: Sequence[Observation], controls: bool = True) -> list[Plan]:
+    def plan_batch(
+        self,
+        observations: Sequence[Observation],
+        controls: bool = True,
+        ego_states: Sequence[EgoState | None] | None = None,
+    ) -> list[Plan]:
         """Plan for several observations at once (one network call, one refiner call); `controls`
-        False skips the tracker (Plan.controls None)."""
+        False skips the tracker (Plan.controls None). ego_states: one per observation, each an
+        EgoState, a [3] array (speed, accel, steering) or None (estimate that one's state)."""
         if not observations:
             return []
+        given = self._given_states(len(observations), ego_states)
         start = time.perf_counter()
         samples = [self.sample(o) for o in observations]
         arrays = [sample_arrays(s, self.features) for s in samples]
@@ -129,9 +201,9 @@ class Planner:
         with torch.inference_mode():
             raw = self.model(batch).double().numpy()
         t_network = time.perf_counter()
-        ego_state = np.zeros((len(samples), 5))
-        ego_state[:, 3:5] = batch.ego_state[:, :2].double().numpy()
-        refined = self.refiner.refine(raw, ego_state) if self.refiner is not None else None
+        estimated = batch.ego_state.double().numpy()  # [B, 4] speed, accel, yaw rate, curvature
+        starts = [g if g is not None else self.estimated_state(e) for g, e in zip(given, estimated)]
+        refined = self.refiner.refine(raw, refiner_state(starts)) if self.refiner is not None else None
         t_refine = time.perf_counter()
         plans = []
         for i in range(len(samples)):
@@ -140,8 +212,9 @@ class Planner:
                 one = refined.item(i)
                 trajectory = np.column_stack([one.positions[0], one.yaw[0]])
                 status = one.status[0].value if hasattr(one.status[0], "value") else str(one.status[0])
-            command = self.controls(trajectory, batch.ego_state[i].double().numpy()) if controls else None
-            plans.append(Plan(raw[i], one, trajectory, command, status))
+            command = self.controls(trajectory, starts[i]) if controls else None
+            source = GIVEN if given[i] is not None else ESTIMATED
+            plans.append(Plan(raw[i], one, trajectory, command, status, starts[i], source))
         t_control = time.perf_counter()
         n = len(plans)
         timings = {
@@ -155,14 +228,39 @@ class Planner:
             p.timings = dict(timings)
         return plans
 
-    def controls(self, trajectory: np.ndarray, ego_state: np.ndarray) -> np.ndarray:
-        """(acceleration, steering rate) tracking `trajectory` [T, 3] from the ego at the origin with
-        `ego_state` [4] (speed, acceleration, yaw rate, curvature)."""
+    @staticmethod
+    def _given_states(count: int, ego_states: Sequence[EgoState | None] | None) -> list[EgoState | None]:
+        """The caller's states, validated, one per observation (None where none was given)."""
+        if ego_states is None:
+            return [None] * count
+        if isinstance(ego_states, EgoState) or not hasattr(ego_states, "__len__"):
+            raise ValueError(f"ego_states: expected a sequence of {count} (EgoState or None), got {type(ego_states).__name__}")
+        if len(ego_states) != count:
+            raise ValueError(f"ego_states: expected one per observation ({count}), got {len(ego_states)}")
+        name = "ego_state" if count == 1 else "ego_states[{}]"
+        return [None if s is None else as_ego_state(s, name.format(i)) for i, s in enumerate(ego_states)]
+
+    def estimated_state(self, features_state: np.ndarray) -> EgoState:
+        """The EgoState of the features' estimate [4] (speed, accel, yaw rate, curvature): the steering
+        that drives its curvature on this vehicle's wheelbase."""
+        steering = math.atan(self.params.wheelbase * float(features_state[3]))
+        return EgoState(float(features_state[0]), float(features_state[1]), steering)
+
+    def controls(self, trajectory: np.ndarray, start: EgoState) -> np.ndarray:
+        """(acceleration, steering rate) tracking `trajectory` [T, 3] from the ego at the origin in
+        state `start`."""
         current = np.zeros((1, 3))
         reference = rear_axle_from_center(np.vstack([current, trajectory]), self.params)
-        steering = math.atan(self.params.wheelbase * float(ego_state[3]))
-        state = np.array([*reference[0], float(ego_state[0]), steering, float(ego_state[1])])
+        state = np.array([*reference[0], start.speed, start.steering, start.accel])
         return self.tracker.control(state, reference)
+
+
+def refiner_state(starts: Sequence[EgoState]) -> np.ndarray:
+    """[B, 5] the refiner's ego states (x, y, yaw, speed, lon_accel) at the ego-frame origin."""
+    out = np.zeros((len(starts), 5))
+    out[:, 3] = [s.speed for s in starts]
+    out[:, 4] = [s.accel for s in starts]
+    return out
 
 
 def _check_finite(sample: PlanningSample, arrays: dict[str, np.ndarray]) -> None:

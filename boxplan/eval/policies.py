@@ -1,6 +1,7 @@
 """Ego policies for closed-loop runs: the learned planner (with or without the refiner) and the baselines
 (log replay of the expert, constant velocity, an IDM lane follower). Each maps a scene at one step to a
-[T, 3] plan of the ego's centre in the ego frame at that step."""
+[T, 3] plan of the ego's centre in the ego frame at that step. A simulator also hands every policy the
+vehicle's current state (an EgoState); the learned planner starts from it, the baselines ignore it."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from typing import Protocol
 import numpy as np
 
 from boxplan.kinematics.control import extend_reference
+from boxplan.planner import EgoState
 from boxplan.scene.frames import ego_from_world, transform_points, transform_poses, transform_vectors
 from boxplan.scene.scenario import MapType, Scenario
 
@@ -28,8 +30,9 @@ class PolicyOutput:
 class Policy(Protocol):
     name: str
 
-    def plan(self, scene: Scenario, step: int) -> PolicyOutput:
-        """Plan at `step` of `scene`, whose ego track holds the simulated past up to `step`."""
+    def plan(self, scene: Scenario, step: int, ego_state: EgoState | None = None) -> PolicyOutput:
+        """Plan at `step` of `scene`, whose ego track holds the simulated past up to `step`;
+        `ego_state` is the vehicle's state at `step` where the caller knows it (None in open loop)."""
         ...
 
 
@@ -40,10 +43,11 @@ class PlannerPolicy:
         self.planner = planner
         self.name = name or ("planner" if planner.refiner is not None else "planner-raw")
 
-    def plan(self, scene: Scenario, step: int) -> PolicyOutput:
-        # The simulator tracks the plan from its own exact vehicle state: the planner's controls,
-        # from the state it estimates off the history, would be thrown away.
-        p = self.planner.plan((scene, float(scene.timestamps[step])), controls=False)
+    def plan(self, scene: Scenario, step: int, ego_state: EgoState | None = None) -> PolicyOutput:
+        """The refiner starts from `ego_state` when given, else from the planner's estimate."""
+        # The simulator tracks the plan from its own exact vehicle state: the planner's controls
+        # would be thrown away.
+        p = self.planner.plan((scene, float(scene.timestamps[step])), ego_state, controls=False)
         return PolicyOutput(p.trajectory, p.raw, p.status, p.timings.get("total", 0.0))
 
 
@@ -56,7 +60,7 @@ class ExpertPolicy:
         self.log = log
         self.horizon = horizon
 
-    def plan(self, scene: Scenario, step: int) -> PolicyOutput:
+    def plan(self, scene: Scenario, step: int, ego_state: EgoState | None = None) -> PolicyOutput:
         """The log from step + 1 on; past the log's end it goes on at the last logged speed and yaw rate."""
         x, y, yaw = scene.ego[step, :3]
         logged = self.log.ego[step : step + 1 + self.horizon, :3]
@@ -94,7 +98,7 @@ class ConstantVelocityPolicy:
             world = scene.ego[step, 3:5]
         return transform_vectors(ego_from_world(x, y, yaw), world)
 
-    def plan(self, scene: Scenario, step: int) -> PolicyOutput:
+    def plan(self, scene: Scenario, step: int, ego_state: EgoState | None = None) -> PolicyOutput:
         t = self.dt * np.arange(1, self.horizon + 1)
         plan = np.column_stack([np.outer(t, self.velocity(scene, step)), np.zeros_like(t)])
         return PolicyOutput(plan, plan, "ok")
@@ -131,7 +135,7 @@ class IDMPolicy:
     def __init__(self, horizon: int = 80, dt: float = 0.1, params: IDMParams = IDMParams(), lane_width: float = 3.5):
         self.horizon, self.dt, self.params, self.lane_width = horizon, dt, params, lane_width
 
-    def plan(self, scene: Scenario, step: int) -> PolicyOutput:
+    def plan(self, scene: Scenario, step: int, ego_state: EgoState | None = None) -> PolicyOutput:
         x, y, yaw = scene.ego[step, :3]
         e_from_w = ego_from_world(x, y, yaw)
         path = self._path(scene, e_from_w)

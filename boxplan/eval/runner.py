@@ -131,13 +131,16 @@ def highway_row(run: HighwayRun) -> dict[str, Any]:
 def save_rollout(
     path: Path, log: Scenario, steps: np.ndarray, ego: np.ndarray, plans: np.ndarray, raw: np.ndarray,
     statuses: list[str], params: VehicleParams, expert: Scenario | None, index: int,
+    driven: np.ndarray | None = None,
 ) -> None:
     """Everything the report draws for one run, as plain arrays (no pickles).
 
     index and scenario_id (scalars): the row the rollout belongs to, which the report checks;
     steps [S]: scene steps of the run; ego [S, 5] the driven ego; plans / raw [S-1, T, 3] world-frame plans
     (tracked / before refinement); expert_track [L, 5] with expert_valid [L]: the logged ego over the whole
-    log (has_expert False in highway-env, where nobody logged one); agents [N, S, 5] over the run's steps.
+    log (has_expert False in highway-env, where nobody logged one); agents [N, S, 5] over the run's steps;
+    driven [S, 3] (speed m/s, accel m/s^2, steering rad): the vehicle's own state at each step, which
+    the plans started from (written when given).
     """
     lanes = [f.polyline for f in log.map_features if f.type in (MapType.LANE, MapType.ROAD_EDGE, MapType.ROAD_LINE, MapType.LANE_BOUNDARY)]
     lane_points = np.concatenate(lanes) if lanes else np.zeros((0, 2))
@@ -163,6 +166,7 @@ def save_rollout(
         lane_points=lane_points.astype(np.float32),
         lane_splits=lane_splits.astype(np.int64),
         ego_size=np.array([params.length, params.width]),
+        **({"driven": np.asarray(driven, dtype=np.float64)} if driven is not None else {}),
     )
     write_bytes_atomic(path, buffer.getvalue())
 
@@ -211,7 +215,9 @@ def run_one(index: int, spec: PolicySpec, scenario_source: Callable[[], tuple[st
             row["steps"] = len(rollout.steps) - 1
             plans, raw, statuses, seconds = rollout.plans, rollout.raw, rollout.statuses, rollout.plan_seconds
             path = out / ROLLOUTS / rollout_name(index, log.scenario_id)
-            save_rollout(path, rollout.scene, rollout.steps, rollout.ego, plans, raw, statuses, params, log, index)
+            save_rollout(
+                path, rollout.scene, rollout.steps, rollout.ego, plans, raw, statuses, params, log, index, rollout.driven
+            )
         else:
             env, seed = item
             policy = make_policy(spec, None, planner_cache)
@@ -222,7 +228,10 @@ def run_one(index: int, spec: PolicySpec, scenario_source: Callable[[], tuple[st
             plans, raw, statuses, seconds = run.plans, run.raw, run.statuses, run.plan_seconds
             if len(plans):
                 path = out / ROLLOUTS / rollout_name(index, run.scenario_id)
-                save_rollout(path, run.scene, run.steps, run.scene.ego[run.steps], plans, raw, statuses, HIGHWAY_VEHICLE, None, index)
+                save_rollout(
+                    path, run.scene, run.steps, run.scene.ego[run.steps], plans, raw, statuses, HIGHWAY_VEHICLE,
+                    None, index, run.driven,
+                )
         row["plan_status"] = _status_counts(statuses)
         row["plan_ms_mean"] = float(np.mean(seconds) * 1e3) if len(seconds) else None
         row["status"] = "ok"

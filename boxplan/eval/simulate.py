@@ -1,6 +1,7 @@
 """Closed-loop log replay (nuPlan's non-reactive setting, optionally reactive).
 
-Every 0.1 s the policy plans from the simulated past; the plan (ego-frame centre poses) goes to the rear
+Every 0.1 s the policy plans from the simulated past and the vehicle's current state (the bicycle's
+speed, acceleration and steering, an EgoState); the plan (ego-frame centre poses) goes to the rear
 axle, the LQR tracker turns it into (acceleration, steering rate), and the kinematic bicycle model with
 nuPlan's actuator lags moves the ego one step. Agents are replayed from the log, or, in the reactive
 setting, vehicles follow their logged paths at IDM speeds. A log must be sampled at the simulation's
@@ -17,8 +18,10 @@ import numpy as np
 
 from boxplan.eval.policies import IDMParams, Policy, idm_accel
 from boxplan.kinematics import VehicleParams, center_from_rear_axle, rear_axle_from_center
+from boxplan.kinematics.bicycle import ACCEL, SPEED, STEER
 from boxplan.kinematics.bicycle import step as bicycle_step
 from boxplan.kinematics.control import LQRTracker
+from boxplan.planner import EgoState
 from boxplan.scene.frames import transform_poses, world_from_pose
 from boxplan.scene.scenario import STATIC_AGENT_TYPES, AgentType, Scenario, ScenarioError
 
@@ -57,12 +60,14 @@ def check_sample_rate(log: Scenario, dt: float) -> None:
 @dataclass
 class Rollout:
     """A closed-loop run. ego: [S, 5] (x, y, yaw, vx, vy) centre in the world at each simulated step,
-    steps: [S] indices into the log, plans: [S, T, 3] world-frame plans tracked, raw: [S, T, 3]."""
+    driven: [S, 3] the bicycle's (speed m/s, accel m/s^2, steering rad) at each step (`driven_state`),
+    steps: [S] indices into the log, plans: [S-1, T, 3] world-frame plans tracked, raw: [S-1, T, 3]."""
 
     scenario_id: str
     policy: str
     steps: np.ndarray
     ego: np.ndarray
+    driven: np.ndarray
     plans: np.ndarray
     raw: np.ndarray
     statuses: list[str]
@@ -88,9 +93,11 @@ def simulate(log: Scenario, policy: Policy, config: SimConfig = SimConfig(), par
     agents = _ReactiveAgents(log, start) if config.reactive else None
     tracker = LQRTracker(params, config.dt)
     state = _initial_state(log, start, params)
-    plans, raws, statuses, seconds = [], [], [], []
+    plans, raws, statuses, seconds, driven = [], [], [], [], []
     for k in range(start, stop):
-        out = policy.plan(scene, k)
+        now = driven_state(state)
+        driven.append(now.as_array())
+        out = policy.plan(scene, k, now)
         world_from_ego = world_from_pose(*ego[k, :3])
         plan_world = transform_poses(world_from_ego, out.trajectory)
         plans.append(plan_world)
@@ -109,11 +116,13 @@ def simulate(log: Scenario, policy: Policy, config: SimConfig = SimConfig(), par
         scene = scene.with_tracks(validate=False, ego=ego.copy(), ego_valid=valid, agents=new_agents, agents_valid=new_valid)
     scene.validate_tracks()
     steps = np.arange(start, stop + 1)
+    driven.append(driven_state(state).as_array())
     return Rollout(
         scenario_id=log.scenario_id,
         policy=policy.name,
         steps=steps,
         ego=ego[steps],
+        driven=np.stack(driven),
         plans=np.stack(plans),
         raw=np.stack(raws),
         statuses=statuses,
@@ -127,6 +136,13 @@ def _filled_ego(log: Scenario) -> np.ndarray:
     ego = log.ego.copy()
     ego[~log.ego_valid] = 0.0
     return ego
+
+
+def driven_state(state: np.ndarray) -> EgoState:
+    """The EgoState of a rear-axle bicycle state [6] (x, y, yaw, speed, steering, accel): its speed is
+    along the heading (the same at the rear axle and the centre), its accel the one applied over the
+    last step (after the actuator lag)."""
+    return EgoState(speed=float(state[SPEED]), accel=float(state[ACCEL]), steering=float(state[STEER]))
 
 
 def _initial_state(log: Scenario, k: int, params: VehicleParams) -> np.ndarray:

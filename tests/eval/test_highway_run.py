@@ -143,3 +143,41 @@ def test_a_world_made_for_external_control_has_nothing_to_hand_over() -> None:
             world.hand_over()
     finally:
         world.close()
+
+
+class RecordingStraight:
+    """Straight ahead at 1 m/s^2 more than the handed speed; records the states it is handed."""
+
+    name = "recording-straight"
+
+    def __init__(self):
+        self.states = []
+
+    def plan(self, scene, step, ego_state=None):
+        from boxplan.eval.policies import PolicyOutput
+
+        self.states.append(ego_state)
+        t = DT * np.arange(1, 81)
+        plan = np.column_stack([ego_state.speed * t + 0.5 * t**2, np.zeros(80), np.zeros(80)])
+        return PolicyOutput(plan, plan, "ok")
+
+
+def test_the_policy_is_handed_the_controlled_vehicles_state() -> None:
+    policy = RecordingStraight()
+    run = run_highway("roundabout-v0", policy, SEED, duration_s=1.5)
+    handed = np.array([s.as_array() for s in policy.states])  # [P, 3] speed, accel, steering
+    assert len(handed) == len(run.plans) and run.driven.shape == (len(run.steps), 3)
+    np.testing.assert_allclose(run.driven[:-1], handed)
+    # highway-env's bicycle, read back from the recorded track: its centre moves at `speed` along
+    # heading + beta, beta = atan(tan(steering) / 2), turning at speed sin(beta) / 2.5 m per second;
+    # the handed speed and acceleration are their components along the heading.
+    ego = run.scene.ego[run.first_step - 1 :]  # from the expert's last step before the take-over
+    speed = np.hypot(ego[:, 3], ego[:, 4])
+    along = np.cos(np.arctan(0.5 * np.tan(handed[:, 2])))
+    np.testing.assert_allclose(handed[:, 0], speed[1:-1] * along, atol=1e-9)
+    np.testing.assert_allclose(handed[:, 1], np.diff(speed[:-1]) / DT * along, atol=1e-9)
+    # the step from k to k + 1 drove with the steering handed at k + 1
+    yaw_step = np.diff(np.unwrap(ego[1:, 2]))[:-1]
+    beta = np.arctan(0.5 * np.tan(handed[1:, 2]))
+    np.testing.assert_allclose(yaw_step, speed[1:-2] * np.sin(beta) / 2.5 * DT, atol=1e-9)
+    assert np.abs(handed[:, 2]).max() > 0.01  # the take-over is in a turn: the check sees the steering

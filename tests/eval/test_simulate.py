@@ -9,11 +9,15 @@ from boxplan.eval.policies import (
     ExpertPolicy,
     IDMParams,
     IDMPolicy,
+    PolicyOutput,
     _along,
     idm_accel,
 )
-from boxplan.eval.runner import PolicySpec, aggregate, run_simulations
+from boxplan.eval.report.analysis import plan_starts
+from boxplan.eval.report.data import load_rollout
+from boxplan.eval.runner import PolicySpec, aggregate, run_one, run_simulations
 from boxplan.eval.simulate import SimConfig, simulate
+from boxplan.kinematics import VehicleParams, rear_axle_from_center
 from boxplan.scene.readers import list_scenarios, read_scenarios
 from tests.conftest import shared_data, straight_scenario
 
@@ -74,7 +78,7 @@ def test_reactive_agents_do_not_drive_into_a_stopped_ego():
     class Stop:
         name = "stop"
 
-        def plan(self, scene, step):
+        def plan(self, scene, step, ego_state=None):
             from boxplan.eval.policies import PolicyOutput
 
             plan = np.zeros((80, 3))
@@ -85,6 +89,44 @@ def test_reactive_agents_do_not_drive_into_a_stopped_ego():
     assert gap.min() > 4.5  # the IDM follower stopped behind
     r_log = simulate(log, Stop(), SimConfig(tracker="perfect", reactive=False))
     assert np.hypot(*(r_log.scene.agents[0, r_log.steps, :2] - r_log.ego[:, :2]).T).min() < 1.0  # log replay drives on
+
+
+class RecordingArc:
+    """Plans an arc (curvature 0.02 1/m) speeding up at 1 m/s^2 from 10 m/s, and records the states
+    the simulator hands it."""
+
+    name = "recording-arc"
+
+    def __init__(self):
+        self.states = []
+
+    def plan(self, scene, step, ego_state=None):
+        self.states.append(ego_state)
+        t = 0.1 * np.arange(1, 81)
+        s = 10.0 * t + 0.5 * t**2
+        plan = np.column_stack([np.sin(0.02 * s) / 0.02, (1 - np.cos(0.02 * s)) / 0.02, 0.02 * s])
+        return PolicyOutput(plan, plan, "ok")
+
+
+def test_log_replay_hands_the_policy_the_bicycles_state():
+    log = straight_scenario(steps=200, yaw=0.3)
+    policy = RecordingArc()
+    r = simulate(log, policy, SimConfig(duration_s=3.0))
+    handed = np.array([s.as_array() for s in policy.states])  # [S-1, 3] speed, accel, steering
+    assert len(handed) == len(r.steps) - 1
+    np.testing.assert_allclose(r.driven[:-1], handed)
+    # The bicycle's Euler step, read back from the recorded track: the speed the centre moves with,
+    # the acceleration that changed it over the last step, the steering that turned the rear axle.
+    params, dt = VehicleParams(), 0.1
+    speed = np.hypot(r.ego[:, 3], r.ego[:, 4])
+    np.testing.assert_allclose(handed[:, 0], speed[:-1], atol=1e-9)
+    np.testing.assert_allclose(handed[1:, 1], np.diff(speed[:-1]) / dt, atol=1e-9)
+    rear = rear_axle_from_center(r.ego[:, :3], params)
+    yaw_step = np.diff(np.unwrap(rear[:, 2]))
+    np.testing.assert_allclose(np.tan(handed[:, 2]) * handed[:, 0] / params.wheelbase * dt, yaw_step, atol=1e-9)
+    # Before the take-over the log's own motion: 10 m/s, no acceleration, no steering on a straight.
+    np.testing.assert_allclose(handed[0], [10.0, 0.0, 0.0], atol=1e-9)
+    assert handed[1:, 1].max() > 0.5 and handed[1:, 2].max() > 0.02  # it did speed up and steer
 
 
 def test_runner_records_failures_and_keeps_going(tmp_path, monkeypatch):
@@ -100,6 +142,23 @@ def test_runner_records_failures_and_keeps_going(tmp_path, monkeypatch):
     saved = json.loads((tmp_path / "results.json").read_text())
     assert saved[1]["scenario_id"] == "straight" and (tmp_path / "results.csv").read_text().count("\n") == 3
     assert len(list((tmp_path / "rollouts").glob("*.npz"))) == 1
+
+
+@pytest.mark.parametrize("kind", ["log", "highway"])
+def test_the_rollout_records_the_driven_state_the_plans_started_from(tmp_path, kind):
+    item = straight_scenario(steps=200) if kind == "log" else ("highway-v0", 3)
+    config = SimConfig(duration_s=1.0)
+    row = run_one(0, PolicySpec("constant-velocity"), lambda: (kind, item), tmp_path, config, {})
+    assert row["status"] == "ok", row.get("error")
+    r = load_rollout(next((tmp_path / "rollouts").glob("*.npz")))
+    assert r.driven.shape == (len(r.steps), 3) and np.isfinite(r.driven).all()
+    speed = np.hypot(r.ego[:, 3], r.ego[:, 4])
+    if kind == "log":  # the bicycle's speed is the recorded centre speed; straight ahead, no steering
+        np.testing.assert_allclose(r.driven[:, 0], speed, atol=1e-6)
+    else:  # highway-env's speed along the heading: its speed times cos(beta)
+        along = np.cos(np.arctan(0.5 * np.tan(r.driven[:, 2])))
+        np.testing.assert_allclose(r.driven[:, 0], speed * along, atol=1e-6)
+    np.testing.assert_allclose(plan_starts(r)[:, 3:], r.driven[:-1, :2])
 
 
 def test_aggregate_means_over_ok_rows():

@@ -2,9 +2,11 @@
 
 Each plan [T, 3] (world frame, PLAN_DT steps) is checked from the state it was planned at: `start`
 [5] = (x, y, yaw, speed, lon_accel) one step before its first pose. For raw and refined plans that is
-the driven ego at the plan's step; for the expert's plan at step k (the logged ego's next T poses) it
-is the logged ego at that step. Speed and acceleration of a state come from the last few poses of its
-track up to that step (as the planner's own ego state is made), so no future pose leaks in.
+the driven ego at the plan's step, with the vehicle's own speed and acceleration there as the simulator
+recorded them (`plan_starts`; rollouts written before they were recorded fall back to estimates from the
+driven poses). For the expert's plan at step k (the logged ego's next T poses) it is the logged ego at
+that step, its speed and acceleration from the last few poses of the log up to that step, so no future
+pose leaks in.
 
 Checks: nuPlan's six comfort bounds (Savitzky-Golay filtered, `ego_is_comfortable`) and the six
 kinematic-feasibility limits (unfiltered, `kinematic_feasibility`). A check's severity for a plan is
@@ -238,6 +240,18 @@ def start_states(
     return out
 
 
+def plan_starts(r: Rollout) -> np.ndarray:
+    """[P, 5] (x, y, yaw, speed, lon_accel) the raw and refined plans are checked from: the driven ego's
+    centre pose at each plan's step with the vehicle's recorded speed and acceleration there (its
+    `driven` state, what the planner started from); for a rollout that did not record it, speed and
+    acceleration estimated from the driven poses up to that step (`start_states`)."""
+    if r.driven is None:
+        track, valid, index = ego_history_track(r)
+        return start_states(track, valid, index, r.dt)
+    p = r.num_plans
+    return np.column_stack([r.ego[:p, :3], r.driven[:p, :2]])
+
+
 def ego_history_track(r: Rollout) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(track [L, 5], valid [L], index [P]): the driven ego written over the logged one, indexed by
     the plans' steps; the log's poses before the run are the ego's history there."""
@@ -296,8 +310,7 @@ class ScenarioChecks:
 
 def check_rollout(r: Rollout, params: VehicleParams, limits: Limits) -> ScenarioChecks:
     """All checks of one rollout (vectorised over its plans)."""
-    track, valid, index = ego_history_track(r)
-    start = start_states(track, valid, index, r.dt)
+    start = plan_starts(r)
     plan_index = np.arange(r.num_plans)
     raw = check_plans(r.raw, start, plan_index, params, limits)
     differs = r.refined_differs
@@ -321,8 +334,7 @@ def signal_series(
     r: Rollout, plan: int, check_key: str, params: VehicleParams, limits: Limits
 ) -> dict[str, np.ndarray]:
     """kind -> [T] the check's signal along plan `plan` of each kind (expert only where logged)."""
-    track, valid, index = ego_history_track(r)
-    start = start_states(track, valid, index[plan : plan + 1], r.dt)
+    start = plan_starts(r)[plan : plan + 1]
     out = {}
     for kind, poses in (("raw", r.raw), ("refined", r.plans)):
         c = check_plans(poses[plan : plan + 1], start, np.array([plan]), params, limits)

@@ -174,6 +174,8 @@ class Rollout:
     agents [N, S, 5], agents_valid [N, S], agents_size [N, 2], agents_type [N] (only with scene=True);
     lanes: map polylines, each [K_i, 2] (only with scene=True); ego_size [2] (length, width).
     scenario_id, index: the row it was written for (None in rollouts written before they recorded it).
+    driven: [S, 3] the vehicle's own (speed m/s along the heading, accel m/s^2, steering rad) at each
+    step, the state the plans started from (None in rollouts written before it was recorded).
     """
 
     path: Path
@@ -193,6 +195,7 @@ class Rollout:
     lanes: list[np.ndarray] = field(default_factory=list)
     scenario_id: str | None = None
     index: int | None = None
+    driven: np.ndarray | None = None
 
     @property
     def num_plans(self) -> int:
@@ -289,6 +292,12 @@ def _rollout_from(z: Any, path: Path, scene: bool) -> Rollout:
     )
     out = Rollout(path, steps, timestamps, ego, plans, raw, statuses, expert, expert_valid, ego_size)
     out.scenario_id, out.index = _owner(z, path)
+    if "driven" in z.files:
+        out.driven = _field(z, path, "driven", 2, 3)
+        if len(out.driven) != s:
+            raise ReportError(
+                f"{path}: field 'driven' must have shape [S, 3] with S = {s} (len(steps)), got {out.driven.shape}"
+            )
     if scene:
         _read_scene(z, path, out)
     return out

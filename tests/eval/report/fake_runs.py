@@ -72,7 +72,8 @@ def turning_plans(ego: np.ndarray, yaw_rate: float, speed: float = SPEED) -> np.
 @dataclass
 class FakeScenario:
     """One scenario row and, unless `rollout` is False, its rollout. raw / plans: [S-1, T, 3] or None
-    (constant speed); status 'failed' writes a failed row and no rollout."""
+    (constant speed); driven: [S, 3] the recorded vehicle state (speed, accel, steering), or None for
+    a rollout written before it was recorded; status 'failed' writes a failed row and no rollout."""
 
     scenario_id: str
     raw: np.ndarray | None = None
@@ -82,6 +83,7 @@ class FakeScenario:
     rollout: bool = True
     corrupt: bool = False
     expert: bool = True
+    driven: np.ndarray | None = None
     row: dict[str, Any] = field(default_factory=dict)
 
 
@@ -119,6 +121,7 @@ def write_rollout(path: Path, s: FakeScenario, index: int) -> None:
         lane_points=np.concatenate(lanes).astype(np.float32),
         lane_splits=np.cumsum([len(x) for x in lanes])[:-1].astype(np.int64),
         ego_size=np.array([5.176, 2.297]),
+        **({"driven": s.driven} if s.driven is not None else {}),
     )
     path.write_bytes(b"not a zip file" if s.corrupt else buffer.getvalue())
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from boxplan.eval.report import build_report, report_command, run_labels
-from boxplan.eval.report.analysis import check_plans, expert_plans, start_states
+from boxplan.eval.report.analysis import check_plans, expert_plans, plan_starts, start_states
 from boxplan.eval.report.data import ReportError, load_rollout, load_run, rollout_name
 from boxplan.kinematics import Limits, VehicleParams
 from tests.eval.report.fake_runs import (
@@ -360,6 +360,38 @@ def test_start_states_from_a_constant_acceleration_track():
     np.testing.assert_allclose(s[:2, 4], 0.0)
     valid[8] = False  # a gap: only the poses after it count
     assert start_states(track, valid, np.array([9]), 0.1)[0, 4] == 0.0
+
+
+def driven(speed: float, accel: float) -> np.ndarray:
+    """[S, 3] a recorded vehicle state held over the run (speed, accel, no steering)."""
+    return np.tile([speed, accel, 0.0], (RUN_STEPS, 1))
+
+
+def test_plan_checks_start_from_the_recorded_driven_state(tmp_path):
+    # The driven ego's poses say 10 m/s, no acceleration. Plans speeding up at 2 m/s^2 from there:
+    # from the recorded state (10 m/s, 2 m/s^2) no jerk at all; from an acceleration of 0, whether
+    # recorded or estimated from the poses, the first step's acceleration jumps 0 -> 2 m/s^2 in 0.1 s,
+    # a jerk of (2 - 0) / (2 * 0.1) = 10 m/s^3, over the 4.13 bound.
+    plans = accelerating_plans(EGO, 2.0)
+    runs = {
+        name: write_run(tmp_path / name, [FakeScenario(name, raw=plans, plans=plans, driven=state)], refine=False)
+        for name, state in (("speeding-up", driven(10.0, 2.0)), ("steady", driven(10.0, 0.0)), ("old", None))
+    }
+    summary = build_report(list(runs.values()), tmp_path / "report", figures=False)
+    rates = [r["pass_rates"]["raw"] for r in read(summary)[2]["runs"]]
+    assert [r["feasibility.lon_jerk"] for r in rates] == [1.0, 0.0, 0.0]
+    assert [r["feasible"] for r in rates] == [1.0, 0.0, 0.0]
+    r = load_rollout(next((runs["speeding-up"] / "rollouts").glob("*.npz")))
+    np.testing.assert_allclose(plan_starts(r), np.column_stack([EGO[:PLANS, :3], np.full(PLANS, 10.0), np.full(PLANS, 2.0)]))
+    old = load_rollout(next((runs["old"] / "rollouts").glob("*.npz")))
+    assert old.driven is None  # a rollout from before the state was recorded: estimated from the poses
+    np.testing.assert_allclose(plan_starts(old)[:, 3:], np.tile([10.0, 0.0], (PLANS, 1)), atol=1e-9)
+
+
+def test_a_driven_state_of_the_wrong_length_is_refused_by_name(tmp_path):
+    run = write_run(tmp_path / "run", [FakeScenario("s", driven=np.zeros((RUN_STEPS - 1, 3)))])
+    with pytest.raises(ReportError, match=r"field 'driven' must have shape \[S, 3\] with S = 12"):
+        load_rollout(next((run / "rollouts").glob("*.npz")))
 
 
 def test_expert_plan_is_the_logged_future_of_its_step(tmp_path):
