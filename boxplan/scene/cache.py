@@ -7,9 +7,11 @@ Layout::
                                    largest agent and map counts; plus scenario_index.npy and t0_index.npy
 
 Arrays are memory-mapped on read (no pickles anywhere: np.load(allow_pickle=False)). Every file is
-written to a temporary name and renamed. The writer first marks the folder as an unfinished cache of
-ours (a manifest with `complete: false`) and writes the full manifest last, so an interrupted run
-leaves no cache that looks complete, and a folder is only ever cleared when it is ours.
+written to a temporary name and renamed. The writer only writes into a new or empty folder or one
+that is already a cache of ours (the manifest's format marker); new shards are staged in a hidden
+folder, so a run that fails keeps the old cache whole. At the end the folder is marked as an
+unfinished cache (`complete: false`), the old shard folders are replaced by the new ones and the
+full manifest is written last, so an interrupted run leaves no cache that looks complete.
 
 Nothing in a cache is trusted: opening one checks the manifest's own checksum (an edited feature
 config or sample count is refused), every shard's place (inside the cache), and every array's
@@ -150,22 +152,33 @@ def _our_shard_folders(out: Path) -> list[Path]:
     return shards
 
 
-def claim_cache_folder(out: Path) -> None:
-    """Make `out` an unfinished cache of ours: it must be new, empty, or already a cache of ours.
-    Then, and only then, the old cache's shard folders are removed."""
+STAGING_PREFIX = ".boxplan-staging-"
+
+
+def check_cache_folder(out: Path) -> None:
+    """`out` must be new, empty, or already a cache of ours (whose shard folders hold only our files).
+    Only checks: nothing is written or removed."""
     if out.exists() and not out.is_dir():
         raise CacheError(f"{out}: exists and is not a folder")
-    out.mkdir(parents=True, exist_ok=True)
-    manifest = out / MANIFEST
-    if any(out.iterdir()) and not _is_our_manifest(manifest):
+    entries = [e for e in out.iterdir() if not e.name.startswith(STAGING_PREFIX)] if out.exists() else []
+    if entries and not _is_our_manifest(out / MANIFEST):
         raise CacheError(
             f"{out}: not empty and not a boxplan feature cache (no {MANIFEST} of format {FORMAT!r}); "
             "write the cache to a new or empty folder"
         )
-    old = _our_shard_folders(out)  # every check before anything is removed
-    write_json_atomic(manifest, {"format": FORMAT, "format_version": FORMAT_VERSION, "complete": False})
-    for shard in old:
-        shutil.rmtree(shard)
+    if out.exists():
+        _our_shard_folders(out)
+
+
+def replace_cache(out: Path, staging: Path) -> None:
+    """Put the shards written to `staging` in place of `out`'s old ones. The folder is marked as an
+    unfinished cache first, so an interruption here leaves no cache that looks complete."""
+    write_json_atomic(out / MANIFEST, {"format": FORMAT, "format_version": FORMAT_VERSION, "complete": False})
+    for old in _our_shard_folders(out):
+        shutil.rmtree(old)
+    for new in sorted(staging.iterdir()):
+        os.replace(new, out / new.name)
+    staging.rmdir()
 
 
 class CacheWriter:
@@ -184,7 +197,13 @@ class CacheWriter:
         self.skipped: list[str] = []
         self.agent_total = 0
         self.map_total = 0
-        claim_cache_folder(self.out)
+        check_cache_folder(self.out)
+        self._created = not self.out.exists()
+        self.out.mkdir(parents=True, exist_ok=True)
+        for stale in self.out.glob(f"{STAGING_PREFIX}*"):  # of a run that was killed
+            shutil.rmtree(stale)
+        # New shards go to a hidden folder first: the old cache stays whole until finish().
+        self.staging = Path(tempfile.mkdtemp(prefix=STAGING_PREFIX, dir=self.out))
 
     @property
     def num_samples(self) -> int:
@@ -215,8 +234,8 @@ class CacheWriter:
     def _flush(self) -> None:
         if not self.pending:
             return
-        shard_dir = self.out / f"shard_{len(self.shards):05d}"
-        shard_dir.mkdir(exist_ok=True)
+        shard_dir = self.staging / f"shard_{len(self.shards):05d}"
+        shard_dir.mkdir()
         stacked = stack_arrays(self.pending)
         files = {f"{name}.npy": _save_npy_atomic(shard_dir / f"{name}.npy", a) for name, a in stacked.items()}
         self.shards.append({"dir": shard_dir.name, "samples": len(self.pending), "files": files})
@@ -251,8 +270,15 @@ class CacheWriter:
         }
         manifest = json.loads(json.dumps(manifest))  # the checksum covers what a reader parses back
         manifest["checksum"] = manifest_checksum(manifest)
+        replace_cache(self.out, self.staging)
         write_json_atomic(self.out / MANIFEST, manifest)
         return summary
+
+    def abandon(self) -> None:
+        """Drop what was staged: the folder is left as it was before this writer."""
+        shutil.rmtree(self.staging, ignore_errors=True)
+        if self._created and not any(self.out.iterdir()):
+            self.out.rmdir()
 
 
 def build_cache(
@@ -267,11 +293,15 @@ def build_cache(
     from tqdm import tqdm
 
     writer = CacheWriter(out_dir, config, shard_size)
-    bar = tqdm(scenarios, desc="caching", unit="scenario", disable=not progress)
-    for scenario in bar:
-        if writer.add_scenario(scenario) == 0:
-            writer.skip(f"{scenario.scenario_id}: shorter than one {config.sample.window}-step window")
-        bar.set_postfix(samples=writer.num_samples)
+    try:
+        bar = tqdm(scenarios, desc="caching", unit="scenario", disable=not progress)
+        for scenario in bar:
+            if writer.add_scenario(scenario) == 0:
+                writer.skip(f"{scenario.scenario_id}: shorter than one {config.sample.window}-step window")
+            bar.set_postfix(samples=writer.num_samples)
+    except BaseException:
+        writer.abandon()  # a failed rebuild keeps the cache that was there
+        raise
     return writer.finish()
 
 

@@ -114,6 +114,30 @@ def test_an_interrupted_cache_is_refused_then_rebuilt(cache_dir):
     assert len(FeatureCache(cache_dir)) == 25
 
 
+def test_a_failed_rebuild_keeps_the_old_cache(cache_dir):
+    before = tree(cache_dir)
+
+    def failing():
+        yield scenarios()[0]
+        raise ValueError("a log that cannot be read")
+
+    with pytest.raises(ValueError, match="cannot be read"):
+        build_cache(failing(), cache_dir, shard_size=4, progress=False)
+    assert tree(cache_dir) == before and len(FeatureCache(cache_dir)) == 25
+    with pytest.raises(ValueError, match="cannot be read"):
+        build_cache(failing(), cache_dir.parent / "new", progress=False)
+    assert not (cache_dir.parent / "new").exists()
+
+
+def test_a_killed_first_build_leaves_a_folder_that_can_be_built_again(tmp_path):
+    out = tmp_path / "c"
+    (out / ".boxplan-staging-abc" / "shard_00000").mkdir(parents=True)  # what a kill -9 leaves
+    with pytest.raises(CacheError, match="no manifest.json"):
+        FeatureCache(out)
+    build_cache(scenarios(), out, shard_size=7, progress=False)
+    assert len(FeatureCache(out)) == 25 and not list(out.glob(".boxplan-staging-*"))
+
+
 def test_an_out_path_that_is_a_file_is_refused(tmp_path):
     out = tmp_path / "file"
     out.write_text("x")
