@@ -52,7 +52,7 @@ from typing import Any
 import numpy as np
 
 from boxplan.eval.metrics.open_loop import SAMPLE_PERIOD, open_loop_metrics
-from boxplan.eval.policies import ConstantVelocityPolicy, Policy
+from boxplan.eval.policies import ConstantVelocityPolicy, ExpertPolicy, Policy
 from boxplan.eval.runner import (
     BASELINES,
     PolicySpec,
@@ -212,6 +212,8 @@ def open_loop_policy(spec: PolicySpec, scenario: Scenario, planner_cache: dict) 
     """The policy `spec` names for open loop on `scenario` (the planner gets highway-env's vehicle there)."""
     if spec.name == "constant-velocity":
         return ConstantVelocityPolicy(window_s=CV_WINDOW_S)
+    if spec.name == "expert":  # the target itself, as logged
+        return ExpertPolicy(scenario, measured=False)
     # make_policy gives the planner highway-env's vehicle when told there is no log; the expert replays
     # the recording itself.
     highway = scenario.source.startswith(HIGHWAY_PREFIX)

@@ -11,6 +11,7 @@ from typing import Protocol
 
 import numpy as np
 
+from boxplan.eval.metrics.measured import measured_track
 from boxplan.kinematics.control import extend_reference
 from boxplan.planner import EgoState
 from boxplan.scene.frames import ego_from_world, transform_points, transform_poses, transform_vectors
@@ -52,18 +53,25 @@ class PlannerPolicy:
 
 
 class ExpertPolicy:
-    """Log replay: the logged ego future, seen from the simulated ego (nuPlan's log-future planner)."""
+    """Log replay: the logged ego future, seen from the simulated ego (nuPlan's log-future planner).
+
+    measured True (closed loop): the logged poses are measured motion, and their jitter is filtered
+    (`measured_track`) before the tracker follows them, so that the replayed expert drives what the
+    human drove, not the noise of the localisation. False: the poses exactly as logged (open loop,
+    where the expert's plan is the target itself).
+    """
 
     name = "expert"
 
-    def __init__(self, log: Scenario, horizon: int = 80):
+    def __init__(self, log: Scenario, horizon: int = 80, measured: bool = True):
         self.log = log
         self.horizon = horizon
+        self.track = measured_track(log.ego, log.ego_valid, log.dt) if measured else log.ego
 
     def plan(self, scene: Scenario, step: int, ego_state: EgoState | None = None) -> PolicyOutput:
         """The log from step + 1 on; past the log's end it goes on at the last logged speed and yaw rate."""
         x, y, yaw = scene.ego[step, :3]
-        logged = self.log.ego[step : step + 1 + self.horizon, :3]
+        logged = self.track[step : step + 1 + self.horizon, :3]
         logged = extend_reference(logged, self.horizon + 1 - len(logged))[1:]
         future = transform_poses(ego_from_world(x, y, yaw), logged)
         return PolicyOutput(future, future, "log")

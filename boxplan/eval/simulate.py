@@ -81,9 +81,10 @@ def simulate(log: Scenario, policy: Policy, config: SimConfig = SimConfig(), par
 
     Raises ScenarioError for a log not sampled at `config.dt` or too short to simulate."""
     check_sample_rate(log, config.dt)
-    start = log.index_at(log.timestamps[0] + config.start_s)
+    too_short = log.timestamps[-1] - log.timestamps[0] <= config.start_s
+    start = 0 if too_short else log.index_at(log.timestamps[0] + config.start_s)
     stop = min(log.num_steps - 1, start + int(round(config.duration_s / config.dt)))
-    if stop <= start or not log.ego_valid[start]:
+    if too_short or stop <= start or not log.ego_valid[start]:
         raise ScenarioError(f"scenario {log.scenario_id!r}: too short for closed loop from {config.start_s} s")
     wall = time.perf_counter()
     ego = _filled_ego(log)

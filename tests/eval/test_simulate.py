@@ -31,8 +31,12 @@ def test_expert_through_a_perfect_tracker_reproduces_the_log():
 
 def test_expert_on_real_logs_perfect_tracker_reproduces_the_logged_ego():
     for log in read_scenarios(shared_data("scenarionet", "nuscenes_0")):
-        r = simulate(log, ExpertPolicy(log), SimConfig(tracker="perfect"))
+        r = simulate(log, ExpertPolicy(log, measured=False), SimConfig(tracker="perfect"))
         np.testing.assert_allclose(r.ego[:, :2], log.ego[r.steps, :2], atol=1e-6)
+        # the jitter-filtered log it follows by default stays within centimetres of the logged one
+        r = simulate(log, ExpertPolicy(log), SimConfig(tracker="perfect"))
+        gap = np.hypot(*(r.ego[:, :2] - log.ego[r.steps, :2]).T)
+        assert 0.0 < gap.max() < 0.1
 
 
 def test_constant_velocity_keeps_speed_and_heading():

@@ -23,6 +23,7 @@ import numpy as np
 
 from boxplan.eval.metrics import comfort_from_signals, feasibility_from_derivatives
 from boxplan.eval.metrics.comfort import MIN_STEPS
+from boxplan.eval.metrics.measured import measured_track
 from boxplan.kinematics import Derivatives, Limits, VehicleParams, trajectory_derivatives
 
 from .data import PLAN_DT, Rollout
@@ -269,7 +270,8 @@ def expert_plans(r: Rollout) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The expert's plan at each step where its next T poses are all logged.
 
     Returns (plan_index [E], poses [E, T, 3], start [E, 5]); expert plan at step k =
-    expert_track[steps[k] + 1 : steps[k] + 1 + T].
+    expert_track[steps[k] + 1 : steps[k] + 1 + T], the track measured as nuPlan measures logged
+    motion (`measured_track`: its pose jitter filtered) so that the jitter is not scored as driving.
     """
     t = r.horizon
     if not r.has_expert or r.num_plans == 0:
@@ -280,8 +282,9 @@ def expert_plans(r: Rollout) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     ok = np.zeros(r.num_plans, dtype=bool)
     ok[fits] = r.expert_valid[window[fits]].all(axis=1) & r.expert_valid[at[fits]]
     rows = np.flatnonzero(ok)
-    poses = r.expert_track[window[rows], :3]
-    start = start_states(r.expert_track, r.expert_valid, at[rows], r.dt)
+    track = measured_track(r.expert_track, r.expert_valid, r.dt)
+    poses = track[window[rows], :3]
+    start = start_states(track, r.expert_valid, at[rows], r.dt)
     return rows, poses, start
 
 
