@@ -198,3 +198,43 @@ def test_render_after_the_log_end_is_refused(tmp_path, capsys, monkeypatch):
     out = tmp_path / "m.png"
     assert cli.main(["perception", "render", "--scenario", "s", "--t0", "30", "--out", str(out)]) == 1
     assert "after the log's end" in capsys.readouterr().err and not out.exists()
+
+
+def _one_error_line(capsys, command: str) -> str:
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"boxplan {command}: error:") and "\n" not in err and "Traceback" not in err
+    return err
+
+
+@pytest.mark.parametrize(("argv", "command", "expected"), [
+    (["train", "--data", "{tmp}/none", "--out", "{tmp}/run"], "train", "none: no manifest.json"),
+    (["train", "--data", "{tmp}/none", "--out", "{tmp}/run", "--config", "{tmp}/bad.toml"], "train",
+     "bad.toml: not valid TOML"),
+    (["ablate", "--grid", "{tmp}/bad.toml", "--data", "{tmp}/none", "--out", "{tmp}/ab"], "ablate",
+     "bad.toml: not valid TOML"),
+    (["perception", "render", "--scenario", "{tmp}/none.pkl", "--t0", "1", "--out", "{tmp}/m.png"],
+     "perception render", "none.pkl"),
+    (["data", "cache", "--source", "x", "--out", "{tmp}/c", "--config", "{tmp}/bad.toml"], "data cache",
+     "bad.toml: not valid TOML"),
+])
+def test_bad_input_to_any_command_is_one_error_line(tmp_path, capsys, argv, command, expected):
+    (tmp_path / "bad.toml").write_text("[train\n")
+    before = sorted(p.name for p in tmp_path.iterdir())
+    assert cli.main([a.format(tmp=tmp_path) for a in argv]) == 1
+    assert expected in _one_error_line(capsys, command)
+    assert sorted(p.name for p in tmp_path.iterdir()) == before  # nothing written
+
+
+def test_resume_from_a_damaged_checkpoint_is_one_error_line(tmp_path, capsys):
+    from boxplan.scene.cache import build_cache
+
+    build_cache([straight_scenario(steps=110)], tmp_path / "cache", progress=False)
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "last.pt").write_bytes(b"\x80\x04not a checkpoint")
+    config = _toml(tmp_path, "[train]\nbatch_size = 2\n[model]\nhidden = 16\ncontext = 8\nheads = 2\n")
+    argv = ["train", "--data", str(tmp_path / "cache"), "--out", str(run), "--resume", "--quiet",
+            "--config", str(config)]
+    assert cli.main(argv) == 1
+    assert "last.pt: not a checkpoint" in _one_error_line(capsys, "train")
+    assert [p.name for p in run.iterdir()] == ["last.pt"]
