@@ -142,7 +142,7 @@ def evaluate_command(args: argparse.Namespace) -> int:
     print(f"evaluate: {summary['policy']} on {args.scenarios}: {summary['ok']} ok, {summary['failed']} failed")
     for row in rows:
         if row["status"] == "failed":
-            print(f"  failed: {row['scenario_id']}: {row['error']}")
+            print(f"  failed: {row['scenario_id'] or row.get('source', '?')}: {row['error']}")
     for h in HORIZONS:
         name = f"{h:g}s"
         parts = [f"{k} {summary[f'{k}_{name}']:.3f}" for k in ("ade", "fde", "miss_rate") if summary.get(f"{k}_{name}") is not None]
