@@ -238,3 +238,19 @@ def test_resume_from_a_damaged_checkpoint_is_one_error_line(tmp_path, capsys):
     assert cli.main(argv) == 1
     assert "last.pt: not a checkpoint" in _one_error_line(capsys, "train")
     assert [p.name for p in run.iterdir()] == ["last.pt"]
+
+
+def test_perception_configs_check_their_fields():
+    from boxplan.perception.detector import DetectorConfig
+    from boxplan.perception.mosaic import MosaicConfig
+    from boxplan.perception.projection import ProjectionConfig
+    from boxplan.perception.tracker import TrackerConfig
+
+    for make, field in [(lambda: TrackerConfig(max_age=2.5), "TrackerConfig.max_age"),
+                        (lambda: TrackerConfig(match_iou="0.2"), "TrackerConfig.match_iou"),
+                        (lambda: DetectorConfig(conf_threshold=math.nan), "DetectorConfig.conf_threshold"),
+                        (lambda: DetectorConfig(input_size=(640,)), "DetectorConfig.input_size"),
+                        (lambda: ProjectionConfig(near=math.inf), "ProjectionConfig.near"),
+                        (lambda: MosaicConfig(width="640"), "MosaicConfig.width")]:
+        with pytest.raises(ValueError, match=field.replace(".", r"\.")):
+            make()

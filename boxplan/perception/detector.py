@@ -12,12 +12,14 @@ Images are OpenCV's BGR uint8; the network is fed RGB in [0, 1], NCHW, as ultral
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from boxplan.checks import bool_field, float_field, int_field
 from boxplan.perception.classes import NUM_CLASSES
 
 
@@ -35,6 +37,16 @@ class DetectorConfig:
     class_map: tuple[int, ...] = tuple(range(NUM_CLASSES))
 
     def __post_init__(self) -> None:
+        float_field(self, "conf_threshold", low=0.0, high=1.0)
+        float_field(self, "nms_iou", above=0.0, high=1.0)
+        int_field(self, "max_detections", low=1)
+        int_field(self, "pad_value", low=0)
+        bool_field(self, "swap_rb")
+        size = self.input_size
+        if not (isinstance(size, tuple) and len(size) == 2 and all(isinstance(v, numbers.Integral) and v >= 1 for v in size)):
+            raise ValueError(f"DetectorConfig.input_size must be (width, height) in pixels, got {size!r}")
+        if not all(isinstance(c, numbers.Integral) and not isinstance(c, bool) for c in self.class_map):
+            raise ValueError(f"DetectorConfig.class_map must hold integer DetClass ids, got {self.class_map!r}")
         if not 0.0 <= self.conf_threshold <= 1.0 or not 0.0 < self.nms_iou <= 1.0:
             raise ValueError(f"DetectorConfig: conf_threshold in [0, 1] and nms_iou in (0, 1] expected, got {self.conf_threshold}, {self.nms_iou}")
         if any(c < 0 or c >= NUM_CLASSES for c in self.class_map):

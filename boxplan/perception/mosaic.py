@@ -31,6 +31,7 @@ from enum import IntEnum
 import cv2
 import numpy as np
 
+from boxplan.checks import int_field
 from boxplan.perception.rig import Rig, RigArrays
 
 
@@ -85,6 +86,8 @@ class MosaicConfig:
     background: tuple[int, int, int] = (0, 0, 0)
 
     def __post_init__(self) -> None:
+        for name in ("width", "height", "rows", "cols"):
+            int_field(self, name, low=1)
         if self.width < self.cols or self.height < self.rows:
             raise ValueError(f"MosaicConfig: {self.width}x{self.height} too small for a {self.rows}x{self.cols} grid")
         seen: set[tuple[int, int]] = set()

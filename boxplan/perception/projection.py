@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from boxplan.checks import float_field
 from boxplan.perception.classes import NO_CLASS, agent_type_to_class
 from boxplan.perception.mosaic import Mosaic, default_mosaic
 
@@ -56,6 +57,11 @@ class ProjectionConfig:
     occlusion_cover: float | None = 0.9
 
     def __post_init__(self) -> None:
+        float_field(self, "near", above=0.0)
+        float_field(self, "min_size_px", low=0.0)
+        float_field(self, "occlusion_iou", above=0.0, high=1.0)
+        if self.occlusion_cover is not None:
+            float_field(self, "occlusion_cover", above=0.0, high=1.0)
         if self.near <= 0:
             raise ValueError(f"ProjectionConfig.near must be > 0, got {self.near}")
         if not 0.0 < self.occlusion_iou <= 1.0:

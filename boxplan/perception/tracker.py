@@ -30,6 +30,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from boxplan.checks import bool_field, float_field, int_field
+
 TENTATIVE, TRACKED, LOST = 0, 1, 2
 
 _F = np.eye(8)
@@ -53,6 +55,12 @@ class TrackerConfig:
     std_weight_velocity: float = 1.0 / 160.0
 
     def __post_init__(self) -> None:
+        for name in ("high_score", "low_score", "new_track_score", "match_iou", "low_match_iou", "tentative_match_iou"):
+            float_field(self, name, low=0.0, high=1.0)
+        for name in ("std_weight_position", "std_weight_velocity"):
+            float_field(self, name, above=0.0)
+        int_field(self, "max_age", low=0)
+        bool_field(self, "class_aware")
         if not 0.0 <= self.low_score <= self.high_score <= 1.0:
             raise ValueError(f"TrackerConfig: need 0 <= low_score <= high_score <= 1, got {self.low_score}, {self.high_score}")
         if self.max_age < 0:
