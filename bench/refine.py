@@ -3,9 +3,10 @@
 Pinned to one core (os.sched_setaffinity to one CPU, and torch / BLAS threads = 1) so that the
 numbers are single-core. Plans come from `boxplan.refine.samples.random_plans(harsh=True)`, a set
 where many limits are active (active rows per plan at T = 80 are counted on the reference solution and
-printed; the issue's regime is >= 30). Every solver sees the same QPs (the first-pass linearisation
-of each plan). "max err" is the largest position difference against a tight-tolerance (1e-10)
-Clarabel solve of the same QP written the issue's way (cvxpy: p, v, a with integration rows).
+printed; the regime that matters is >= 30). Every solver sees the same QPs (the first-pass
+linearisation of each plan). "max err" is the largest position difference against a tight-tolerance (1e-10)
+Clarabel solve of the same QP written independently (cvxpy: p, v, a with integration rows, the
+tracking errors along and across each knot's path frame).
 "refine()" rows time the whole call (validation, values, solve, outputs; the measured violations are
 computed when first read and are not included). The machine may be shared: compare rows of one run.
 
@@ -35,7 +36,7 @@ import torch  # noqa: E402
 
 from boxplan.refine.backends import available_backends, solve_backend  # noqa: E402
 from boxplan.refine.qp import QPRefiner, initial_state  # noqa: E402
-from boxplan.refine.reference import CvxpyRefineQP, solve_rebuilt  # noqa: E402
+from boxplan.refine.reference import CvxpyRefineQP, one_plan, solve_rebuilt  # noqa: E402
 from boxplan.refine.samples import random_plans  # noqa: E402
 
 TIGHT = dict(tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10, tol_ktratio=1e-8)
@@ -65,7 +66,7 @@ def positions_of(refiner: QPRefiner, vals, b: int, x: np.ndarray) -> np.ndarray:
 def active_rows(refiner: QPRefiner, sol, x0: np.ndarray, theta: np.ndarray, vref: np.ndarray) -> int:  # noqa: ANN001
     """Limit rows at their bound in a reference solution (each two-sided row counted once)."""
     pb = refiner.problem
-    bnd = pb.limits.bounds(vref[None])
+    bnd = pb.limits.bounds(vref[None], pb.inside)
     r_up, r_lo = pb.limit_values(sol.velocity[None], sol.accel[None], x0[None], theta[None], bnd.beta)
     at_hi = np.abs(r_up - bnd.hi) * pb.scale <= ACTIVE_TOL
     at_lo = np.abs(r_lo - bnd.lo) * pb.scale <= ACTIVE_TOL
@@ -85,7 +86,7 @@ def time_refine(refiner: QPRefiner, raw: np.ndarray, ego: np.ndarray, tight: lis
     return times, errs, outs
 
 
-def head_to_head(refiner: QPRefiner, ref_qp: CvxpyRefineQP, raw, ego, x0, theta, vref, rounds: int = 2, block: int = 10) -> tuple[float, float]:  # noqa: ANN001
+def head_to_head(refiner: QPRefiner, ref_qp: CvxpyRefineQP, raw, ego, x0, tracking, theta, vref, rounds: int = 2, block: int = 10) -> tuple[float, float]:  # noqa: ANN001
     """Median ms of refine() and of the cvxpy DPP re-solve of the same QPs, timed in turns by blocks of
     `block` plans (ours on a block, then cvxpy on the same block), each block after one untimed call.
     This machine's speed drifts by up to 2x within minutes: in turns both see the same drift. Warm:
@@ -97,7 +98,7 @@ def head_to_head(refiner: QPRefiner, ref_qp: CvxpyRefineQP, raw, ego, x0, theta,
         refiner.refine(raw[b], ego[b])
 
     def dpp_on(b: int) -> None:
-        ref_qp.solve(raw[b, :, :2], x0[b], theta[b], vref[b])
+        ref_qp.solve(x0[b], one_plan(tracking, b), theta[b], vref[b])
 
     for _ in range(rounds):
         for start in range(0, len(raw), block):
@@ -122,10 +123,10 @@ def bench_horizon(T: int, n_plans: int, n_slow: int, batch: int, seed: int, head
     default_refiner = QPRefiner(horizon=T)
     pb = refiner.problem
     x0 = initial_state(ego)
-    theta, vref = refiner.reference(raw, ego)
-    vals = pb.values(raw[..., :2], x0, theta, vref)
+    tracking, theta, vref = refiner.reference(raw, ego)
+    vals = pb.values(raw[..., :2], x0, tracking, theta, vref)
     ref_qp = CvxpyRefineQP(pb)
-    tight = [ref_qp.solve(raw[b, :, :2], x0[b], theta[b], vref[b], solver="CLARABEL", **TIGHT) for b in range(n_plans)]
+    tight = [ref_qp.solve(x0[b], one_plan(tracking, b), theta[b], vref[b], solver="CLARABEL", **TIGHT) for b in range(n_plans)]
     active = np.asarray([active_rows(refiner, tight[b], x0[b], theta[b], vref[b]) for b in range(n_plans)])
     rows: dict[str, tuple[float, float, float]] = {}
 
@@ -158,9 +159,11 @@ def bench_horizon(T: int, n_plans: int, n_slow: int, batch: int, seed: int, head
             errs.append(float(np.abs(sol.positions - tight[b].positions).max()) if sol.positions is not None else float("inf"))
         rows[name] = (*stats(times), max(errs))
 
-    reference_rows("cvxpy DPP re-solve (clarabel)", lambda b: ref_qp.solve(raw[b, :, :2], x0[b], theta[b], vref[b]), n_slow)
-    in_turns = head_to_head(refiner, ref_qp, raw, ego, x0, theta, vref) if headline else None  # the last line's
-    reference_rows("cvxpy rebuilt per call (clarabel)", lambda b: solve_rebuilt(pb, raw[b, :, :2], x0[b], theta[b], vref[b]), max(3, n_slow // 3))
+    reference_rows("cvxpy DPP re-solve (clarabel)", lambda b: ref_qp.solve(x0[b], one_plan(tracking, b), theta[b], vref[b]), n_slow)
+    in_turns = head_to_head(refiner, ref_qp, raw, ego, x0, tracking, theta, vref) if headline else None  # the last line's
+    reference_rows(
+        "cvxpy rebuilt per call (clarabel)", lambda b: solve_rebuilt(pb, x0[b], one_plan(tracking, b), theta[b], vref[b]), max(3, n_slow // 3)
+    )
     for name in available_backends():
         times, errs = [], []
         for b in range(n_slow):

@@ -1,9 +1,9 @@
 """Other solvers for the refiner's QP: a persistent piqp solver (a back end, and the restart after a
 failed solve) and the qpsolvers back ends (piqp, clarabel, proxqp, osqp, ...) for comparison.
 
-Both take the sparse form of the QP that the OSQP back end solves (`PlanValues.Ax`, `l`, `u`):
-- `PiqpSolver`: piqp's sparse interior-point solver set up ONCE per horizon with the fixed pattern;
-  each plan writes new values with piqp's own `update(c, G, h_l, h_u)`. The limit rows go in as
+Both take the sparse form of the QP that the OSQP back end solves (`PlanValues.Px`, `Ax`, `l`, `u`):
+- `PiqpSolver`: piqp's sparse interior-point solver set up ONCE per horizon with the fixed patterns;
+  each plan writes new values with piqp's own `update(P, c, G, h_l, h_u)`. The limit rows go in as
   two-sided inequalities h_l <= G x <= h_u, the slacks' s >= 0 as variable bounds (no rows).
 - `solve_backend`: qpsolvers' form min 1/2 x'Px + q'x s.t. G x <= h, A x = b, converted on every call
   (qpsolvers builds a new solver each time). Not used on the control path.
@@ -28,9 +28,10 @@ def available_backends() -> list[str]:
     return [s for s in PREFERRED if s in qpsolvers.available_solvers]
 
 
-def full_p(problem: RefineProblem) -> sp.csc_matrix:
-    """P as a full symmetric CSC matrix (the problem stores its upper triangle)."""
-    return (problem.P + sp.triu(problem.P, 1).T).tocsc()
+def full_p(problem: RefineProblem, vals: PlanValues, b: int) -> sp.csc_matrix:
+    """Plan b's P as a full symmetric CSC matrix (the problem writes its upper triangle)."""
+    upper = problem.P_csc(vals.Px[b])
+    return (upper + sp.triu(upper, 1).T).tocsc()
 
 
 def to_qpsolvers(problem: RefineProblem, vals: PlanValues, b: int) -> qpsolvers.Problem:
@@ -42,7 +43,7 @@ def to_qpsolvers(problem: RefineProblem, vals: PlanValues, b: int) -> qpsolvers.
     down = np.isfinite(lo) & ~eq
     G = sp.vstack((A[up], -A[down])).tocsc()
     h = np.concatenate((hi[up], -lo[down]))
-    return qpsolvers.Problem(full_p(problem), vals.q[b].copy(), G, h, A[eq].tocsc(), hi[eq].copy())
+    return qpsolvers.Problem(full_p(problem, vals, b), vals.q[b].copy(), G, h, A[eq].tocsc(), hi[eq].copy())
 
 
 def solve_backend(problem: RefineProblem, vals: PlanValues, b: int, solver: str, **options: float) -> np.ndarray | None:
@@ -85,14 +86,16 @@ class PiqpSolver:
         # 250), and as the restart it is the last solver before the clamp.
         self.solver.settings.max_iter = 1000
         self.solver.setup(
-            problem.P, vals.q[0], None, None, problem.G_csc(vals.Ax[0]), vals.l[0, self._rows], vals.u[0, self._rows],
+            problem.P_csc(vals.Px[0]), vals.q[0], None, None, problem.G_csc(vals.Ax[0]), vals.l[0, self._rows], vals.u[0, self._rows],
             self.x_lower, self.x_upper,
         )
         assert n == len(self.x_lower)
 
     def solve(self, vals: PlanValues, b: int) -> PiqpResult:
         pb = self.problem
-        self.solver.update(c=vals.q[b], G=pb.G_csc(vals.Ax[b]), h_l=vals.l[b, self._rows], h_u=vals.u[b, self._rows])
+        self.solver.update(
+            P=pb.P_csc(vals.Px[b]), c=vals.q[b], G=pb.G_csc(vals.Ax[b]), h_l=vals.l[b, self._rows], h_u=vals.u[b, self._rows]
+        )
         status = self.solver.solve()
         res = self.solver.result
         ok = status == piqp.PIQP_SOLVED and np.all(np.isfinite(res.x))

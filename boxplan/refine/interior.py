@@ -15,7 +15,8 @@ eliminated, is a banded SPD matrix of half-bandwidth KD = 7:
     M = P + sum_(k, f) [c (d1 g1 g1' + d2 g2 g2') + d1 d2 (g1 - g2)(g1 - g2)'] / (c + d1 + d2)
 
 for the pair's rows g1, g2 (d = lambda / z, row multiplier over row slack; c = rho + mu / s of the
-pair's slack). Written that way every term is PSD: the textbook form (sum d g g' - u u' / D)
+pair's slack). P is each plan's own (the tracking cost's frames follow its raw path), passed as its
+lower band. Written that way every term is PSD: the textbook form (sum d g g' - u u' / D)
 subtracts numbers of order d (1e12 near the end) and loses the digits that matter. Factor and
 solves cost about n KD^2 flops; Mehrotra's predictor-corrector takes 5-15 iterations.
 
@@ -31,8 +32,8 @@ Families far from their bounds are screened out of the solve and put back if the
 
 Statuses: SOLVED (1), MAX_ITER (7), NUMERICAL (10: the Newton matrix lost positive definiteness
 in rounding, or an iterate went non-finite). The caller restarts failures with another solver.
-Stopping rule: rows within tol_p (scaled units), dual residual within tol_d * max(1, |q|), mean
-complementarity within tol_gap.
+Stopping rule: rows within tol_p (scaled units), dual residual within tol_d * min(max(1, |q|),
+DUAL_SCALE_CAP), mean complementarity within tol_gap.
 """
 
 from __future__ import annotations
@@ -56,6 +57,11 @@ compliance (g' P^-1 g = 1), so such a term changes M by about 1e-10 of P: the st
 step to rounding, and the residuals are always computed exactly."""
 START_SLACK = 1e-2
 """Initial value of every limit slack (compliance-scaled units)."""
+DUAL_SCALE_CAP = 3e4
+"""The dual residual is measured against max(1, |q|) up to this: q is the cost's gradient at the warm
+start (the raw positions), whose jitter sets it; a raw plan that zig-zags metres a step makes it
+millions of times the forces at the answer, and a tolerance relative to that stopped centimetres
+from the answer."""
 FAST = {"nsz", "arcp", "contract", "reassoc"}
 """fastmath without 'nnan' / 'ninf': the solver's finiteness checks must survive."""
 
@@ -465,7 +471,7 @@ def _solve_kept(band, q, H, cols, kind, b, w, rho, x, s, gx_start, max_iter, tol
     ax, as_, az, alam, amu = np.zeros(n), np.zeros((T, F)), np.zeros((T, R)), np.zeros((T, R)), np.zeros((T, F))
     e, f, gdx = np.zeros((T, R)), np.zeros((T, F)), np.zeros((T, R))
     M, inv_diag = np.empty_like(band), np.empty(n)
-    q_scale = max(1.0, np.max(np.abs(q)))
+    q_scale = min(max(1.0, np.max(np.abs(q))), DUAL_SCALE_CAP)
     status, iters = MAX_ITER, max_iter
     for it in range(max_iter):
         worst_p, worst_d, gap = _residuals(band, q, H, cols, kind, b, w, rho, x, s, z, lam, mu, x_res, s_res, p_res, gx, count)
@@ -510,8 +516,25 @@ def rows_hold(H: np.ndarray, cols: np.ndarray, b: np.ndarray, x: np.ndarray) -> 
 
 @njit(cache=True)
 def solve_batch(band, q, H, cols, b, w, rho, x, s, max_iter, tol_p, tol_d, tol_gap, margin, active, status, iters):  # noqa: ANN001
-    """`solve_one` for each plan p of a batch with active[p], in one call: q [P, n], H [P, T, 2F, 8],
-    b [P, T, 2F], x [P, n] (starts in, solutions out), s [P, T, F] out, status and iters [P] out."""
+    """`solve_one` for each plan p of a batch with active[p], in one call: band [P, n, KD+1], q [P, n],
+    H [P, T, 2F, 8], b [P, T, 2F], x [P, n] (starts in, solutions out), s [P, T, F] out, status and
+    iters [P] out."""
     for p in range(q.shape[0]):
         if active[p]:
-            status[p], iters[p] = solve_one(band, q[p], H[p], cols, b[p], w, rho, x[p], s[p], max_iter, tol_p, tol_d, tol_gap, margin)
+            status[p], iters[p] = solve_one(band[p], q[p], H[p], cols, b[p], w, rho, x[p], s[p], max_iter, tol_p, tol_d, tol_gap, margin)
+
+
+@njit(cache=True)
+def solve_banded(band: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """x [P, n] with P_p x_p = rhs_p for SPD matrices given by their lower bands [P, n, kd+1] (NaN
+    where a matrix is not positive definite)."""
+    out = np.empty_like(rhs)
+    M, inv_diag = np.empty(band.shape[1:]), np.empty(band.shape[1])
+    for p in range(band.shape[0]):
+        M[:, :] = band[p]
+        out[p] = rhs[p]
+        if not _cholesky(M, inv_diag):
+            out[p] = np.nan
+            continue
+        _cho_solve(M, inv_diag, out[p])
+    return out

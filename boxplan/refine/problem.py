@@ -2,8 +2,8 @@
 
 Motion model: exact constant-jerk integration, written in its banded form
 ---------------------------------------------------------------------------
-The issue's model is a state (p, v, a) per knot with the jerk constant on each step of dt and the
-exact integration as equality rows:
+The plan is a state (p, v, a) per knot with the jerk constant on each step of dt and the exact
+integration as equality rows:
     v_k = v_{k-1} + dt/2 (a_{k-1} + a_k)
     p_k = p_{k-1} + dt v_{k-1} + dt^2/3 a_{k-1} + dt^2/6 a_k
 Every such trajectory (piecewise cubic, C^2, knots at the steps) is a uniform cubic B-spline and the
@@ -14,18 +14,33 @@ other way round, so it has control points c_{-1} .. c_{T+1} (2D) with
     j_k = (a_k - a_{k-1}) / dt = (c_{k+1} - 3 c_k + 3 c_{k-1} - c_{k-2}) / dt^3     (step k-1 -> k)
 and these satisfy the two integration rows identically (substitute and expand). The measured initial
 state (p_0, v_0, a_0) fixes c_{-1}, c_0, c_1 (three equations, three points); c_2 .. c_{T+1} are free
-and map one-to-one onto the jerks j_1 .. j_T. So the QP below IS the issue's QP (same feasible
-trajectories, same cost, same limits; `reference.py` writes it with p, v, a and the integration rows,
-and the two agree to solver tolerance), with the equality rows solved once, by hand: 2T variables,
-every limit row touching four consecutive control points, and no dynamics rows at all.
+and map one-to-one onto the jerks j_1 .. j_T. So this QP is the one `reference.py` writes with p, v, a
+and the integration rows (the two agree to solver tolerance), with the equality rows solved once, by
+hand: 2T variables, every limit row touching four consecutive control points, no dynamics rows at all.
 
 Decision variables: delta = c_{2..T+1} - c_bar, the control points' offsets from a warm start c_bar
 built from the raw plan (c_bar_j = raw_j, extrapolated at the end), interleaved (x, y) per point;
 then one L1 slack per limit family and knot.
 
+Cost: the raw plan tracked along and across its own path
+---------------------------------------------------------
+Per knot k, in the frame (t_k, n_k) of the raw path's tangent at the point matched to the iterate
+(`path.py`), with the target g_k there (the raw knot's progress, on the tangent line):
+    w_pos(k) [along (t_k . (p_k - g_k))^2 + (n_k . (p_k - g_k))^2]       w_pos ramps up toward the end
+  + w_head [along (t_k . v_k - vraw_k)^2 + (n_k . v_k)^2]                 velocity along the path at the
+                                                                          raw plan's speed
+  + w_acc |a_k|^2 + w_jerk |j_k|^2 + slack costs,
+with along = weights.along << 1: a raw plan that cannot be met in time (too fast or too slow for the
+car's state) costs little for being late or early on its path and much for leaving it, so the QP slows
+down or speeds up along the path; with one isotropic weight it bought the missing deceleration with an
+S-swerve (the squared error along the path falls faster than the squared error across it grows).
+Each knot's weight matrix is along t t' + n n' = along I + (1 - along) n n': P is a fixed isotropic
+part plus per-knot rank-one blocks over three control points, so it is banded (half-bandwidth 7 in the
+interleaved order, as the limit rows) and built per plan in one pass (`_cost`).
+
 Limits (per knot k = 1..T, linearised around a reference heading theta_k, unit tangent t_k and normal
-n_k, and a reference speed vref_k: the raw plan's on the first pass, the previous solution's on a
-second, SQP, pass):
+n_k, and a reference speed vref_k: the raw path's tangent and the predicted speed there on the first
+pass, the previous solution's own on later, SQP, passes):
     speed       t_k . v_k                                   in [0, v_max]
     accel_lon   t_k . a_k                                   in [a_min, a_max]
     jerk_lon    (t_k . a_k - t_{k-1} . a_{k-1}) / dt        in [-j_max, j_max]
@@ -37,16 +52,23 @@ The curvature row is the tangent of kappa_max v^2 at vh: since v^2 >= vh (2 v - 
 implies a_lat <= kappa_max v^2 at whatever speed the solution drives (a bound at the reference speed
 alone let the QP slow down and turn tighter). Its tangent point is capped at the speed v_cross =
 yaw_rate_max / kappa_max above which the yaw-rate line is the tighter one, so that it only binds at low
-speed. Where the reference speed is below `speed_floor` (a stop) both lateral bounds are constants, their
-values at that speed: lines through v = 0 meet speed >= 0 in a degenerate vertex. The lateral rows are pairs n.a - beta t.v <= alpha and n.a + beta t.v >= -alpha
-that share one slack; the others are two-sided rows.
+speed. Where the reference speed is below `speed_floor` (a stop) both lateral bounds are constants,
+their values at that speed: lines through v = 0 meet speed >= 0 in a degenerate vertex. The lateral
+rows are pairs n.a - beta t.v <= alpha and n.a + beta t.v >= -alpha that share one slack; the others
+are two-sided rows.
+
+Margin: every bound is pulled inside its limit by `margin` (a fraction), so that a plan that rides a
+bound passes strict comparisons after rounding, but the margin grows in as (t / margin_ramp)^2 from
+t0: a car at exactly the speed limit (or braking at exactly the limit) can reach the inner bound with
+a small jerk, where a margin from the first knot on asked for more jerk than the limit allows.
 
 On a re-linearisation (`values(..., coupling=...)`) the heading is the previous solution's velocity
 direction u, and it turns with the velocity: a . u(v) = u . a + omega n . v and a . n(v) = n . a -
 (u . a_ref / |v_ref|) n . v to first order (omega = n . a_ref / |v_ref|, n . v_ref = 0). These terms
 enter the accel_lon, jerk_lon (both knots) and lateral rows, inside their fixed pattern; without them a
 solution that wants more than a_max puts the rest of its acceleration sideways and turns its velocity,
-and the next linearisation chases it.
+and the next linearisation chases it. The first pass has none: its headings are the raw path's, along
+which the stiff cross-track cost keeps the velocity.
 
 Longitudinal jerk differentiates the projected signal (t_k . a_k - t_{k-1} . a_{k-1}), as
 boxplan.kinematics measures it (a circle at constant speed has none); lateral jerk is the jerk vector's
@@ -58,19 +80,14 @@ weights.slack * s + weights.slack_quadratic / 2 * s^2. The L1 part is an exact p
 whenever the hard limits can be met and the weight exceeds their multipliers; the small quadratic part
 only matters when a slack is active, and keeps the slack columns of the KKT matrix non-singular.
 
-Row scaling: each limit row is divided by sqrt(g' P^-1 g), its compliance under the cost (straight
-headings; exact for single-heading rows because the cost is isotropic), so that the multipliers of all
+Row scaling: each limit row is divided by sqrt(g' P^-1 g), its compliance under the cost of a straight
+path along x (longitudinal rows act along it, lateral rows across), so that the multipliers of all
 families are of one size and one slack weight serves them all. Slacks are measured in these units.
 
 Solver scaling: the QP handed to the solvers is the cost times `cost_scale` (the same minimiser).
 OSQP applies one absolute tolerance to its primal and dual residuals; the factor sets the dual one
 against the primal one (compliance-scaled rows), and 1e-3 measured fewest iterations for positions
 within a few millimetres.
-
-Cost (the issue's): sum_k w_pos(k) |p_k - raw_k|^2 (w_pos ramps up toward the end) + w_acc |a_k|^2
-+ w_jerk |j_k|^2 + w_head |v_k - vref_k t_k|^2 (heading consistency: the velocity along the raw plan's
-heading at its speed, which penalises velocity across the heading and keeps P the same for every plan)
-+ slack costs. P depends only on (T, dt, weights): it is built, and inverted, once.
 """
 
 from __future__ import annotations
@@ -83,6 +100,8 @@ import scipy.sparse as sp
 from numba import njit
 
 from boxplan.kinematics.params import Limits, VehicleParams
+from boxplan.refine import interior
+from boxplan.refine.path import Tracking
 
 FAMILIES: tuple[str, ...] = ("speed", "accel_lon", "jerk_lon", "accel_lat", "curvature", "jerk_lat")
 """Limit families, in the order of their rows and slacks."""
@@ -96,15 +115,23 @@ class RefineWeights:
     """Cost weights of the refiner's QP (SI units; each multiplies a squared residual)."""
 
     position: float = 1.0
-    """Per m^2 of distance to the raw plan at the first knot."""
+    """Per m^2 of distance from the raw path (across it) at the first knot."""
     position_end: float = 4.0
     """Position weight at the last knot, as a multiple of `position` (linear ramp in between)."""
+    along: float = 0.02
+    """Weight of the errors along the raw path (progress, speed) as a fraction of those across it:
+    small, so that a raw plan the car cannot meet in time is followed later (or earlier) on its path
+    rather than beside it."""
+    along_huber: float = 2.0
+    """m. Beyond this lead or lag the progress error weighs as its distance, not its square (Huber; as
+    a square reweighted by along_huber / |lead| at each pass's linearisation): a raw plan far out of
+    reach pulls with a bounded force, which a shorter line inside a curve cannot buy much of."""
     accel: float = 0.02
     """Per (m/s^2)^2 of acceleration."""
     jerk: float = 0.01
     """Per (m/s^3)^2 of jerk."""
     heading: float = 1.0
-    """Per (m/s)^2 of velocity away from the raw plan's heading at its speed."""
+    """Per (m/s)^2 of velocity across the raw path (along it: times `along`, from the raw plan's speed)."""
     slack: float = 1e4
     """Per unit of limit violation, in compliance-scaled row units (L1: exact above the multipliers).
     1e3 lost to the position cost on hard braking (a plan braking at 6 m/s^2 came back at -6.3 m/s^2
@@ -114,12 +141,16 @@ class RefineWeights:
     """Per unit^2 of violation (scaled units): keeps the slack columns well conditioned."""
 
     def __post_init__(self) -> None:
-        for name in ("position", "position_end", "accel", "jerk", "heading", "slack", "slack_quadratic"):
+        for name in ("position", "position_end", "along", "along_huber", "accel", "jerk", "heading", "slack", "slack_quadratic"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"RefineWeights.{name} must be finite and >= 0, got {value!r}")
         if self.position <= 0.0:
             raise ValueError(f"RefineWeights.position must be > 0 (the plan must be tracked), got {self.position}")
+        if not self.along_huber > 0.0:
+            raise ValueError(f"RefineWeights.along_huber must be > 0 m, got {self.along_huber}")
+        if not 0.0 < self.along <= 1.0:
+            raise ValueError(f"RefineWeights.along must be in (0, 1] (a fraction of the cross-track weights), got {self.along}")
         if self.slack_quadratic <= 0.0:
             raise ValueError(f"RefineWeights.slack_quadratic must be > 0, got {self.slack_quadratic}")
 
@@ -148,10 +179,15 @@ class LimitValues:
     speed_floor: float = 0.5
     """m/s. The lateral bounds use at least this speed; where the reference speed is below it (a stop)
     they are constants, their values at this speed."""
+    margin: float = 0.0
+    """Fraction every bound is pulled inside its limit, once grown in (`inside`)."""
+    margin_ramp: float = 1.0
+    """s. The margin grows in as (t / margin_ramp)^2 from t0 (module docstring)."""
 
     @classmethod
-    def from_params(cls, params: VehicleParams, limits: Limits) -> LimitValues:
+    def from_params(cls, params: VehicleParams, limits: Limits, margin: float = 0.0) -> LimitValues:
         return cls(
+            margin=margin,
             v_max=limits.max_speed,
             a_min=limits.min_lon_accel,
             a_max=limits.max_lon_accel,
@@ -167,7 +203,12 @@ class LimitValues:
         """Speed below which the curvature bound kappa_max v^2 is tighter than the yaw-rate bound."""
         return self.yaw_rate_max / self.kappa_max
 
-    def bounds(self, vref: np.ndarray) -> Bounds:
+    def inside(self, horizon: int, dt: float) -> np.ndarray:
+        """[T] the factor each knot's bounds are multiplied by: 1 - margin min(1, (k dt / margin_ramp)^2)."""
+        t = np.arange(1, horizon + 1) * dt
+        return 1.0 - self.margin * np.minimum(1.0, (t / self.margin_ramp) ** 2)
+
+    def bounds(self, vref: np.ndarray, inside: np.ndarray | None = None) -> Bounds:
         """Bounds per family and knot at the reference speeds.  vref [B, T] -> Bounds of [B, F, T].
 
         speed [0, v_max]; accel_lon [a_min, a_max]; jerk_lon +-j_lon; accel_lat the tighter of a_lat and
@@ -176,13 +217,17 @@ class LimitValues:
         speed_floor. Where the raw plan stops (vref < speed_floor) both lateral bounds are constants,
         their values at the floor speed: lines through v = 0 would make a cone whose tip, with speed >= 0,
         is a degenerate vertex (three rows through one point), on which ADMM took thousands of
-        iterations (measured). Compiled (`_bounds`).
+        iterations (measured). Every bound of knot k is then multiplied by inside [T] (the margin;
+        default: `inside(T, 0.1)`). Compiled (`_bounds`).
         """
         B, T = vref.shape
+        if inside is None:
+            inside = self.inside(T, 0.1)
         lo, hi, beta = (np.zeros((B, len(FAMILIES), T)) for _ in range(3))
         _bounds(
             np.ascontiguousarray(vref, dtype=np.float64), self.v_max, self.a_min, self.a_max, self.j_lon, self.a_lat,
-            self.kappa_max, self.yaw_rate_max, self.kappa_rate_max, self.speed_floor, self.v_cross, lo, hi, beta,
+            self.kappa_max, self.yaw_rate_max, self.kappa_rate_max, self.speed_floor, self.v_cross,
+            np.ascontiguousarray(inside, dtype=np.float64), lo, hi, beta,
         )
         return Bounds(lo=lo, hi=hi, beta=beta)
 
@@ -259,12 +304,15 @@ def _base_points(raw_xy, x0, dt, out) -> None:  # noqa: ANN001
 class PlanValues:
     """One batch of QP data in the fixed pattern: row b of every array is plan b's QP.
 
-    The sparse solvers' form (Ax, l, u) is built on first use: the interior-point path reads only
-    the one-sided forms (H, b) and q.
+    The sparse solvers' form (Px, Ax, l, u) is built on first use: the interior-point path reads only
+    the cost's band, the one-sided forms (H, b) and q.
     """
 
     q: np.ndarray
     """[B, n]"""
+    band: np.ndarray
+    """[B, 2T, KD+1] the lower band of each plan's cost Hessian P over the offsets (unscaled:
+    band[i, d] = P[i, i - d])"""
     points: np.ndarray
     """[B, T+3, 2] the warm-start control points c_bar (fixed ones included); x = 0 is this plan."""
     Hk: np.ndarray
@@ -294,6 +342,11 @@ class PlanValues:
         if self._sparse is None:
             self._sparse = self.problem.sparse_form(self.H, self.b, self.soft)
         return self._sparse
+
+    @property
+    def Px(self) -> np.ndarray:
+        """[B, nnz(P)] CSC data of the upper triangle of cost_scale * P (slacks included)."""
+        return self.problem.p_data(self.band)
 
     @property
     def Ax(self) -> np.ndarray:
@@ -333,21 +386,6 @@ class _Rows:
 
 
 @njit(cache=True)
-def _stack_targets(points, raw_xy, theta, vref, out) -> None:  # noqa: ANN001
-    """out [B, 3T+3, 2] <- the warm-start points [B, T+3, 2], the raw positions [B, T, 2] and the target
-    velocities vref (cos, sin)(theta[1:]) [B, T]: what `tracking_gradient`'s rows read."""
-    B, T = vref.shape
-    n = points.shape[1]
-    for p in range(B):
-        for i in range(n):
-            out[p, i, 0], out[p, i, 1] = points[p, i, 0], points[p, i, 1]
-        for k in range(T):
-            out[p, n + k, 0], out[p, n + k, 1] = raw_xy[p, k, 0], raw_xy[p, k, 1]
-            out[p, n + T + k, 0] = vref[p, k] * np.cos(theta[p, k + 1])
-            out[p, n + T + k, 1] = vref[p, k] * np.sin(theta[p, k + 1])
-
-
-@njit(cache=True)
 def _sparse_rows(indptr, indices, data, X, out) -> None:  # noqa: ANN001
     """out[p, i] = sum_e data[e] X[p, indices[e]] over row i's entries (`_Rows.apply`)."""
     for p in range(X.shape[0]):
@@ -360,10 +398,72 @@ def _sparse_rows(indptr, indices, data, X, out) -> None:  # noqa: ANN001
             out[p, i, 0], out[p, i, 1] = ax, ay
 
 
-class RefineProblem:
-    """The refiner's QP for one horizon: pattern, P and its inverse built once; values per plan (batched).
+@njit(cache=True)
+def _cost(points, target, heading, speed, lead, w_pos, along, huber, w_acc, w_jerk, w_head, dt, common, band, q) -> None:  # noqa: ANN001
+    """band [B, 2T, KD+1], q [B, 2T] <- each plan's cost Hessian band and gradient at its warm-start
+    points [B, T+3, 2] (module docstring: the tracking cost in the frames heading [B, T] toward the
+    targets [B, T, 2] and speeds [B, T], the along-track position weight reweighted by the lead
+    [B, T]); common [2T, KD+1] is the acceleration and jerk part of the band.
 
-    horizon: T knots after t0; dt: seconds per step.
+    Knot k (1..T) reads c_{k-1}, c_k, c_{k+1} (array indices k .. k+2) for position, velocity and
+    acceleration, and c_{k-2} too for jerk; array index i >= 3 is free point i - 3.
+    """
+    B, T, _ = target.shape
+    sp_ = (1.0 / 6.0, 4.0 / 6.0, 1.0 / 6.0)
+    sv = (-0.5 / dt, 0.0, 0.5 / dt)
+    sa = (1.0 / dt**2, -2.0 / dt**2, 1.0 / dt**2)
+    sj = (-1.0 / dt**3, 3.0 / dt**3, -3.0 / dt**3, 1.0 / dt**3)
+    for p in range(B):
+        band[p] = common
+        q[p] = 0.0
+        for i in range(T):
+            c, s = np.cos(heading[p, i]), np.sin(heading[p, i])
+            along_p = along * min(1.0, huber / max(abs(lead[p, i]), 1e-12))  # Huber, as a reweighted square
+            # the knot's 2x2 weights a t t' + n n' (t = (c, s), n = (-s, c)) for position and velocity
+            pxx, pxy, pyy = along_p * c * c + s * s, (along_p - 1.0) * c * s, along_p * s * s + c * c
+            vxx, vxy, vyy = along * c * c + s * s, (along - 1.0) * c * s, along * s * s + c * c
+            p0 = p1 = v0 = v1 = a0 = a1 = j0 = j1 = 0.0
+            for a in range(3):
+                x, y = points[p, i + 1 + a, 0], points[p, i + 1 + a, 1]
+                p0, p1 = p0 + sp_[a] * x, p1 + sp_[a] * y
+                v0, v1 = v0 + sv[a] * x, v1 + sv[a] * y
+                a0, a1 = a0 + sa[a] * x, a1 + sa[a] * y
+            for a in range(4):
+                j0, j1 = j0 + sj[a] * points[p, i + a, 0], j1 + sj[a] * points[p, i + a, 1]
+            rp0, rp1 = p0 - target[p, i, 0], p1 - target[p, i, 1]
+            rv0, rv1 = v0 - speed[p, i] * c, v1 - speed[p, i] * s
+            wp0, wp1 = w_pos[i] * (pxx * rp0 + pxy * rp1), w_pos[i] * (pxy * rp0 + pyy * rp1)
+            wv0, wv1 = w_head * (vxx * rv0 + vxy * rv1), w_head * (vxy * rv0 + vyy * rv1)
+            for a in range(3):
+                v = i + 1 + a - 3
+                if v < 0:
+                    continue
+                q[p, 2 * v] += 2.0 * (sp_[a] * wp0 + sv[a] * wv0 + w_acc * sa[a] * a0)
+                q[p, 2 * v + 1] += 2.0 * (sp_[a] * wp1 + sv[a] * wv1 + w_acc * sa[a] * a1)
+                for b in range(a + 1):  # the knot's blocks over points (v, u), lower triangle
+                    u = i + 1 + b - 3
+                    if u < 0:
+                        continue
+                    wp, wv = 2.0 * w_pos[i] * sp_[a] * sp_[b], 2.0 * w_head * sv[a] * sv[b]
+                    # band[i, d] = P[i, i - d]: (x_v, x_u), (y_v, y_u), (y_v, x_u), and (x_v, y_u) below the diagonal
+                    band[p, 2 * v, 2 * (v - u)] += wp * pxx + wv * vxx
+                    band[p, 2 * v + 1, 2 * (v - u)] += wp * pyy + wv * vyy
+                    band[p, 2 * v + 1, 2 * (v - u) + 1] += wp * pxy + wv * vxy
+                    if v != u:
+                        band[p, 2 * v, 2 * (v - u) - 1] += wp * pxy + wv * vxy
+            for a in range(4):
+                v = i + a - 3
+                if v >= 0:
+                    q[p, 2 * v] += 2.0 * w_jerk * sj[a] * j0
+                    q[p, 2 * v + 1] += 2.0 * w_jerk * sj[a] * j1
+
+
+class RefineProblem:
+    """The refiner's QP for one horizon: pattern and the cost's fixed part built once; values per plan
+    (batched).
+
+    horizon: T knots after t0; dt: seconds per step; margin: the fraction every bound is pulled inside
+    its limit (grown in from t0: `LimitValues.inside`).
     """
 
     def __init__(
@@ -374,6 +474,7 @@ class RefineProblem:
         limits: Limits = Limits(),
         weights: RefineWeights = RefineWeights(),
         cost_scale: float = 1e-3,
+        margin: float = 0.0,
     ) -> None:
         if horizon < 3:
             raise ValueError(f"horizon must be >= 3 steps, got {horizon}")
@@ -381,9 +482,12 @@ class RefineProblem:
             raise ValueError(f"dt must be > 0 seconds, got {dt}")
         if not (math.isfinite(cost_scale) and cost_scale > 0):
             raise ValueError(f"cost_scale must be finite and > 0, got {cost_scale}")
+        if not 0.0 <= margin < 0.5:
+            raise ValueError(f"margin must be in [0, 0.5), got {margin}")
         self.horizon, self.dt, self.weights = int(horizon), float(dt), weights
         self.cost_scale = float(cost_scale)
-        self.limits = LimitValues.from_params(params, limits)
+        self.limits = LimitValues.from_params(params, limits, margin)
+        self.inside = self.limits.inside(self.horizon, self.dt)
         self.stencils = Stencils.of(self.dt)
         T = self.horizon
         F = len(FAMILIES)
@@ -406,48 +510,69 @@ class RefineProblem:
         return knot_matrix(stencil, knots, self.n_points)
 
     def _build_cost(self) -> None:
+        """The acceleration and jerk part of P (`_cost` adds each plan's tracking blocks) and the knot signals."""
         T, w, st = self.horizon, self.weights, self.stencils
         k1 = np.arange(1, T + 1)
-        ramp = 1.0 + (w.position_end - 1.0) * np.arange(T) / (T - 1)
+        self.w_pos = w.position * (1.0 + (w.position_end - 1.0) * np.arange(T) / (T - 1))
         self.G_pos = self._knots(st.pos, k1)
         self.G_vel = self._knots(st.vel, k1)
         self.G_acc = self._knots(st.acc, k1)
         self.G_jerk = self._knots(st.jerk, k1)
-        w_pos = w.position * ramp
-        full = 2.0 * (
-            self.G_pos.T @ (w_pos[:, None] * self.G_pos)
-            + w.accel * self.G_acc.T @ self.G_acc
-            + w.jerk * self.G_jerk.T @ self.G_jerk
-            + w.heading * self.G_vel.T @ self.G_vel
-        )
+        full = 2.0 * (w.accel * self.G_acc.T @ self.G_acc + w.jerk * self.G_jerk.T @ self.G_jerk)
         free = slice(3, self.n_points)
-        self.P_scalar = full[free, free]  # [T, T], the same for x and y
-        # q_x = full[free] @ c_bar - q_raw @ raw - q_vel @ target velocity, as one product over the three
-        # stacked (`tracking_gradient`); likewise the knot signals (four small matmuls cost 4x the calls).
-        q_raw = 2.0 * (w_pos[:, None] * self.G_pos[:, free]).T  # [T, T]
-        q_vel = 2.0 * w.heading * self.G_vel[:, free].T  # [T, T]
-        # Both are banded (about 5 % non-zero): applied as sparse rows they stream 20x fewer bytes
-        # than as dense matrices, which evicted the solver's data from the caches on every call.
-        self._q_all = _Rows.of(np.concatenate((full[free, :], -q_raw, -q_vel), axis=1))  # [T, 3T+3]
+        self.common_band = interior.band_of(np.kron(full[free, free], np.eye(2)))
+        # Banded (about 5 % non-zero): applied as sparse rows they stream 20x fewer bytes than dense.
         self._G_all = _Rows.of(np.concatenate((self.G_pos, self.G_vel, self.G_acc, self.G_jerk)))  # [4T, T+3]
-        self.Q_scalar = np.linalg.inv(self.P_scalar)
-        self.Q_scalar = 0.5 * (self.Q_scalar + self.Q_scalar.T)
-        # Interleaved (x, y) per point: P_x = kron(P_scalar, I2); P^-1 is applied per axis (Q_scalar).
-        self.P_x = np.kron(self.P_scalar, np.eye(2))
+
+    def cost(self, points: np.ndarray, tracking: Tracking) -> tuple[np.ndarray, np.ndarray]:
+        """Per plan: the cost's Hessian band [B, 2T, KD+1] and its gradient at the warm-start points
+        [B, T+3, 2] (delta = 0) [B, 2T], unscaled, for the tracking targets and frames."""
+        B = points.shape[0]
+        band, q = np.empty((B, self.n_x, interior.KD + 1)), np.empty((B, self.n_x))
+        w = self.weights
+        _cost(
+            np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(tracking.target, dtype=np.float64),
+            np.ascontiguousarray(tracking.heading, dtype=np.float64), np.ascontiguousarray(tracking.speed, dtype=np.float64),
+            np.ascontiguousarray(tracking.lead, dtype=np.float64), self.w_pos, w.along, w.along_huber, w.accel, w.jerk,
+            w.heading, self.dt, self.common_band, band, q,
+        )
+        return band, q
+
+    def straight_tracking(self, batch: int = 1) -> Tracking:
+        """Targets of a straight path along x (all at the origin, speed 0): frames at heading 0."""
+        T = self.horizon
+        return Tracking(np.zeros((batch, T, 2)), np.zeros((batch, T)), np.zeros((batch, T)), np.zeros((batch, T)))
+
+    def dense_p(self, band: np.ndarray) -> np.ndarray:
+        """One plan's band [2T, KD+1] -> P [2T, 2T] (symmetric)."""
+        n = band.shape[0]
+        P = np.zeros((n, n))
+        for d in range(band.shape[1]):
+            idx = np.arange(d, n)
+            P[idx, idx - d] = band[d:, d]
+            P[idx - d, idx] = band[d:, d]
+        return P
 
     def _build_scaling(self) -> None:
-        """Row scales 1 / sqrt(g' P^-1 g) per family and knot (straight headings, beta = 0)."""
+        """Row scales 1 / sqrt(g' P^-1 g) per family and knot: the cost of a straight path along x,
+        longitudinal rows along x, lateral rows along y (beta = 0)."""
         T, st = self.horizon, self.stencils
+        band, _ = self.cost(np.zeros((1, self.n_points, 2)), self.straight_tracking())
+        Q = np.linalg.inv(self.dense_p(band[0]))
         stencil_of = [st.vel, st.acc, st.jerk, st.acc, st.acc, st.jerk]
+        axis_of = [0, 0, 0, 1, 1, 1]
         self.scale = np.zeros((len(FAMILIES), T))
-        for f, s in enumerate(stencil_of):
+        for f, (s, d) in enumerate(zip(stencil_of, axis_of)):
             g = self._knots(s, np.arange(1, T + 1))[:, 3:]  # free points only
-            compliance = np.einsum("ij,jk,ik->i", g, self.Q_scalar, g)
+            Qd = Q[d::2, d::2]
+            compliance = np.einsum("ij,jk,ik->i", g, Qd, g)
             self.scale[f] = 1.0 / np.sqrt(compliance)
 
     # ----------------------------------------------------------------- pattern (once)
     def _build_pattern(self) -> None:
-        """A's CSC pattern and the index map from the per-plan coefficient arrays into its data."""
+        """A's CSC pattern and the index map from the per-plan coefficient arrays into its data; P's
+        pattern (every entry the cost can fill: same axis within 3 points, across axes within 2) and
+        the index map from the band into its data."""
         T, F, st = self.horizon, len(FAMILIES), self.stencils
         support = [
             st.vel != 0,
@@ -500,14 +625,7 @@ class RefineProblem:
         g_ptr = np.zeros(self.n + 1, dtype=np.int64)
         np.add.at(g_ptr, cols[keep] + 1, 1)
         self.G_indptr = np.cumsum(g_ptr).astype(np.int32)
-        # P: upper triangle of cost_scale * blockdiag(P_x, slack_quadratic I), CSC.
-        Pfull = self.cost_scale * sp.block_diag(
-            (sp.csc_matrix(self.P_x), self.weights.slack_quadratic * sp.identity(self.n_slack)), format="csc"
-        )
-        Pu = sp.triu(Pfull, format="csc")
-        Pu.eliminate_zeros()
-        Pu.sort_indices()
-        self.P = Pu
+        self._build_p_pattern()
         # One-sided forms for the warm start: 8 variable columns per row (fixed points -> weight 0).
         pts = self.point_index - 1  # c index per (knot, j): k-2+j
         var = np.where(pts >= 2, pts - 2, 0)
@@ -517,7 +635,40 @@ class RefineProblem:
         cols8 = (2 * var[:, :, None] + np.arange(2)[None, None, :]).reshape(T, 8)
         self.form_cols = np.tile(cols8, (2 * F, 1))  # [2FT, 8]
 
+    def _build_p_pattern(self) -> None:
+        """P's upper triangle in CSC: offsets (same axis within 3 points, across within 2), then the
+        slacks' diagonal; `_p_from_band` maps the offsets' entries to (column, column - row) of the band."""
+        p_rows, p_cols = [], []
+        for c in range(self.n_x):
+            for r in range(max(0, c - interior.KD), c + 1):
+                same = (r % 2) == (c % 2)
+                if (same and c // 2 - r // 2 <= 3) or (not same and c // 2 - r // 2 <= 2):
+                    p_rows.append(r)
+                    p_cols.append(c)
+        p_rows, p_cols = np.asarray(p_rows), np.asarray(p_cols)
+        self._p_from_band = p_cols * (interior.KD + 1) + (p_cols - p_rows)
+        slack = np.arange(self.n_x, self.n)
+        self.P_indices = np.concatenate((p_rows, slack)).astype(np.int32)
+        counts = np.bincount(np.concatenate((p_cols, slack)), minlength=self.n)
+        self.P_indptr = np.concatenate(([0], np.cumsum(counts))).astype(np.int32)
+
     # ----------------------------------------------------------------- values (per call)
+    def p_data(self, band: np.ndarray) -> np.ndarray:
+        """Bands [B, 2T, KD+1] -> [B, nnz(P)] the CSC data of cost_scale * P's upper triangle (slacks too)."""
+        B = band.shape[0]
+        out = np.empty((B, len(self.P_indices)))
+        n_off = len(self._p_from_band)
+        out[:, :n_off] = band.reshape(B, -1)[:, self._p_from_band] * self.cost_scale
+        out[:, n_off:] = self.cost_scale * self.weights.slack_quadratic
+        return out
+
+    def P_csc(self, Px: np.ndarray) -> sp.csc_matrix:
+        """cost_scale * P's upper triangle with the fixed pattern and data `Px` [nnz(P)] (explicit zeros kept)."""
+        Px = np.asarray(Px, dtype=np.float64)
+        if Px.shape != (len(self.P_indices),):
+            raise ValueError(f"Px must have shape ({len(self.P_indices)},) for this pattern, got {Px.shape}")
+        return sp.csc_matrix((Px.copy(), self.P_indices.copy(), self.P_indptr.copy()), shape=(self.n, self.n))
+
     def A_csc(self, Ax: np.ndarray) -> sp.csc_matrix:
         """A with the fixed pattern and data `Ax` [nnz] (explicit zeros kept)."""
         Ax = np.asarray(Ax, dtype=np.float64)
@@ -534,24 +685,11 @@ class RefineProblem:
         data = np.asarray(Ax, dtype=np.float64)[self._g_from_a]
         return sp.csc_matrix((data, self.G_indices.copy(), self.G_indptr.copy()), shape=(2 * self.n_slack, self.n))
 
-    def unconstrained(self, q: np.ndarray) -> np.ndarray:
-        """The minimiser of the tracking cost alone, delta [B, 2T], for q [B, n] (P^-1 is cached)."""
-        return self._solve_cost(q[:, : self.n_x], -1.0 / self.cost_scale)
-
-    def _solve_cost(self, grad: np.ndarray, factor: float) -> np.ndarray:
-        """factor P^-1 grad for interleaved gradients grad [B, 2T] (P = kron(P_scalar, I2)) -> [B, 2T]."""
-        B = grad.shape[0]
-        return (np.matmul(self.Q_scalar, grad.reshape(B, self.horizon, 2)) * factor).reshape(B, self.n_x)
-
-    def unconstrained_points(
-        self, raw_xy: np.ndarray, x0: np.ndarray, theta: np.ndarray, vref: np.ndarray, base: np.ndarray | None = None
-    ) -> np.ndarray:
-        """Control points [B, T+3, 2] of the tracking cost's minimiser (no limits): a smoothed raw plan.
-        base: `base_points(raw_xy, x0)` when the caller has them."""
-        points = (self.base_points(raw_xy, x0) if base is None else base).copy()
-        delta = self._solve_cost(self.tracking_gradient(raw_xy, points, theta, vref), -1.0)
-        points[:, 3:] += delta.reshape(len(points), self.horizon, 2)
-        return points
+    def unconstrained(self, q: np.ndarray, band: np.ndarray) -> np.ndarray:
+        """The minimiser of the tracking cost alone, delta [B, 2T], for q [B, n] and the cost's bands
+        [B, 2T, KD+1] (one banded Cholesky solve each)."""
+        rhs = np.ascontiguousarray(q[:, : self.n_x], dtype=np.float64) * (-1.0 / self.cost_scale)
+        return interior.solve_banded(np.ascontiguousarray(band), rhs)
 
     def base_points(self, raw_xy: np.ndarray, x0: np.ndarray) -> np.ndarray:
         """Warm-start control points [B, T+3, 2]: fixed c_{-1..1} from x0, c_j = raw_j, c_{T+1} extrapolated."""
@@ -587,6 +725,7 @@ class RefineProblem:
         self,
         raw_xy: np.ndarray,
         x0: np.ndarray,
+        tracking: Tracking,
         theta: np.ndarray,
         vref: np.ndarray,
         soft: bool = True,
@@ -595,16 +734,17 @@ class RefineProblem:
     ) -> PlanValues:
         """QP data for a batch of plans.
 
-        raw_xy: [B, T, 2] raw positions (tracking targets); x0: [B, 6] (p0, v0, a0) at t0;
-        theta: [B, T+1] reference headings at knots 0..T (knot 0: the ego's yaw);
-        vref: [B, T] reference speeds (m/s) at knots 1..T. soft=False pins every slack at 0.
+        raw_xy: [B, T, 2] raw positions (the warm start); x0: [B, 6] (p0, v0, a0) at t0;
+        tracking: the cost's targets and frames (`path.Tracking`, [B, T] each);
+        theta: [B, T+1] the limits' reference headings at knots 0..T (knot 0: the ego's yaw);
+        vref: [B, T] their reference speeds (m/s) at knots 1..T. soft=False pins every slack at 0.
         coupling: [B, 2, T+1] or None (see `coupling`): the heading's dependence on the velocity.
         base: `base_points(raw_xy, x0)` when the caller has them (they are not modified).
         """
         B, T, F = raw_xy.shape[0], self.horizon, len(FAMILIES)
         w = self.weights
         pts = self.base_points(raw_xy, x0) if base is None else base
-        bnd = self.limits.bounds(vref)
+        bnd = self.limits.bounds(vref, self.inside)
         if coupling is None:
             coupling = np.zeros((B, 2, T + 1))
         st = self.stencils
@@ -614,10 +754,11 @@ class RefineProblem:
             st.vel, st.acc, st.acc_prev, self._vel_prev, self.dt, self.scale, self._form_free_f,
             np.ascontiguousarray(pts, dtype=np.float64), bnd.lo, bnd.hi, H, b,
         )
+        band, grad = self.cost(pts, tracking)
         q = np.empty((B, self.n))
-        q[:, : self.n_x] = self.tracking_gradient(raw_xy, pts, theta, vref) * self.cost_scale
+        q[:, : self.n_x] = grad * self.cost_scale
         q[:, self.n_x :] = w.slack * self.cost_scale
-        return PlanValues(q=q, points=pts, Hk=H, bk=b, bounds=bnd, soft=soft, problem=self)
+        return PlanValues(q=q, band=band, points=pts, Hk=H, bk=b, bounds=bnd, soft=soft, problem=self)
 
     def sparse_form(self, H: np.ndarray, b: np.ndarray, soft: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(Ax [B, nnz], l [B, m], u [B, m]) of the sparse solvers' form l <= A (delta, s) <= u.
@@ -641,18 +782,6 @@ class RefineProblem:
         u[:, self.slack_rows] = np.inf if soft else 0.0
         return Ax, l, u
 
-    def tracking_gradient(self, raw_xy: np.ndarray, points: np.ndarray, theta: np.ndarray, vref: np.ndarray) -> np.ndarray:
-        """Gradient of the tracking cost at delta = 0 (the warm-start points), unscaled.  -> [B, 2T].
-
-        raw_xy [B, T, 2]; points [B, T+3, 2] (`base_points`); theta [B, T+1]; vref [B, T].
-        """
-        stacked = np.empty((len(points), 3 * self.horizon + 3, 2))  # points, raw positions, target velocity
-        _stack_targets(
-            np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(raw_xy, dtype=np.float64),
-            np.ascontiguousarray(theta, dtype=np.float64), np.ascontiguousarray(vref, dtype=np.float64), stacked,
-        )
-        return self._q_all.apply(stacked).reshape(len(points), -1)
-
     # ----------------------------------------------------------------- reading a solution
     def control_points(self, x: np.ndarray, base: np.ndarray) -> np.ndarray:
         """Solution vectors [B, n] and warm-start points [B, T+3, 2] -> control points [B, T+3, 2]."""
@@ -669,6 +798,7 @@ class RefineProblem:
     def slacks(self, x: np.ndarray) -> np.ndarray:
         """[B, n] -> slacks [B, F, T] (scaled row units)."""
         return x[:, self.n_x :].reshape(x.shape[0], len(FAMILIES), self.horizon)
+
 
     @staticmethod
     def coupling(velocity: np.ndarray, accel: np.ndarray, moving: np.ndarray) -> np.ndarray:
@@ -707,7 +837,7 @@ class RefineProblem:
             np.ascontiguousarray(x0, dtype=np.float64), np.ascontiguousarray(theta, dtype=np.float64),
             np.ascontiguousarray(vref, dtype=np.float64), ok, moving_speed, np.asarray(tolerance, dtype=np.float64),
             lim.v_max, lim.a_min, lim.a_max, lim.j_lon, lim.a_lat, lim.kappa_max, lim.yaw_rate_max,
-            lim.kappa_rate_max, lim.speed_floor, lim.v_cross, self.dt, excess, new_theta, new_vref, coupling,
+            lim.kappa_rate_max, lim.speed_floor, lim.v_cross, self.inside, self.dt, excess, new_theta, new_vref, coupling,
         )
         return excess, new_theta, new_vref, coupling
 
@@ -910,8 +1040,9 @@ def _worst_excess(excess, scale, worst, worst_scaled) -> None:  # noqa: ANN001
 
 
 @njit(cache=True)
-def _bounds(vref, v_max, a_min, a_max, j_lon, a_lat, kappa_max, yaw_rate_max, kappa_rate_max, floor, v_cross, lo, hi, beta) -> None:  # noqa: ANN001
-    """lo, hi, beta [B, F, T] <- `LimitValues.bounds` at reference speeds vref [B, T] (zeros in)."""
+def _bounds(vref, v_max, a_min, a_max, j_lon, a_lat, kappa_max, yaw_rate_max, kappa_rate_max, floor, v_cross, inside, lo, hi, beta) -> None:  # noqa: ANN001
+    """lo, hi, beta [B, F, T] <- `LimitValues.bounds` at reference speeds vref [B, T] (zeros in),
+    knot k's scaled by inside[k]."""
     B, T = vref.shape
     floor2 = kappa_max * floor * floor
     for p in range(B):
@@ -933,6 +1064,11 @@ def _bounds(vref, v_max, a_min, a_max, j_lon, a_lat, kappa_max, yaw_rate_max, ka
             hi[p, 5, k] = kappa_rate_max * v * v
             lo[p, 5, k] = -hi[p, 5, k]
             lo[p, 3, k], lo[p, 4, k] = -hi[p, 3, k], -hi[p, 4, k]
+            f = inside[k]
+            for j in range(lo.shape[1]):
+                lo[p, j, k] *= f
+                hi[p, j, k] *= f
+                beta[p, j, k] *= f
 
 
 @njit(cache=True)
@@ -953,7 +1089,7 @@ def _coupling(velocity, accel, moving, out) -> None:  # noqa: ANN001
 
 
 @njit(cache=True)
-def _relinearise(velocity, accel, x0, theta, vref, ok, moving_speed, tolerance, v_max, a_min, a_max, j_lon, a_lat, kappa_max, yaw_rate_max, kappa_rate_max, floor, v_cross, dt, excess, new_theta, new_vref, coupling) -> None:  # noqa: ANN001
+def _relinearise(velocity, accel, x0, theta, vref, ok, moving_speed, tolerance, v_max, a_min, a_max, j_lon, a_lat, kappa_max, yaw_rate_max, kappa_rate_max, floor, v_cross, inside, dt, excess, new_theta, new_vref, coupling) -> None:  # noqa: ANN001
     """`RefineProblem.relinearise`: the new linearisation, then the rows of `_limit_rows` at it against
     the bounds of `_bounds` at its speeds."""
     B, T, _ = velocity.shape
@@ -969,7 +1105,7 @@ def _relinearise(velocity, accel, x0, theta, vref, ok, moving_speed, tolerance, 
             new_vref[p, k] = speed if ok[p] else vref[p, k]
     _coupling(velocity, accel, moving, coupling)
     lo, hi, beta = np.zeros((B, F, T)), np.zeros((B, F, T)), np.zeros((B, F, T))
-    _bounds(new_vref, v_max, a_min, a_max, j_lon, a_lat, kappa_max, yaw_rate_max, kappa_rate_max, floor, v_cross, lo, hi, beta)
+    _bounds(new_vref, v_max, a_min, a_max, j_lon, a_lat, kappa_max, yaw_rate_max, kappa_rate_max, floor, v_cross, inside, lo, hi, beta)
     r_up, r_lo = np.empty((B, F, T)), np.empty((B, F, T))
     _limit_rows(velocity, accel, x0, new_theta, beta, np.zeros((B, 2, T + 1)), dt, r_up, r_lo)
     for p in range(B):

@@ -1,22 +1,19 @@
 """QPRefiner: every raw plan made drivable by one small QP (a few, with SQP passes).
 
 The QP (variables, limits, cost) is `problem.RefineProblem`; its readable twin is
-`reference.CvxpyRefineQP`. Three solvers take it, all set up once per horizon (P is the same for every
-plan; the limit rows, q and the bounds change):
+`reference.CvxpyRefineQP`. Three solvers take it, all set up once per horizon (the patterns are fixed;
+P, the limit rows, q and the bounds change per plan):
 - backend="interior" (the default, the hot path): `interior.solve_one`, a banded primal-dual interior
-  point compiled with numba, on the one-sided forms (H, b). 6 iterations median on the harsh
-  benchmark set, about 1 ms at T = 80 (`bench/refine.py`).
-- backend="osqp" (the issue's design, kept as a back end): OSQP 1.x with a fixed CSC pattern; every
-  call writes new values through the precomputed index map (`update(q, l, u, Ax)`), resets rho when the
-  last solve adapted it, and warm-starts from the raw plan (x = 0) with the slack-bound duals at their
-  value for inactive limits; eps_abs 5e-5 (compliance-scaled rows, cost scaled by
-  `RefineProblem.cost_scale`; the jerk rows' scale is about 0.15, so this keeps them within 1e-3
-  m/s^3, for 11 % more iterations than 1e-4), no polishing, no Ruiz scaling, an iteration cap and a
-  time limit. It needs 130-160 ADMM iterations on plans with 30+ active limits (5-7 ms); on
-  independent plans the last plan's solution is no better a start (142 vs 135 median iterations).
+  point compiled with numba, on the plan's cost band and one-sided forms (H, b).
+- backend="osqp" (kept as a back end): OSQP 1.x with fixed CSC patterns; every call writes new values
+  through the precomputed index maps (`update(q, l, u, Px, Ax)`), resets rho when the last solve
+  adapted it, and warm-starts from the raw plan (x = 0) with the slack-bound duals at their value for
+  inactive limits; no polishing, no Ruiz scaling, an iteration cap and a time limit. Its absolute
+  tolerance is tight because the cost is soft along the raw path: a dual residual moves the progress
+  along it far more than the position across it. ADMM needs hundreds of iterations on this QP.
 - backend="piqp": piqp's sparse interior point (set up once, `update` per plan).
-When the unconstrained optimum (cached P^-1) already holds every limit it is the QP's solution and no
-solver is called (osqp_status 0).
+When the unconstrained optimum (one banded solve with the plan's P) already holds every limit it is the
+QP's solution and no solver is called (osqp_status 0).
 
 A failed solve gets one restart with another method on the same QP: piqp after the interior point or
 OSQP (a cold OSQP restart rescued none of the plans whose warm solve ran out of iterations), OSQP after
@@ -31,13 +28,15 @@ Guards against OSQP 1.x traps:
   `check_pattern` checks a matrix against the pattern the solver was set up with (`PatternMismatch`).
 - P must be upper-triangular (a lower-only P silently loses terms): built upper and checked at setup.
 
-Passes (default 3): the first QP is linearised around the heading and speed of the cost's unconstrained
-optimum (a smoothed raw plan: a network's raw heading can be 0.3 rad off its own positions); each
-further pass re-linearises around the previous solution (heading, speed, and how the heading turns with
-the velocity: `RefineProblem.coupling`). Each plan keeps the pass whose solution breaks its limits least
-when they are linearised around its own heading; with more than one pass a plan is SOLVED only when
-that is within SELF_TOLERANCE, so that the limits measured on its poses hold, and a plan whose pass is
-already within it skips the passes left (a straight or gentle plan settles after one).
+Passes (default 3): the first QP is linearised along the raw path (`path.py`): the car is predicted
+along it from its state under the longitudinal limits, the tracking frames are matched there and the
+limits linearised along the path's tangents at the predicted speed (the raw yaw is not read: a
+network's raw heading can be far from where its positions go). Each further pass re-linearises around
+the previous solution (heading, speed, how the heading turns with the velocity:
+`RefineProblem.coupling`) and matches the tracking frames to its positions. Each plan keeps the pass
+whose solution breaks its limits least when they are linearised around its own heading; with more than
+one pass a plan is SOLVED only when that is within SELF_TOLERANCE, so that the limits measured on its
+poses hold, and a plan whose pass is already within it skips the passes left.
 
 Output convention: `refine` always returns batch-shaped arrays; a single plan [T, 3] comes back as
 B = 1 (`item(0)` or index [0]).
@@ -46,7 +45,7 @@ B = 1 (`item(0)` or index [0]).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields
 from enum import Enum
 
 import numpy as np
@@ -59,6 +58,7 @@ from boxplan.kinematics.params import Limits, VehicleParams
 from boxplan.refine import interior
 from boxplan.refine.backends import PiqpSolver
 from boxplan.refine.fallback import kinematic_clamp
+from boxplan.refine.path import RawPath, Tracking, predict_progress
 from boxplan.refine.problem import FAMILIES, Bounds, PlanValues, RefineProblem, RefineWeights
 from boxplan.refine.violations import measured_violations
 
@@ -77,11 +77,11 @@ INTERIOR_SCREEN_MARGIN = 4.0
 units) is left out of the solve, and put back if the solution breaks it (`interior.solve_one`: the
 answer is the whole QP's either way). On the 60 harsh benchmark plans at T = 80: 56 % of the families
 kept, 1.22x faster at the median and 1.12x in total (2: 1.31x and 1.02x, more re-solves; 8: 1.06x)."""
-INTERIOR_TOLERANCES = dict(tol_p=1e-5, tol_d=1e-6, tol_gap=1e-4)
-"""Stopping rule of the interior-point back end (`interior.solve_one`). On 60 harsh benchmark plans at
-T = 80, against a 1e-10 Clarabel solve: positions within 1.7 mm, 6 iterations median (1e-7 / 1e-7 /
-1e-6: 0.18 mm and 8 iterations; the issue asks for 1 cm). With screening (`INTERIOR_SCREEN_MARGIN`), which
-moves where the solve stops within these tolerances: 3.8 mm."""
+INTERIOR_TOLERANCES = dict(tol_p=1e-5, tol_d=1e-7, tol_gap=1e-6)
+"""Stopping rule of the interior-point back end (`interior.solve_one`). The complementarity gap is the
+one that sets the position error: along the raw path the cost is soft (`RefineWeights.along`), so a
+small gap still leaves the progress loosely pinned; bench/refine.py measures the error against a
+tight solve."""
 
 RELAXED_TOLERANCE = 1e-3
 """A linearised limit broken by more than this at the solution (compliance-scaled row units, about the
@@ -292,34 +292,23 @@ def _take(passes: list[_Pass], chosen: np.ndarray) -> tuple[np.ndarray, np.ndarr
     )  # fmt: skip
 
 
-def _inside(limits: Limits, margin: float) -> Limits:
-    """Every bound of `limits` pulled `margin` (a fraction) toward zero."""
-    return replace(limits, **{f.name: getattr(limits, f.name) * (1.0 - margin) for f in fields(limits)})
-
-
 class QPRefiner:
     """Refine raw plans under kinematic-bicycle limits with a QP set up once (module docstring).
 
     params, limits: the vehicle and its limits; horizon: T steps of dt seconds; weights: the cost;
-    sqp_passes: 1 linearises the limits around the reference (`reference`: the heading and speed of
-    the cost's unconstrained optimum, a smoothed raw plan), 2 and 3 re-linearise around the previous
-    solution (heading, speed and the heading's turn with the velocity) and solve again (the solver starting
-    from the previous solution); each plan keeps its best pass, and is SOLVED only when that pass holds
-    its limits linearised around its own heading (SELF_TOLERANCE; with 1 pass, SOLVED speaks of the one
-    QP's linearisation). On 200 plans of a demo network on roundabout-v0 (raw headings far from the
-    refined path's) the largest measured excess over SOLVED plans, accel_lon / jerk_lon, was 1.64 /
-    2.90 m/s^2, m/s^3 for one QP on the raw heading (the old default), 0.24 / 0.63 for one QP on the
-    reference, and 0.003 / 0.049 with 3 passes (198 of 200 SOLVED; 2 passes: 105), at about twice the
-    time of the old default;
+    sqp_passes: 1 linearises the limits along the raw path (`first_pass`), 2 and 3 re-linearise around
+    the previous solution (heading, speed, the heading's turn with the velocity, and the tracking frames
+    matched to its positions) and solve again (the solver starting from the previous solution); each
+    plan keeps its best pass, and is SOLVED only when that pass holds its limits linearised around its
+    own heading (SELF_TOLERANCE; with 1 pass, SOLVED speaks of the one QP's linearisation);
     time_limit: seconds per OSQP solve; max_iter: OSQP iterations before the plan goes to the restart
-    (piqp): about 3x the median on the harsh benchmark set (the stop-and-go tail needs thousands, which
-    piqp does in 15-25 iterations); rho: OSQP's ADMM step in the scaled problem (reset before a solve
-    when the last one adapted it); eps: OSQP's absolute tolerance (scaled rows); interior_max_iter:
-    interior-point iterations before the restart (median 9, worst 77 of 128 harsh plans at T = 80, where
-    Mehrotra's steps stall on a near-degenerate plan; about 70 us each, so 100 of them still cost less
-    than the piqp restart, about 15 ms); backend: "interior" (the hot path), "osqp" or
-    "piqp"; soft: False makes every limit hard (diagnostics only, OSQP or piqp: the QP can then be
-    infeasible, and the refiner falls back).
+    (piqp, whose interior point needs tens where ADMM stalls); rho: OSQP's ADMM step in the scaled
+    problem (reset before a solve when the last one adapted it); eps: OSQP's absolute tolerance (scaled
+    rows); interior_max_iter: interior-point iterations before the restart (Mehrotra's steps can stall
+    on a near-degenerate plan; each costs far less than the piqp restart); backend: "interior" (the hot
+    path), "osqp" or "piqp"; soft: False makes every limit hard (diagnostics only, OSQP or piqp: the QP
+    can then be infeasible, and the refiner falls back); margin: the fraction every bound is pulled
+    inside its limit (grown in from t0, `problem.LimitValues.inside`).
     """
 
     def __init__(
@@ -332,8 +321,8 @@ class QPRefiner:
         sqp_passes: int = 3,
         time_limit: float = 0.1,
         *,
-        rho: float = 1e-3,
-        eps: float = 5e-5,
+        rho: float = 3e-4,
+        eps: float = 2e-6,
         max_iter: int = 500,
         interior_max_iter: int = 100,
         backend: str = "interior",
@@ -354,10 +343,11 @@ class QPRefiner:
         self.horizon, self.dt = int(horizon), float(dt)
         self.sqp_passes, self.rho, self.soft = sqp_passes, float(rho), soft
         self.backend, self.max_iter, self.interior_max_iter = backend, int(max_iter), int(interior_max_iter)
-        # The QP aims `margin` inside every limit: a plan that rides a bound (braking at exactly
-        # -4.05 m/s^2) would fail nuPlan's strict comparisons after the last rounding.
+        # The QP aims `margin` inside every limit (grown in from t0, so that the limit itself stays
+        # reachable): a plan that rides a bound (braking at exactly -4.05 m/s^2) would fail nuPlan's
+        # strict comparisons after the last rounding.
         self.margin = float(margin)
-        self.problem = RefineProblem(self.horizon, self.dt, params, _inside(limits, self.margin), weights)
+        self.problem = RefineProblem(self.horizon, self.dt, params, limits, weights, margin=self.margin)
         self.settings = dict(
             verbose=False,
             # Absolute only: a relative dual tolerance scales with |q|, which the raw plan's jitter
@@ -377,16 +367,16 @@ class QPRefiner:
             rho=self.rho,
         )
         vals = self._setup_values()
-        if sp.tril(self.problem.P, -1).nnz:
+        P = self.problem.P_csc(vals.Px[0])
+        if sp.tril(P, -1).nnz:
             raise PatternMismatch("P must be passed upper-triangular")
         self._solver = osqp.OSQP()
-        self._solver.setup(self.problem.P, vals.q[0], self.problem.A_csc(vals.Ax[0]), vals.l[0], vals.u[0], **self.settings)
+        self._solver.setup(P, vals.q[0], self.problem.A_csc(vals.Ax[0]), vals.l[0], vals.u[0], **self.settings)
         self._piqp = PiqpSolver(self.problem, vals, soft=soft)  # the primary solver or the restart
-        self._band = interior.band_of(self.problem.P_x)
         self._cols = np.ascontiguousarray(self.problem.form_cols[: self.horizon], dtype=np.int64)  # per knot
+        self._rho_dirty = False
         if backend == "interior":
             self._warm_up(vals)
-        self._rho_dirty = False
 
     # ----------------------------------------------------------------- solver plumbing
     def _setup_values(self) -> PlanValues:
@@ -394,18 +384,21 @@ class QPRefiner:
         T = self.horizon
         raw = np.stack((np.arange(1, T + 1) * self.dt, np.zeros(T)), axis=-1)[None]
         x0 = np.array([[0.0, 0.0, 1.0, 0.0, 0.0, 0.0]])
-        return self.problem.values(raw, x0, np.zeros((1, T + 1)), np.ones((1, T)), soft=self.soft)
+        tracking = Tracking(raw.copy(), np.zeros((1, T)), np.ones((1, T)), np.zeros((1, T)))
+        return self.problem.values(raw, x0, tracking, np.zeros((1, T + 1)), np.ones((1, T)), soft=self.soft)
 
     def _warm_up(self, vals: PlanValues) -> None:
         """Load (or, in a fresh checkout, compile: about 10 s) the interior point's machine code now, so
         that the first plan of a control loop does not wait for it: the set-up plan through the batch call."""
         rows = self._knot_rows(vals, np.zeros(1, dtype=np.int64))
         self._interior_batch(*rows, np.ones(1, dtype=bool), np.zeros((1, self.problem.n_x)))
+        self.refine(np.stack((np.arange(1, self.horizon + 1) * self.dt * 5.0, np.zeros(self.horizon), np.zeros(self.horizon)), -1),
+                    np.array([0.0, 0.0, 0.0, 5.0, 0.0]))  # the set-up's other compiled passes
 
     def check_pattern(self, P: sp.spmatrix | None = None, A: sp.spmatrix | None = None) -> None:
         """Raise PatternMismatch unless P / A have exactly the set-up pattern (OSQP would not notice)."""
         pb = self.problem
-        for name, m, ptr, idx in (("P", P, pb.P.indptr, pb.P.indices), ("A", A, pb.A_indptr, pb.A_indices)):
+        for name, m, ptr, idx in (("P", P, pb.P_indptr, pb.P_indices), ("A", A, pb.A_indptr, pb.A_indices)):
             if m is None:
                 continue
             c = sp.csc_matrix(m)
@@ -417,14 +410,16 @@ class QPRefiner:
                     f"({len(idx)}); write values through the problem's index map instead"
                 )
 
-    def write(self, q: np.ndarray, Ax: np.ndarray, l: np.ndarray, u: np.ndarray) -> None:  # noqa: E741
-        """Write one plan's values into the solver (Ax in the fixed CSC order)."""
+    def write(self, q: np.ndarray, Px: np.ndarray, Ax: np.ndarray, l: np.ndarray, u: np.ndarray) -> None:  # noqa: E741
+        """Write one plan's values into the solver (Px and Ax in their fixed CSC orders)."""
         pb = self.problem
-        if Ax.shape != (pb.A_nnz,) or q.shape != (pb.n,) or l.shape != (pb.m,) or u.shape != (pb.m,):
+        nP = len(pb.P_indices)
+        if Px.shape != (nP,) or Ax.shape != (pb.A_nnz,) or q.shape != (pb.n,) or l.shape != (pb.m,) or u.shape != (pb.m,):
             raise PatternMismatch(
-                f"q, Ax, l, u must have {pb.n}, {pb.A_nnz}, {pb.m}, {pb.m} entries, got {q.shape}, {Ax.shape}, {l.shape}, {u.shape}"
+                f"q, Px, Ax, l, u must have {pb.n}, {nP}, {pb.A_nnz}, {pb.m}, {pb.m} entries, "
+                f"got {q.shape}, {Px.shape}, {Ax.shape}, {l.shape}, {u.shape}"
             )
-        self._solver.update(q=q, l=l, u=u, Ax=Ax)
+        self._solver.update(q=q, l=l, u=u, Px=Px, Ax=Ax)
 
     def _start(self) -> tuple[np.ndarray, np.ndarray]:
         """(x, y) of a solve from the raw plan: x = 0, and the duals of inactive soft limits."""
@@ -458,8 +453,8 @@ class QPRefiner:
         piqp one by one."""
         t0 = time.perf_counter()
         pb, P = self.problem, len(todo)
-        q, Hk, bk = self._knot_rows(vals, todo)
-        x_free = pb.unconstrained(q)
+        q, band, Hk, bk = self._knot_rows(vals, todo)
+        x_free = pb.unconstrained(q, band)
         holds = interior.rows_hold(Hk, self._cols, bk, x_free)
         if self.backend != "interior":
             free = np.zeros((P, pb.n))
@@ -472,7 +467,7 @@ class QPRefiner:
             ]  # fmt: skip
         from_last = warm[todo] & ~holds
         start = np.where(from_last[:, None], last[todo, : pb.n_x], x_free) if from_last.any() else x_free
-        x, status, count = self._interior_batch(q, Hk, bk, ~holds, start)
+        x, status, count = self._interior_batch(q, band, Hk, bk, ~holds, start)
         elapsed = time.perf_counter() - t0
         share = [elapsed] if P == 1 else elapsed * (count + 1) / (count + 1).sum()
         out = []
@@ -488,14 +483,15 @@ class QPRefiner:
                 out.append(_Solve(xr, int(count[i]) + it2, int(status[i]), seconds, solver if xr is not None else "clamp"))
         return out
 
-    def _knot_rows(self, vals: PlanValues, todo: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """q [P, n] and the one-sided rows of plans `todo`, knot-major: H [P, T, 2F, 8], b [P, T, 2F]."""
+    def _knot_rows(self, vals: PlanValues, todo: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """q [P, n], the cost's bands [P, 2T, KD+1] and the one-sided rows of plans `todo`, knot-major:
+        H [P, T, 2F, 8], b [P, T, 2F]."""
         if len(todo) == len(vals.q):  # the whole batch (the first pass): no copies
-            return vals.q, vals.Hk, vals.bk
-        return vals.q[todo], vals.Hk[todo], vals.bk[todo]
+            return vals.q, vals.band, vals.Hk, vals.bk
+        return vals.q[todo], vals.band[todo], vals.Hk[todo], vals.bk[todo]
 
     def _interior_batch(
-        self, q: np.ndarray, Hk: np.ndarray, bk: np.ndarray, active: np.ndarray, start: np.ndarray
+        self, q: np.ndarray, band: np.ndarray, Hk: np.ndarray, bk: np.ndarray, active: np.ndarray, start: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The interior point on the `active` plans [P] in one compiled call, from offsets `start` [P, 2T]
         (it sets its own slacks; the others keep their start and zero slacks) -> solutions [P, n]
@@ -505,7 +501,7 @@ class QPRefiner:
         s = np.zeros((P, T, F))  # knot-major
         status, count = np.zeros(P, dtype=np.int64), np.zeros(P, dtype=np.int64)
         interior.solve_batch(
-            self._band, q[:, : pb.n_x] / pb.cost_scale, Hk, self._cols, bk,
+            band, q[:, : pb.n_x] / pb.cost_scale, Hk, self._cols, bk,
             pb.weights.slack, pb.weights.slack_quadratic, x, s, self.interior_max_iter,
             INTERIOR_TOLERANCES["tol_p"], INTERIOR_TOLERANCES["tol_d"], INTERIOR_TOLERANCES["tol_gap"], INTERIOR_SCREEN_MARGIN,
             active, status, count,
@@ -533,7 +529,7 @@ class QPRefiner:
     def _try_osqp(
         self, vals: PlanValues, b: int, rescue: bool, x_start: np.ndarray | None = None
     ) -> tuple[np.ndarray | None, int, int, str]:
-        self.write(vals.q[b], vals.Ax[b], vals.l[b], vals.u[b])
+        self.write(vals.q[b], vals.Px[b], vals.Ax[b], vals.l[b], vals.u[b])
         x, iters, status = self._osqp(cold=rescue, x_start=x_start)
         return x, iters, status, "osqp"
 
@@ -545,45 +541,27 @@ class QPRefiner:
         return r.x, r.iterations, (OSQP_SOLVED if r.x is not None else PIQP_FAILED), "piqp"
 
     # ----------------------------------------------------------------- the API
-    def raw_reference(self, raw: np.ndarray, ego: np.ndarray, base: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """The raw plan's headings [B, T+1] (ego yaw, raw yaw) and speeds [B, T].
+    def first_pass(self, raw: np.ndarray, ego: np.ndarray) -> tuple[RawPath, np.ndarray, Tracking, np.ndarray, np.ndarray]:
+        """The raw plans' paths and the first pass's linearisation, for raw [B, T, 3] and ego [B, 5]:
+        (paths, predicted progress [B, T], tracking, theta [B, T+1], vref [B, T]).
 
-        The speed is the QP's own knot velocity of the warm-start control points (central differences of
-        the raw positions, the ego's state at the start) along the raw heading. Where the raw plan is
-        stopped (speed below the limits' speed floor) its heading is noise: the reference holds the last
-        heading it moved with (the ego's yaw before it first moves).
+        The car is predicted along each path by chasing the raw progress under the longitudinal limits
+        (`path.predict_progress`); the tracking frames are matched there, and the limits are linearised
+        along the path's tangents there (knot 0: the ego's yaw) at the predicted speed. The raw yaw is
+        not read: a network's raw heading can be far (0.3 rad and more) from where its positions go.
         """
-        if base is None:
-            base = self.problem.base_points(raw[..., :2], initial_state(ego))
-        vel = self.problem.knot_velocity(base)
-        B, T = raw.shape[:2]
-        theta, speed = np.empty((B, T + 1)), np.empty((B, T))
-        _raw_reference(
-            np.ascontiguousarray(ego[:, 2]), np.ascontiguousarray(raw[..., 2]), vel, self.problem.limits.speed_floor, theta, speed
-        )
-        return theta, speed
+        lim = self.problem.limits
+        path = RawPath.of(raw[..., :2], ego, self.dt)
+        progress, speed = predict_progress(path, ego, lim.a_min, lim.a_max, lim.j_lon, lim.v_max)
+        tracking = path.at(progress)
+        theta = np.concatenate((ego[:, 2:3], tracking.heading), axis=1)
+        return path, progress, tracking, theta, speed
 
-    def reference(
-        self, raw: np.ndarray, ego: np.ndarray, base: np.ndarray | None = None, x0: np.ndarray | None = None
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Linearisation point of the first pass: headings [B, T+1] (ego yaw first) and speeds [B, T].
-
-        The heading and speed of the velocity of the cost's unconstrained optimum with the raw
-        reference (`raw_reference`) in its heading term: a smoothed raw plan, one cached P^-1 product
-        per plan. A network's raw heading can be far (0.3 rad and more) from where its positions go;
-        limits projected on it are the wrong limits. Stopped knots, and knots that back up against the
-        raw plan's held heading (speed 0 there), hold the last heading moved with. base, x0: the
-        warm-start points and `initial_state(ego)` when the caller has them.
-        """
-        pb = self.problem
-        x0 = initial_state(ego) if x0 is None else x0
-        if base is None:
-            base = pb.base_points(raw[..., :2], x0)
-        theta, vref = self.raw_reference(raw, ego, base)
-        v = pb.knot_velocity(pb.unconstrained_points(raw[..., :2], x0, theta, vref, base))
-        heading, speed = np.empty_like(theta), np.empty_like(vref)
-        _reference_headings(v, theta, pb.limits.speed_floor, heading, speed)
-        return heading, speed
+    def reference(self, raw: np.ndarray, ego: np.ndarray) -> tuple[Tracking, np.ndarray, np.ndarray]:
+        """The first pass's QP data beyond (raw, x0): (tracking, theta [B, T+1], vref [B, T]) (`first_pass`)."""
+        raw, ego = _check_input(raw, ego, self.horizon)
+        _, _, tracking, theta, vref = self.first_pass(raw, ego)
+        return tracking, theta, vref
 
     def refine(self, raw: np.ndarray, ego_state: np.ndarray) -> RefinedTrajectory:
         """Refine raw plans.
@@ -595,9 +573,9 @@ class QPRefiner:
         raw, ego = _check_input(raw, ego_state, self.horizon)
         B, pb = raw.shape[0], self.problem
         x0 = initial_state(ego)
-        base = pb.base_points(raw[..., :2], x0)  # shared by the reference and every pass
-        theta, vref = self.reference(raw, ego, base, x0)
-        coupling = np.zeros((B, 2, self.horizon + 1))  # pass 1: the rows of a fixed heading
+        base = pb.base_points(raw[..., :2], x0)  # shared by every pass
+        path, progress, tracking, theta, vref = self.first_pass(raw, ego)
+        coupling = np.zeros((B, 2, self.horizon + 1))  # pass 1: along the path's tangents
         iters, seconds = np.zeros(B, dtype=np.int64), np.zeros(B)
         first_status = np.zeros(B, dtype=np.int64)  # a plan that no pass solves reports its first
         # Each plan keeps the pass whose solution breaks its limits least when they are linearised
@@ -607,15 +585,17 @@ class QPRefiner:
         best, chosen = np.full(B, np.inf), np.full(B, -1)
         done = np.zeros(B, dtype=bool)  # settled (holds its own limits) or stalled (a pass did not help)
         last, last_ok = np.zeros((B, pb.n)), np.zeros(B, dtype=bool)
-        relinearised = (theta, vref, coupling)  # set by each pass's merit before the next reads it
+        relinearised = (theta, vref, coupling, progress)  # set by each pass's merit before the next reads it
         for sqp_pass in range(self.sqp_passes):
             if sqp_pass > 0:
                 if done.all():
                     break
-                theta, vref, coupling = relinearised  # around `last`, from the merit of the pass before
+                theta, vref, coupling, matched = relinearised  # around `last`, from the merit of the pass before
+                if not np.array_equal(matched, progress):
+                    progress, tracking = matched, path.at(matched)
             # The warm-start points depend on (raw, x0) only: every pass shares them, so the solutions
             # of all passes are read with the same `vals.points`.
-            vals = pb.values(raw[..., :2], x0, theta, vref, soft=self.soft, coupling=coupling, base=base)
+            vals = pb.values(raw[..., :2], x0, tracking, theta, vref, soft=self.soft, coupling=coupling, base=base)
             x, x_ok, status, solver = np.zeros((B, pb.n)), np.zeros(B, dtype=bool), np.zeros(B, dtype=np.int64), ["clamp"] * B
             todo = np.flatnonzero(~done)
             # Later passes start from the previous pass's solution (same warm-start points).
@@ -631,7 +611,7 @@ class QPRefiner:
             # One pass is one QP, taken as it is; with more, each plan keeps its best pass.
             merit = np.zeros(B)
             if self.sqp_passes > 1:
-                merit, relinearised = self._self_violation(x, vals, x0, theta, vref, x_ok)
+                merit, relinearised = self._self_violation(x, vals, x0, theta, vref, x_ok, path, progress)
             merit = np.where(x_ok, merit, np.inf)
             take = x_ok & (merit <= best)
             if sqp_pass > 0:  # re-linearising again will not help a plan whose last pass gained little
@@ -650,15 +630,18 @@ class QPRefiner:
         return out
 
     def _self_violation(
-        self, x: np.ndarray, vals: PlanValues, x0: np.ndarray, theta: np.ndarray, vref: np.ndarray, ok: np.ndarray
-    ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        self, x: np.ndarray, vals: PlanValues, x0: np.ndarray, theta: np.ndarray, vref: np.ndarray, ok: np.ndarray,
+        path: RawPath, progress: np.ndarray,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
         """[B] largest limit excess of solutions x [B, n], linearised at their own heading and speed,
         as a multiple of SELF_TOLERANCE (<= 1: within it); and that linearisation (headings, speeds,
-        coupling: `RefineProblem.relinearise`), which the next SQP pass uses."""
+        coupling: `RefineProblem.relinearise`) with the solutions' matched progress along their paths
+        (kept where not ok), which the next SQP pass uses."""
         pb = self.problem
         sig = pb.knot_signals(pb.control_points(x, vals.points))
         excess, *relinearised = pb.relinearise(sig["velocity"], sig["accel"], x0, theta, vref, ok, SELF_TOLERANCE)
-        return excess, tuple(relinearised)
+        matched = np.where(ok[:, None], path.match(sig["positions"]), progress)
+        return excess, (*relinearised, matched)
 
     def _assemble(
         self,
@@ -722,50 +705,6 @@ class QPRefiner:
         vel[bad] = d.speed[..., None] * heading
         acc[bad] = d.accel_lon[..., None] * heading + d.accel_lat[..., None] * normal
         accel_lon[bad], curvature[bad] = d.accel_lon, d.curvature
-
-
-@njit(cache=True)
-def _hold(theta, moving, out) -> None:  # noqa: ANN001
-    """out [B, T+1] <- theta [B, T+1] held at the last `moving` [B, T] knot (knots 1..T; knot 0 always
-    counts as moving)."""
-    B, T = moving.shape
-    for p in range(B):
-        out[p, 0] = theta[p, 0]
-        for k in range(T):
-            out[p, k + 1] = theta[p, k + 1] if moving[p, k] else out[p, k]
-
-
-@njit(cache=True)
-def _raw_reference(ego_yaw, raw_yaw, velocity, floor, theta, speed) -> None:  # noqa: ANN001
-    """theta [B, T+1], speed [B, T] <- `QPRefiner.raw_reference` of the ego yaw [B], raw yaw [B, T] and
-    knot velocities [B, T, 2]: the speed along the raw heading, which is held below `floor`."""
-    B, T = raw_yaw.shape
-    own, moving = np.empty((B, T + 1)), np.empty((B, T), dtype=np.bool_)
-    for p in range(B):
-        own[p, 0] = ego_yaw[p]
-        for k in range(T):
-            own[p, k + 1] = raw_yaw[p, k]
-            speed[p, k] = velocity[p, k, 0] * np.cos(raw_yaw[p, k]) + velocity[p, k, 1] * np.sin(raw_yaw[p, k])
-            moving[p, k] = speed[p, k] >= floor
-    _hold(own, moving, theta)
-
-
-@njit(cache=True)
-def _reference_headings(velocity, theta, floor, heading, speed) -> None:  # noqa: ANN001
-    """heading [B, T+1], speed [B, T] <- `QPRefiner.reference`'s from the optimum's knot velocities
-    [B, T, 2] and the raw headings theta [B, T+1]: a knot that moves against its raw heading has speed
-    0; a knot slower than `floor` holds the heading before it (knot 0: theta's)."""
-    B, T, _ = velocity.shape
-    own, moving = np.empty_like(heading), np.empty((B, T), dtype=np.bool_)
-    for p in range(B):
-        own[p, 0] = theta[p, 0]
-        for k in range(T):
-            vx, vy = velocity[p, k, 0], velocity[p, k, 1]
-            along = vx * np.cos(theta[p, k + 1]) + vy * np.sin(theta[p, k + 1])
-            speed[p, k] = np.sqrt(vx * vx + vy * vy) if along > 0.0 else 0.0
-            own[p, k + 1] = np.arctan2(vy, vx)
-            moving[p, k] = speed[p, k] >= floor
-    _hold(own, moving, heading)
 
 
 @njit(cache=True)

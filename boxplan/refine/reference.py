@@ -1,11 +1,12 @@
 """The refiner's QP written plainly in cvxpy: the readable specification of `problem.RefineProblem`.
 
-Written the issue's way: position, velocity and acceleration per step as variables, jerk the input,
-exact constant-jerk integration as equality rows, the initial state pinned to the measured ego state.
-The fast path solves the same QP over B-spline control points (problem.py explains why the two are the
-same problem); here nothing is eliminated, so the two paths check each other. Same limits (rows
-scaled by the same compliance factors, so that the slacks and their weights mean the same), same cost
-up to the constant |raw|^2 terms and the solver-side `cost_scale`.
+Position, velocity and acceleration per step as variables, jerk the input, exact constant-jerk
+integration as equality rows, the initial state pinned to the measured ego state; the tracking cost
+as the errors along and across each knot's path frame, written out from those variables. The fast
+path solves the same QP over B-spline control points with a per-plan banded Hessian (problem.py
+explains why the two are the same problem); here nothing is eliminated, so the two paths check each
+other. Same limits (rows scaled by the same compliance factors, so that the slacks and their weights
+mean the same), same cost up to constant terms and the solver-side `cost_scale`.
 
 Two ways to use it:
     CvxpyRefineQP(problem).solve(...)   Parameters (DPP): compiled once, re-solved with new values
@@ -21,6 +22,7 @@ from typing import Any
 import cvxpy as cp
 import numpy as np
 
+from boxplan.refine.path import Tracking
 from boxplan.refine.problem import FAMILIES, LATERAL, RefineProblem
 
 
@@ -55,22 +57,26 @@ class _Model:
         jerk = (self.a - a_prev) / dt
         cos, sin = data["cos"], data["sin"]  # knots 0..T
 
-        def along(u: cp.Expression, knots: slice = slice(1, None)) -> cp.Expression:
-            return cp.multiply(cos[knots], u[:, 0]) + cp.multiply(sin[knots], u[:, 1])
+        def along(u: cp.Expression, c: Any = cos, s: Any = sin, knots: slice = slice(1, None)) -> cp.Expression:
+            return cp.multiply(c[knots], u[:, 0]) + cp.multiply(s[knots], u[:, 1])
 
-        def across(u: cp.Expression, knots: slice = slice(1, None)) -> cp.Expression:
-            return cp.multiply(-sin[knots], u[:, 0]) + cp.multiply(cos[knots], u[:, 1])
+        def across(u: cp.Expression, c: Any = cos, s: Any = sin, knots: slice = slice(1, None)) -> cp.Expression:
+            return -cp.multiply(s[knots], u[:, 0]) + cp.multiply(c[knots], u[:, 1])
 
-        before = slice(0, T)
+        everything = slice(None)
         v_lon = along(self.v)
         # beta * (t . v) with beta * cos and beta * sin given as Parameters (DPP).
         beta_v = {f: cp.multiply(data["beta_cos"][f], self.v[:, 0]) + cp.multiply(data["beta_sin"][f], self.v[:, 1]) for f in LATERAL}
+        # How the heading turns with the velocity (coupling w n . v), with w cos and w sin as Parameters.
+        a_lon = along(self.a) + across(self.v, data["lon_cos"], data["lon_sin"], everything)
+        a_lat = across(self.a) + across(self.v, data["lat_cos"], data["lat_sin"], everything)
+        a_lon_prev = cp.hstack([cp.reshape(along(a_prev[:1], knots=slice(0, 1)), (1,), order="C"), a_lon[:-1]])
         rows = [
             v_lon,  # speed
-            along(self.a),  # accel_lon
-            (along(self.a) - along(a_prev, before)) / dt,  # jerk_lon: derivative of the projected signal
-            across(self.a),  # accel_lat:  |n.a| <= alpha + beta t.v
-            across(self.a),  # curvature: the same form, the tangent line's alpha and beta
+            a_lon,  # accel_lon
+            (a_lon - a_lon_prev) / dt,  # jerk_lon: derivative of the projected signal
+            a_lat,  # accel_lat:  |n.a| <= alpha + beta t.v
+            a_lat,  # curvature: the same form, the tangent line's alpha and beta
             across(jerk),  # jerk_lat: the jerk vector's normal component
         ]
         lo, hi, scale = data["lo"], data["hi"], problem.scale
@@ -88,12 +94,18 @@ class _Model:
         if hard:  # every limit hard: can be infeasible (used to ask whether the hard problem is)
             constraints.append(self.s == 0)
         ramp = 1.0 + (w.position_end - 1.0) * np.arange(T) / (T - 1)
-        target_v = cp.hstack([cp.reshape(data["vref_cos"], (T, 1), order="C"), cp.reshape(data["vref_sin"], (T, 1), order="C")])
+        # The tracking errors in each knot's path frame (t, n): along and across, of position and velocity.
+        fc, fs, every = data["frame_cos"], data["frame_sin"], slice(None)
+        # the progress error times the square root of its weight (the weight folded into the Parameters: DPP)
+        p_along = along(self.p, data["along_cos"], data["along_sin"], every) - data["target_along"]
+        p_across = across(self.p, fc, fs, every) - data["target_across"]
+        v_along = along(self.v, fc, fs, every) - data["speed"]
+        v_across = across(self.v, fc, fs, every)
         cost = (
-            w.position * cp.sum(ramp @ cp.square(self.p - data["raw"]))
+            w.position * (cp.sum_squares(p_along) + ramp @ cp.square(p_across))
+            + w.heading * (w.along * cp.sum_squares(v_along) + cp.sum_squares(v_across))
             + w.accel * cp.sum_squares(self.a)
             + w.jerk * cp.sum_squares(jerk)
-            + w.heading * cp.sum_squares(self.v - target_v)
             + w.slack * cp.sum(self.s)
             + 0.5 * w.slack_quadratic * cp.sum_squares(self.s)
         )
@@ -105,11 +117,23 @@ class _Model:
         return self.p.value.copy(), self.v.value.copy(), self.a.value.copy(), self.s.value.copy()
 
 
-def _inputs(problem: RefineProblem, raw_xy: np.ndarray, x0: np.ndarray, theta: np.ndarray, vref: np.ndarray) -> dict:
-    bnd = problem.limits.bounds(np.asarray(vref, float)[None])
+def _inputs(
+    problem: RefineProblem, x0: np.ndarray, tracking: Tracking, theta: np.ndarray, vref: np.ndarray, coupling: np.ndarray | None
+) -> dict:
+    """One plan's Parameter values: tracking with [T] fields, theta [T+1], vref [T], coupling [2, T+1]."""
+    bnd = problem.limits.bounds(np.asarray(vref, float)[None], problem.inside)
     c, s = np.cos(theta), np.sin(theta)
+    fc, fs = np.cos(tracking.heading), np.sin(tracking.heading)
+    g = np.asarray(tracking.target, float)
+    w = np.zeros((2, len(theta))) if coupling is None else np.asarray(coupling, float)
+    weights, T = problem.weights, len(vref)
+    ramp = 1.0 + (weights.position_end - 1.0) * np.arange(T) / (T - 1)
+    # Huber on the progress error: its square, weighted down by huber / |lead| past the Huber width
+    huber = np.minimum(1.0, weights.along_huber / np.maximum(np.abs(np.asarray(tracking.lead, float)), 1e-12))
+    root = np.sqrt(ramp * weights.along * huber)
     return {
-        "raw": np.asarray(raw_xy, float),
+        "along_cos": root * fc,
+        "along_sin": root * fs,
         "x0": np.asarray(x0, float),
         "cos": c,
         "sin": s,
@@ -117,9 +141,21 @@ def _inputs(problem: RefineProblem, raw_xy: np.ndarray, x0: np.ndarray, theta: n
         "hi": bnd.hi[0],
         "beta_cos": {f: bnd.beta[0, f] * c[1:] for f in LATERAL},
         "beta_sin": {f: bnd.beta[0, f] * s[1:] for f in LATERAL},
-        "vref_cos": vref * c[1:],
-        "vref_sin": vref * s[1:],
+        "lon_cos": w[0, 1:] * c[1:],
+        "lon_sin": w[0, 1:] * s[1:],
+        "lat_cos": w[1, 1:] * c[1:],
+        "lat_sin": w[1, 1:] * s[1:],
+        "frame_cos": fc,
+        "frame_sin": fs,
+        "target_along": root * (fc * g[:, 0] + fs * g[:, 1]),
+        "target_across": -fs * g[:, 0] + fc * g[:, 1],
+        "speed": np.asarray(tracking.speed, float),
     }
+
+
+def one_plan(tracking: Tracking, b: int) -> Tracking:
+    """Plan b of a batched Tracking, as [T] fields."""
+    return Tracking(tracking.target[b], tracking.heading[b], tracking.speed[b], tracking.lead[b])
 
 
 class CvxpyRefineQP:
@@ -132,7 +168,6 @@ class CvxpyRefineQP:
         T, F = problem.horizon, len(FAMILIES)
         self.problem = problem
         self.params: dict[str, Any] = {
-            "raw": cp.Parameter((T, 2)),
             "x0": cp.Parameter(6),
             "cos": cp.Parameter(T + 1),
             "sin": cp.Parameter(T + 1),
@@ -140,18 +175,28 @@ class CvxpyRefineQP:
             "hi": cp.Parameter((F, T)),
             "beta_cos": {f: cp.Parameter(T) for f in LATERAL},
             "beta_sin": {f: cp.Parameter(T) for f in LATERAL},
-            "vref_cos": cp.Parameter(T),
-            "vref_sin": cp.Parameter(T),
+            **{name: cp.Parameter(T) for name in ("lon_cos", "lon_sin", "lat_cos", "lat_sin", "frame_cos", "frame_sin")},
+            **{name: cp.Parameter(T) for name in ("target_along", "target_across", "speed")},
+            "along_cos": cp.Parameter(T),
+            "along_sin": cp.Parameter(T),
         }
         self.model = _Model(problem, self.params, hard)
         if not self.model.problem.is_dpp():
             raise AssertionError("the reference QP must be DPP so that re-solves skip recompilation")
 
     def solve(
-        self, raw_xy: np.ndarray, x0: np.ndarray, theta: np.ndarray, vref: np.ndarray, solver: str = "CLARABEL", **options: Any
+        self,
+        x0: np.ndarray,
+        tracking: Tracking,
+        theta: np.ndarray,
+        vref: np.ndarray,
+        coupling: np.ndarray | None = None,
+        solver: str = "CLARABEL",
+        **options: Any,
     ) -> ReferenceSolution:
-        """One plan: raw_xy [T, 2], x0 [6] (p0, v0, a0), theta [T+1] (knot 0 first), vref [T]."""
-        for key, value in _inputs(self.problem, raw_xy, x0, theta, vref).items():
+        """One plan: x0 [6] (p0, v0, a0), tracking (`one_plan`: [T] fields), theta [T+1] (knot 0
+        first), vref [T], coupling [2, T+1] or None."""
+        for key, value in _inputs(self.problem, x0, tracking, theta, vref, coupling).items():
             if isinstance(value, dict):
                 for f, v in value.items():
                     self.params[key][f].value = v
@@ -162,15 +207,16 @@ class CvxpyRefineQP:
 
 def solve_rebuilt(
     problem: RefineProblem,
-    raw_xy: np.ndarray,
     x0: np.ndarray,
+    tracking: Tracking,
     theta: np.ndarray,
     vref: np.ndarray,
+    coupling: np.ndarray | None = None,
     solver: str = "CLARABEL",
     **options: Any,
 ) -> ReferenceSolution:
     """The same QP built from constants for this one plan (what a naive caller does on every call)."""
-    data = _inputs(problem, raw_xy, x0, theta, vref)
+    data = _inputs(problem, x0, tracking, theta, vref, coupling)
     return _solve(_Model(problem, data), solver, options)
 
 

@@ -9,6 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from boxplan.refine import interior
+from boxplan.refine.path import Tracking
 from boxplan.refine.problem import FAMILIES, RefineProblem
 from boxplan.refine.qp import QPRefiner, initial_state
 from boxplan.refine.samples import random_plans
@@ -18,6 +19,13 @@ from .conftest import DT
 TOL = dict(tol_p=1e-9, tol_d=1e-8, tol_gap=1e-8)
 """Tighter than the refiner's (INTERIOR_TOLERANCES); the dual residual cannot go much below 1e-8 |q| in
 double precision (P reaches 4e5)."""
+
+
+def curved_cost_band(pb: RefineProblem, rng: np.random.Generator) -> np.ndarray:
+    """One plan's cost band [2T, KD+1] with frames turning along the path (x-y terms non-zero)."""
+    T = pb.horizon
+    tracking = Tracking(np.zeros((1, T, 2)), np.cumsum(rng.normal(0.0, 0.3, (1, T)), axis=1), np.zeros((1, T)), np.zeros((1, T)))
+    return pb.cost(np.zeros((1, pb.n_points, 2)), tracking)[0][0]
 
 
 def dense(band: np.ndarray) -> np.ndarray:
@@ -72,7 +80,7 @@ def test_newton_matrix_is_the_dense_elimination_of_rows_and_slacks() -> None:
     rng = np.random.default_rng(0)
     pb = RefineProblem(12, DT)
     T, F, n = pb.horizon, len(FAMILIES), pb.n_x
-    band = interior.band_of(pb.P_x)
+    band = curved_cost_band(pb, rng)
     cols = np.ascontiguousarray(pb.form_cols[:T], dtype=np.int64)
     free = pb._form_free[:, None, :]  # [T, 1, 8]: fixed points carry no weight
     H = rng.normal(size=(T, 2 * F, 8)) * free
@@ -85,7 +93,8 @@ def test_newton_matrix_is_the_dense_elimination_of_rows_and_slacks() -> None:
     G = np.zeros((T, 2 * F, n))
     for k in range(T):
         np.add.at(G[k], (slice(None), cols[k]), H[k])
-    expected = pb.P_x.copy()
+    expected = dense(band)
+    assert np.abs(expected[0::2, 1::2]).max() > 1e-3  # the x-y terms of turning frames are exercised
     for k in range(T):
         for f in range(F):
             g1, g2 = G[k, f], G[k, f + F]
@@ -176,7 +185,7 @@ def kkt_residuals(pb: RefineProblem, vals, b: int, x: np.ndarray, s: np.ndarray)
     active_bounds = s < 1e-2
     q = vals.q[b, :n] / pb.cost_scale
     w, rho = pb.weights.slack, pb.weights.slack_quadratic
-    grad = np.concatenate((pb.P_x @ x + q, w + rho * s))
+    grad = np.concatenate((dense(vals.band[b]) @ x + q, w + rho * s))
     E = np.vstack((np.eye(F * T), np.eye(F * T)))
     J_rows = np.hstack((G, -E))[active_rows]  # d(row)/d(x, s)
     J_bounds = -np.eye(n + F * T)[n:][active_bounds]  # -s <= 0
@@ -194,15 +203,15 @@ def test_solutions_meet_the_optimality_conditions(seed: int, margin: float) -> N
     refiner = QPRefiner(horizon=30, dt=DT, sqp_passes=1)
     pb = refiner.problem
     raw, ego = random_plans(np.random.default_rng(seed), 4, 30, DT, harsh=True)
-    theta, vref = refiner.reference(raw, ego)
-    vals = pb.values(raw[..., :2], initial_state(ego), theta, vref)
+    tracking, theta, vref = refiner.reference(raw, ego)
+    vals = pb.values(raw[..., :2], initial_state(ego), tracking, theta, vref)
     F = len(FAMILIES)
     for b in range(len(raw)):
         H, bounds = vals.Hk[b], vals.bk[b]
-        x = pb.unconstrained(vals.q[b : b + 1])[0]
+        x = pb.unconstrained(vals.q[b : b + 1], vals.band[b : b + 1])[0]
         s = np.empty((pb.horizon, F))
         status, _ = interior.solve_one(
-            refiner._band, vals.q[b, : pb.n_x] / pb.cost_scale, H, refiner._cols, bounds,
+            vals.band[b], vals.q[b, : pb.n_x] / pb.cost_scale, H, refiner._cols, bounds,
             pb.weights.slack, pb.weights.slack_quadratic, x, s, 200, **TOL, margin=margin,
         )  # margin 0 takes up to 64 iterations here, in several rounds
         assert status == interior.SOLVED
@@ -216,8 +225,8 @@ def test_problem_order_rows_are_the_knot_major_rows() -> None:
     F, T = len(FAMILIES), 12
     pb = RefineProblem(T, DT)
     raw, ego = random_plans(np.random.default_rng(2), 3, T, DT, harsh=True)
-    theta, vref = QPRefiner(horizon=T, dt=DT).reference(raw, ego)
-    vals = pb.values(raw[..., :2], initial_state(ego), theta, vref)
+    tracking, theta, vref = QPRefiner(horizon=T, dt=DT).reference(raw, ego)
+    vals = pb.values(raw[..., :2], initial_state(ego), tracking, theta, vref)
     H, b = vals.H, vals.b
     for side in range(2):
         for f in range(F):

@@ -46,23 +46,26 @@ def test_a_primal_infeasible_solve_reports_3_and_falls_back_without_raising() ->
 
 def _values(refiner: QPRefiner, seed: int = 0):
     raw, ego = random_plans(np.random.default_rng(seed), 1, refiner.horizon, DT, harsh=True)
-    theta, vref = refiner.reference(raw, ego)
-    return refiner.problem.values(raw[..., :2], initial_state(ego), theta, vref)
+    tracking, theta, vref = refiner.reference(raw, ego)
+    return refiner.problem.values(raw[..., :2], initial_state(ego), tracking, theta, vref)
 
 
 def test_a_matrix_in_another_pattern_is_detected(refiner30: QPRefiner) -> None:
     pb = refiner30.problem
-    straight = pb.values(np.zeros((1, 30, 2)), np.zeros((1, 6)), np.zeros((1, 31)), np.ones((1, 30)))
-    A = pb.A_csc(straight.Ax[0])
+    straight = pb.values(np.zeros((1, 30, 2)), np.zeros((1, 6)), pb.straight_tracking(), np.zeros((1, 31)), np.ones((1, 30)))
+    A, P = pb.A_csc(straight.Ax[0]), pb.P_csc(straight.Px[0])
     assert np.sum(A.data == 0.0) > 0  # sin(0) entries: explicit zeros in the fixed pattern
-    refiner30.check_pattern(A=A, P=pb.P)  # the right patterns pass
+    assert np.sum(P.data == 0.0) > 0  # x-y terms of a path along x: explicit zeros too
+    refiner30.check_pattern(A=A, P=P)  # the right patterns pass
     dropped = sp.csc_matrix(A.toarray())  # scipy drops explicit zeros: another pattern
     with pytest.raises(PatternMismatch):
         refiner30.check_pattern(A=dropped)
     with pytest.raises(PatternMismatch):
-        refiner30.check_pattern(P=(pb.P + pb.P.T).tocsc())  # full instead of the upper triangle
+        refiner30.check_pattern(P=sp.csc_matrix(P.toarray()))
     with pytest.raises(PatternMismatch):
-        refiner30.write(straight.q[0], dropped.data, straight.l[0], straight.u[0])
+        refiner30.check_pattern(P=(P + P.T).tocsc())  # full instead of the upper triangle
+    with pytest.raises(PatternMismatch):
+        refiner30.write(straight.q[0], straight.Px[0], dropped.data, straight.l[0], straight.u[0])
 
 
 def test_osqp_itself_accepts_values_in_the_wrong_order_silently(refiner30: QPRefiner) -> None:
@@ -71,11 +74,12 @@ def test_osqp_itself_accepts_values_in_the_wrong_order_silently(refiner30: QPRef
     vals = _values(refiner30)
     A = pb.A_csc(vals.Ax[0])
     settings = dict(verbose=False, eps_abs=1e-6, eps_rel=1e-6, polishing=False, max_iter=20000)
+    P = pb.P_csc(vals.Px[0])
     good = osqp.OSQP()
-    good.setup(pb.P, vals.q[0], A, vals.l[0], vals.u[0], **settings)
+    good.setup(P, vals.q[0], A, vals.l[0], vals.u[0], **settings)
     x_good = good.solve(raise_error=False).x
     wrong = osqp.OSQP()
-    wrong.setup(pb.P, vals.q[0], A, vals.l[0], vals.u[0], **settings)
+    wrong.setup(P, vals.q[0], A, vals.l[0], vals.u[0], **settings)
     coo_order = A.tocoo().tocsr().data  # row-major order: the same numbers, another pattern
     assert len(coo_order) == len(A.data)
     wrong.update(Ax=coo_order)  # no error from OSQP
@@ -86,7 +90,8 @@ def test_osqp_itself_accepts_values_in_the_wrong_order_silently(refiner30: QPRef
 def test_p_is_upper_triangular_and_a_lower_only_p_would_be_wrong(refiner30: QPRefiner) -> None:
     pb = refiner30.problem
     vals = _values(refiner30, seed=1)
-    assert sp.tril(pb.P, -1).nnz == 0 and sp.triu(pb.P, 1).nnz > 0
+    P = pb.P_csc(vals.Px[0])
+    assert sp.tril(P, -1).nnz == 0 and sp.triu(P, 1).nnz > 0
     reference = solve_backend(pb, vals, 0, "clarabel")  # full symmetric P
     assert reference is not None
     settings = dict(verbose=False, eps_abs=1e-8, eps_rel=0.0, polishing=True, max_iter=100000, scaling=0)
@@ -99,8 +104,8 @@ def test_p_is_upper_triangular_and_a_lower_only_p_would_be_wrong(refiner30: QPRe
     def positions(x: np.ndarray) -> np.ndarray:
         return pb.knot_signals(pb.control_points(x[None], vals.points))["positions"][0]
 
-    ours = solve(pb.P)
-    lower_only = solve(pb.P.T)  # what a caller passing the lower triangle would get
+    ours = solve(P)
+    lower_only = solve(P.T)  # what a caller passing the lower triangle would get
     assert np.abs(positions(ours) - positions(reference)).max() < 1e-3
     assert np.abs(positions(lower_only) - positions(reference)).max() > 1e-2
 

@@ -8,6 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from boxplan.kinematics import Limits, VehicleParams
+from boxplan.refine.path import Tracking
 from boxplan.refine.problem import FAMILIES, LimitValues, RefineProblem, initial_points
 
 from .conftest import DT
@@ -39,49 +40,62 @@ def test_initial_points_reproduce_the_initial_state() -> None:
     np.testing.assert_allclose((c[2] - 2 * c[1] + c[0]) / DT**2, x0[0, 4:6], atol=1e-9)
 
 
-def test_cost_at_zero_offset_is_the_gradient_of_the_issue_cost() -> None:
-    """q is the gradient at x = 0 and P the Hessian of the cost written out by hand (finite differences)."""
+def test_cost_at_zero_offset_is_the_gradient_of_the_path_frame_cost() -> None:
+    """q is the gradient at x = 0 and P the Hessian of the cost written out by hand: errors along and
+    across each knot's frame (finite differences); the band, the sparse P and q agree."""
     rng = np.random.default_rng(3)
     T = PB.horizon
     raw = np.cumsum(rng.normal(1.0, 0.1, size=(1, T, 2)), axis=1)
     x0 = np.array([[0.0, 0.0, 8.0, 1.0, 0.5, 0.0]])
     theta = rng.normal(0, 0.2, size=(1, T + 1))
     vref = rng.uniform(2, 10, size=(1, T))
-    vals = PB.values(raw, x0, theta, vref)
+    frame = rng.normal(0.5, 0.6, size=(1, T))  # any frames: the cost must be the same function of them
+    lead = rng.normal(0, 4.0, size=(1, T))  # inside and beyond the Huber width
+    tracking = Tracking(raw + rng.normal(0, 0.5, raw.shape), frame, rng.uniform(0, 12, size=(1, T)), lead)
+    vals = PB.values(raw, x0, tracking, theta, vref)
     w = PB.weights
+    t = np.stack((np.cos(frame[0]), np.sin(frame[0])), -1)
+    n = np.stack((-t[:, 1], t[:, 0]), -1)
 
     def cost(delta: np.ndarray) -> float:
         x = np.concatenate((delta, np.zeros(PB.n_slack)))[None]
         sig = PB.knot_signals(PB.control_points(x, vals.points))
         ramp = 1.0 + (w.position_end - 1.0) * np.arange(T) / (T - 1)
-        target = vref[0, :, None] * np.stack((np.cos(theta[0, 1:]), np.sin(theta[0, 1:])), -1)
+        e = sig["positions"][0] - tracking.target[0]
+        v = sig["velocity"][0]
+        along = w.along * np.minimum(1.0, w.along_huber / np.abs(lead[0]))
         return float(
-            w.position * (ramp[:, None] * (sig["positions"][0] - raw[0]) ** 2).sum()
+            w.position * (ramp * (along * (e * t).sum(-1) ** 2 + (e * n).sum(-1) ** 2)).sum()
+            + w.heading * (w.along * ((v * t).sum(-1) - tracking.speed[0]) ** 2 + (v * n).sum(-1) ** 2).sum()
             + w.accel * (sig["accel"][0] ** 2).sum()
             + w.jerk * (sig["jerk"][0] ** 2).sum()
-            + w.heading * ((sig["velocity"][0] - target) ** 2).sum()
         )
 
     grad = np.array([(cost(h * e) - cost(-h * e)) / (2 * h) for h in [1e-5] for e in np.eye(PB.n_x)])
     np.testing.assert_allclose(vals.q[0, : PB.n_x] / PB.cost_scale, grad, rtol=1e-5, atol=1e-4)
     d = rng.normal(size=PB.n_x) * 0.01
     quad = cost(d) - cost(np.zeros(PB.n_x))
-    upper = PB.P.toarray()[: PB.n_x, : PB.n_x] / PB.cost_scale
+    upper = PB.P_csc(vals.Px[0]).toarray()[: PB.n_x, : PB.n_x] / PB.cost_scale
     P = upper + np.triu(upper, 1).T
     np.testing.assert_allclose(quad, 0.5 * d @ P @ d + grad @ d, rtol=1e-6)
+    np.testing.assert_allclose(PB.dense_p(vals.band[0]), P, rtol=1e-12, atol=1e-9)
+    # the unconstrained minimiser solves P x = -q
+    x = PB.unconstrained(vals.q, vals.band)[0]
+    np.testing.assert_allclose(P @ x, -vals.q[0, : PB.n_x] / PB.cost_scale, atol=1e-6)
 
 
 def test_rows_have_unit_compliance_on_straight_headings() -> None:
     """Each scaled limit row g has g' P^-1 g = 1 (what makes one slack weight and one rho fit all)."""
     T = PB.horizon
     # 10 m/s: accel_lat is the constant a_lat_max (beta = 0); the curvature line keeps its speed term.
-    vals = PB.values(np.zeros((1, T, 2)), np.zeros((1, 6)), np.zeros((1, T + 1)), np.full((1, T), 10.0))
+    vals = PB.values(np.zeros((1, T, 2)), np.zeros((1, 6)), PB.straight_tracking(), np.zeros((1, T + 1)), np.full((1, T), 10.0))
     A = PB.A_csc(vals.Ax[0]).toarray()[PB.upper_rows, : PB.n_x]  # compliance under the unscaled cost
-    compliance = np.einsum("ij,jk,ik->i", A, np.linalg.inv(PB.P_x), A).reshape(len(FAMILIES), T)
+    compliance = np.einsum("ij,jk,ik->i", A, np.linalg.inv(PB.dense_p(vals.band[0])), A).reshape(len(FAMILIES), T)
     curvature = FAMILIES.index("curvature")
     others = [f for f in range(len(FAMILIES)) if f != curvature]
     np.testing.assert_allclose(compliance[others], 1.0, rtol=1e-6)
-    assert np.all((compliance[curvature] >= 1.0) & (compliance[curvature] < 1.5))  # + beta t.v
+    # + beta t.v, a term along the path, where the cost is soft (RefineWeights.along): more compliant
+    assert np.all((compliance[curvature] >= 1.0) & (compliance[curvature] < 6.0))
 
 
 def test_curvature_row_is_the_tangent_of_kappa_v_squared() -> None:

@@ -8,7 +8,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from boxplan.kinematics import Limits, VehicleParams, rear_axle_from_center, trajectory_derivatives
-from boxplan.refine.qp import NOT_CALLED, QPRefiner, RefineStatus, _inside, initial_state
+from boxplan.refine.qp import NOT_CALLED, QPRefiner, RefineStatus, initial_state
+from boxplan.refine.reference import one_plan
 from boxplan.refine.samples import random_plans
 
 from .conftest import DT, line
@@ -117,18 +118,19 @@ def test_model_violations_are_the_linearised_limits_at_the_solution(refiner30: Q
     """Recompute the QP's own limits from the returned vectors by hand (first pass: the reference)."""
     raw, ego = random_plans(np.random.default_rng(6), 3, 30, DT, harsh=True)
     out = refiner30.refine(raw, ego)
-    theta, _ = refiner30.reference(raw, ego)
+    _, theta, _ = refiner30.reference(raw, ego)
     t = np.stack((np.cos(theta), np.sin(theta)), -1)
     acc = np.concatenate((initial_state(ego)[:, None, 4:6], out.accel_xy), axis=1)
     a_lon = (acc * t).sum(-1)
     jerk_lon = np.diff(a_lon, axis=1) / DT
-    lim = _inside(LIMITS, refiner30.margin)  # the QP aims `margin` inside the limits
-    over = np.maximum(np.abs(jerk_lon) - lim.max_abs_lon_jerk, 0).max(-1)
+    # The QP aims `margin` inside the limits, grown in as (t / 1 s)^2.
+    inside = 1.0 - refiner30.margin * np.minimum(1.0, (np.arange(1, 31) * DT) ** 2)
+    over = np.maximum(np.abs(jerk_lon) - LIMITS.max_abs_lon_jerk * inside, 0).max(-1)
     np.testing.assert_allclose(out.model_violations["jerk_lon"], over, atol=1e-9)
-    a_max = np.maximum(a_lon[:, 1:] - lim.max_lon_accel, lim.min_lon_accel - a_lon[:, 1:])
+    a_max = np.maximum(a_lon[:, 1:] - LIMITS.max_lon_accel * inside, LIMITS.min_lon_accel * inside - a_lon[:, 1:])
     np.testing.assert_allclose(out.model_violations["accel_lon"], np.maximum(a_max, 0).max(-1), atol=1e-9)
     speed = (out.velocity * t[:, 1:]).sum(-1)
-    v_over = np.maximum(np.maximum(speed - lim.max_speed, -speed), 0).max(-1)
+    v_over = np.maximum(np.maximum(speed - LIMITS.max_speed * inside, -speed), 0).max(-1)
     np.testing.assert_allclose(out.model_violations["speed"], v_over, atol=1e-9)
 
 
@@ -137,7 +139,7 @@ def test_worst_violations_reduce_the_model_violations(refiner30: QPRefiner) -> N
     rng = np.random.default_rng(8)
     pb = refiner30.problem
     raw, ego = random_plans(rng, 4, 30, DT, harsh=True)
-    theta, vref = refiner30.reference(raw, ego)
+    _, theta, vref = refiner30.reference(raw, ego)
     bounds = pb.limits.bounds(vref)
     vel, acc = rng.normal(0, 8, (4, 30, 2)), rng.normal(0, 6, (4, 30, 2))  # limits broken here and there
     x0 = initial_state(ego)
@@ -151,15 +153,20 @@ def test_worst_violations_reduce_the_model_violations(refiner30: QPRefiner) -> N
 
 
 def test_reference_heading_is_held_where_the_raw_plan_stops(refiner30: QPRefiner) -> None:
-    """At a stop the raw heading is noise: the linearisation keeps the last heading driven with."""
+    """At a stop the raw heading and the positions' jitter are noise: the linearisation and the tracking
+    frames keep the heading the plan came with."""
     T = 30
-    x = np.minimum(np.arange(1, T + 1) * DT * 5.0, 5.0)  # 5 m/s for 1 s, then standing still
-    yaw = np.where(np.arange(T) < 10, 0.0, np.random.default_rng(0).normal(0.0, 0.3, T))
-    raw = np.stack((x, np.zeros(T), yaw), axis=-1)
-    theta, vref = refiner30.reference(raw[None], np.array([[0.0, 0.0, 0.0, 5.0, 0.0]]))
+    rng = np.random.default_rng(0)
+    t = np.minimum(np.arange(1, T + 1) * DT, 1.0)
+    x = 3.0 * t - 1.5 * t**2  # braking from 3 m/s at 3 m/s^2 to a stop at 1 s, then standing still
+    yaw = np.where(np.arange(T) < 10, 0.0, rng.normal(0.0, 0.3, T))
+    y = np.where(np.arange(T) < 10, 0.0, rng.normal(0.0, 0.01, T))  # 1 cm jitter at the stop
+    raw = np.stack((x, y, yaw), axis=-1)
+    tracking, theta, vref = refiner30.reference(raw[None], np.array([[0.0, 0.0, 0.0, 3.0, 0.0]]))
     stopped = np.flatnonzero(vref[0] < refiner30.problem.limits.speed_floor) + 1
     assert len(stopped) > 10
-    np.testing.assert_allclose(theta[0, stopped], 0.0, atol=1e-12)
+    np.testing.assert_allclose(theta[0, stopped], 0.0, atol=0.03)  # 1 cm over the 1 m chord
+    np.testing.assert_allclose(tracking.heading[0], 0.0, atol=0.03)
 
 
 plans = st.tuples(
@@ -188,8 +195,8 @@ def test_output_is_always_finite_and_never_raises(refiner30: QPRefiner, case: tu
 def test_every_limit_holds_when_the_hard_problem_is_feasible(refiner30, cvxpy30_hard, seed: int, harsh: bool) -> None:
     raw, ego = random_plans(np.random.default_rng(seed), 1, 30, DT, harsh=harsh)
     x0 = initial_state(ego)
-    theta, vref = refiner30.reference(raw, ego)
-    hard = cvxpy30_hard.solve(raw[0, :, :2], x0[0], theta[0], vref[0])
+    tracking, theta, vref = refiner30.reference(raw, ego)
+    hard = cvxpy30_hard.solve(x0[0], one_plan(tracking, 0), theta[0], vref[0])
     if hard.status != "optimal":
         return  # the property says nothing about infeasible hard problems
     out = refiner30.refine(raw, ego)

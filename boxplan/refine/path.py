@@ -1,0 +1,291 @@
+"""The raw plan's own path: progress along it, its tangents, and where an iterate meets it (Frenet frame).
+
+The refiner tracks a raw plan along and across this path separately (problem.py's cost): the error of a
+refined position p_k is split at its matched point m_k (the path point nearest p_k) into
+    across = n(m_k) . (p_k - m_k)                      (distance from the path, to first order)
+    along  = s(m_k) + t(m_k) . (p_k - m_k) - s_raw_k   (progress behind or ahead of the raw plan's)
+with t, n the path's unit tangent and normal there and s the progress (arc length) along it. Both are
+linear in p_k once m_k is fixed, and the pair is |p_k - g_k| measured in the frame (t, n), with the
+target g_k = m_k + (s_raw_k - s(m_k)) t(m_k): on the path's tangent line, as far ahead as the raw plan
+is. The first SQP pass takes m_k from a predicted progress (`predict_progress`: the raw progress chased
+under the longitudinal limits), later passes from the previous solution (`RawPath.match`).
+
+The path is the polyline from the ego's position through the raw positions, forward only: a raw knot
+that backs up (moves against the heading it came with) keeps its signed progress, but adds no vertex,
+so the geometry never folds back on itself and progress along it is monotone. Tangents are chords over
+WINDOW metres of path on either side of a vertex (length-weighted, so the centimetre jitter of a slow
+raw plan does not turn them); where the path has not moved WINDOW_MIN from the ego they are the ego's
+yaw. Before the ego the path goes on straight along its first tangent; past the last vertex along
+the least-squares direction of its last END_WINDOW metres (a car faster than its raw plan drives past
+the plan's end, and a chord of jittered points would aim it sideways).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+WINDOW = 1.0
+"""m of path on either side of a vertex whose chord is its tangent."""
+WINDOW_MIN = 0.1
+"""m. A chord shorter than this does not define a direction: the tangent before it is held."""
+END_WINDOW = 5.0
+"""m of path whose least-squares direction continues it past its last vertex."""
+LOOKAHEAD = 16
+"""Segments searched past the previous knot's match before the search is extended."""
+
+
+@dataclass
+class Tracking:
+    """What the cost tracks at knots 1..T: each raw knot's target in the path frame at its matched point."""
+
+    target: np.ndarray
+    """[B, T, 2] g_k: the matched point moved along the tangent by the raw plan's lead (module docstring)"""
+    heading: np.ndarray
+    """[B, T] rad, the path's tangent at the matched point (the frame of the along / across split)"""
+    speed: np.ndarray
+    """[B, T] m/s, the raw plan's speed along its path (>= 0): the target of the velocity's along part"""
+    lead: np.ndarray
+    """[B, T] m, how far the raw knot is ahead of the matched point along the path (negative: behind)"""
+
+
+@dataclass
+class RawPath:
+    """Raw plans' paths, padded: vertices [B, T+1, 2], their progress [B, T+1] and tangent headings
+    [B, T+1] (the first `count` [B] are the path; vertex 0 is the ego's position); each raw knot's
+    signed progress `progress` [B, T] and speed along the path `speed` [B, T] (>= 0)."""
+
+    vertices: np.ndarray
+    vertex_progress: np.ndarray
+    vertex_heading: np.ndarray
+    count: np.ndarray
+    progress: np.ndarray
+    speed: np.ndarray
+    dt: float
+
+    @staticmethod
+    def of(raw_xy: np.ndarray, ego: np.ndarray, dt: float) -> RawPath:
+        """raw_xy [B, T, 2] positions at dt..T dt; ego [B, 5] (x, y, yaw, speed, lon_accel) at t0."""
+        B, T, _ = raw_xy.shape
+        vertices, vs, vh = np.empty((B, T + 1, 2)), np.empty((B, T + 1)), np.empty((B, T + 1))
+        count, progress, speed = np.empty(B, dtype=np.int64), np.empty((B, T)), np.empty((B, T))
+        _paths(
+            np.ascontiguousarray(raw_xy, dtype=np.float64), np.ascontiguousarray(ego, dtype=np.float64), dt,
+            WINDOW, WINDOW_MIN, END_WINDOW, vertices, vs, vh, count, progress, speed,
+        )
+        return RawPath(vertices, vs, vh, count, progress, speed, float(dt))
+
+    def at(self, matched: np.ndarray) -> Tracking:
+        """The tracking targets with every knot matched at path progress `matched` [B, T] (m)."""
+        B, T = matched.shape
+        target, heading = np.empty((B, T, 2)), np.empty((B, T))
+        _targets(
+            self.vertices, self.vertex_progress, self.vertex_heading, self.count, self.progress,
+            np.ascontiguousarray(matched, dtype=np.float64), target, heading,
+        )
+        return Tracking(target, heading, self.speed, self.progress - matched)
+
+    def match(self, positions: np.ndarray) -> np.ndarray:
+        """Path progress [B, T] of the points nearest to positions [B, T, 2] (knots 1..T), searched
+        forward from the previous knot's (an iterate drives forward)."""
+        out = np.empty(positions.shape[:2])
+        _match(
+            self.vertices, self.vertex_progress, self.vertex_heading, self.count,
+            np.ascontiguousarray(positions, dtype=np.float64), out,
+        )
+        return out
+
+
+@njit(cache=True)
+def _wrap(a: float) -> float:
+    return np.arctan2(np.sin(a), np.cos(a))
+
+
+@njit(cache=True)
+def _path(raw, ego, dt, window, window_min, end_window, vertices, vs, vh, progress, speed) -> int:  # noqa: ANN001
+    """One plan's path (`RawPath.of`): raw [T, 2], ego [5] -> the number of vertices."""
+    T = raw.shape[0]
+    vertices[0, 0], vertices[0, 1], vs[0] = ego[0], ego[1], 0.0
+    # A step counts as forward when it goes along (dx, dy): the direction of the last window_min of
+    # forward travel (the ego's yaw before that), so that a stop's jitter cannot turn it round.
+    dx, dy = np.cos(ego[2]), np.sin(ego[2])
+    s, s_top, n = 0.0, 0.0, 1
+    px, py = ego[0], ego[1]
+    anchor_x, anchor_y = px, py
+    for k in range(T):
+        ex, ey = raw[k, 0] - px, raw[k, 1] - py
+        length = np.sqrt(ex * ex + ey * ey)
+        s += length if ex * dx + ey * dy >= 0.0 else -length
+        progress[k] = s
+        px, py = raw[k, 0], raw[k, 1]
+        fx, fy = px - anchor_x, py - anchor_y
+        far = np.sqrt(fx * fx + fy * fy)
+        if far >= window_min and fx * dx + fy * dy > 0.0:
+            dx, dy, anchor_x, anchor_y = fx / far, fy / far, px, py
+        if s > s_top:  # a new furthest point: a vertex
+            s_top = s
+            vertices[n, 0], vertices[n, 1], vs[n] = px, py, s
+            n += 1
+    for k in range(T):  # speed along the path: central differences of progress (s = 0 at t0)
+        before = progress[k - 1] if k > 0 else 0.0
+        after = progress[k + 1] if k + 1 < T else 2.0 * progress[k] - before
+        speed[k] = max((after - before) / (2.0 * dt), 0.0)
+    # Tangents: the chord over [s - window, s + window] (two pointers over the monotone progress).
+    lo, hi = 0, 0
+    held = ego[2]
+    for i in range(n):
+        while vs[i] - vs[lo] > window and lo < i - 1:
+            lo += 1
+        while hi + 1 < n and vs[hi + 1] - vs[i] <= window:
+            hi += 1
+        a, b = min(lo, max(i - 1, 0)), max(hi, min(i + 1, n - 1))
+        cx, cy = vertices[b, 0] - vertices[a, 0], vertices[b, 1] - vertices[a, 1]
+        if vs[b] - vs[a] >= window_min and cx * cx + cy * cy > 0.0:
+            held = np.arctan2(cy, cx)
+        vh[i] = held
+    vh[n - 1] = _end_heading(vertices, vs, n, end_window, window_min, vh[n - 1])
+    return n
+
+
+@njit(cache=True)
+def _end_heading(vertices, vs, n, end_window, window_min, fallback) -> float:  # noqa: ANN001
+    """The principal direction of the vertices within end_window of the last one (pointing forward), or
+    `fallback` where they span less than window_min."""
+    first = n - 1
+    while first > 0 and vs[n - 1] - vs[first - 1] <= end_window:
+        first -= 1
+    if vs[n - 1] - vs[first] < window_min:
+        return fallback
+    mx, my = 0.0, 0.0
+    for i in range(first, n):
+        mx += vertices[i, 0]
+        my += vertices[i, 1]
+    mx, my = mx / (n - first), my / (n - first)
+    sxx, sxy, syy = 0.0, 0.0, 0.0
+    for i in range(first, n):
+        dx, dy = vertices[i, 0] - mx, vertices[i, 1] - my
+        sxx, sxy, syy = sxx + dx * dx, sxy + dx * dy, syy + dy * dy
+    angle = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # the covariance's major axis
+    ex, ey = vertices[n - 1, 0] - vertices[first, 0], vertices[n - 1, 1] - vertices[first, 1]
+    if np.cos(angle) * ex + np.sin(angle) * ey < 0.0:
+        angle += np.pi
+    return _wrap(angle)
+
+
+@njit(cache=True)
+def _paths(raw, ego, dt, window, window_min, end_window, vertices, vs, vh, count, progress, speed) -> None:  # noqa: ANN001
+    for p in range(raw.shape[0]):
+        count[p] = _path(raw[p], ego[p], dt, window, window_min, end_window, vertices[p], vs[p], vh[p], progress[p], speed[p])
+
+
+@njit(cache=True)
+def _point_at(vertices, vs, vh, n, s, j) -> tuple[float, float, float, int]:  # noqa: ANN001
+    """The path point at progress s: (x, y, tangent heading, segment index), searched from segment j."""
+    if n == 1 or s <= 0.0:  # before the ego (or a path that never moves): straight along the first tangent
+        c, d = np.cos(vh[0]), np.sin(vh[0])
+        return vertices[0, 0] + s * c, vertices[0, 1] + s * d, vh[0], 0
+    if s >= vs[n - 1]:  # past the last vertex: straight on
+        e = s - vs[n - 1]
+        return vertices[n - 1, 0] + e * np.cos(vh[n - 1]), vertices[n - 1, 1] + e * np.sin(vh[n - 1]), vh[n - 1], n - 2
+    j = min(max(j, 0), n - 2)
+    while j > 0 and vs[j] > s:
+        j -= 1
+    while j < n - 2 and vs[j + 1] < s:
+        j += 1
+    frac = (s - vs[j]) / max(vs[j + 1] - vs[j], 1e-12)
+    x = vertices[j, 0] + frac * (vertices[j + 1, 0] - vertices[j, 0])
+    y = vertices[j, 1] + frac * (vertices[j + 1, 1] - vertices[j, 1])
+    return x, y, vh[j] + frac * _wrap(vh[j + 1] - vh[j]), j
+
+
+@njit(cache=True)
+def _targets(vertices, vs, vh, count, progress, matched, target, heading) -> None:  # noqa: ANN001
+    """target [B, T, 2], heading [B, T] <- `RawPath.at`."""
+    B, T = matched.shape
+    for p in range(B):
+        j = 0
+        for k in range(T):
+            x, y, h, j = _point_at(vertices[p], vs[p], vh[p], count[p], matched[p, k], j)
+            lead = progress[p, k] - matched[p, k]
+            target[p, k, 0], target[p, k, 1] = x + lead * np.cos(h), y + lead * np.sin(h)
+            heading[p, k] = h
+
+
+@njit(cache=True)
+def _nearest_on_segment(vertices, vs, vh, n, j, x, y) -> tuple[float, float]:  # noqa: ANN001
+    """(squared distance, progress) of the point of segment j nearest (x, y); j = -1 is the ray before
+    the ego, j = n - 1 the ray past the last vertex."""
+    if j < 0 or j >= n - 1:
+        i = 0 if j < 0 else n - 1
+        c, d = np.cos(vh[i]), np.sin(vh[i])
+        t = (x - vertices[i, 0]) * c + (y - vertices[i, 1]) * d
+        t = min(t, 0.0) if j < 0 else max(t, 0.0)
+        ex, ey = x - vertices[i, 0] - t * c, y - vertices[i, 1] - t * d
+        return ex * ex + ey * ey, vs[i] + t
+    ax, ay = vertices[j, 0], vertices[j, 1]
+    ux, uy = vertices[j + 1, 0] - ax, vertices[j + 1, 1] - ay
+    uu = ux * ux + uy * uy
+    frac = 0.0 if uu <= 0.0 else min(max(((x - ax) * ux + (y - ay) * uy) / uu, 0.0), 1.0)
+    ex, ey = x - ax - frac * ux, y - ay - frac * uy
+    return ex * ex + ey * ey, vs[j] + frac * (vs[j + 1] - vs[j])
+
+
+@njit(cache=True)
+def _match(vertices, vs, vh, count, positions, out) -> None:  # noqa: ANN001
+    """out [B, T] <- `RawPath.match`: per knot the nearest of the segments from the previous knot's match
+    on (LOOKAHEAD at a time, extended while the nearest is the last one looked at)."""
+    B, T, _ = positions.shape
+    for p in range(B):
+        n = count[p]
+        j0 = -1
+        for k in range(T):
+            x, y = positions[p, k, 0], positions[p, k, 1]
+            best, best_s, best_j = np.inf, 0.0, j0
+            j, stop = j0, min(j0 + LOOKAHEAD, n - 1)
+            while j <= stop:
+                d2, s = _nearest_on_segment(vertices[p], vs[p], vh[p], n, j, x, y)
+                if d2 < best:
+                    best, best_s, best_j = d2, s, j
+                if j == stop and best_j == stop and stop < n - 1:
+                    stop = min(stop + LOOKAHEAD, n - 1)
+                j += 1
+            out[p, k] = best_s
+            j0 = best_j
+
+
+def predict_progress(
+    path: RawPath, ego: np.ndarray, a_min: float, a_max: float, jerk: float, v_max: float, settle: float = 1.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Where the car will be along the path: the raw progress chased from the ego's speed and acceleration
+    under the longitudinal limits (a critically damped chase with time constant `settle` s, acceleration
+    and jerk clipped, speed in [0, v_max]). ego [B, 5] -> (progress [B, T] m, speed [B, T] m/s).
+
+    The first SQP pass linearises its limits and matches its tracking frames there: a plan slower than
+    the car is driven ahead of it along the path, not at the raw plan's own positions.
+    """
+    B, T = path.progress.shape
+    s, v = np.empty((B, T)), np.empty((B, T))
+    _predict(path.progress, path.speed, np.ascontiguousarray(ego, dtype=np.float64), path.dt, a_min, a_max, jerk, v_max, settle, s, v)
+    return s, v
+
+
+@njit(cache=True)
+def _predict(progress, speed, ego, dt, a_min, a_max, jerk, v_max, settle, out_s, out_v) -> None:  # noqa: ANN001
+    B, T = progress.shape
+    kp, kv = 1.0 / (settle * settle), 2.0 / settle
+    for p in range(B):
+        s, v = 0.0, min(max(ego[p, 3], 0.0), v_max)
+        a = min(max(ego[p, 4], a_min), a_max)
+        for k in range(T):
+            want = kp * (progress[p, k] - s - v * dt) + kv * (speed[p, k] - v)
+            step = min(max(want, a_min), a_max)
+            step = min(max(step, a - jerk * dt), a + jerk * dt)
+            v_next = v + 0.5 * dt * (a + step)
+            if v_next < 0.0 or v_next > v_max:  # stop at rest or at the speed limit (no overshoot)
+                v_next = min(max(v_next, 0.0), v_max)
+                step = 2.0 * (v_next - v) / dt - a
+            s += dt * v + dt * dt / 3.0 * a + dt * dt / 6.0 * step
+            v, a = v_next, step
+            out_s[p, k], out_v[p, k] = s, v
