@@ -7,7 +7,7 @@ Metrics: one synthetic scene (a four-lane road in 50 m lane pieces with lane pol
 an intersection, 20 tracks: cars, parked cars, cones, pedestrians) and `--trajectories` ego trajectories
 of `--steps` steps at 10 Hz around the logged ego (speed and lateral perturbations, some colliding or
 leaving the road). Vectorised: `evaluate_closed_loop` (all closed-loop metrics, the CLS and kinematic
-feasibility) plus `open_loop_metrics` on all trajectories at once. Loop: `boxplan.eval.metrics.loop`
+feasibility) plus `open_loop_metrics` on all trajectories at once. Loop: `tests/eval/metrics/loop.py`
 (the devkit's procedure, one trajectory and one step at a time, shapely per box and point) on the
 first `--loop-sample` trajectories, scaled to all of them by its time per trajectory (the loop is
 linear in trajectories); the two are checked to give the same scores on that sample. One core
@@ -29,12 +29,14 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from boxplan.eval.metrics import MetricMap, evaluate_closed_loop, open_loop_metrics  # noqa: E402
-from boxplan.eval.metrics.loop import evaluate_loop, open_loop_loop  # noqa: E402
 from boxplan.model.perf import keep_freed_memory  # noqa: E402
 from boxplan.scene.scenario import AgentType  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(1, str(Path(__file__).resolve().parents[1]))  # the per-step oracle lives in the tests
 from _common import bench_logs, planner_for  # noqa: E402
+
+from tests.eval.metrics.loop import evaluate_loop, open_loop_loop  # noqa: E402
 
 DT = 0.1
 LANE_WIDTH = 3.5

@@ -3,7 +3,7 @@
 Definitions: ../shared/reference/nuplan-metrics.md. Each metric returns a small dataclass with its
 score, its per-step series and pass / fail. Speeds, accelerations, jerk, yaw rate and curvature come
 from `boxplan.kinematics.trajectory_derivatives`; `MetricMap` holds the scene's lanes and drivable area.
-`loop` holds a plain per-step shapely re-implementation, the oracle for tests and benchmarks.
+The plain per-step shapely re-implementation they are tested against is `tests/eval/metrics/loop.py`.
 """
 
 from boxplan.eval.metrics.closed_loop import ClosedLoopMetrics, evaluate_closed_loop, evaluate_scenario

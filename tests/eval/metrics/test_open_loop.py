@@ -110,7 +110,7 @@ def test_open_loop_invariant_to_rigid_transform_of_both(rotation: float, dx: flo
 @settings(max_examples=30, deadline=None)
 @given(st.floats(0.0, 12.0), st.floats(-1.0, 1.0), st.floats(-3.0, 3.0))
 def test_matches_the_sample_by_sample_loop(offset: float, turn: float, lag: float) -> None:
-    from boxplan.eval.metrics.loop import open_loop_loop
+    from tests.eval.metrics.loop import open_loop_loop
 
     t = 0.1 * np.arange(1, 81)
     plan = EXPERT.copy()

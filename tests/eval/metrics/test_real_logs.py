@@ -41,7 +41,7 @@ def test_expert_closed_loop_score_on_shared_logs(source: str) -> None:
 
 @pytest.mark.slow
 def test_vectorised_metrics_match_the_loop_on_a_real_map() -> None:
-    from boxplan.eval.metrics.loop import evaluate_loop
+    from tests.eval.metrics.loop import evaluate_loop
 
     s = read_scenarios(shared_data("av2", "sensor_logs"))[0]  # lane polygons, overlapping connectors
     steps = np.flatnonzero(s.ego_valid)

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from boxplan.eval.metrics import closed_loop_score, evaluate_closed_loop, evaluate_scenario, mean_score
-from boxplan.eval.metrics.loop import evaluate_loop
 from boxplan.scene.scenario import AgentType
 from tests.conftest import straight_scenario
+from tests.eval.metrics.loop import evaluate_loop
 from tests.eval.metrics.scenes import DT, road, states, straight
 
 ONES = dict(
