@@ -31,18 +31,17 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from boxplan.eval.highway import HIGHWAY_VEHICLE, HighwayRun, run_highway
 from boxplan.eval.metrics import MetricMap, evaluate_closed_loop, mean_score
 from boxplan.eval.policies import ConstantVelocityPolicy, ExpertPolicy, IDMPolicy, PlannerPolicy, Policy
 from boxplan.eval.report.data import rollout_name
 from boxplan.eval.simulate import Rollout, SimConfig, check_sample_rate, simulate
 from boxplan.kinematics import VehicleParams
 from boxplan.scene.cache import write_bytes_atomic, write_json_atomic
-from boxplan.scene.readers.highway import episode_seed
 from boxplan.scene.scenario import MapType, Scenario
 from boxplan.scene.sources import parse_highway
 
 if TYPE_CHECKING:
+    from boxplan.eval.highway import HighwayRun
     from boxplan.scene.readers import ScenarioFile
 
 BASELINES = ("expert", "constant-velocity", "idm")
@@ -75,10 +74,17 @@ def make_policy(spec: PolicySpec, log: Scenario | None, planner_cache: dict) -> 
         from boxplan.planner import Planner
         from boxplan.refine import QPRefiner
 
-        params = HIGHWAY_VEHICLE if log is None else VehicleParams()
+        params = _highway().HIGHWAY_VEHICLE if log is None else VehicleParams()
         refiner = QPRefiner(params=params) if spec.refine else None
         planner_cache["planner"] = Planner.from_checkpoint(spec.name, refiner=refiner, params=params)
     return PlannerPolicy(planner_cache["planner"])
+
+
+def _highway():  # noqa: ANN202
+    """boxplan.eval.highway, imported only where a highway-env run needs it (it imports highway-env)."""
+    from boxplan.eval import highway
+
+    return highway
 
 
 def _metric_map(scenario: Scenario) -> MetricMap:
@@ -111,6 +117,7 @@ def highway_row(run: HighwayRun) -> dict[str, Any]:
     """What a highway-env episode shows: crash, off-road, progress and comfort."""
     from boxplan.eval.metrics import ego_is_comfortable, kinematic_feasibility
 
+    vehicle = _highway().HIGHWAY_VEHICLE
     ego = run.scene.ego[run.first_step :]
     row: dict[str, Any] = {
         "end_reason": run.end_reason,
@@ -121,9 +128,9 @@ def highway_row(run: HighwayRun) -> dict[str, Any]:
         "mean_speed": float(np.hypot(ego[:, 3], ego[:, 4]).mean()),
     }
     if len(ego) >= 4:
-        row["ego_is_comfortable"] = float(ego_is_comfortable(ego[:, :3], run.scene.dt, params=HIGHWAY_VEHICLE).score.reshape(-1)[0])
+        row["ego_is_comfortable"] = float(ego_is_comfortable(ego[:, :3], run.scene.dt, params=vehicle).score.reshape(-1)[0])
         row["kinematic_feasibility"] = float(
-            kinematic_feasibility(ego[:, :3], run.scene.dt, params=HIGHWAY_VEHICLE).score.reshape(-1)[0]
+            kinematic_feasibility(ego[:, :3], run.scene.dt, params=vehicle).score.reshape(-1)[0]
         )
     return row
 
@@ -221,7 +228,7 @@ def run_one(index: int, spec: PolicySpec, scenario_source: Callable[[], tuple[st
         else:
             env, seed = item
             policy = make_policy(spec, None, planner_cache)
-            run = run_highway(env, policy, seed, config.duration_s)
+            run = _highway().run_highway(env, policy, seed, config.duration_s)
             row["scenario_id"] = run.scenario_id
             row.update(highway_row(run))
             row["steps"] = len(run.steps) - 1
@@ -229,7 +236,7 @@ def run_one(index: int, spec: PolicySpec, scenario_source: Callable[[], tuple[st
             if len(plans):
                 path = out / ROLLOUTS / rollout_name(index, run.scenario_id)
                 save_rollout(
-                    path, run.scene, run.steps, run.scene.ego[run.steps], plans, raw, statuses, HIGHWAY_VEHICLE,
+                    path, run.scene, run.steps, run.scene.ego[run.steps], plans, raw, statuses, _highway().HIGHWAY_VEHICLE,
                     None, index, run.driven,
                 )
         row["plan_status"] = _status_counts(statuses)
@@ -256,6 +263,8 @@ def scenario_sources(scenarios: str) -> list[ScenarioSource]:
     file fails its own row, late. Raises ScenarioError (ValueError) for a source that holds no logs."""
     highway = parse_highway(scenarios)
     if highway is not None:
+        from boxplan.scene.readers.highway import episode_seed
+
         return [_highway_source(highway.env, episode_seed(highway.seed, k)) for k in range(highway.episodes)]
     from boxplan.scene.readers import list_scenarios
 

@@ -16,11 +16,11 @@ import numbers
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from boxplan.checks import bool_field, float_field, int_field
 from boxplan.perception.classes import NUM_CLASSES
+from boxplan.perception.opencv import opencv
 
 
 @dataclass(frozen=True)
@@ -79,6 +79,7 @@ class Detections:
 
 def letterbox(image: np.ndarray, size: tuple[int, int], pad_value: int = 114) -> tuple[np.ndarray, Letterbox]:
     """Resize `image` [H, W, 3] keeping its aspect ratio and pad it, centred, to size (width, height)."""
+    cv2 = opencv()
     h, w = image.shape[:2]
     sw, sh = size
     scale = min(sw / w, sh / h)
@@ -118,7 +119,7 @@ def decode_yolov8(output: np.ndarray, lb: Letterbox, config: DetectorConfig | No
     classes = np.asarray(config.class_map, dtype=np.int64)[cls_idx]
     if score.size:
         idx = np.asarray(
-            cv2.dnn.NMSBoxesBatched(
+            opencv().dnn.NMSBoxesBatched(
                 boxes.tolist(), score.tolist(), classes.astype(np.int32).tolist(), config.conf_threshold, config.nms_iou
             ),
             dtype=np.int64,
@@ -140,7 +141,7 @@ class YoloV8Detector:
                 "(e.g. `yolo export model=best.pt format=onnx`); boxplan downloads nothing"
             )
         self.config = config or DetectorConfig()
-        self.net = cv2.dnn.readNetFromONNX(str(path))
+        self.net = opencv().dnn.readNetFromONNX(str(path))
 
     def preprocess(self, image: np.ndarray) -> tuple[np.ndarray, Letterbox]:
         """[H, W, 3] uint8 BGR -> ([1, 3, h_in, w_in] float32 blob, letterbox)."""
@@ -148,7 +149,7 @@ class YoloV8Detector:
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise ValueError(f"YoloV8Detector: image must be [H, W, 3] uint8 (BGR), got {list(image.shape)} {image.dtype}")
         boxed, lb = letterbox(image, self.config.input_size, self.config.pad_value)
-        blob = cv2.dnn.blobFromImage(boxed, scalefactor=1.0 / 255.0, swapRB=self.config.swap_rb)
+        blob = opencv().dnn.blobFromImage(boxed, scalefactor=1.0 / 255.0, swapRB=self.config.swap_rb)
         return blob, lb
 
     def raw(self, image: np.ndarray) -> tuple[np.ndarray, Letterbox]:

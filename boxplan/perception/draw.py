@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
 from boxplan.perception.classes import CLASS_NAMES, NUM_CLASSES
 from boxplan.perception.mosaic import Mosaic, default_mosaic
+from boxplan.perception.opencv import opencv
 
 # One BGR colour per DetClass id (distinct hues, readable on black and on photos).
 CLASS_COLORS: tuple[tuple[int, int, int], ...] = (
@@ -21,7 +21,7 @@ CLASS_COLORS: tuple[tuple[int, int, int], ...] = (
     (255, 255, 0),  # trailer
     (255, 0, 128),  # truck
 )
-_FONT = cv2.FONT_HERSHEY_SIMPLEX
+_FONT = 0  # cv2.FONT_HERSHEY_SIMPLEX
 
 
 def draw_boxes(
@@ -39,6 +39,7 @@ def draw_boxes(
     visible: [...] bool; track_ids: [...] int or None. Labels read "class" or "class #id".
     Returns [H, W, 3] uint8.
     """
+    cv2 = opencv()
     img = np.array(mosaic_img, dtype=np.uint8, copy=True)
     f = np.asarray(features, dtype=np.float64)
     vis = np.asarray(visible, dtype=bool)
@@ -69,6 +70,7 @@ def draw_grid(
 ) -> np.ndarray:
     """Draw the cell borders, each cell's camera name, and an ego arrow (pointing forward) in the blank
     centre. mosaic_img: [H, W, 3] uint8 of the mosaic's size. Returns a copy."""
+    cv2 = opencv()
     mosaic = mosaic or default_mosaic()
     w, h = mosaic.size
     img = np.array(mosaic_img, dtype=np.uint8, copy=True)

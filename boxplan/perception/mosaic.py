@@ -28,10 +28,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from enum import IntEnum
 
-import cv2
 import numpy as np
 
 from boxplan.checks import int_field
+from boxplan.perception.opencv import opencv
 from boxplan.perception.rig import Rig, RigArrays
 
 
@@ -44,11 +44,14 @@ class Rotation(IntEnum):
     ROT180 = 3
 
 
+# OpenCV's RotateFlags values (cv2.ROTATE_*), written out so that OpenCV loads only when an image is built.
 _CV2_ROTATE = {
-    Rotation.CCW90: cv2.ROTATE_90_COUNTERCLOCKWISE,
-    Rotation.CW90: cv2.ROTATE_90_CLOCKWISE,
-    Rotation.ROT180: cv2.ROTATE_180,
+    Rotation.CCW90: 2,  # cv2.ROTATE_90_COUNTERCLOCKWISE
+    Rotation.CW90: 0,  # cv2.ROTATE_90_CLOCKWISE
+    Rotation.ROT180: 1,  # cv2.ROTATE_180
 }
+INTER_AREA = 3
+"""cv2.INTER_AREA, the default resize method."""
 
 
 @dataclass(frozen=True)
@@ -82,7 +85,7 @@ class MosaicConfig:
     rows: int = 3
     cols: int = 3
     cells: tuple[Cell, ...] = DEFAULT_CELLS
-    interpolation: int = cv2.INTER_AREA
+    interpolation: int = INTER_AREA
     background: tuple[int, int, int] = (0, 0, 0)
 
     def __post_init__(self) -> None:
@@ -264,6 +267,7 @@ class Mosaic:
         allow_missing: leave cells of absent cameras in the background colour instead of raising.
         Returns [height, width, 3] uint8.
         """
+        cv2 = opencv()
         out = self.blank()
         for cell in self.config.cells:
             c = self.rig.index(cell.camera)

@@ -22,21 +22,27 @@ Two highway-env quirks handled here, never by editing the package:
   see `None` instead of an array.
 - intersection-v0 writes IDM constants (jam distance, comfort accelerations) onto the shared
   `IDMVehicle` class when it resets, which would change every later highway env in the process:
-  each world restores the defaults before its reset and re-applies its own env's values before
-  each step, so a recording does not depend on what ran before it.
+  each world resets from the defaults and steps with its own env's values, and both happen inside
+  `idm_constants`, which puts the classes back as they were afterwards. So a recording does not
+  depend on what ran before it, and the process's `IDMVehicle` is never left changed.
+
+Nothing here changes the process at import: no environment variable is set (the envs are made with
+render_mode=None and offscreen rendering, so pygame never opens a window).
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import importlib
 import math
-import os
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # headless even if something asks pygame for a window
+from boxplan.extras import require
+
+require("sim")  # before the imports below: a missing package is named with its pip line
 
 import gymnasium  # noqa: E402
 import highway_env  # noqa: E402,F401  (registers the envs)
@@ -135,8 +141,8 @@ def make_env(env_name: str, duration_s: float = 20.0, config: Mapping[str, Any] 
     """
     check_env_name(env_name)
     _check_duration(duration_s)
-    _apply_idm_constants({IDMVehicle: dict(_IDM_DEFAULTS)})
-    return _env_class(env_name)(config=env_config(duration_s, config), render_mode=None)
+    with idm_constants([IDMVehicle], {IDMVehicle: dict(_IDM_DEFAULTS)}):  # the env may read them when built
+        return _env_class(env_name)(config=env_config(duration_s, config), render_mode=None)
 
 
 def _check_duration(duration_s: float) -> None:
@@ -171,11 +177,42 @@ def _restore_idm_defaults(env: AbstractEnv) -> None:
                 delattr(cls, key)
 
 
+_UNSET = object()
+
+
+@contextlib.contextmanager
+def idm_constants(classes: list[type], profile: Mapping[type, Mapping[str, float]] | None = None) -> Iterator[None]:
+    """Inside the block the IDM classes hold `profile` (when given) and whatever the env writes;
+    afterwards each class's own attributes are exactly what they were before (set or inherited)."""
+    saved = {cls: {k: vars(cls).get(k, _UNSET) for k in _IDM_DEFAULTS} for cls in classes}
+    try:
+        if profile:
+            _apply_idm_constants(profile)
+        yield
+    finally:
+        for cls, values in saved.items():
+            for key, value in values.items():
+                if value is _UNSET:
+                    if key in vars(cls):
+                        delattr(cls, key)
+                else:
+                    setattr(cls, key, value)
+
+
 def reset_env(env: AbstractEnv, seed: int) -> dict[type, dict[str, float]]:
-    """`env.reset(seed=seed)` from IDM defaults; returns the env's IDM constants to re-apply per step."""
-    _restore_idm_defaults(env)
-    env.reset(seed=int(seed))
-    return _idm_snapshot(env)
+    """`env.reset(seed=seed)` from IDM defaults; returns the env's IDM constants, for `step_env`.
+    The classes are left as they were before the call."""
+    with idm_constants(_idm_classes(env)):
+        _restore_idm_defaults(env)
+        env.reset(seed=int(seed))
+        return _idm_snapshot(env)
+
+
+def step_env(env: AbstractEnv, action: np.ndarray | None, profile: Mapping[type, Mapping[str, float]]) -> None:
+    """`env.step(action)` with the env's own IDM constants (`reset_env`'s answer), the classes left
+    as they were before the call."""
+    with idm_constants(list(profile), profile):
+        env.step(action)
 
 
 def install_expert(env: AbstractEnv) -> IDMVehicle:
@@ -220,6 +257,42 @@ def _expert_destination(env: AbstractEnv) -> str | None:
 # ----------------------------------------------------------------------------------------------
 # Controls
 # ----------------------------------------------------------------------------------------------
+
+
+ROUTE_EDGES = 12
+"""Roads the planned route follows at most (a roundabout's ring would otherwise loop)."""
+
+
+def planned_route(env: AbstractEnv) -> tuple[str, ...]:
+    """Lane feature ids of the ego's planned route: every lane of the road the ego is on and of the
+    roads after it, along the expert's route to its destination where it has one, then straight on (the
+    next road within 90 degrees of the lane's end heading, the straightest first). Lanes of a road are
+    all on the route, as nuPlan's route roadblocks are: the expert changes lanes within a road."""
+    network = env.road.network
+    ego = env.vehicle
+    planned = [index[:2] for index in (getattr(ego, "route", None) or [])]
+    road = ego.lane_index[:2]
+    roads = [road]
+    while len(roads) < ROUTE_EDGES:
+        nxt = _next_road(network, road, planned)
+        if nxt is None or nxt in roads:
+            break
+        roads.append(nxt)
+        road = nxt
+    return tuple(lane_feature_id((a, b, i)) for a, b in roads for i in range(len(network.graph[a][b])))
+
+
+def _next_road(network: RoadNetwork, road: tuple[str, str], planned: list[tuple[str, str]]) -> tuple[str, str] | None:
+    if road in planned and planned.index(road) + 1 < len(planned):
+        return planned[planned.index(road) + 1]
+    lane = network.graph[road[0]][road[1]][0]
+    heading = lane.heading_at(lane.length)
+    best, turn = None, math.pi / 2
+    for to, group in network.graph.get(road[1], {}).items():
+        change = abs(wrap_angle(group[0].heading_at(0.0) - heading))
+        if change < turn:
+            best, turn = (road[1], to), change
+    return best
 
 
 def action_from_controls(acceleration: float, steering: float) -> np.ndarray:
@@ -556,6 +629,7 @@ class HighwayWorld:
         self._map: tuple[tuple[MapFeature, ...], tuple[np.ndarray, ...]] = ((), ())
         self._end_reason: str | None = None
         self._steps = 0
+        self._route: tuple[str, ...] = ()
 
     def reset(self, seed: int) -> StepInfo:
         """Start an episode from `seed` and record its first state."""
@@ -565,6 +639,7 @@ class HighwayWorld:
         self._handed_over_at = None
         if self.expert:
             install_expert(self.env)
+        self._route = planned_route(self.env)
         self._recorder = TrackRecorder()
         self._recorder.record(self.env)
         self._map = read_map(self.env.road.network, self._map_bounds())
@@ -620,8 +695,7 @@ class HighwayWorld:
             raise ValueError("action: the expert ego drives itself, pass None")
         if not self.expert:
             action = self._check_action(action)
-        _apply_idm_constants(self._idm)
-        self.env.step(action)
+        step_env(self.env, action, self._idm)
         self._steps += 1
         self._recorder.record(self.env)
         self._end_reason = self._why_over()
@@ -703,5 +777,6 @@ class HighwayWorld:
             map_features=features,
             drivable_areas=areas,
             metadata=info,
+            route=self._route,
             **self._recorder.arrays(),
         )

@@ -132,3 +132,16 @@ def test_size_and_cells_are_configurable():
     assert img.shape == (450, 300, 3)
     with pytest.raises(ValueError, match="share grid cell"):
         MosaicConfig(cells=MosaicConfig().cells + (MosaicConfig().cells[0].__class__("B0", 0, 0, Rotation.NONE),))
+
+
+def test_opencv_constants_written_out_are_opencvs() -> None:
+    import cv2
+
+    from boxplan.perception import draw, mosaic
+
+    assert mosaic._CV2_ROTATE == {
+        Rotation.CCW90: cv2.ROTATE_90_COUNTERCLOCKWISE,
+        Rotation.CW90: cv2.ROTATE_90_CLOCKWISE,
+        Rotation.ROT180: cv2.ROTATE_180,
+    }
+    assert mosaic.INTER_AREA == cv2.INTER_AREA and draw._FONT == cv2.FONT_HERSHEY_SIMPLEX

@@ -17,6 +17,7 @@ from boxplan.scene.highway_env_world import (
     action_from_controls,
     controls_from_action,
     env_config,
+    idm_constants,
     make_env,
     read_map,
 )
@@ -276,10 +277,25 @@ def test_recording_is_deterministic_for_a_seed_and_varies_across_seeds(merge: Sc
 
 
 def test_intersection_idm_constants_do_not_leak_into_later_recordings(merge: Scenario) -> None:
-    make_env("intersection-v0").reset(seed=0)  # writes its IDM constants onto the shared class
-    assert IDMVehicle.DISTANCE_WANTED == 7
-    after = record_highway("merge-v0", 1, seed=0, duration_s=4.0, progress=False)[0]
-    assert_same_scenario(merge, after)
+    with idm_constants([IDMVehicle]):  # the raw env's writes are undone after the test
+        make_env("intersection-v0").reset(seed=0)  # writes its IDM constants onto the shared class
+        assert IDMVehicle.DISTANCE_WANTED == 7
+        after = record_highway("merge-v0", 1, seed=0, duration_s=4.0, progress=False)[0]
+        assert_same_scenario(merge, after)
+
+
+IDM_KEYS = ("DISTANCE_WANTED", "COMFORT_ACC_MAX", "COMFORT_ACC_MIN")
+
+
+def test_a_world_leaves_the_process_idm_class_as_it_was() -> None:
+    before = {k: vars(IDMVehicle).get(k) for k in IDM_KEYS}
+    world = HighwayWorld("intersection-v0", expert=True, duration_s=1.0)
+    world.reset(0)  # intersection-v0 writes its constants while it resets
+    assert IDMVehicle.DISTANCE_WANTED == before["DISTANCE_WANTED"]
+    for _ in range(3):
+        world.step()
+    world.close()
+    assert {k: vars(IDMVehicle).get(k) for k in IDM_KEYS} == before
 
 
 def test_episode_seeds_are_distinct_across_recording_seeds() -> None:

@@ -1,0 +1,28 @@
+"""OpenCV, imported where an image is drawn, resized or decoded, and without changing the process.
+
+The planner projects boxes with numpy alone, so `import boxplan.planner` never loads OpenCV. When it
+is loaded, its loader prepends its library folder to LD_LIBRARY_PATH in os.environ, for subprocesses
+only (its own libraries are loaded by then); `opencv()` puts the variable back as it was, so that
+no boxplan import changes the environment.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from types import ModuleType
+
+
+def opencv() -> ModuleType:
+    """The cv2 module (imported on the first call, os.environ kept as it was)."""
+    if "cv2" in sys.modules:
+        return sys.modules["cv2"]
+    before = os.environ.get("LD_LIBRARY_PATH")
+    try:
+        import cv2
+    finally:
+        if before is None:
+            os.environ.pop("LD_LIBRARY_PATH", None)
+        else:
+            os.environ["LD_LIBRARY_PATH"] = before
+    return cv2
