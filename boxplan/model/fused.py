@@ -14,6 +14,9 @@ and the tests hold the two to float32 rounding.
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
+
 import numba
 import numpy as np
 import torch
@@ -50,9 +53,21 @@ def norm_relu_pool(
     point = _rows_or_zeros(point_term, (length, width))
     agg = np.empty((b * e, width), dtype=np.float32)
     gamma, beta = norm.weight.detach().numpy(), norm.bias.detach().numpy()
-    numba.set_num_threads(min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))  # torch's knob
-    _norm_relu_pool(rows, valid, elem, point, gamma, beta, np.float32(norm.eps), READOUT_CODES[readout], agg)
+    with numba_threads(torch.get_num_threads()):  # torch's knob, for this call only
+        _norm_relu_pool(rows, valid, elem, point, gamma, beta, np.float32(norm.eps), READOUT_CODES[readout], agg)
     return z, torch.from_numpy(agg).view(b, e, width)
+
+
+@contextlib.contextmanager
+def numba_threads(count: int) -> Iterator[None]:
+    """numba's thread count set to `count` (at most its pool) inside the block, and put back after it, so
+    the caller's own numba setting is left as it was."""
+    before = numba.get_num_threads()
+    numba.set_num_threads(max(1, min(int(count), numba.config.NUMBA_NUM_THREADS)))
+    try:
+        yield
+    finally:
+        numba.set_num_threads(before)
 
 
 def _rows_or_zeros(term: Tensor | None, shape: tuple[int, int]) -> np.ndarray:

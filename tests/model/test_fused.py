@@ -90,3 +90,22 @@ def test_inference_precision_names():
     assert net.set_inference_precision("auto").inference_precision == ("bf16" if fast_bf16_matmul() else "fp32")
     with pytest.raises(ValueError, match="'fp32', 'bf16' or 'auto'"):
         net.set_inference_precision("fp16")
+
+
+def test_the_fused_tail_leaves_numbas_thread_count_as_it_was():
+    import numba
+
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        pytest.skip("numba has a single thread here")
+    before = numba.get_num_threads()
+    numba.set_num_threads(1)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        z, mask = torch.randn(1, 2, 3, 4), torch.ones(1, 2, 3, dtype=torch.bool)
+        with torch.no_grad():
+            norm_relu_pool(z, mask, torch.nn.LayerNorm(4), "max")
+        assert numba.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(threads)
+        numba.set_num_threads(before)
