@@ -1,8 +1,12 @@
-"""Helpers shared by the readers: default box sizes, point conversion, masked differencing, sizes."""
+"""Helpers shared by the readers: default box sizes, numeric and point conversion, folders that stay
+inside a source, masked differencing, sizes."""
 
 from __future__ import annotations
 
+import math
+import numbers
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 
@@ -36,14 +40,58 @@ def default_sizes(types: np.ndarray) -> np.ndarray:
     return table[np.asarray(types, dtype=np.int64)].reshape(-1, 2)
 
 
+def _not_real(a: np.ndarray) -> str | None:
+    """What in `a` is not a real number (text, complex, another object), or None when all are."""
+    kind = a.dtype.kind
+    if kind in "biuf":
+        return None
+    if kind == "c":
+        return "complex numbers (their imaginary part would be lost)"
+    if kind in "US":
+        return f"text {a.ravel()[0].item()!r}" if a.size else "text"
+    if kind != "O":
+        return f"{a.dtype} values"
+    for v in a.ravel():
+        if v is None or (isinstance(v, numbers.Real) and not isinstance(v, (str, bytes))):
+            continue  # None reads as NaN, as numpy reads it: a missing value
+        if isinstance(v, (str, bytes)):
+            return f"text {v!r}"
+        if isinstance(v, numbers.Complex):
+            return "complex numbers (their imaginary part would be lost)"
+        return f"a {type(v).__name__}"
+    return None
+
+
+def real_array(value: object, where: str, expected: str) -> np.ndarray:
+    """`value` as a float64 array, or ScenarioError naming `where` and `expected`.
+
+    numpy alone would read the text "1.5" as a number, drop the imaginary part of complex values and
+    fail on other text with a message that names neither the file nor the field.
+    """
+    try:
+        a = np.asarray(value)
+    except (TypeError, ValueError) as exc:  # ragged nesting
+        raise ScenarioError(f"{where}: expected {expected}, got ragged or unconvertible data") from exc
+    bad = _not_real(a)
+    if bad is not None:
+        raise ScenarioError(f"{where}: expected {expected}, got {bad}")
+    return a.astype(np.float64)
+
+
+def real_number(value: object, where: str, low: float | None = None) -> float:
+    """`value` as one finite float of at least `low`, or ScenarioError naming `where`."""
+    bound = f" >= {low:g}" if low is not None else ""
+    expected = f"a finite number{bound}"
+    a = real_array(value, where, expected)
+    if a.shape != () or not math.isfinite(float(a)) or (low is not None and float(a) < low):
+        got = f"shape {list(a.shape)}" if a.shape != () else repr(float(a))
+        raise ScenarioError(f"{where}: expected {expected}, got {got}")
+    return float(a)
+
+
 def points_xy(value: object, where: str) -> np.ndarray:
     """A point list or array [P, >=2] -> [P, 2] float64 (z and extra columns dropped)."""
-    try:
-        a = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ScenarioError(
-            f"{where}: expected points of shape [P, 2] or [P, 3], got unconvertible data"
-        ) from exc
+    a = real_array(value, where, "points of shape [P, 2] or [P, 3]")
     if a.size == 0:
         return np.zeros((0, 2))
     if a.ndim == 1 and a.shape[0] in (2, 3):  # a single point
@@ -51,6 +99,33 @@ def points_xy(value: object, where: str) -> np.ndarray:
     if a.ndim != 2 or a.shape[1] < 2:
         raise ScenarioError(f"{where}: expected points of shape [P, 2] or [P, 3], got shape {a.shape}")
     return np.ascontiguousarray(a[:, :2])
+
+
+def link_outside(path: Path, root: Path, what: str = "source folder") -> str | None:
+    """Why `path` is refused when it resolves outside `root` (a link out of the source), else None."""
+    target = path.resolve()
+    if target.is_relative_to(root):
+        return None
+    return f"{path}: a link to {target}, outside the {what} {root}; refused"
+
+
+def sub_folders(folder: Path, root: Path, seen: set[Path]) -> list[Path]:
+    """The sub-folders of `folder` to search, in sorted order, for a source whose resolved root is `root`.
+
+    A sub-folder that is a link leading outside the source is refused (ScenarioError), as a database
+    index that points outside its folder is; one reached before through another link is skipped
+    (`seen`: the resolved folders searched so far, the root among them), so a link back up cannot loop.
+    """
+    out = []
+    for sub in sorted(p for p in folder.iterdir() if p.is_dir()):
+        refusal = link_outside(sub, root)
+        if refusal is not None:
+            raise ScenarioError(refusal)
+        target = sub.resolve()
+        if target not in seen:
+            seen.add(target)
+            out.append(sub)
+    return out
 
 
 def closed_outline(polygon: np.ndarray) -> np.ndarray:

@@ -43,8 +43,10 @@ from boxplan.scene.readers._common import (
     masked_velocity,
     median_sizes,
     quaternion_to_rotation,
+    real_array,
     resample_polyline,
     rotation_yaw,
+    sub_folders,
 )
 from boxplan.scene.scenario import AgentType, MapFeature, MapType, Scenario, ScenarioError
 
@@ -120,6 +122,10 @@ ANNOTATION_COLUMNS = ("timestamp_ns", "track_uuid", "category", "length_m", "wid
 ANNOTATION_COLUMNS += ("qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m")
 POSE_COLUMNS = ("timestamp_ns", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m")
 POSE_FILE = "city_SE3_egovehicle.feather"
+# Columns that must hold numbers: integers (steps, nanoseconds: never through float64) and reals.
+INTEGER_COLUMNS = frozenset({"timestep", "num_timestamps", "timestamp_ns"})
+REAL_COLUMNS = frozenset({"position_x", "position_y", "heading", "velocity_x", "velocity_y", "length_m",
+                          "width_m", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m"})
 
 
 # ----------------------------------------------------------------------------- dispatch
@@ -133,14 +139,14 @@ def is_av2_sensor_log(folder: Path) -> bool:
     return (folder / POSE_FILE).is_file()
 
 
-def _collect(folder: Path) -> list[Scenario]:
+def _collect(folder: Path, root: Path, seen: set[Path]) -> list[Scenario]:
     if is_av2_motion_forecasting(folder):
         return [read_av2_motion_forecasting(p) for p in sorted(folder.glob("scenario_*.parquet"))]
     if is_av2_sensor_log(folder):
         return [read_av2_sensor_log(folder)]
     out: list[Scenario] = []
-    for sub in sorted(p for p in folder.iterdir() if p.is_dir()):
-        out.extend(_collect(sub))
+    for sub in sub_folders(folder, root, seen):
+        out.extend(_collect(sub, root, seen))
     return out
 
 
@@ -156,7 +162,8 @@ def read_av2(path: str | Path) -> list[Scenario]:
         raise ScenarioError(f"{p}: not an Argoverse 2 scenario parquet or sensor-log feather file")
     if not p.is_dir():
         raise ScenarioError(f"{p}: no such file or folder")
-    scenarios = _collect(p)
+    root = p.resolve()
+    scenarios = _collect(p, root, {root})
     if not scenarios:
         raise ScenarioError(
             f"{p}: no Argoverse 2 data found (expected scenario_*.parquet motion-forecasting folders or "
@@ -176,7 +183,23 @@ def _read_table(path: Path, columns: tuple[str, ...]) -> pd.DataFrame:
     missing = [c for c in columns if c not in df.columns]
     if missing:
         raise ScenarioError(f"{path}: missing column(s) {missing} (expected {list(columns)})")
+    for name in df.columns:
+        if name in INTEGER_COLUMNS:
+            df[name] = _integer_column(df[name], f"{path}: column '{name}'")
+        elif name in REAL_COLUMNS:
+            df[name] = real_array(df[name].to_numpy(), f"{path}: column '{name}'", "real numbers")
     return df
+
+
+def _integer_column(column: pd.Series, where: str) -> np.ndarray:
+    """A column of whole numbers as int64; text, fractions and missing values are refused by name."""
+    values = column.to_numpy()
+    if values.dtype.kind in "iu":
+        return values.astype(np.int64)
+    a = real_array(values, where, "integers")
+    if not (np.all(np.isfinite(a)) and np.all(a == np.round(a))):
+        raise ScenarioError(f"{where}: expected integers, got {float(a[~(np.isfinite(a) & (a == np.round(a)))][0])!r}")
+    return a.astype(np.int64)
 
 
 def _map_file(folder: Path) -> Path:
@@ -192,9 +215,10 @@ def _map_file(folder: Path) -> Path:
 def _points(pts: Any, where: str) -> np.ndarray:
     """AV2 point list [{x, y, z}, ...] -> [P, 2] float64."""
     try:
-        a = np.array([(p["x"], p["y"]) for p in pts], dtype=np.float64).reshape(-1, 2)
-    except (TypeError, KeyError, ValueError) as exc:
+        pairs = [(p["x"], p["y"]) for p in pts]
+    except (TypeError, KeyError) as exc:
         raise ScenarioError(f"{where}: expected a list of points {{x, y, z}}") from exc
+    a = real_array(pairs, where, "a list of points {x, y, z} of numbers").reshape(-1, 2)
     if not np.all(np.isfinite(a)):
         raise ScenarioError(f"{where}: non-finite point coordinates")
     return a

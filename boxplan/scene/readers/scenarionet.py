@@ -36,11 +36,15 @@ import numpy as np
 from boxplan.scene.readers._common import (
     closed_outline,
     default_sizes,
+    link_outside,
     mark_nonfinite_invalid,
     masked_velocity,
     median_sizes,
     points_xy,
+    real_array,
+    real_number,
     str_tuple,
+    sub_folders,
 )
 from boxplan.scene.readers.safe_pickle import safe_load
 from boxplan.scene.scenario import (
@@ -151,7 +155,7 @@ def _database_files(folder: Path) -> list[Path]:
     """Scenario pickles of one database folder, following its index files when present."""
     summary_path, mapping_path = folder / SUMMARY_FILE, folder / MAPPING_FILE
     if not summary_path.is_file() and not mapping_path.is_file():
-        return sorted(p for p in folder.glob("*.pkl") if p.is_file() and p.name not in INDEX_FILES)
+        return _bare_database_files(folder)
     mapping = _load_index(mapping_path) if mapping_path.is_file() else {}
     names = list(_load_index(summary_path)) if summary_path.is_file() else list(mapping)
     index_path = mapping_path if mapping_path.is_file() else summary_path
@@ -173,16 +177,28 @@ def _database_files(folder: Path) -> list[Path]:
     return files
 
 
+def _bare_database_files(folder: Path) -> list[Path]:
+    """The pickles of a database without index files; a link to a file outside it is refused, as the
+    same link listed in an index is."""
+    root = folder.resolve()
+    files = sorted(p for p in folder.glob("*.pkl") if p.is_file() and p.name not in INDEX_FILES)
+    for file in files:
+        refusal = link_outside(file, root, "database folder")
+        if refusal is not None:
+            raise ScenarioError(refusal)
+    return files
+
+
 def is_scenarionet_database(folder: Path) -> bool:
     return any((folder / n).is_file() for n in INDEX_FILES) or any(p.is_file() for p in folder.glob("*.pkl"))
 
 
-def _collect(folder: Path) -> list[Path]:
+def _collect(folder: Path, root: Path, seen: set[Path]) -> list[Path]:
     if is_scenarionet_database(folder):
         return _database_files(folder)
     files: list[Path] = []
-    for sub in sorted(p for p in folder.iterdir() if p.is_dir()):
-        files.extend(_collect(sub))
+    for sub in sub_folders(folder, root, seen):
+        files.extend(_collect(sub, root, seen))
     return files
 
 
@@ -194,7 +210,8 @@ def scenarionet_files(path: str | Path) -> list[Path]:
         return _database_files(p.parent) if p.name in INDEX_FILES else [p]
     if not p.is_dir():
         raise ScenarioError(f"{p}: no such file or folder")
-    files = _collect(p)
+    root = p.resolve()
+    files = _collect(p, root, {root})
     if not files:
         raise ScenarioError(f"{p}: no ScenarioNet scenario pickles (*.pkl) found in it or its sub-folders")
     return files
@@ -230,10 +247,8 @@ def _require(d: Any, key: str, source: str, where: str = "") -> Any:
 
 def _per_step(state: dict, key: str, n_steps: int, where: str, width: int | None) -> np.ndarray:
     """state[key] as float64 [T] (width None) or [T, width] (extra columns dropped)."""
-    try:
-        a = np.asarray(state[key], dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ScenarioError(f"{where}.{key}: not numeric") from exc
+    shape = f"[{n_steps}] or [{n_steps}, 1]" if width is None else f"[{n_steps}, >={width}]"
+    a = real_array(state[key], f"{where}.{key}", f"numbers of shape {shape}")
     if width is None:
         if a.ndim == 0:
             a = np.full(n_steps, float(a))
@@ -266,25 +281,30 @@ def _track_arrays(track: Any, tid: str, n_steps: int, source: str) -> tuple[np.n
     return states, valid, np.bool_(has_velocity), lengths, widths
 
 
-def _timestamps(metadata: dict, n_steps: int) -> np.ndarray:
-    """metadata['ts'] when it is a strictly increasing series of T values, else T steps of sample_rate."""
+def _timestamps(metadata: dict, n_steps: int, source: str) -> np.ndarray:
+    """metadata['ts'] when it is a strictly increasing series of T values, else T steps of sample_rate.
+
+    Text or complex values in either field are refused by name; a ts of another length or order
+    falls back to sample_rate.
+    """
+    rate = 0.1
+    if metadata.get("sample_rate") is not None:
+        rate = real_number(metadata["sample_rate"], f"{source}: metadata.sample_rate (step in s)", low=0.0)
+        if rate == 0.0:
+            raise ScenarioError(f"{source}: metadata.sample_rate (step in s): expected a number > 0, got 0.0")
     ts = metadata.get("ts")
     if ts is not None:
-        try:
-            a = np.asarray(ts, dtype=np.float64).ravel()
-        except (TypeError, ValueError):
-            a = np.zeros(0)
+        a = real_array(ts, f"{source}: metadata.ts", f"[{n_steps}] increasing times in s").ravel()
         if a.shape == (n_steps,) and np.all(np.isfinite(a)) and np.all(np.diff(a) > 0):
             return a
-    rate = float(metadata.get("sample_rate", 0.1) or 0.1)
     return np.arange(n_steps, dtype=np.float64) * rate
 
 
-def _speed_limit(raw: dict) -> float | None:
-    if raw.get("speed_limit_kmh") is not None:
-        return float(raw["speed_limit_kmh"]) / 3.6
-    if raw.get("speed_limit_mph") is not None:
-        return float(raw["speed_limit_mph"]) * 0.44704
+def _speed_limit(raw: dict, where: str) -> float | None:
+    """The lane's speed limit in m/s from speed_limit_kmh or speed_limit_mph (None when neither)."""
+    for key, to_si in (("speed_limit_kmh", 1 / 3.6), ("speed_limit_mph", 0.44704)):
+        if raw.get(key) is not None:
+            return real_number(raw[key], f"{where}.{key}", low=0.0) * to_si
     return None
 
 
@@ -312,7 +332,7 @@ def _map_feature(fid: str, raw: Any, source: str) -> MapFeature | None:
         polyline = closed_outline(polygon)
     if polyline is None or not len(polyline):
         return None
-    speed = _speed_limit(raw) if kind == MapType.LANE else None
+    speed = _speed_limit(raw, where) if kind == MapType.LANE else None
     return MapFeature(
         id=fid,
         type=kind,
@@ -345,10 +365,21 @@ def _traffic_lights(states: Any, n_steps: int, source: str) -> tuple[TrafficLigh
         codes[: len(values)] = values
         position = None
         if raw.get("stop_point") is not None:
-            p = np.asarray(raw["stop_point"], dtype=np.float64).ravel()[:2]
+            where = f"{source}: dynamic_map_states['{key}'].stop_point"
+            p = real_array(raw["stop_point"], where, "a point [2] or [3] (x, y[, z])").ravel()[:2]
             position = p if p.shape == (2,) and np.all(np.isfinite(p)) else None
         lights.append(TrafficLight(lane_id=str(raw.get("lane", key)), position=position, state=codes))
     return tuple(lights)
+
+
+def _num_steps(data: dict, ego_pos: Any, source: str) -> int:
+    """The scenario's step count: its 'length' field, else the ego track's length."""
+    if not data.get("length"):
+        return len(ego_pos)
+    steps = real_number(data["length"], f"{source}: length (number of steps)", low=1.0)
+    if steps != int(steps):
+        raise ScenarioError(f"{source}: length (number of steps): expected an integer >= 1, got {steps!r}")
+    return int(steps)
 
 
 def scenario_from_scenarionet(data: Any, source: str) -> Scenario:
@@ -364,8 +395,8 @@ def scenario_from_scenarionet(data: Any, source: str) -> Scenario:
     ego_key = ids[str(sdc_id)]
     ego_state = _require(tracks[ego_key], "state", source, f"tracks['{sdc_id}']")
     ego_pos = _require(ego_state, "position", source, f"tracks['{sdc_id}'].state")
-    n_steps = int(data.get("length") or len(ego_pos))
-    timestamps = _timestamps(metadata, n_steps)
+    n_steps = _num_steps(data, ego_pos, source)
+    timestamps = _timestamps(metadata, n_steps, source)
     dt = float(np.median(np.diff(timestamps))) if n_steps > 1 else 0.1
 
     # Ego.
