@@ -46,7 +46,7 @@ def fitted_checkpoint(logs: list, name: str, epochs: int = FIT_EPOCHS) -> Path:
         epochs=epochs,
         batch_size=32,
         lr=2e-3,
-        model=ModelConfig(agent_features=features.agent_features),
+        model=ModelConfig(agent_features=features.agent_features, map_features=features.map_features),
         loss=LossWeights(imitation=1.0, jerk=1e-5, curvature=1e-3, collision=0.0),
         device="cpu",
     )

@@ -96,7 +96,8 @@ def train_command(args: argparse.Namespace) -> int:
     config = TrainConfig.from_toml(args.config) if args.config else TrainConfig()
     cache = FeatureCache(args.data)
     features = cache.config
-    model = replace(config.model, agent_features=features.agent_features, agent_repr=features.agent_repr)
+    model = replace(config.model, agent_features=features.agent_features, agent_repr=features.agent_repr,
+                    map_features=features.map_features)
     config = replace(config, model=model)
     if args.epochs is not None:
         config = replace(config, epochs=args.epochs)

@@ -86,7 +86,8 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False, data: str | Pat
     cache = FeatureCache(cache_dir, expect=features)
 
     say(f"2/5 training a {plan.model.hidden}-wide planner for {plan.epochs} epochs (L1 + jerk + curvature + collision)")
-    model_config = replace(plan.model, agent_features=features.agent_features, agent_repr=features.agent_repr)
+    model_config = replace(plan.model, agent_features=features.agent_features, agent_repr=features.agent_repr,
+                           map_features=features.map_features)
     config = TrainConfig(epochs=plan.epochs, batch_size=32, lr=2e-3, model=model_config, loss=LOSSES, device="cpu")
     result = train(config, cache, out / "train", progress=progress, features=features.to_dict())
     checkpoint = result.checkpoint

@@ -9,7 +9,8 @@ to rebuild exactly the model that was trained:
 - mosaic box pixels (`image_boxes`):    divided by PIXEL_SCALE = 640 px (the paper's 640 x 640 mosaic)
 - cos / sin of yaw, unit tangents and one-hot types are used as they are.
 
-The network's raw outputs are multiplied by OUTPUT_SCALE = (50 m, 50 m, 1 rad) to give the plan.
+The network's raw outputs are multiplied by OUTPUT_SCALE = (50 m, 50 m, 1 rad) to give the plan, or,
+with a kinematic `prior`, the residual added to the prior's rollout from the ego state at t0.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 from boxplan.checks import choice_field, float_field, int_field
+from boxplan.scene.batch import MAP_FEATURES
 from boxplan.scene.features import AGENT_REPRS, BEV_FEATURES, IMAGE_BOX_FEATURES
 
 POSITION_SCALE = 50.0
@@ -34,6 +36,7 @@ EGO_SCALES = (POSITION_SCALE, POSITION_SCALE, 1.0, 1.0, SPEED_SCALE, SPEED_SCALE
 MAP_SCALES = (POSITION_SCALE, POSITION_SCALE, 1.0, 1.0)
 
 READOUTS = ("sum", "max", "mean")
+PRIORS = ("none", "constant_velocity", "constant_acceleration")
 
 
 @dataclass(frozen=True)
@@ -51,6 +54,10 @@ class ModelConfig:
     agent_features: Fa, the last axis of Batch.agents; must match `agent_repr`.
     box_classes:    number of detector classes in `image_boxes` features (the paper's 10).
     dropout:        dropout on the attention weights and in the head (0 = none, deterministic).
+    map_features:   Fm, the last axis of Batch.map_points: 4, or 5 with the route flag (FeatureConfig.route).
+    prior:          what the head's output is added to: `none` (the plan itself), or the rollout of
+                    `constant_velocity` / `constant_acceleration` from Batch.ego_state (boxplan.model.prior).
+    dt:             the plan's step in seconds (the prior's rollout).
     """
 
     hidden: int = 256
@@ -63,6 +70,9 @@ class ModelConfig:
     agent_features: int = BEV_FEATURES
     box_classes: int = 10
     dropout: float = 0.0
+    map_features: int = MAP_FEATURES
+    prior: str = "none"
+    dt: float = 0.1
 
     def __post_init__(self) -> None:
         for name in ("hidden", "gnn_layers", "heads", "context", "horizon", "agent_features", "box_classes"):
@@ -72,6 +82,9 @@ class ModelConfig:
         choice_field(self, "readout", READOUTS)
         choice_field(self, "agent_repr", AGENT_REPRS)
         float_field(self, "dropout", low=0.0, below=1.0)
+        choice_field(self, "prior", PRIORS)
+        float_field(self, "dt", above=0.0)
+        choice_field(self, "map_features", (MAP_FEATURES, MAP_FEATURES + 1))  # x, y, tangent (, route flag)
         if self.context % self.heads:
             raise ValueError(
                 f"ModelConfig.heads ({self.heads}) must divide ModelConfig.context ({self.context})"

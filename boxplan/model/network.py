@@ -28,7 +28,8 @@ map element (P points). Data flow, with E = 1 + N + M elements and L = max(H, P)
    after adding a type embedding (ego / agent type / map type); multi-head; context = LayerNorm(query
    projection + attention output), [B, C].
 6. head: MLP to T x 3 (its last layer initialised to zero), scaled by OUTPUT_SCALE: the plan
-   [B, T, 3] (x, y, yaw) in the ego frame at t0.
+   [B, T, 3] (x, y, yaw) in the ego frame at t0, or, with a kinematic prior (ModelConfig.prior), the
+   residual added to the prior's rollout from Batch.ego_state (boxplan.model.prior).
 
 `forward` returns the plan only; losses live in boxplan.losses.
 """
@@ -52,7 +53,8 @@ from boxplan.model.config import (
     ModelConfig,
 )
 from boxplan.model.fused import fused_available, norm_relu_pool
-from boxplan.scene.batch import EGO_FEATURES, MAP_FEATURES, Batch
+from boxplan.model.prior import kinematic_prior
+from boxplan.scene.batch import EGO_FEATURES, Batch
 from boxplan.scene.scenario import NUM_AGENT_TYPES, NUM_MAP_TYPES
 
 # Type ids for the key embedding: 0 the ego, then the agent types, then the map types.
@@ -234,7 +236,7 @@ class PlannerNet(nn.Module):
             self.agent_encoder = PointEncoder(
                 config.agent_features, d, (1.0,) + (PIXEL_SCALE,) * 4, one_hot_classes=config.box_classes
             )
-        self.map_encoder = PointEncoder(MAP_FEATURES, d, MAP_SCALES)
+        self.map_encoder = PointEncoder(config.map_features, d, MAP_SCALES)  # the route flag as it is
         self.gnn = nn.ModuleList(
             [GNNLayer(d if i == 0 else half, half, takes_aggregate=i > 0) for i in range(config.gnn_layers)]
         )
@@ -281,6 +283,13 @@ class PlannerNet(nn.Module):
 
     def check_batch(self, batch: Batch) -> None:
         """Raise ValueError naming the field when `batch` does not fit this network."""
+        fm = batch.map_points.shape[-1]
+        if fm != self.config.map_features:
+            raise ValueError(
+                f"Batch field 'map_points' has {fm} features per point, the model expects "
+                f"{self.config.map_features} (x, y, tangent{', route flag' if self.config.map_features > 4 else ''}): "
+                "shape [B, M, P, Fm]"
+            )
         fa = batch.agents.shape[-1]
         if fa != self.config.agent_features:
             raise ValueError(
@@ -300,8 +309,10 @@ class PlannerNet(nn.Module):
         self.check_batch(batch)
         desc, types, valid = self.encode_elements(batch)
         context = self.attend(desc, types, valid)
-        plan = self.head(context).view(-1, self.config.horizon, 3)
-        return plan * self.output_scale
+        plan = self.head(context).view(-1, self.config.horizon, 3) * self.output_scale
+        if self.config.prior == "none":
+            return plan
+        return plan + kinematic_prior(batch.ego_state, self.config.horizon, self.config.dt, self.config.prior)
 
     def encode_elements(self, batch: Batch) -> tuple[Tensor, Tensor, Tensor]:
         """Element descriptors [B, E, D], type ids [B, E] and validity [B, E] (the ego always valid)."""

@@ -35,6 +35,7 @@ from tqdm import tqdm
 
 from boxplan.checks import choice_field, float_field, int_field, read_toml
 from boxplan.losses import LossWeights, PlanningLoss
+from boxplan.model.augment import augment
 from boxplan.model.checkpoint import (
     CheckpointError,
     check_finite,
@@ -80,6 +81,12 @@ class TrainConfig:
     num_workers:         DataLoader worker processes reading batches (0 = in the training process).
     device:              'auto' (CUDA when available), 'cpu' or 'cuda'.
     dt:                  plan step in seconds (for the jerk and curvature losses).
+    mirror:              share of training samples mirrored (y -> -y), drawn per sample (boxplan.model.augment).
+    perturb:             share of training samples whose ego starts displaced, up to `perturb_offset` m
+                         sideways and `perturb_yaw` rad, with a target that recovers onto the logged path
+                         within `recovery_s` seconds (ChauffeurNet).
+    history_dropout:     share of training samples whose ego past is hidden, only t0 kept (PlanTF).
+    The three draw from a generator seeded by (seed, epoch, rank); validation sees the data as it is.
     """
 
     epochs: int = 10
@@ -92,6 +99,12 @@ class TrainConfig:
     num_workers: int = 0
     device: str = "auto"
     dt: float = 0.1
+    mirror: float = 0.0
+    perturb: float = 0.0
+    perturb_offset: float = 1.0
+    perturb_yaw: float = 0.1
+    recovery_s: float = 3.0
+    history_dropout: float = 0.0
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossWeights = field(default_factory=LossWeights)
 
@@ -103,6 +116,11 @@ class TrainConfig:
         for name in ("weight_decay", "grad_clip"):
             float_field(self, name, low=0.0)
         float_field(self, "val_fraction", low=0.0, below=1.0)
+        for name in ("mirror", "perturb", "history_dropout"):
+            float_field(self, name, low=0.0, high=1.0)
+        for name in ("perturb_offset", "perturb_yaw"):
+            float_field(self, name, low=0.0)
+        float_field(self, "recovery_s", above=0.0)
         choice_field(self, "device", ("auto", "cpu", "cuda"))
         if not isinstance(self.model, ModelConfig):
             raise ValueError(f"TrainConfig.model must be a ModelConfig, got {self.model!r}")
@@ -122,9 +140,10 @@ class TrainConfig:
         """From `to_dict`'s layout (all tables optional); unknown tables and keys are refused by name."""
         if not isinstance(d, dict):
             raise ValueError(f"{where} must be a table, got {d!r}")
-        unknown = sorted(set(d) - {"model", "train", "loss"})
+        # A [features] table belongs to the cache (`boxplan data cache --config`): one file may hold both.
+        unknown = sorted(set(d) - {"model", "train", "loss", "features"})
         if unknown:
-            raise ValueError(f"{where}: unknown table(s) {unknown}; known: ['loss', 'model', 'train']")
+            raise ValueError(f"{where}: unknown table(s) {unknown}; known: ['features', 'loss', 'model', 'train']")
         for table in ("model", "train", "loss"):
             if not isinstance(d.get(table, {}), dict):
                 raise ValueError(f"{where} [{table}] must be a table, got {d[table]!r}")
@@ -145,7 +164,8 @@ class TrainConfig:
 
     @staticmethod
     def from_toml(path: str | Path) -> TrainConfig:
-        """From a TOML file with tables [model], [train], [loss]."""
+        """From a TOML file with tables [model], [train], [loss] (a [features] table, the cache's, is left
+        to FeatureConfig.from_toml)."""
         return TrainConfig.from_dict(read_toml(path), where=str(path))
 
 
@@ -273,6 +293,13 @@ def _check_dataset(dataset: Dataset, config: TrainConfig) -> None:
             f"the data set has {fa} agent features ({getattr(feature_config, 'agent_repr', '?')!r}), "
             f"[model] agent_features is {config.model.agent_features} ({config.model.agent_repr!r})"
         )
+    fm = getattr(feature_config, "map_features", None)
+    if isinstance(fm, int) and fm != config.model.map_features:
+        raise ValueError(f"the data set has {fm} map point features (route {fm > 4}), "
+                         f"[model] map_features is {config.model.map_features}")
+    augmented = config.mirror > 0 or config.perturb > 0
+    if augmented and getattr(feature_config, "agent_repr", "bev") != "bev":
+        raise ValueError("[train] mirror and perturb transform ego-frame geometry: they need `bev` agents")
     steps = getattr(sample, "future_steps", None)
     if isinstance(steps, int) and steps != config.model.horizon:
         raise ValueError(f"the data set has {steps} future steps, [model] horizon is {config.model.horizon}")
@@ -396,8 +423,9 @@ def _train_epoch(
     )
     sums: dict[str, float] = {}
     step_losses: list[float] = []
+    generator = torch.Generator().manual_seed(config.seed * 1_000_003 + epoch * 7919 + ctx.rank)
     for batch in bar:
-        batch = batch.to(ctx.device)
+        batch = _augment(batch, generator, config).to(ctx.device)
         out = loss_fn(net(batch), batch)
         optimizer.zero_grad(set_to_none=True)
         out.total.backward()
@@ -425,6 +453,14 @@ def _train_epoch(
         "steps": len(batches),
         "step_losses": step_losses,
     }
+
+
+def _augment(batch: Batch, generator: torch.Generator, config: TrainConfig) -> Batch:
+    if not (config.mirror or config.perturb or config.history_dropout):
+        return batch
+    return augment(batch, generator, mirror_p=config.mirror, perturb_p=config.perturb,
+                   perturb_offset=config.perturb_offset, perturb_yaw=config.perturb_yaw,
+                   recovery_s=config.recovery_s, history_dropout=config.history_dropout, dt=config.dt)
 
 
 def _write_epoch(

@@ -8,7 +8,7 @@ import torch
 
 # Per-step ego features: x, y, cos(yaw), sin(yaw), vx, vy (ego frame at t0).
 EGO_FEATURES = 6
-# Per-point map features: x, y, unit tangent (dx, dy).
+# Per-point map features: x, y, unit tangent (dx, dy); FeatureConfig.route adds a fifth, the route flag.
 MAP_FEATURES = 4
 # Logged agent futures for the collision loss: x, y, yaw, length, width.
 AGENT_FUTURE_FEATURES = 5
@@ -40,7 +40,8 @@ class Batch:
     agents_future_mask: torch.Tensor
     """[B, N, T] bool."""
     map_points: torch.Tensor
-    """[B, M, P, 4] float32: x, y, unit tangent dx, dy."""
+    """[B, M, P, Fm] float32: x, y, unit tangent dx, dy (Fm = 4), and the route flag (Fm = 5, 1 on the
+    route's lanes) where the features have one."""
     map_mask: torch.Tensor
     """[B, M, P] bool."""
     map_type: torch.Tensor
@@ -55,6 +56,7 @@ class Batch:
         n, t = self.agents_future.shape[1], self.target.shape[1]
         m, p = self.map_points.shape[1:3]
         fa = self.agents.shape[-1]
+        fm = self.map_points.shape[-1] if self.map_points.shape[-1] in (MAP_FEATURES, MAP_FEATURES + 1) else MAP_FEATURES
         expected = {
             "ego_history": (b, h, EGO_FEATURES),
             "ego_history_mask": (b, h),
@@ -64,7 +66,7 @@ class Batch:
             "agents_type": (b, n),
             "agents_future": (b, n, t, AGENT_FUTURE_FEATURES),
             "agents_future_mask": (b, n, t),
-            "map_points": (b, m, p, MAP_FEATURES),
+            "map_points": (b, m, p, fm),
             "map_mask": (b, m, p),
             "map_type": (b, m),
             "target": (b, t, 3),

@@ -526,7 +526,7 @@ def _expected_layout(config: FeatureConfig, s: int, n: int, m: int) -> dict[str,
         "ego_history": ((s, h, 6), "f"), "ego_history_mask": ((s, h), "b"), "ego_state": ((s, 4), "f"),
         "agents": ((s, n, h, fa), "f"), "agents_mask": ((s, n, h), "b"), "agents_type": ((s, n), "i"),
         "agents_future": ((s, n, t, 5), "f"), "agents_future_mask": ((s, n, t), "b"),
-        "map_points": ((s, m, p, 4), "f"), "map_mask": ((s, m, p), "b"), "map_type": ((s, m), "i"),
+        "map_points": ((s, m, p, config.map_features), "f"), "map_mask": ((s, m, p), "b"), "map_type": ((s, m), "i"),
         "target": ((s, t, 3), "f"), "target_mask": ((s, t), "b"),
         "scenario_index": ((s,), "i"), "t0_index": ((s,), "i"),
     }

@@ -15,10 +15,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from boxplan.checks import choice_field, float_field, int_field, read_toml
+from boxplan.checks import bool_field, choice_field, float_field, int_field, read_toml
 from boxplan.kinematics.derivatives import curvature_of, step_along
 from boxplan.perception.noise import NoiseConfig
-from boxplan.scene.batch import Batch
+from boxplan.scene.batch import MAP_FEATURES, Batch
 from boxplan.scene.samples import PlanningSample, SampleConfig
 from boxplan.scene.scenario import NUM_AGENT_TYPES
 
@@ -40,6 +40,8 @@ class FeatureConfig:
     noise_seed: int = 0
     ego_fit_window: float = EGO_FIT_WINDOW
     """Seconds of valid ego history behind the ego state's speed, acceleration and yaw rate (`ego_state`)."""
+    route: bool = False
+    """Add an "on the route" channel to every map point: 1 on the lanes of Scenario.route, else 0."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.sample, SampleConfig):
@@ -51,11 +53,17 @@ class FeatureConfig:
             raise ValueError("FeatureConfig.noise applies to agent_repr 'image_boxes' only")
         int_field(self, "noise_seed", low=0)
         float_field(self, "ego_fit_window", above=0.0)
+        bool_field(self, "route")
 
     @property
     def agent_features(self) -> int:
         """Fa, the size of the last axis of Batch.agents."""
         return BEV_FEATURES if self.agent_repr == "bev" else IMAGE_BOX_FEATURES
+
+    @property
+    def map_features(self) -> int:
+        """Fm, the size of the last axis of Batch.map_points (x, y, tangent, and the route flag)."""
+        return MAP_FEATURES + int(self.route)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -72,7 +80,7 @@ class FeatureConfig:
             if not isinstance(table, dict):
                 raise ValueError(f"{where}{' ' + name if name else ''} must be a table, got {table!r}")
         sample, noise = tables["sample"], tables["noise"]
-        unknown = sorted(set(d) - {"sample", "agent_repr", "noise", "noise_seed", "ego_fit_window"})
+        unknown = sorted(set(d) - {"sample", "agent_repr", "noise", "noise_seed", "ego_fit_window", "route"})
         unknown += [f"sample.{k}" for k in sorted(set(sample) - {f.name for f in fields(SampleConfig)})]
         unknown += [f"noise.{k}" for k in sorted(set(noise) - {f.name for f in fields(NoiseConfig)})]
         if unknown:
@@ -84,6 +92,7 @@ class FeatureConfig:
                 noise=NoiseConfig(**noise),
                 noise_seed=d.get("noise_seed", 0),
                 ego_fit_window=d.get("ego_fit_window", EGO_FIT_WINDOW),
+                route=d.get("route", False),
             )
         except ValueError as e:
             raise ValueError(f"{where}: {e}") from e
@@ -153,8 +162,9 @@ def image_box_agent_features(sample: PlanningSample, config: FeatureConfig) -> t
     return image_box_features(sample, config.noise, config.noise_seed)
 
 
-def map_features(sample: PlanningSample) -> np.ndarray:
-    """[M, P, 4] x, y and the unit tangent along the element; zero where invalid."""
+def map_features(sample: PlanningSample, route: bool = False) -> np.ndarray:
+    """[M, P, 4 + route] x, y, the unit tangent along the element and, with `route`, 1 on the lanes of
+    the route (PlanningSample.map_on_route); zero where invalid."""
     pts = sample.map_polylines
     if pts.shape[1] > 1:
         tangent = np.gradient(pts, axis=1)
@@ -162,7 +172,11 @@ def map_features(sample: PlanningSample) -> np.ndarray:
         tangent = np.zeros_like(pts)
     norm = np.linalg.norm(tangent, axis=-1, keepdims=True)
     tangent = np.divide(tangent, norm, out=np.zeros_like(tangent), where=norm > 1e-9)
-    return np.where(sample.map_valid[..., None], np.concatenate([pts, tangent], axis=-1), 0.0)
+    parts = [pts, tangent]
+    if route:
+        on = sample.map_on_route if sample.map_on_route is not None else np.zeros(len(pts), dtype=bool)
+        parts.append(np.broadcast_to(on[:, None, None], pts.shape[:2] + (1,)).astype(np.float64))
+    return np.where(sample.map_valid[..., None], np.concatenate(parts, axis=-1), 0.0)
 
 
 def sample_arrays(sample: PlanningSample, config: FeatureConfig) -> dict[str, np.ndarray]:
@@ -183,7 +197,7 @@ def sample_arrays(sample: PlanningSample, config: FeatureConfig) -> dict[str, np
         "agents_type": sample.agents_type,
         "agents_future": agents_future,
         "agents_future_mask": sample.agents_future_valid,
-        "map_points": map_features(sample),
+        "map_points": map_features(sample, config.route),
         "map_mask": sample.map_valid,
         "map_type": sample.map_types,
         "target": sample.expert_future,

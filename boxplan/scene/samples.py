@@ -101,6 +101,8 @@ class PlanningSample:
     """[T, 3] float64 (x, y, yaw): the imitation target."""
     expert_future_valid: np.ndarray
     """[T] bool."""
+    map_on_route: np.ndarray | None = None
+    """[M] bool: the element is a lane of the scenario's route (Scenario.route); None: all False."""
 
 
 @dataclass(frozen=True)
@@ -109,7 +111,8 @@ class MapIndex:
 
     points: [K, 2]; element: [K] element index of each point; arc: [K] arc length from the element's
     first point; starts: [E] first point of each element; types: [E] MapType; centers [E, 2] and
-    radii [E]: a circle around each element, to skip the far ones without touching their points.
+    radii [E]: a circle around each element, to skip the far ones without touching their points;
+    on_route: [E] bool, the element is a lane of Scenario.route.
     """
 
     points: np.ndarray
@@ -119,11 +122,13 @@ class MapIndex:
     types: np.ndarray
     centers: np.ndarray
     radii: np.ndarray
+    on_route: np.ndarray
 
     @staticmethod
     def build(scenario: Scenario, types: tuple[int, ...], spacing: float = 2.0) -> MapIndex:
-        polylines, kinds = [], []
+        polylines, kinds, on_route = [], [], []
         wanted = set(int(t) for t in types)
+        route = set(scenario.route or ())
         for feature in scenario.map_features:
             if int(feature.type) in wanted:
                 line = feature.polyline
@@ -131,9 +136,11 @@ class MapIndex:
                     line = np.vstack([feature.polygon, feature.polygon[:1]])
                 polylines.append(densify(line, spacing))
                 kinds.append(int(feature.type))
+                on_route.append(feature.type == MapType.LANE and feature.id in route)
         if not polylines:
             empty = np.zeros(0, dtype=np.int64)
-            return MapIndex(np.zeros((0, 2)), empty, np.zeros(0), empty, empty, np.zeros((0, 2)), np.zeros(0))
+            return MapIndex(np.zeros((0, 2)), empty, np.zeros(0), empty, empty, np.zeros((0, 2)), np.zeros(0),
+                            np.zeros(0, dtype=bool))
         counts = np.array([len(p) for p in polylines])
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
         element = np.repeat(np.arange(len(polylines)), counts)
@@ -144,7 +151,8 @@ class MapIndex:
         arc -= np.repeat(arc[starts], counts)
         centers = np.add.reduceat(points, starts) / counts[:, None]
         radii = np.maximum.reduceat(np.hypot(*(points - centers[element]).T), starts)
-        return MapIndex(points, element, arc, starts, np.array(kinds, dtype=np.int64), centers, radii)
+        return MapIndex(points, element, arc, starts, np.array(kinds, dtype=np.int64), centers, radii,
+                        np.array(on_route, dtype=bool))
 
 
 def densify(line: np.ndarray, spacing: float) -> np.ndarray:
@@ -225,7 +233,7 @@ def build_sample(
 
     if map_index is None:
         map_index = MapIndex.build(scenario, config.map_types)
-    polylines, map_valid, map_types = _nearest_map(map_index, e_from_w, config)
+    polylines, map_valid, map_types, on_route = _nearest_map(map_index, e_from_w, config)
     return PlanningSample(
         scenario_id=scenario.scenario_id,
         t0_index=int(t0_index),
@@ -246,6 +254,7 @@ def build_sample(
         map_types=map_types,
         expert_future=np.where(ego_fut_valid[0, :, None], ego_fut[:, :3], 0.0),
         expert_future_valid=ego_fut_valid[0],
+        map_on_route=on_route,
     )
 
 
@@ -280,11 +289,11 @@ def _nearest_agents(scenario: Scenario, t0: int, config: SampleConfig) -> np.nda
 
 def _nearest_map(
     index: MapIndex, e_from_w: np.ndarray, config: SampleConfig
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The nearest map elements within map_radius, each cropped to the stretch from its first to its last
-    point inside the radius and resampled by arc length: [M, P, 2], [M, P], [M]."""
+    point inside the radius and resampled by arc length: [M, P, 2], [M, P], [M] types, [M] on the route."""
     p = config.map_points
-    empty = np.zeros((0, p, 2)), np.zeros((0, p), dtype=bool), np.zeros(0, dtype=np.int64)
+    empty = np.zeros((0, p, 2)), np.zeros((0, p), dtype=bool), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=bool)
     if len(index.points) == 0:
         return empty
     # Only elements whose circle reaches the radius can have a point inside it: work on their points
@@ -322,4 +331,4 @@ def _nearest_map(
     polylines = local[seg] + (local[nxt] - local[seg]) * t[..., None]
     valid = np.ones((len(chosen), p), dtype=bool)
     valid[last == first, 1:] = False  # a single point (a stop sign) is one valid point
-    return polylines, valid, index.types[near[chosen]]
+    return polylines, valid, index.types[near[chosen]], index.on_route[near[chosen]]

@@ -111,6 +111,8 @@ class Scenario:
     map_features:  typed polylines and polygons.
     drivable_areas: polygons, each [Q, 2] float64.
     traffic_lights: per controlled lane, where the source has them.
+    route:         ids of the LANE map features on the ego's route (boxplan.scene.route), None where the
+                   source names none. Simulators keep it: `with_tracks` copies it.
     """
 
     scenario_id: str
@@ -128,10 +130,15 @@ class Scenario:
     drivable_areas: tuple[np.ndarray, ...] = ()
     traffic_lights: tuple[TrafficLight, ...] = ()
     metadata: dict = field(default_factory=dict)
+    route: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
         _validate_tracks(self)
         _validate_map(self)
+        if self.route is not None and (
+            not isinstance(self.route, tuple) or not all(isinstance(r, str) for r in self.route)
+        ):
+            _fail(self, "route", "None or a tuple of map feature ids", type(self.route).__name__)
 
     def with_tracks(self, validate: bool = True, **arrays: np.ndarray) -> Scenario:
         """A copy with new track arrays (ego, ego_valid, agents, agents_valid, ...), validating only those:

@@ -57,7 +57,8 @@ def _train_identity(config: TrainConfig) -> dict[str, Any]:
 def _matched_config(variant: Variant, features: FeatureConfig, where: str) -> TrainConfig:
     """The variant's TrainConfig with the model's agent inputs set from `features` (as `boxplan train`
     does), refused when the horizon or step does not fit the features."""
-    model = replace(variant.train.model, agent_repr=features.agent_repr, agent_features=features.agent_features)
+    model = replace(variant.train.model, agent_repr=features.agent_repr, agent_features=features.agent_features,
+                    map_features=features.map_features)
     here = f"{where} variant {variant.name!r}"
     if model.horizon != features.sample.future_steps:
         raise GridError(

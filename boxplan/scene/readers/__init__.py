@@ -36,6 +36,7 @@ from boxplan.scene.readers.scenarionet import (
     scenario_from_scenarionet,
     scenarionet_files,
 )
+from boxplan.scene.route import with_logged_route
 from boxplan.scene.scenario import Scenario, ScenarioError
 
 __all__ = [
@@ -84,9 +85,10 @@ class ScenarioFile:
     error: str = ""
 
     def read(self) -> Scenario:
+        """The scenario, its route the lanes its logged driver follows (boxplan.scene.route)."""
         if self.kind == UNLISTED:
             raise ScenarioError(self.error)
-        return _READERS[self.kind](self.path)
+        return with_logged_route(_READERS[self.kind](self.path))
 
 
 def _database_entries(folder: Path) -> list[ScenarioFile]:
