@@ -96,15 +96,16 @@ def bar_chart(table: AblationTable, metrics: list[str]) -> str | None:
     dots; the baseline's bar is grey and marked variants are outlined with a star."""
     if not metrics:
         return None
-    import matplotlib
+    from boxplan.extras import require
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    require("report")
+    from matplotlib.figure import Figure  # rendered by Agg; pyplot's state is left alone
 
     cols = min(3, len(metrics))
     rows = (len(metrics) + cols - 1) // cols
     width = max(3.6, 0.55 * len(table.variants) + 1.5)
-    fig, axes = plt.subplots(rows, cols, figsize=(width * cols, 3.2 * rows), squeeze=False)
+    fig = Figure(figsize=(width * cols, 3.2 * rows))
+    axes = fig.subplots(rows, cols, squeeze=False)
     x = np.arange(len(table.variants))
     for ax, m in zip(axes.flat, metrics):
         means, errs, colors, edges = [], [], [], []
@@ -128,9 +129,7 @@ def bar_chart(table: AblationTable, metrics: list[str]) -> str | None:
     for ax in list(axes.flat)[len(metrics) :]:
         ax.axis("off")
     fig.tight_layout()
-    data = _png(fig)
-    plt.close(fig)
-    return data
+    return _png(fig)
 
 
 def _runs_html(table: AblationTable) -> str:

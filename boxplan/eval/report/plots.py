@@ -1,20 +1,29 @@
 """The report's figures (matplotlib, Agg), each returned as a PNG data URI to embed in the page.
 
 No text from the data goes into a figure (scenario ids go in the page's captions, escaped), so no
-data can reach matplotlib's mathtext parser.
+data can reach matplotlib's mathtext parser. Figures are plain `Figure` objects rendered by Agg, never
+pyplot's, and the style is set for each figure only (`styled`): matplotlib's backend and rcParams are
+the process's own before and after.
 """
 
 from __future__ import annotations
 
 import base64
+import functools
 import io
+from collections.abc import Callable
+from typing import TypeVar
 
-import matplotlib
+from boxplan.extras import require
 
-matplotlib.use("Agg")  # before pyplot: files only, no display
-import matplotlib.pyplot as plt  # noqa: E402
+require("report")  # before matplotlib: a missing package is named with its pip line
+
+import matplotlib  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.collections import LineCollection, PolyCollection  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.ticker import NullLocator  # noqa: E402
 
 from boxplan.kinematics import Limits, VehicleParams  # noqa: E402
@@ -28,34 +37,45 @@ WIDTHS = {"raw": 1.3, "refined": 2.4, "expert": 1.8}
 BOUND_COLOR = "#c0392b"
 DPI = 100
 
-plt.rcParams.update(
-    {
-        "font.size": 9,
-        "axes.titlesize": 10,
-        "axes.spines.top": False,
-        "axes.spines.right": False,
-        "axes.grid": True,
-        "grid.color": "#e6e6e6",
-        "grid.linewidth": 0.6,
-        "legend.frameon": False,
-    }
-)
+STYLE = {
+    "font.size": 9,
+    "axes.titlesize": 10,
+    "axes.spines.top": False,
+    "axes.spines.right": False,
+    "axes.grid": True,
+    "grid.color": "#e6e6e6",
+    "grid.linewidth": 0.6,
+    "legend.frameon": False,
+}
+
+F = TypeVar("F", bound=Callable[..., str])
 
 
-def to_data_uri(fig: plt.Figure) -> str:
-    """Render and close `fig`: 'data:image/png;base64,...'."""
+def styled(draw: F) -> F:
+    """Run a figure function with STYLE in force, for that figure only."""
+
+    @functools.wraps(draw)
+    def wrapper(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        with matplotlib.rc_context(STYLE):
+            return draw(*args, **kwargs)
+
+    return wrapper  # type: ignore[return-value]
+
+
+def to_data_uri(fig: Figure) -> str:
+    """Render `fig` with Agg: 'data:image/png;base64,...'."""
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=DPI)  # fixed margins: a tight bbox would draw everything twice
-    plt.close(fig)
     return "data:image/png;base64," + base64.b64encode(buffer.getvalue()).decode("ascii")
 
 
-def _bound_lines(ax: plt.Axes, lower: float, upper: float, vertical: bool = True) -> None:
+def _bound_lines(ax: Axes, lower: float, upper: float, vertical: bool = True) -> None:
     line = ax.axvline if vertical else ax.axhline
     for value in (lower, upper):
         line(value, color=BOUND_COLOR, linestyle="--", linewidth=1.0)
 
 
+@styled
 def histograms_figure(
     hist: dict[str, dict[str, np.ndarray]],
     edges: dict[str, np.ndarray],
@@ -67,7 +87,8 @@ def histograms_figure(
 
     hist: kind -> signal -> [bins] counts; edges: signal -> [bins + 1].
     """
-    fig, axes = plt.subplots(2, 3, figsize=(12.0, 6.4))
+    fig = Figure(figsize=(12.0, 6.4))
+    axes = fig.subplots(2, 3)
     fig.subplots_adjust(left=0.06, right=0.99, bottom=0.09, top=0.95, wspace=0.28, hspace=0.42)
     for ax, signal in zip(axes.ravel(), HIST_SIGNALS):
         e = edges[signal.name]
@@ -91,8 +112,8 @@ def histograms_figure(
         ax.set_ylabel("share of steps")
     legend = axes.ravel()[-1]
     legend.axis("off")
-    handles = [plt.Line2D([], [], color=COLORS[k], linewidth=2) for k in kinds]
-    handles.append(plt.Line2D([], [], color=BOUND_COLOR, linestyle="--"))
+    handles = [Line2D([], [], color=COLORS[k], linewidth=2) for k in kinds]
+    handles.append(Line2D([], [], color=BOUND_COLOR, linestyle="--"))
     legend.legend(handles, [LABELS[k] for k in kinds] + ["bound"], loc="center", fontsize=11)
     legend.text(
         0.5,
@@ -105,9 +126,11 @@ def histograms_figure(
     return to_data_uri(fig)
 
 
+@styled
 def displacement_figure(mean: np.ndarray, peak: np.ndarray) -> str:
     """Distributions over plans of the mean and the largest raw-to-refined distance (m)."""
-    fig, ax = plt.subplots(figsize=(7.0, 3.2))
+    fig = Figure(figsize=(7.0, 3.2))
+    ax = fig.subplots()
     fig.subplots_adjust(left=0.1, right=0.98, bottom=0.16, top=0.96)
     top = max(float(np.percentile(peak, 99.5)) if len(peak) else 1.0, 1e-3)
     e = np.linspace(0.0, top, 50).tolist()
@@ -161,6 +184,7 @@ def _series_range(series: dict[str, np.ndarray], lower: float, upper: float) -> 
     return lo - pad, hi + pad
 
 
+@styled
 def scenario_figure(
     r: Rollout,
     plan: int,
@@ -173,7 +197,8 @@ def scenario_figure(
     """Top-down at the worst plan's step (map, agents, raw / refined / expert paths, driven ego) and
     the time series of the violating signal along that plan with its bounds. `r` read with scene=True;
     kinds: the plan kinds the run has; series: kind -> [T]."""
-    fig, (top, ts) = plt.subplots(1, 2, figsize=(11.5, 4.6), gridspec_kw={"width_ratios": [1, 1.25]})
+    fig = Figure(figsize=(11.5, 4.6))
+    top, ts = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1, 1.25]})
     fig.subplots_adjust(left=0.07, right=0.98, bottom=0.12, top=0.93, wspace=0.22)
     series = {k: v for k, v in series.items() if k in kinds}
     paths = {"raw": r.raw[plan], "refined": r.plans[plan]} if "refined" in kinds else {"raw": r.raw[plan]}
