@@ -10,9 +10,10 @@ Plans are [T, 3] (x, y, yaw) of the ego's box centre in the ego frame at t0, at 
 The refiner and the tracker start from the vehicle's current state when the caller gives it (a vehicle
 or a simulator knows it); otherwise from the state the features estimate off the pose history
 (`boxplan.scene.features.ego_state`), which lags and smooths the real one.
-`plan` raises on a malformed observation or ego state (ValueError naming the field) and never on a bad
-solve: the refiner reports a status and falls back to a clamped raw plan; the controls track whatever
-is returned.
+`plan` raises on a malformed observation or ego state (ValueError naming the field and the expected
+shape) and never on a bad solve: the refiner reports a status and falls back to a clamped raw plan; a
+network output with NaN or inf is never refined or tracked: that plan is a braking stop through the
+same kinematic clamp (status NONFINITE_NETWORK); the controls track whatever is returned.
 """
 
 from __future__ import annotations
@@ -27,10 +28,12 @@ import numpy as np
 import torch
 
 from boxplan.checks import float_field
-from boxplan.kinematics import LQRTracker, VehicleParams, rear_axle_from_center
+from boxplan.kinematics import Limits, LQRTracker, VehicleParams, rear_axle_from_center
 from boxplan.model import PlannerNet, load_checkpoint
 from boxplan.refine import QPRefiner, RefinedTrajectory
+from boxplan.refine.fallback import kinematic_clamp
 from boxplan.scene.features import FeatureConfig, batch_from_arrays, sample_arrays, stack_arrays
+from boxplan.scene.sample_checks import check_sample
 from boxplan.scene.samples import MapIndex, PlanningSample, build_sample
 from boxplan.scene.scenario import Scenario
 
@@ -38,6 +41,9 @@ Observation = PlanningSample | tuple[Scenario, float]
 
 RAW = "raw"
 """Status of a plan from a planner without a refiner."""
+NONFINITE_NETWORK = "fallback_nonfinite_network"
+"""Status of a plan whose network output held NaN or inf: the network's numbers are not used; the plan
+is a straight braking stop from the start state through the kinematic clamp (`Planner.stop_fallback`)."""
 
 GIVEN = "given"
 """Plan.start_source: the caller's EgoState."""
@@ -103,7 +109,8 @@ class Plan:
     controls: [2] (acceleration m/s^2, steering rate rad/s) for the next step, at the rear axle; None
     when the caller tracks the trajectory itself (`plan(..., controls=False)`, as the simulator does
     from its exact vehicle state).
-    status: the refiner's status name, or "raw".
+    status: the refiner's status name, "raw", or NONFINITE_NETWORK (`raw` holds NaN or inf; `refined` is
+    None and `trajectory` the braking fallback).
     start: the ego state at t0 the refiner and the tracker started from; start_source: GIVEN (the
     caller's) or ESTIMATED (off the pose history). timings: seconds per stage (features, network,
     refine, control, total).
@@ -154,9 +161,10 @@ class Planner:
         return Planner(model, features, refiner, params, precision=precision)
 
     def sample(self, observation: Observation) -> PlanningSample:
-        """The PlanningSample of an observation (a sample already, or a Scenario and a time)."""
+        """The PlanningSample of an observation (a sample already, checked field by field against the
+        feature config, or a Scenario and a time)."""
         if isinstance(observation, PlanningSample):
-            return observation
+            return check_sample(observation, self.features.sample)
         if isinstance(observation, tuple) and len(observation) == 2 and isinstance(observation[0], Scenario):
             scenario, t = observation
             if not isinstance(t, (int, float)) or not math.isfinite(t):
@@ -203,13 +211,20 @@ class Planner:
         t_network = time.perf_counter()
         estimated = batch.ego_state.double().numpy()  # [B, 4] speed, accel, yaw rate, curvature
         starts = [g if g is not None else self.estimated_state(e) for g, e in zip(given, estimated)]
-        refined = self.refiner.refine(raw, refiner_state(starts)) if self.refiner is not None else None
+        finite = np.isfinite(raw).all(axis=(1, 2))
+        refined = None
+        if self.refiner is not None and finite.any():  # only plans the network gave numbers for
+            refined = self.refiner.refine(raw[finite], refiner_state([s for s, ok in zip(starts, finite) if ok]))
+        fallback = self.stop_fallback([s for s, ok in zip(starts, finite) if not ok], raw.shape[1])
+        row = np.cumsum(finite) - 1  # plan i's row among the finite plans
         t_refine = time.perf_counter()
         plans = []
         for i in range(len(samples)):
             trajectory, status, one = raw[i], RAW, None
-            if refined is not None:
-                one = refined.item(i)
+            if not finite[i]:
+                trajectory, status = fallback[i - row[i] - 1], NONFINITE_NETWORK
+            elif refined is not None:
+                one = refined.item(int(row[i]))
                 trajectory = np.column_stack([one.positions[0], one.yaw[0]])
                 status = one.status[0].value if hasattr(one.status[0], "value") else str(one.status[0])
             command = self.controls(trajectory, starts[i]) if controls else None
@@ -240,6 +255,21 @@ class Planner:
         name = "ego_state" if count == 1 else "ego_states[{}]"
         return [None if s is None else as_ego_state(s, name.format(i)) for i, s in enumerate(ego_states)]
 
+    @property
+    def limits(self) -> Limits:
+        """The limits plans are held to: the refiner's, else the defaults."""
+        return self.refiner.limits if self.refiner is not None else Limits()
+
+    def stop_fallback(self, starts: Sequence[EgoState], horizon: int) -> np.ndarray:
+        """[B, horizon, 3] plans for network outputs that cannot be used: straight ahead from each start,
+        a jerk-limited braking stop (`braking_distances`) through the refiner's kinematic clamp."""
+        reference = np.zeros((len(starts), horizon, 3))
+        for b, start in enumerate(starts):
+            reference[b, :, 0] = braking_distances(start, horizon, self.dt, self.limits)
+        if not starts:
+            return reference
+        return kinematic_clamp(reference, refiner_state(starts), self.dt, self.params, self.limits)
+
     def estimated_state(self, features_state: np.ndarray) -> EgoState:
         """The EgoState of the features' estimate [4] (speed, accel, yaw rate, curvature): the steering
         that drives its curvature on this vehicle's wheelbase."""
@@ -253,6 +283,29 @@ class Planner:
         reference = rear_axle_from_center(np.vstack([current, trajectory]), self.params)
         state = np.array([*reference[0], start.speed, start.steering, start.accel])
         return self.tracker.control(state, reference)
+
+
+def braking_distances(start: EgoState, horizon: int, dt: float, limits: Limits) -> np.ndarray:
+    """[horizon] distances along the heading at dt..horizon*dt of a stop from `start`: any acceleration is
+    taken off at 0.95 of the jerk limit, braking builds up to half the braking limit at half the jerk
+    limit and is released in time to stop without a jolt (at 0.95 of it), so the clamp that follows it
+    has nothing to cut from an ordinary start."""
+    decel, jerk, firm = -0.5 * limits.min_lon_accel, 0.5 * limits.max_abs_lon_jerk, 0.95 * limits.max_abs_lon_jerk
+    v, a = max(start.speed, 0.0), min(max(start.accel, limits.min_lon_accel), limits.max_lon_accel)
+    x, out = 0.0, np.zeros(horizon)
+    for k in range(horizon):
+        # Release the brake once the speed left is what releasing it from here at `firm` jerk takes off.
+        if a < 0.0 and v + a * dt - a * a / (2.0 * firm) <= 0.0:
+            a = min(a + firm * dt, 0.0)
+        else:
+            build = firm if a > 0.0 else jerk  # off the throttle quickly, onto the brake gently
+            a = max(a - build * dt, -decel) if a > -decel else min(a + jerk * dt, -decel)
+        if v + a * dt < 0.0:  # the last of the speed: stop exactly, never back up
+            a = -v / dt
+        x += v * dt + 0.5 * a * dt * dt
+        v += a * dt
+        out[k] = x
+    return out
 
 
 def refiner_state(starts: Sequence[EgoState]) -> np.ndarray:

@@ -90,7 +90,7 @@ def test_malformed_observations_are_refused(checkpoint):
         planner.plan((scenario, float("nan")))
     sample = build_sample(scenario, 30)
     bad = replace(sample, map_polylines=np.full_like(sample.map_polylines, np.nan))
-    with pytest.raises(ValueError, match="feature 'map_points'"):
+    with pytest.raises(ValueError, match="PlanningSample.map_polylines: .* finite where valid"):
         planner.plan(bad)
 
 
