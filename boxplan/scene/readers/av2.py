@@ -29,16 +29,17 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pandas as pd
 
+from boxplan.extras import require
 from boxplan.scene.frames import wrap_angle
 from boxplan.scene.readers._common import (
     DEFAULT_AGENT_SIZES,
     closed_outline,
     default_sizes,
+    link_outside,
     mark_nonfinite_invalid,
     masked_velocity,
     median_sizes,
@@ -49,6 +50,9 @@ from boxplan.scene.readers._common import (
     sub_folders,
 )
 from boxplan.scene.scenario import AgentType, MapFeature, MapType, Scenario, ScenarioError
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 STEP_S = 0.1
 STEP_NS = 100_000_000
@@ -141,7 +145,10 @@ def is_av2_sensor_log(folder: Path) -> bool:
 
 def _collect(folder: Path, root: Path, seen: set[Path]) -> list[Scenario]:
     if is_av2_motion_forecasting(folder):
-        return [read_av2_motion_forecasting(p) for p in sorted(folder.glob("scenario_*.parquet"))]
+        files = sorted(folder.glob("scenario_*.parquet"))
+        for refusal in filter(None, (link_outside(p, root) for p in files)):
+            raise ScenarioError(refusal)
+        return [read_av2_motion_forecasting(p) for p in files]
     if is_av2_sensor_log(folder):
         return [read_av2_sensor_log(folder)]
     out: list[Scenario] = []
@@ -175,7 +182,16 @@ def read_av2(path: str | Path) -> list[Scenario]:
 # ----------------------------------------------------------------------------- tables
 
 
+def _pandas():  # noqa: ANN202
+    """pandas (and pyarrow, which reads the files), imported when a table is read: boxplan[av2]."""
+    require("av2")
+    import pandas
+
+    return pandas
+
+
 def _read_table(path: Path, columns: tuple[str, ...]) -> pd.DataFrame:
+    pd = _pandas()
     try:
         df = pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_feather(path)
     except Exception as exc:  # pyarrow raises several types for truncated/corrupt files
@@ -319,7 +335,7 @@ def read_av2_motion_forecasting(path: str | Path) -> Scenario:
     n_steps = int(step.max()) + 1
     if "num_timestamps" in df.columns:
         n_steps = max(n_steps, int(df["num_timestamps"].iloc[0]))
-    codes, track_ids = pd.factorize(df["track_id"].astype(str))
+    codes, track_ids = _pandas().factorize(df["track_id"].astype(str))
     track_ids = [str(t) for t in track_ids]
     if EGO_TRACK_ID not in track_ids:
         raise ScenarioError(f"{path}: no track with track_id '{EGO_TRACK_ID}' (the ego)")
@@ -476,7 +492,7 @@ def read_av2_sensor_log(folder: str | Path) -> Scenario:
     r_obj = quaternion_to_rotation(ann[["qw", "qx", "qy", "qz"]].to_numpy(dtype=np.float64))
     yaw_city = rotation_yaw(r_city_ego @ r_obj)
 
-    codes, track_ids = pd.factorize(ann["track_uuid"].astype(str))
+    codes, track_ids = _pandas().factorize(ann["track_uuid"].astype(str))
     n = len(track_ids)
     sweep_i = np.searchsorted(sweeps, t)
     values = np.zeros((n, len(sweeps), 3))
