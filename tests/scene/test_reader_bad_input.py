@@ -230,6 +230,13 @@ def test_a_linked_sub_folder_out_of_the_source_is_refused(tmp_path: Path) -> Non
         read_scenarionet(root)
     with pytest.raises(ScenarioError, match=r"db2: a link to .*, outside the source folder"):
         read_av2(root)
+    found = list_scenarios(root)  # each link fails alone; the real database is listed
+    assert [(f.path.name, f.kind) for f in found] == [("a.pkl", "scenarionet"), ("db2", "unlisted"),
+                                                      ("mf", "unlisted")]
+    assert found[0].read().scenario_id == "a"
+    for entry in found[1:]:
+        with pytest.raises(ScenarioError, match="outside the source folder"):
+            entry.read()
 
 
 def test_a_link_back_up_does_not_loop(tmp_path: Path) -> None:
@@ -238,3 +245,16 @@ def test_a_link_back_up_does_not_loop(tmp_path: Path) -> None:
     (root / "group").mkdir()
     os.symlink(root, root / "group" / "up")  # inside the source, back to its top
     assert [s.scenario_id for s in read_scenarionet(root)] == ["a"]
+    assert [f.path.name for f in list_scenarios(root)] == ["a.pkl"]
+
+
+def test_a_scenario_parquet_linked_from_outside_is_refused(tmp_path: Path) -> None:
+    outside = _av2_folder(tmp_path / "elsewhere")
+    folder = _av2_folder(tmp_path / "logs" / "mf")
+    os.symlink(outside / "scenario_toy.parquet", folder / "scenario_other.parquet")
+    with pytest.raises(ScenarioError, match=r"scenario_other\.parquet: a link to .*, outside the source folder"):
+        read_av2(tmp_path / "logs")
+    found = list_scenarios(tmp_path / "logs")
+    assert [(f.path.name, f.kind) for f in found] == [("scenario_other.parquet", "unlisted"),
+                                                      ("scenario_toy.parquet", "av2-motion-forecasting")]
+    assert found[1].read().num_steps == T

@@ -18,6 +18,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from boxplan.scene.readers._common import link_outside
 from boxplan.scene.readers.av2 import (
     is_av2_motion_forecasting,
     is_av2_sensor_log,
@@ -76,8 +77,9 @@ class ScenarioFile:
     """One scenario's file or folder, found but not read; `read()` loads it and raises for it alone.
 
     kind: 'scenarionet' (a pickle), 'av2-motion-forecasting' (a scenario parquet), 'av2-sensor-log' (a
-    log folder), or 'unlisted': a ScenarioNet database whose index could not be read or names a missing
-    file, so its scenarios are unknown; `read()` raises `error` (which names the index file).
+    log folder), or 'unlisted': a ScenarioNet database whose index could not be read, names a missing
+    file or leads outside it, or a linked folder or file that leads outside the source, so its
+    scenarios are unknown; `read()` raises `error` (which names the index file or the link).
     """
 
     path: Path
@@ -99,16 +101,29 @@ def _database_entries(folder: Path) -> list[ScenarioFile]:
         return [ScenarioFile(folder, UNLISTED, str(err))]
 
 
-def _list_folder(folder: Path) -> list[ScenarioFile]:
+def _inside(path: Path, kind: str, root: Path) -> ScenarioFile:
+    """The entry of `path`, or an 'unlisted' one refusing it when it is a link that leads out of `root`."""
+    refusal = link_outside(path, root)
+    return ScenarioFile(path, kind) if refusal is None else ScenarioFile(path, UNLISTED, refusal)
+
+
+def _list_folder(folder: Path, root: Path, seen: set[Path]) -> list[ScenarioFile]:
+    """Entries under `folder` of the source whose resolved root is `root`; `seen`: the resolved folders
+    searched so far (a link back up is searched once)."""
     if is_scenarionet_database(folder):
         return _database_entries(folder)
     if is_av2_motion_forecasting(folder):
-        return [ScenarioFile(p, AV2_MOTION_FORECASTING) for p in sorted(folder.glob("scenario_*.parquet"))]
+        return [_inside(p, AV2_MOTION_FORECASTING, root) for p in sorted(folder.glob("scenario_*.parquet"))]
     if is_av2_sensor_log(folder):
         return [ScenarioFile(folder, AV2_SENSOR_LOG)]
     out: list[ScenarioFile] = []
     for sub in sorted(p for p in folder.iterdir() if p.is_dir()):
-        out.extend(_list_folder(sub))
+        refusal, target = link_outside(sub, root), sub.resolve()
+        if refusal is not None:  # a link out of the source fails alone, as a bad index does
+            out.append(ScenarioFile(sub, UNLISTED, refusal))
+        elif target not in seen:
+            seen.add(target)
+            out.extend(_list_folder(sub, root, seen))
     return out
 
 
@@ -140,7 +155,8 @@ def list_scenarios(source: str | Path) -> list[ScenarioFile]:
         return _list_file(path)
     if not path.is_dir():
         raise ScenarioError(f"{path}: no such file or folder (nor a 'highway-env:<env>:<episodes>' source)")
-    found = _list_folder(path)
+    root = path.resolve()
+    found = _list_folder(path, root, {root})
     if not found:
         raise ScenarioError(
             f"{path}: no scenarios found (expected ScenarioNet *.pkl databases, Argoverse 2 scenario_*.parquet "
