@@ -272,6 +272,11 @@ class PlannerNet(nn.Module):
             precision = "bf16" if fast_bf16_matmul() else "fp32"
         if precision not in ("fp32", "bf16"):
             raise ValueError(f"inference precision must be 'fp32', 'bf16' or 'auto', got {precision!r}")
+        if precision == "bf16" and not bf16_matmul_supported():
+            raise ValueError(
+                f"inference precision 'bf16' needs oneDNN's fp32_precision setting (torch >= 2.9 with "
+                f"mkldnn), which torch {torch.__version__} here lacks; use 'fp32' or 'auto'"
+            )
         self.inference_precision = precision
         return self
 
@@ -362,10 +367,19 @@ class PlannerNet(nn.Module):
         return self.context_norm(q + self.attn_out(out.reshape(b, c)))
 
 
+def bf16_matmul_supported() -> bool:
+    """True when this torch lets oneDNN compute float32 matmuls from bfloat16 inputs
+    (`torch.backends.mkldnn.matmul.fp32_precision`, documented from torch 2.9)."""
+    matmul = getattr(torch.backends.mkldnn, "matmul", None)
+    return torch.backends.mkldnn.is_available() and hasattr(matmul, "fp32_precision")
+
+
 def fast_bf16_matmul() -> bool:
-    """True when this CPU multiplies bfloat16 matrices in hardware (AMX tiles) through oneDNN."""
-    init_amx = getattr(torch._C._cpu, "_init_amx", None)  # asks the kernel for the AMX state; False without it
-    return torch.backends.mkldnn.is_available() and init_amx is not None and bool(init_amx())
+    """True when this CPU multiplies bfloat16 matrices in hardware (AMX tiles) through oneDNN.
+    `_init_amx` is torch's private probe (it asks the kernel for the AMX state): where a torch has
+    moved or dropped it, the answer is False and "auto" runs in float32."""
+    init_amx = getattr(getattr(torch._C, "_cpu", None), "_init_amx", None)
+    return bf16_matmul_supported() and init_amx is not None and bool(init_amx())
 
 
 @contextlib.contextmanager

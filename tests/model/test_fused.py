@@ -109,3 +109,13 @@ def test_the_fused_tail_leaves_numbas_thread_count_as_it_was():
     finally:
         torch.set_num_threads(threads)
         numba.set_num_threads(before)
+
+
+def test_auto_precision_is_fp32_where_torch_lacks_the_bf16_setting_or_the_amx_probe(monkeypatch):
+    from boxplan.model import network
+
+    monkeypatch.delattr(torch._C._cpu, "_init_amx", raising=False)
+    assert PlannerNet(tiny_config()).set_inference_precision("auto").inference_precision == "fp32"
+    monkeypatch.setattr(network, "bf16_matmul_supported", lambda: False)
+    with pytest.raises(ValueError, match="needs oneDNN's fp32_precision setting"):
+        PlannerNet(tiny_config()).set_inference_precision("bf16")
