@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from boxplan.extras import MissingExtra
+
 COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {}
 
 
@@ -68,6 +70,13 @@ def feature_config_from(args: argparse.Namespace):
     return config
 
 
+def run_config_from(args: argparse.Namespace):  # noqa: ANN201
+    """RunConfig from --config ([vehicle], [limits], [refine]); the defaults without it."""
+    from boxplan.eval.run_config import RunConfig
+
+    return RunConfig.from_toml(args.config) if getattr(args, "config", None) else RunConfig()
+
+
 @command("data cache")
 def data_cache(args: argparse.Namespace) -> int:
     from boxplan.scene.cache import FeatureCache, build_cache
@@ -122,7 +131,9 @@ def simulate_command(args: argparse.Namespace) -> int:
     if spec.is_planner and not Path(args.planner).exists():
         raise FileNotFoundError(f"--planner {args.planner}: no such checkpoint (or use expert, constant-velocity, idm)")
     config = SimConfig(duration_s=args.duration, reactive=args.reactive)
-    rows, summary = run_simulations(spec, args.scenarios, args.out, config, progress=not args.quiet)
+    rows, summary = run_simulations(
+        spec, args.scenarios, args.out, config, progress=not args.quiet, run_config=run_config_from(args)
+    )
     print(f"simulate: {summary['policy']} on {args.scenarios}: {summary['ok']} ok, {summary['failed']} failed")
     for key, value in summary.items():
         if isinstance(value, float):
@@ -248,6 +259,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", required=True, type=Path, help="folder for results.csv / results.json")
     sim.add_argument("--duration", type=positive_float, default=15.0, help="simulated seconds per scenario")
     sim.add_argument("--reactive", action="store_true", help="IDM agents along their logged paths")
+    sim.add_argument("--config", type=Path, help=RUN_CONFIG_HELP)
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
 
     ev = sub.add_parser("evaluate", help="open loop: plans from the logged past against the logged expert future")
@@ -288,6 +300,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 DEBUG_HELP = "on an error, show the Python traceback"
+RUN_CONFIG_HELP = "TOML with [vehicle], [limits] and [refine] tables (boxplan/eval/run_config.py)"
 
 
 def _add_debug_flag(subparsers: argparse._SubParsersAction) -> None:
@@ -326,8 +339,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
 
 
-# Errors that report bad input (files, configs, arguments): their message is the whole story.
-INPUT_ERRORS = (ValueError, OSError)
+# Errors that report bad input (files, configs, arguments) or a missing extra (its message has the
+# pip line): their message is the whole story.
+INPUT_ERRORS: tuple[type[Exception], ...] = (ValueError, OSError, MissingExtra)
 
 
 def error_text(e: Exception) -> str:

@@ -2,7 +2,8 @@
 
 Output folder::
 
-    run.json                    what ran: policy, refine flag, scenarios source, simulation config
+    run.json                    what ran: policy, refine flag, scenarios source, simulation config, and what
+                                it drove with: vehicle, limits, every refiner setting, boxplan version
     results.csv, results.json   one row per scenario (status ok | failed, scores, counts, timings)
     summary.json                the aggregate printed at the end
     rollouts/<n>_<id>.npz       what the report draws: ego track, tracked and raw plans, expert, agents,
@@ -34,6 +35,7 @@ import numpy as np
 from boxplan.eval.metrics import MetricMap, evaluate_closed_loop, mean_score
 from boxplan.eval.policies import ConstantVelocityPolicy, ExpertPolicy, IDMPolicy, PlannerPolicy, Policy
 from boxplan.eval.report.data import rollout_name
+from boxplan.eval.run_config import RunConfig
 from boxplan.eval.simulate import Rollout, SimConfig, check_sample_rate, simulate
 from boxplan.kinematics import VehicleParams
 from boxplan.scene.cache import write_bytes_atomic, write_json_atomic
@@ -62,8 +64,11 @@ class PolicySpec:
         return self.name not in BASELINES
 
 
-def make_policy(spec: PolicySpec, log: Scenario | None, planner_cache: dict) -> Policy | None:
-    """The policy for one scenario (`log` None in highway-env, where `expert` is highway-env's own)."""
+def make_policy(
+    spec: PolicySpec, log: Scenario | None, planner_cache: dict, run_config: RunConfig = RunConfig()
+) -> Policy | None:
+    """The policy for one scenario (`log` None in highway-env, where `expert` is highway-env's own);
+    the planner drives `run_config`'s vehicle with its refiner settings and limits."""
     if spec.name == "expert":
         return ExpertPolicy(log) if log is not None else None
     if spec.name == "constant-velocity":
@@ -72,10 +77,9 @@ def make_policy(spec: PolicySpec, log: Scenario | None, planner_cache: dict) -> 
         return IDMPolicy()
     if "planner" not in planner_cache:
         from boxplan.planner import Planner
-        from boxplan.refine import QPRefiner
 
-        params = _highway().HIGHWAY_VEHICLE if log is None else VehicleParams()
-        refiner = QPRefiner(params=params) if spec.refine else None
+        params = run_vehicle(run_config, log is None)
+        refiner = run_config.refiner(params) if spec.refine else None
         planner_cache["planner"] = Planner.from_checkpoint(spec.name, refiner=refiner, params=params)
     return PlannerPolicy(planner_cache["planner"])
 
@@ -85,6 +89,11 @@ def _highway():  # noqa: ANN202
     from boxplan.eval import highway
 
     return highway
+
+
+def run_vehicle(run_config: RunConfig, highway: bool) -> VehicleParams:
+    """The ego's parameters: highway-env's car there, else the config's vehicle (nuPlan's by default)."""
+    return run_config.vehicle_for(highway, _highway().HIGHWAY_VEHICLE if highway else VehicleParams())
 
 
 def _metric_map(scenario: Scenario) -> MetricMap:
@@ -201,7 +210,10 @@ def _error_text(error: Exception, where: str) -> str:
     return text if not where or where in text else f"{where}: {text}"
 
 
-def run_one(index: int, spec: PolicySpec, scenario_source: Callable[[], tuple[str, Any]], out: Path, config: SimConfig, planner_cache: dict) -> dict[str, Any]:
+def run_one(
+    index: int, spec: PolicySpec, scenario_source: Callable[[], tuple[str, Any]], out: Path, config: SimConfig,
+    planner_cache: dict, run_config: RunConfig = RunConfig(),
+) -> dict[str, Any]:
     """One scenario; any exception (reading the log included) becomes a failed row, never an aborted run.
 
     scenario_source: a ScenarioSource (its `where` becomes the row's source), or any zero-argument loader.
@@ -215,8 +227,8 @@ def run_one(index: int, spec: PolicySpec, scenario_source: Callable[[], tuple[st
             log: Scenario = item
             row["scenario_id"] = log.scenario_id
             check_sample_rate(log, config.dt)  # before any policy is built: every policy is refused alike
-            policy = make_policy(spec, log, planner_cache)
-            params = VehicleParams()
+            policy = make_policy(spec, log, planner_cache, run_config)
+            params = run_vehicle(run_config, highway=False)
             rollout = simulate(log, policy, config, params)
             row.update(log_replay_row(log, rollout, params))
             row["steps"] = len(rollout.steps) - 1
@@ -227,7 +239,7 @@ def run_one(index: int, spec: PolicySpec, scenario_source: Callable[[], tuple[st
             )
         else:
             env, seed = item
-            policy = make_policy(spec, None, planner_cache)
+            policy = make_policy(spec, None, planner_cache, run_config)
             run = _highway().run_highway(env, policy, seed, config.duration_s)
             row["scenario_id"] = run.scenario_id
             row.update(highway_row(run))
@@ -396,9 +408,13 @@ def prepare_out_folder(out: Path, identity: dict[str, Any]) -> None:
 
 
 def run_simulations(
-    spec: PolicySpec, scenarios: str, out: str | Path, config: SimConfig = SimConfig(), progress: bool = True
+    spec: PolicySpec, scenarios: str, out: str | Path, config: SimConfig = SimConfig(), progress: bool = True,
+    run_config: RunConfig = RunConfig(),
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Run `spec` on every scenario of `scenarios`; write results to `out` as they come.
+
+    run_config: the vehicle, limits and refiner settings (`--config`); run.json records them in full,
+    with the package version.
 
     `out` is missing, empty, or an earlier run of the same policy, refine flag and source, which is
     replaced (see the module doc); anything else raises RunFolderError before a scenario runs. run.json
@@ -409,14 +425,16 @@ def run_simulations(
     out = Path(out)
     sources = scenario_sources(scenarios)
     identity = run_identity(spec, scenarios)
+    params = run_vehicle(run_config, parse_highway(scenarios) is not None)  # a misplaced [vehicle]: refused here
     prepare_out_folder(out, identity)
-    write_json_atomic(out / RUN_FILE, {**identity, "config": asdict(config)})
+    drives = run_config.record(params, refine=spec.is_planner and spec.refine)
+    write_json_atomic(out / RUN_FILE, {**identity, "config": asdict(config), **drives})
     (out / ROLLOUTS).mkdir(exist_ok=True)
     rows: list[dict[str, Any]] = []
     cache: dict = {}
     bar = tqdm(sources, desc=f"simulate {spec.name}", unit="scenario", disable=not progress)
     for i, source in enumerate(bar):
-        rows.append(run_one(i, spec, source, out, config, cache))
+        rows.append(run_one(i, spec, source, out, config, cache, run_config))
         summary = aggregate(rows)
         write_rows(out, rows, summary)
         bar.set_postfix(failed=summary["failed"], score=f"{summary.get('score', float('nan')):.3f}")

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import pickle
+import re
 import shutil
 from pathlib import Path
 
@@ -21,6 +22,7 @@ from boxplan.eval.report import build_report
 from boxplan.eval.report.data import load_rollout, rollout_name
 from boxplan.eval.runner import PolicySpec, RunFolderError, ScenarioSource, run_simulations
 from boxplan.eval.simulate import SimConfig, simulate
+from boxplan.kinematics import Limits, VehicleParams
 from boxplan.model import ModelConfig, PlannerNet, save_checkpoint
 from boxplan.scene.features import FeatureConfig
 from boxplan.scene.scenario import ScenarioError
@@ -261,3 +263,49 @@ def test_the_cli_names_a_refused_folder_in_one_line(tmp_path, logs, capsys):
     assert code == 1
     assert err.startswith(f"boxplan simulate: error: --out {out}: holds a run of idm") and err.count("\n") == 1
     assert "Traceback" not in err
+
+
+# ----------------------------------------------------------------------------- what a run drives with
+
+
+def test_the_run_folder_records_the_vehicle_limits_refiner_and_version_it_ran_with(tmp_path, checkpoint):
+    import boxplan
+    from boxplan.eval.run_config import RunConfig
+
+    config = tmp_path / "run.toml"
+    config.write_text("[vehicle]\nwheelbase = 2.9\n[limits]\nmax_speed = 20.0\n[refine]\nsqp_passes = 2\n[refine.weights]\njerk = 2.0\n")
+    logs = tmp_path / "logs"
+    write(logs / "a.pkl", log_pickle("scene-a"))
+    rows, _ = run_simulations(PolicySpec(str(checkpoint)), str(logs), tmp_path / "run", SIM, progress=False, run_config=RunConfig.from_toml(config))
+    assert statuses(rows) == ["ok"], rows
+    run = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert run["boxplan_version"] == boxplan.__version__
+    assert run["vehicle"]["wheelbase"] == 2.9 and run["vehicle"]["width"] == VehicleParams().width
+    assert run["limits"]["max_speed"] == 20.0
+    assert run["refine"]["sqp_passes"] == 2 and run["refine"]["backend"] == "interior"
+    assert run["refine"]["weights"]["jerk"] == 2.0
+    # The folder alone rebuilds the refiner it ran with.
+    again = RunConfig(VehicleParams(**run["vehicle"]), Limits(**run["limits"]), {"sqp_passes": run["refine"]["sqp_passes"]})
+    assert again.refiner(again.vehicle).sqp_passes == 2
+    baseline, _ = run_simulations(PolicySpec("idm"), str(logs), tmp_path / "idm", SIM, progress=False)
+    assert json.loads((tmp_path / "idm" / "run.json").read_text())["refine"] is None
+
+
+def test_a_run_config_refuses_unknown_tables_keys_and_a_vehicle_for_highway_env(tmp_path):
+    from boxplan.eval.run_config import RunConfig
+
+    cases = {
+        "[vehicel]\nwidth = 2.0\n": "unknown table(s) ['vehicel']",
+        "[limits]\nmax_sped = 2.0\n": "unknown Limits field(s) ['max_sped']",
+        "[refine]\npasses = 2\n": "unknown refiner setting(s) ['passes']",
+        "[refine.weights]\njerkk = 1.0\n": "unknown field(s) ['jerkk']",
+    }
+    for text, message in cases.items():
+        path = tmp_path / "bad.toml"
+        path.write_text(text)
+        with pytest.raises(ValueError, match=re.escape(message)):
+            RunConfig.from_toml(path)
+    with pytest.raises(ValueError, match="highway-env drives its own car"):
+        run_simulations(PolicySpec("idm"), "highway-env:highway-v0:1", tmp_path / "hw", SIM, progress=False,
+                        run_config=RunConfig(vehicle=VehicleParams(wheelbase=2.9)))
+    assert not (tmp_path / "hw").exists()
