@@ -1,10 +1,10 @@
 """The optional parts of boxplan and what each needs, for a clear line when one is missing.
 
-The core (the planner with its refiner) needs torch, numpy, scipy, numba, osqp, shapely, OpenCV and
-tqdm. The rest is installed by name, `pip install 'boxplan[sim]'` and so on, or all of it with
-`boxplan[all]`; each module that needs an extra calls `require` before it imports it, so a missing
-package is reported with the install line instead of a bare ModuleNotFoundError. A leaf module:
-nothing here imports anything heavy.
+The core (the planner with its refiner) needs torch, numpy, scipy, numba, osqp, piqp (the refiner's
+restart), shapely, OpenCV and tqdm. The rest is installed by name, `pip install 'boxplan[sim]'` and so
+on, or all of it with `boxplan[all]`; each module that needs an extra calls `require` before it
+imports it, so a missing package is reported with the install line instead of a bare
+ModuleNotFoundError. A leaf module: nothing here imports anything heavy.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import importlib.util
 EXTRAS: dict[str, tuple[str, ...]] = {
     "sim": ("highway_env", "gymnasium"),
     "av2": ("pandas", "pyarrow"),
-    "reference": ("cvxpy", "qpsolvers", "clarabel", "piqp"),
+    "reference": ("cvxpy", "qpsolvers", "clarabel"),
     "report": ("matplotlib",),
 }
 """Each extra and the import names of the packages it installs (see pyproject.toml)."""
@@ -22,7 +22,7 @@ EXTRAS: dict[str, tuple[str, ...]] = {
 PURPOSE = {
     "sim": "highway-env worlds (recording, closed loop, the demo)",
     "av2": "reading Argoverse 2 logs",
-    "reference": "the reference solvers and the piqp back end",
+    "reference": "the cvxpy reference and the qpsolvers comparisons",
     "report": "plots in reports",
 }
 
