@@ -12,12 +12,16 @@ under the longitudinal limits), later passes from the previous solution (`RawPat
 
 The path is the polyline from the ego's position through the raw positions, forward only: a raw knot
 that backs up (moves against the heading it came with) keeps its signed progress, but adds no vertex,
-so the geometry never folds back on itself and progress along it is monotone. Tangents are chords over
-WINDOW metres of path on either side of a vertex (length-weighted, so the centimetre jitter of a slow
-raw plan does not turn them); where the path has not moved WINDOW_MIN from the ego they are the ego's
-yaw. Before the ego the path goes on straight along its first tangent; past the last vertex along
-the least-squares direction of its last END_WINDOW metres (a car faster than its raw plan drives past
-the plan's end, and a chord of jittered points would aim it sideways).
+so the geometry never folds back on itself and progress along it is monotone. Tangents are least-squares
+directions of the vertices within WINDOW metres of path on either side, weighted by a triangle that
+falls to zero at the window's edge: they turn smoothly as the window slides, so the centimetre
+jitter of a slow raw plan does not become curvature (at walking pace a tangent that jumps by
+jitter / WINDOW at every vertex is a curvature of tenths of 1/m, and the stiff cross-track cost
+follows it). Where the path has not moved WINDOW_MIN from the ego they are the ego's yaw. Within WINDOW of either end the window is one-sided, and biased on a curve: there the headings
+are the least-squares line in arc length through the full-window headings of the END_WINDOW metres
+next to it (exact on a circle; on a straight path it averages the jitter, which matters because a car
+faster than its raw plan drives past the plan's end along its last tangent). Before the ego and past
+the last vertex the path goes on straight along its end tangents.
 """
 
 from __future__ import annotations
@@ -28,11 +32,11 @@ import numpy as np
 from numba import njit
 
 WINDOW = 1.0
-"""m of path on either side of a vertex whose chord is its tangent."""
+"""m of path on either side of a vertex whose weighted least-squares direction is its tangent."""
 WINDOW_MIN = 0.1
 """m. A chord shorter than this does not define a direction: the tangent before it is held."""
 END_WINDOW = 5.0
-"""m of path whose least-squares direction continues it past its last vertex."""
+"""m of path near either end over which the heading is fitted as a line in arc length (`_fit_ends`)."""
 LOOKAHEAD = 16
 """Segments searched past the previous knot's match before the search is extended."""
 
@@ -132,46 +136,81 @@ def _path(raw, ego, dt, window, window_min, end_window, vertices, vs, vh, progre
         before = progress[k - 1] if k > 0 else 0.0
         after = progress[k + 1] if k + 1 < T else 2.0 * progress[k] - before
         speed[k] = max((after - before) / (2.0 * dt), 0.0)
-    # Tangents: the chord over [s - window, s + window] (two pointers over the monotone progress).
+    # Tangents: the principal direction of the vertices within `window` of path (further where the
+    # neighbours are), weighted by a triangle that falls to 0 at the window's edge, so that the tangent
+    # turns smoothly as the window slides over jittered points (two pointers over the monotone progress).
     lo, hi = 0, 0
     held = ego[2]
     for i in range(n):
-        while vs[i] - vs[lo] > window and lo < i - 1:
+        reach = window
+        if i > 0:
+            reach = max(reach, 1.5 * (vs[i] - vs[i - 1]))
+        if i + 1 < n:
+            reach = max(reach, 1.5 * (vs[i + 1] - vs[i]))
+        while vs[i] - vs[lo] > reach:
             lo += 1
-        while hi + 1 < n and vs[hi + 1] - vs[i] <= window:
+        while hi + 1 < n and vs[hi + 1] - vs[i] <= reach:
             hi += 1
-        a, b = min(lo, max(i - 1, 0)), max(hi, min(i + 1, n - 1))
-        cx, cy = vertices[b, 0] - vertices[a, 0], vertices[b, 1] - vertices[a, 1]
-        if vs[b] - vs[a] >= window_min and cx * cx + cy * cy > 0.0:
-            held = np.arctan2(cy, cx)
+        hi = max(hi, i)
+        if vs[hi] - vs[lo] >= window_min:
+            held = _principal(vertices, vs, lo, hi + 1, vs[i], reach, held)
         vh[i] = held
-    vh[n - 1] = _end_heading(vertices, vs, n, end_window, window_min, vh[n - 1])
+    _fit_ends(vs, vh, n, window, end_window)
     return n
 
 
 @njit(cache=True)
-def _end_heading(vertices, vs, n, end_window, window_min, fallback) -> float:  # noqa: ANN001
-    """The principal direction of the vertices within end_window of the last one (pointing forward), or
-    `fallback` where they span less than window_min."""
-    first = n - 1
-    while first > 0 and vs[n - 1] - vs[first - 1] <= end_window:
-        first -= 1
-    if vs[n - 1] - vs[first] < window_min:
+def _principal(vertices, vs, first, stop, centre, reach, fallback) -> float:  # noqa: ANN001
+    """The major axis of vertices first..stop-1 weighted by max(0, 1 - |s - centre| / reach) (uniform
+    where reach is inf), pointing from the first toward the last; `fallback` if they do not define one."""
+    total, mx, my = 0.0, 0.0, 0.0
+    for j in range(first, stop):
+        w = max(0.0, 1.0 - abs(vs[j] - centre) / reach)
+        total, mx, my = total + w, mx + w * vertices[j, 0], my + w * vertices[j, 1]
+    if not total > 0.0:
         return fallback
-    mx, my = 0.0, 0.0
-    for i in range(first, n):
-        mx += vertices[i, 0]
-        my += vertices[i, 1]
-    mx, my = mx / (n - first), my / (n - first)
+    mx, my = mx / total, my / total
     sxx, sxy, syy = 0.0, 0.0, 0.0
-    for i in range(first, n):
-        dx, dy = vertices[i, 0] - mx, vertices[i, 1] - my
-        sxx, sxy, syy = sxx + dx * dx, sxy + dx * dy, syy + dy * dy
-    angle = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # the covariance's major axis
-    ex, ey = vertices[n - 1, 0] - vertices[first, 0], vertices[n - 1, 1] - vertices[first, 1]
+    for j in range(first, stop):
+        w = max(0.0, 1.0 - abs(vs[j] - centre) / reach)
+        dx, dy = vertices[j, 0] - mx, vertices[j, 1] - my
+        sxx, sxy, syy = sxx + w * dx * dx, sxy + w * dx * dy, syy + w * dy * dy
+    if not sxx + syy > 0.0:
+        return fallback
+    angle = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
+    ex, ey = vertices[stop - 1, 0] - vertices[first, 0], vertices[stop - 1, 1] - vertices[first, 1]
     if np.cos(angle) * ex + np.sin(angle) * ey < 0.0:
         angle += np.pi
     return _wrap(angle)
+
+
+@njit(cache=True)
+def _fit_ends(vs, vh, n, window, fit) -> None:  # noqa: ANN001
+    """In place: the headings of the vertices within `window` of either end of the path (their windows are
+    one-sided, so a curve biases them) <- the least-squares line h(s) through the symmetric-window
+    headings within `fit` metres of the end, evaluated there: exact on a circle, and it averages the
+    jitter of a straight path over `fit` metres (past the last vertex the path goes on along it)."""
+    first, last = 0, n - 1
+    while first < n and vs[first] - vs[0] < window:
+        first += 1
+    while last >= 0 and vs[n - 1] - vs[last] < window:
+        last -= 1
+    if first > last:  # no vertex has a full window on both sides: a short path keeps its headings
+        return
+    for end in range(2):
+        anchor = last if end == 1 else first
+        total = sx = sy = sxx = sxy = 0.0
+        for j in range(first, last + 1):
+            if abs(vs[j] - vs[anchor]) > fit:
+                continue
+            x, y = vs[j] - vs[anchor], _wrap(vh[j] - vh[anchor])
+            total, sx, sy, sxx, sxy = total + 1.0, sx + x, sy + y, sxx + x * x, sxy + x * y
+        var = sxx - sx * sx / total
+        slope = (sxy - sx * sy / total) / var if var > 1e-9 else 0.0
+        offset = sy / total - slope * sx / total
+        rng = range(last + 1, n) if end == 1 else range(0, first)
+        for i in rng:
+            vh[i] = _wrap(vh[anchor] + offset + slope * (vs[i] - vs[anchor]))
 
 
 @njit(cache=True)

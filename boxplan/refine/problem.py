@@ -44,17 +44,19 @@ pass, the previous solution's own on later, SQP, passes):
     speed       t_k . v_k                                   in [0, v_max]
     accel_lon   t_k . a_k                                   in [a_min, a_max]
     jerk_lon    (t_k . a_k - t_{k-1} . a_{k-1}) / dt        in [-j_max, j_max]
-    accel_lat   |n_k . a_k| <= alpha + beta t_k . v_k       the smaller of a_lat_max and
-                                                            yaw_rate_max * v at vref (exact when linear)
+    accel_lat   |n_k . a_k| <= alpha + beta t_k . v_k       the smaller of a_lat_max and the
+                                                            yaw-rate line yaw_rate_max t_k . v_k
     curvature   |n_k . a_k| <= kappa_max vh (2 t_k . v_k - vh),  vh = clip(vref, 0, v_cross)
-    jerk_lat    n_k . (a_k - a_{k-1}) / dt                  in +-kappa_rate_max max(vref, floor)^2
+    jerk_lat    |n_k . (a_k - a_{k-1}) / dt| <= kappa_rate_max vref^2
 The curvature row is the tangent of kappa_max v^2 at vh: since v^2 >= vh (2 v - vh) for every v, it
 implies a_lat <= kappa_max v^2 at whatever speed the solution drives (a bound at the reference speed
 alone let the QP slow down and turn tighter). Its tangent point is capped at the speed v_cross =
 yaw_rate_max / kappa_max above which the yaw-rate line is the tighter one, so that it only binds at low
-speed. Where the reference speed is below `speed_floor` (a stop) both lateral bounds are constants,
-their values at that speed: lines through v = 0 meet speed >= 0 in a degenerate vertex. The lateral
-rows are pairs n.a - beta t.v <= alpha and n.a + beta t.v >= -alpha that share one slack; the others
+speed. Where the reference speed is below `speed_floor` the curvature and lateral-jerk bounds are their
+secants from standstill to the floor (kappa_max floor t.v, kappa_rate_max floor t.v): lines through
+v = 0, like the yaw-rate line, so that all three vanish at rest and a car near standstill can neither
+shift sideways nor set off in a direction it is not heading. The lateral rows are pairs
+n.a - beta t.v <= alpha and n.a + beta t.v >= -alpha (jerk_lat: n.j) that share one slack; the others
 are two-sided rows.
 
 Margin: every bound is pulled inside its limit by `margin` (a fraction), so that a plan that rides a
@@ -106,7 +108,7 @@ from boxplan.refine.path import Tracking
 FAMILIES: tuple[str, ...] = ("speed", "accel_lon", "jerk_lon", "accel_lat", "curvature", "jerk_lat")
 """Limit families, in the order of their rows and slacks."""
 
-LATERAL = (3, 4)
+LATERAL = (3, 4, 5)
 """Families whose bound is a line alpha + beta * (t . v) in the speed (a pair of one-sided rows)."""
 
 
@@ -176,9 +178,9 @@ class LimitValues:
     kappa_max: float
     yaw_rate_max: float
     kappa_rate_max: float
-    speed_floor: float = 0.5
-    """m/s. The lateral bounds use at least this speed; where the reference speed is below it (a stop)
-    they are constants, their values at this speed."""
+    speed_floor: float = 0.25
+    """m/s. Below this reference speed the curvature and lateral-jerk bounds are their secants from
+    standstill to this speed (`bounds`)."""
     margin: float = 0.0
     """Fraction every bound is pulled inside its limit, once grown in (`inside`)."""
     margin_ramp: float = 1.0
@@ -212,13 +214,15 @@ class LimitValues:
         """Bounds per family and knot at the reference speeds.  vref [B, T] -> Bounds of [B, F, T].
 
         speed [0, v_max]; accel_lon [a_min, a_max]; jerk_lon +-j_lon; accel_lat the tighter of a_lat and
-        yaw_rate_max * v at vref (the yaw-rate line, exact, where it is the tighter); curvature the
-        tangent of kappa_max v^2 at vh = clip(vref, 0, v_cross); jerk_lat +-kappa_rate_max v^2, v at least
-        speed_floor. Where the raw plan stops (vref < speed_floor) both lateral bounds are constants,
-        their values at the floor speed: lines through v = 0 would make a cone whose tip, with speed >= 0,
-        is a degenerate vertex (three rows through one point), on which ADMM took thousands of
-        iterations (measured). Every bound of knot k is then multiplied by inside [T] (the margin;
-        default: `inside(T, 0.1)`). Compiled (`_bounds`).
+        the yaw-rate line yaw_rate_max * v (exact, where it is the tighter); curvature the tangent of
+        kappa_max v^2 at vh = clip(vref, 0, v_cross); jerk_lat +-kappa_rate_max vref^2. Below
+        speed_floor the last two are their secants from v = 0 to the floor, kappa_max floor v and
+        kappa_rate_max floor v: lines through v = 0, so that near standstill a millimetre sideways is
+        not free (a constant bound there allowed curvatures of several 1/m at walking pace, and a
+        car that starts from rest could set off in any direction). The cone they make with speed >= 0
+        has its tip at rest, where the interior point's slacks keep it strictly feasible. Every bound
+        of knot k is then multiplied by inside [T] (the margin; default: `inside(T, 0.1)`).
+        Compiled (`_bounds`).
         """
         B, T = vref.shape
         if inside is None:
@@ -824,13 +828,13 @@ class RefineProblem:
         velocity, accel [B, T, 2] at knots 1..T; x0 [B, 6]; theta [B, T+1], vref [B, T] the previous
         linearisation; ok [B] (False: keep it); tolerance [F] per family. Where the solution moves
         (faster than moving_speed, and ok) the heading is its velocity's and the coupling
-        (`coupling`) is its own; the speed is its own wherever ok. -> (excess [B]: the largest excess
-        of the limits linearised at the new headings and speeds (no coupling: n . v = 0 there), as a
-        multiple of `tolerance`; theta [B, T+1]; vref [B, T]; coupling [B, 2, T+1]).
+        (`coupling`) is its own; the speed is its own wherever ok. -> (excess [B, F]: each family's
+        largest excess of the limits linearised at the new headings and speeds (no coupling: n . v = 0
+        there), as a multiple of `tolerance`; theta [B, T+1]; vref [B, T]; coupling [B, 2, T+1]).
         """
         B, T = vref.shape
         new_theta, new_vref = np.empty((B, T + 1)), np.empty((B, T))
-        coupling, excess = np.empty((B, 2, T + 1)), np.empty(B)
+        coupling, excess = np.empty((B, 2, T + 1)), np.empty((B, len(FAMILIES)))
         lim = self.limits
         _relinearise(
             np.ascontiguousarray(velocity, dtype=np.float64), np.ascontiguousarray(accel, dtype=np.float64),
@@ -899,7 +903,7 @@ def _knot_forms(cos_t, sin_t, beta, coupling, k, vel, acc, accp, velp, dt, out) 
       accel_lon acc . t_k + w_lon_k vel . n_k                 (a . u(v) to first order in v)
       jerk_lon  (accel_lon_k - accel_lon_{k-1}) / dt,  accel_lon_{k-1} = accp . t_{k-1} + w_lon_{k-1} velp . n_{k-1}
       lateral   acc . n_k + w_lat_k vel . n_k  -+ beta vel . t_k  (side 0 / side 1)
-      jerk_lat  (acc - accp) . n_k / dt
+      jerk_lat  (acc - accp) . n_k / dt  -+ beta vel . t_k
     Families other than the lateral lines have the same row on both sides.
     """
     ck, sk = cos_t[k + 1], sin_t[k + 1]
@@ -920,11 +924,11 @@ def _knot_forms(cos_t, sin_t, beta, coupling, k, vel, acc, accp, velp, dt, out) 
                 out[side, 0, j, d] = along_v
                 out[side, 1, j, d] = a_lon
                 out[side, 2, j, d] = (a_lon - a_lon_prev) / dt
-                out[side, 5, j, d] = jerk_lat
             for f in LATERAL:  # a constant tuple: unrolled (iterating an array argument cost 2.5x the function)
                 shift = beta[f, k] * along_v
-                out[0, f, j, d] = across - shift
-                out[1, f, j, d] = across + shift
+                row = jerk_lat if f == 5 else across
+                out[0, f, j, d] = row - shift
+                out[1, f, j, d] = row + shift
 
 
 @njit(cache=True)
@@ -1044,26 +1048,24 @@ def _bounds(vref, v_max, a_min, a_max, j_lon, a_lat, kappa_max, yaw_rate_max, ka
     """lo, hi, beta [B, F, T] <- `LimitValues.bounds` at reference speeds vref [B, T] (zeros in),
     knot k's scaled by inside[k]."""
     B, T = vref.shape
-    floor2 = kappa_max * floor * floor
     for p in range(B):
         for k in range(T):
-            vr = vref[p, k]
-            v = max(vr, floor)
-            stopped = vr < floor
+            vr = max(vref[p, k], 0.0)
+            slow = vr < floor
             hi[p, 0, k], hi[p, 1, k], hi[p, 2, k] = v_max, a_max, j_lon
             lo[p, 1, k], lo[p, 2, k] = a_min, -j_lon
-            if yaw_rate_max * v < a_lat and not stopped:
+            if yaw_rate_max * vr < a_lat:  # the yaw-rate line, exact at every speed
                 hi[p, 3, k], beta[p, 3, k] = 0.0, yaw_rate_max
             else:
-                hi[p, 3, k] = min(a_lat, yaw_rate_max * v)
-            vh = min(max(vr, 0.0), v_cross)
-            if stopped:
-                hi[p, 4, k] = floor2
+                hi[p, 3, k] = a_lat
+            if slow:  # kappa_max v^2 and kappa_rate_max v^2 by their secants from 0 to the floor
+                beta[p, 4, k], beta[p, 5, k] = kappa_max * floor, kappa_rate_max * floor
             else:
+                vh = min(vr, v_cross)
                 hi[p, 4, k], beta[p, 4, k] = -kappa_max * vh * vh, 2.0 * kappa_max * vh
-            hi[p, 5, k] = kappa_rate_max * v * v
-            lo[p, 5, k] = -hi[p, 5, k]
-            lo[p, 3, k], lo[p, 4, k] = -hi[p, 3, k], -hi[p, 4, k]
+                hi[p, 5, k] = kappa_rate_max * vr * vr
+            for f in (3, 4, 5):
+                lo[p, f, k] = -hi[p, f, k]
             f = inside[k]
             for j in range(lo.shape[1]):
                 lo[p, j, k] *= f
@@ -1109,10 +1111,10 @@ def _relinearise(velocity, accel, x0, theta, vref, ok, moving_speed, tolerance, 
     r_up, r_lo = np.empty((B, F, T)), np.empty((B, F, T))
     _limit_rows(velocity, accel, x0, new_theta, beta, np.zeros((B, 2, T + 1)), dt, r_up, r_lo)
     for p in range(B):
-        worst = 0.0
         for f in range(F):
             inv_tol = 1.0 / tolerance[f]
+            worst = 0.0
             for k in range(T):
                 over = _over(r_up[p, f, k], r_lo[p, f, k], lo[p, f, k], hi[p, f, k]) * inv_tol
                 worst = max(worst, over)
-        excess[p] = worst
+            excess[p, f] = worst

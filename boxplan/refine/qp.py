@@ -92,6 +92,12 @@ SELF_TOLERANCE = np.array([0.025, 0.025, 0.05, 0.025, 0.025, 0.05])
 around its own heading and speed and still be SOLVED (half the tolerances the measured limits are
 tested with, 0.05 m/s^2 and 0.1 m/s^3, to leave room for the measurement's finite differences)."""
 
+CURVATURE = FAMILIES.index("curvature")
+LOCK_FIRST = 1e6
+"""Added to the merit of a pass whose curvature is beyond SELF_TOLERANCE: on a path tighter than the
+steering lock some limit must give, and the lock is the one a car cannot exceed at all (a pass that
+holds it ranks before any that does not, whatever their other limits)."""
+
 STALL = 0.9
 """A pass whose merit (own-heading excess over SELF_TOLERANCE) is above this fraction of the best so far
 ends the passes for that plan: on plans whose limits cannot be met from the initial state the merit
@@ -547,14 +553,16 @@ class QPRefiner:
 
         The car is predicted along each path by chasing the raw progress under the longitudinal limits
         (`path.predict_progress`); the tracking frames are matched there, and the limits are linearised
-        along the path's tangents there (knot 0: the ego's yaw) at the predicted speed. The raw yaw is
+        along the path's tangents there at the predicted speed, turned from the ego's yaw (knot 0) no
+        faster than kappa_max per metre of predicted travel (a car at rest cannot set off sideways). The raw yaw is
         not read: a network's raw heading can be far (0.3 rad and more) from where its positions go.
         """
         lim = self.problem.limits
         path = RawPath.of(raw[..., :2], ego, self.dt)
         progress, speed = predict_progress(path, ego, lim.a_min, lim.a_max, lim.j_lon, lim.v_max)
         tracking = path.at(progress)
-        theta = np.concatenate((ego[:, 2:3], tracking.heading), axis=1)
+        theta = np.empty((len(raw), self.horizon + 1))
+        _drivable_headings(np.ascontiguousarray(ego[:, 2]), tracking.heading, progress, lim.kappa_max, theta)
         return path, progress, tracking, theta, speed
 
     def reference(self, raw: np.ndarray, ego: np.ndarray) -> tuple[Tracking, np.ndarray, np.ndarray]:
@@ -572,6 +580,8 @@ class QPRefiner:
         """
         raw, ego = _check_input(raw, ego_state, self.horizon)
         B, pb = raw.shape[0], self.problem
+        if B == 0:
+            return self._empty(ego)
         x0 = initial_state(ego)
         base = pb.base_points(raw[..., :2], x0)  # shared by every pass
         path, progress, tracking, theta, vref = self.first_pass(raw, ego)
@@ -629,19 +639,32 @@ class QPRefiner:
                 out.status[b] = RefineStatus.SOLVED_RELAXED  # holds its linearisation, not its own limits
         return out
 
+    def _empty(self, ego: np.ndarray) -> RefinedTrajectory:
+        """The result of an empty batch: every per-plan field of length 0."""
+        T = self.horizon
+        return RefinedTrajectory(
+            positions=np.zeros((0, T, 2)), yaw=np.zeros((0, T)), speed=np.zeros((0, T)), acceleration=np.zeros((0, T)),
+            curvature=np.zeros((0, T)), velocity=np.zeros((0, T, 2)), accel_xy=np.zeros((0, T, 2)), status=[],
+            model_violations={f: np.zeros(0) for f in FAMILIES}, solve_time_s=np.zeros(0),
+            iterations=np.zeros(0, dtype=np.int64), osqp_status=np.zeros(0, dtype=np.int64), solver=[], ego_state=ego,
+            dt=self.dt, params=self.params, limits=self.limits,
+        )
+
     def _self_violation(
         self, x: np.ndarray, vals: PlanValues, x0: np.ndarray, theta: np.ndarray, vref: np.ndarray, ok: np.ndarray,
         path: RawPath, progress: np.ndarray,
     ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
         """[B] largest limit excess of solutions x [B, n], linearised at their own heading and speed,
-        as a multiple of SELF_TOLERANCE (<= 1: within it); and that linearisation (headings, speeds,
+        as a multiple of SELF_TOLERANCE (<= 1: within it), LOCK_FIRST added where the curvature is
+        beyond it; and that linearisation (headings, speeds,
         coupling: `RefineProblem.relinearise`) with the solutions' matched progress along their paths
         (kept where not ok), which the next SQP pass uses."""
         pb = self.problem
         sig = pb.knot_signals(pb.control_points(x, vals.points))
         excess, *relinearised = pb.relinearise(sig["velocity"], sig["accel"], x0, theta, vref, ok, SELF_TOLERANCE)
         matched = np.where(ok[:, None], path.match(sig["positions"]), progress)
-        return excess, (*relinearised, matched)
+        lock = excess[:, CURVATURE]
+        return np.where(lock > 1.0, LOCK_FIRST + lock, excess.max(axis=1)), (*relinearised, matched)
 
     def _assemble(
         self,
@@ -708,14 +731,31 @@ class QPRefiner:
 
 
 @njit(cache=True)
+def _drivable_headings(ego_yaw, heading, progress, kappa_max, theta) -> None:  # noqa: ANN001
+    """theta [B, T+1] <- the ego's yaw [B], then the path headings [B, T] each turned from the one before
+    by at most kappa_max times the progress [B, T] made in between."""
+    B, T = heading.shape
+    for p in range(B):
+        theta[p, 0] = ego_yaw[p]
+        s_prev = 0.0
+        for k in range(T):
+            step = kappa_max * max(progress[p, k] - s_prev, 0.0)
+            turn = heading[p, k] - theta[p, k]
+            turn = np.arctan2(np.sin(turn), np.cos(turn))
+            theta[p, k + 1] = theta[p, k] + min(max(turn, -step), step)
+            s_prev = progress[p, k]
+
+
+@njit(cache=True)
 def _driven(velocity, accel, ego_yaw, hold_speed, yaw, speed, accel_lon, curvature) -> None:  # noqa: ANN001
     """Heading, speed, longitudinal acceleration and curvature [B, T] of knot velocities and
     accelerations [B, T, 2] (ego_yaw [B]: the heading before knot 1).
 
     The heading is the velocity's; below hold_speed it is held at the last knot that moved faster (or
-    the ego's yaw), nudged toward the velocity's own direction by v^2 / (v^2 + hold_speed^2), so a stop
-    does not turn the car on the spot; wrapped to (-pi, pi]. Curvature (v x a) / (v^2 + 0.1^2)^1.5 is
-    regularised to 0 at standstill.
+    the ego's yaw), turned toward the velocity's own direction by (v / hold_speed)^2, so a stop does
+    not turn the car on the spot and the heading is continuous where the speed crosses hold_speed (a
+    jump there is a steering-rate spike); wrapped to (-pi, pi]. Curvature (v x a) / (v^2 + 0.1^2)^1.5
+    is regularised to 0 at standstill.
     """
     B, T, _ = velocity.shape
     h2 = hold_speed * hold_speed
@@ -730,7 +770,7 @@ def _driven(velocity, accel, ego_yaw, hold_speed, yaw, speed, accel_lon, curvatu
                 held = own
             else:
                 turn = own - held
-                nudge = np.arctan2(np.sin(turn), np.cos(turn)) * v2 / (v2 + h2)
+                nudge = np.arctan2(np.sin(turn), np.cos(turn)) * v2 / h2
                 heading = np.arctan2(np.sin(held + nudge), np.cos(held + nudge))
             yaw[p, k] = heading
             speed[p, k] = np.sqrt(v2)

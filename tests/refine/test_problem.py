@@ -109,8 +109,23 @@ def test_curvature_row_is_the_tangent_of_kappa_v_squared() -> None:
     assert np.all(line <= lim.kappa_max * v**2 + 1e-12)
     vh = np.minimum(vref[0], lim.v_cross)
     np.testing.assert_allclose(bnd.hi[0, f] + bnd.beta[0, f] * vh, lim.kappa_max * vh**2)  # touches at vh
-    stop = lim.bounds(np.array([[0.1]]))
-    assert stop.beta[0, f, 0] == 0.0 and stop.hi[0, f, 0] == pytest.approx(lim.kappa_max * lim.speed_floor**2)
+    # Below the floor: the secant from standstill to the floor, a line through v = 0 that meets the
+    # parabola at the floor (a car at rest cannot turn); likewise the lateral-jerk bound.
+    slow = lim.bounds(np.array([[0.5 * lim.speed_floor]]))
+    assert slow.hi[0, f, 0] == 0.0 and slow.beta[0, f, 0] == pytest.approx(lim.kappa_max * lim.speed_floor)
+    jerk = FAMILIES.index("jerk_lat")
+    assert slow.hi[0, jerk, 0] == 0.0 and slow.beta[0, jerk, 0] == pytest.approx(lim.kappa_rate_max * lim.speed_floor)
+
+
+def test_yaw_rate_line_goes_through_standstill() -> None:
+    """accel_lat is the tighter of a_lat_max and yaw_rate_max * v, exact at every speed, rest included."""
+    lim = LimitValues.from_params(VehicleParams(), Limits())
+    vref = np.array([[0.0, 0.1, 2.0, 5.0, 6.0, 20.0]])
+    bnd = lim.bounds(vref)
+    f = FAMILIES.index("accel_lat")
+    bound_at_vref = bnd.hi[0, f] + bnd.beta[0, f] * vref[0]
+    np.testing.assert_allclose(bound_at_vref, np.minimum(lim.a_lat, lim.yaw_rate_max * vref[0]))
+    assert bnd.hi[0, f, 0] == 0.0 and bnd.beta[0, f, 0] == lim.yaw_rate_max
 
 
 def test_coupled_rows_are_the_first_order_expansion_of_the_true_accelerations() -> None:
