@@ -1,0 +1,133 @@
+"""Does the planner drive? Open loop and log replay on whole logs held out from training, and highway-env
+episodes on seeds never recorded for training, beside constant velocity and the expert.
+
+    python bench/quality.py [--checkpoint runs/x/last.pt] [--config configs/train.toml] [--data ../shared/data]
+
+Without --checkpoint it trains the recipe (`--config`, its [features] for the cache) on the training
+logs under --data and keeps it under runs/quality/. The held-out logs (HELD_OUT, whole scenes) are never
+cached for training; a --checkpoint must likewise have been trained without them. Log replay and
+highway-env drive the refined plan, as deployed. highway-env episodes use seeds from HIGHWAY_SEED on, past
+any `boxplan data cache` recording of this project (seeds 0 up). The last line:
+
+    quality: open-loop ADE@8s <m> m (<r>x constant velocity), log replay <s> (<q>x expert), highway-env at-fault <n> of <N> episodes
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+HELD_OUT = ("scenarionet/nuscenes_4", "av2/sensor_logs/7fab2350-7eaf-3b7e-a39d-6937a4c1bede")
+"""Whole logs held out from training: nuScenes scene-1094 (a drive with a right turn) and scene-1100
+(the ego stands), and one Argoverse 2 sensor log."""
+TRAINING = ("scenarionet/nuscenes_0", "scenarionet/nuscenes_1", "scenarionet/nuscenes_2",
+            "av2/sensor_logs/3b3570b4-7b0b-3268-a571-b0889dbf40b6",
+            "av2/sensor_logs/3bffdcff-c3a7-38b6-a0f2-64196d130958",
+            "av2/motion_forecasting/0a1e6f0a-1817-4a98-b02e-db8c9327d151")  # fmt: skip
+HIGHWAY = ("highway-v0", "merge-v0", "roundabout-v0", "intersection-v0")
+HIGHWAY_SEED = 5000
+
+
+def logs(data: Path, parts: tuple[str, ...]) -> list[Path]:
+    paths = [data / part for part in parts]
+    for path in paths:
+        if not path.exists():
+            raise SystemExit(f"quality: {path} not found (the shared logs live in ../shared/data)")
+    return paths
+
+
+def train_recipe(config: Path, data: Path) -> Path:
+    """Cache the training logs with the recipe's [features] and train it under `nice` (shared cores)."""
+    from boxplan.scene.cache import build_cache
+    from boxplan.scene.features import FeatureConfig
+    from boxplan.scene.readers import read_scenarios
+
+    cache, run = REPO / "runs" / "quality" / "cache", REPO / "runs" / "quality" / "train"
+    scenarios = [s for path in logs(data, TRAINING) for s in read_scenarios(path)]
+    print(build_cache(scenarios, cache, FeatureConfig.from_toml(config), progress=False).text(), flush=True)
+    cmd = ["nice", "-n", "10", sys.executable, "-m", "boxplan.cli", "train", "--config", str(config),
+           "--data", str(cache), "--out", str(run), "--quiet"]
+    subprocess.run(cmd, check=True, cwd=REPO)
+    return run / "last.pt"
+
+
+def open_loop(policy: str, sources: list[Path], work: Path) -> tuple[float, int]:
+    """(ADE@8s over every held-out sample with the full 8 s, that sample count)."""
+    from boxplan.eval.evaluate import run_evaluation
+    from boxplan.eval.runner import PolicySpec
+
+    total = count = 0
+    for i, source in enumerate(sources):
+        _, summary = run_evaluation(PolicySpec(policy, refine=False), str(source), work / f"ol_{i}", progress=False)
+        n = summary.get("samples_8s", 0)
+        if n:
+            total, count = total + summary["ade_8s"] * n, count + n
+    return (total / count if count else math.nan), count
+
+
+def closed_loop(policy: str, sources: list[str], work: Path) -> list[dict]:
+    """The rows that ran (refined plans, as deployed), over every source."""
+    from boxplan.eval.runner import PolicySpec, run_simulations
+
+    rows = []
+    for i, source in enumerate(sources):
+        got, _ = run_simulations(PolicySpec(policy, refine=True), source, work / f"cl_{i}", progress=False)
+        rows += [r for r in got if r["status"] == "ok"]
+    return rows
+
+
+def mean(values: list[float]) -> float:
+    return sum(values) / len(values) if values else math.nan
+
+
+def at_fault(row: dict) -> bool:
+    return row.get("no_ego_at_fault_collisions", 1.0) < 1.0
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--checkpoint", help="a trained planner; default: train --config first")
+    parser.add_argument("--config", default=str(REPO / "configs" / "train.toml"))
+    parser.add_argument("--data", default=str(REPO.parent / "shared" / "data"))
+    parser.add_argument("--episodes", type=int, default=5, help="highway-env episodes per env")
+    args = parser.parse_args()
+    data = Path(args.data)
+    work = Path(tempfile.mkdtemp(prefix="boxplan-quality-"))
+    checkpoint = Path(args.checkpoint) if args.checkpoint else train_recipe(Path(args.config), data)
+    held_out = logs(data, HELD_OUT)
+
+    ade, n = open_loop(str(checkpoint), held_out, work / "planner")
+    cv_ade, _ = open_loop("constant-velocity", held_out, work / "cv")
+    print(f"open loop on {n} held-out samples: ADE@8s planner {ade:.3f} m, constant velocity {cv_ade:.3f} m")
+
+    scores = {}
+    for name, policy in (("planner", str(checkpoint)), ("expert", "expert"), ("constant velocity", "constant-velocity"),
+                         ("idm", "idm")):
+        rows = closed_loop(policy, [str(p) for p in held_out], work / name.replace(" ", "_"))
+        scores[name] = mean([r["score"] for r in rows])
+        print(f"log replay {name:<18} score {scores[name]:.3f}  progress {mean([r['progress_m'] for r in rows]):6.1f} m"
+              f"  at-fault {sum(map(at_fault, rows))} of {len(rows)}")
+    score, expert = scores["planner"], scores["expert"]
+
+    faults = episodes = 0
+    for env in HIGHWAY:
+        rows = closed_loop(str(checkpoint), [f"highway-env:{env}:{args.episodes}:{HIGHWAY_SEED}"], work / env)
+        faults += sum(map(at_fault, rows))
+        episodes += len(rows)
+        off = sum(bool(r.get("off_road")) for r in rows)
+        print(f"highway-env {env:<16} score {mean([r['score'] for r in rows]):.3f}  at-fault "
+              f"{sum(map(at_fault, rows))}  off road {off} of {len(rows)}")
+    ratio = ade / cv_ade if cv_ade else math.nan
+    q = score / expert if expert else math.nan
+    print(f"quality: open-loop ADE@8s {ade:.3f} m ({ratio:.2f}x constant velocity), log replay {score:.3f} "
+          f"({q:.2f}x expert), highway-env at-fault {faults} of {episodes} episodes")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
