@@ -7,7 +7,8 @@ Without --checkpoint it trains the recipe (`--config`, its [features] for the ca
 logs under --data and keeps it under runs/quality/. The held-out logs (HELD_OUT, whole scenes) are never
 cached for training; a --checkpoint must likewise have been trained without them. Log replay and
 highway-env drive the refined plan, as deployed. highway-env episodes use seeds from HIGHWAY_SEED on, past
-any `boxplan data cache` recording of this project (seeds 0 up). The last line:
+any `boxplan data cache` recording of this project (seeds 0 up); highway-env attributes no fault, so every
+ego crash there counts as at fault. The last line:
 
     quality: open-loop ADE@8s <m> m (<r>x constant velocity), log replay <s> (<q>x expert), highway-env at-fault <n> of <N> episodes
 """
@@ -117,11 +118,12 @@ def main() -> int:
     faults = episodes = 0
     for env in HIGHWAY:
         rows = closed_loop(str(checkpoint), [f"highway-env:{env}:{args.episodes}:{HIGHWAY_SEED}"], work / env)
-        faults += sum(map(at_fault, rows))
+        crashes = sum(int(r.get("crashed", 0)) for r in rows)
+        faults += crashes
         episodes += len(rows)
-        off = sum(bool(r.get("off_road")) for r in rows)
-        print(f"highway-env {env:<16} score {mean([r['score'] for r in rows]):.3f}  at-fault "
-              f"{sum(map(at_fault, rows))}  off road {off} of {len(rows)}")
+        off = sum(int(r.get("off_road", 0)) for r in rows)
+        print(f"highway-env {env:<16} crashed {crashes}  off road {off} of {len(rows)}  progress "
+              f"{mean([r['progress_m'] for r in rows]):6.1f} m")
     ratio = ade / cv_ade if cv_ade else math.nan
     q = score / expert if expert else math.nan
     print(f"quality: open-loop ADE@8s {ade:.3f} m ({ratio:.2f}x constant velocity), log replay {score:.3f} "
