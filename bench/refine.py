@@ -86,7 +86,7 @@ def time_refine(refiner: QPRefiner, raw: np.ndarray, ego: np.ndarray, tight: lis
     return times, errs, outs
 
 
-def head_to_head(refiner: QPRefiner, ref_qp: CvxpyRefineQP, raw, ego, x0, tracking, theta, vref, rounds: int = 2, block: int = 10) -> tuple[float, float]:  # noqa: ANN001
+def head_to_head(refiner: QPRefiner, ref_qp: CvxpyRefineQP, raw, ego, x0, tracking, theta, vref, coupling, rounds: int = 2, block: int = 10) -> tuple[float, float]:  # noqa: ANN001
     """Median ms of refine() and of the cvxpy DPP re-solve of the same QPs, timed in turns by blocks of
     `block` plans (ours on a block, then cvxpy on the same block), each block after one untimed call.
     This machine's speed drifts by up to 2x within minutes: in turns both see the same drift. Warm:
@@ -98,7 +98,7 @@ def head_to_head(refiner: QPRefiner, ref_qp: CvxpyRefineQP, raw, ego, x0, tracki
         refiner.refine(raw[b], ego[b])
 
     def dpp_on(b: int) -> None:
-        ref_qp.solve(x0[b], one_plan(tracking, b), theta[b], vref[b])
+        ref_qp.solve(x0[b], one_plan(tracking, b), theta[b], vref[b], coupling[b])
 
     for _ in range(rounds):
         for start in range(0, len(raw), block):
@@ -123,10 +123,10 @@ def bench_horizon(T: int, n_plans: int, n_slow: int, batch: int, seed: int, head
     default_refiner = QPRefiner(horizon=T)
     pb = refiner.problem
     x0 = initial_state(ego)
-    tracking, theta, vref = refiner.reference(raw, ego)
-    vals = pb.values(raw[..., :2], x0, tracking, theta, vref)
+    tracking, theta, vref, coupling = refiner.reference(raw, ego)
+    vals = pb.values(raw[..., :2], x0, tracking, theta, vref, coupling=coupling)
     ref_qp = CvxpyRefineQP(pb)
-    tight = [ref_qp.solve(x0[b], one_plan(tracking, b), theta[b], vref[b], solver="CLARABEL", **TIGHT) for b in range(n_plans)]
+    tight = [ref_qp.solve(x0[b], one_plan(tracking, b), theta[b], vref[b], coupling[b], solver="CLARABEL", **TIGHT) for b in range(n_plans)]
     active = np.asarray([active_rows(refiner, tight[b], x0[b], theta[b], vref[b]) for b in range(n_plans)])
     rows: dict[str, tuple[float, float, float]] = {}
 
@@ -159,10 +159,12 @@ def bench_horizon(T: int, n_plans: int, n_slow: int, batch: int, seed: int, head
             errs.append(float(np.abs(sol.positions - tight[b].positions).max()) if sol.positions is not None else float("inf"))
         rows[name] = (*stats(times), max(errs))
 
-    reference_rows("cvxpy DPP re-solve (clarabel)", lambda b: ref_qp.solve(x0[b], one_plan(tracking, b), theta[b], vref[b]), n_slow)
-    in_turns = head_to_head(refiner, ref_qp, raw, ego, x0, tracking, theta, vref) if headline else None  # the last line's
+    reference_rows("cvxpy DPP re-solve (clarabel)", lambda b: ref_qp.solve(x0[b], one_plan(tracking, b), theta[b], vref[b], coupling[b]), n_slow)
+    in_turns = head_to_head(refiner, ref_qp, raw, ego, x0, tracking, theta, vref, coupling) if headline else None  # the last line's
     reference_rows(
-        "cvxpy rebuilt per call (clarabel)", lambda b: solve_rebuilt(pb, x0[b], one_plan(tracking, b), theta[b], vref[b]), max(3, n_slow // 3)
+        "cvxpy rebuilt per call (clarabel)",
+        lambda b: solve_rebuilt(pb, x0[b], one_plan(tracking, b), theta[b], vref[b], coupling[b]),
+        max(3, n_slow // 3),
     )
     for name in available_backends():
         times, errs = [], []

@@ -296,22 +296,23 @@ def _match(vertices, vs, vh, count, positions, out) -> None:  # noqa: ANN001
 
 def predict_progress(
     path: RawPath, ego: np.ndarray, a_min: float, a_max: float, jerk: float, v_max: float, settle: float = 1.0
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Where the car will be along the path: the raw progress chased from the ego's speed and acceleration
     under the longitudinal limits (a critically damped chase with time constant `settle` s, acceleration
-    and jerk clipped, speed in [0, v_max]). ego [B, 5] -> (progress [B, T] m, speed [B, T] m/s).
+    and jerk clipped, speed in [0, v_max]). ego [B, 5] -> (progress [B, T] m, speed [B, T] m/s,
+    acceleration [B, T] m/s^2).
 
     The first SQP pass linearises its limits and matches its tracking frames there: a plan slower than
     the car is driven ahead of it along the path, not at the raw plan's own positions.
     """
     B, T = path.progress.shape
-    s, v = np.empty((B, T)), np.empty((B, T))
-    _predict(path.progress, path.speed, np.ascontiguousarray(ego, dtype=np.float64), path.dt, a_min, a_max, jerk, v_max, settle, s, v)
-    return s, v
+    s, v, a = np.empty((B, T)), np.empty((B, T)), np.empty((B, T))
+    _predict(path.progress, path.speed, np.ascontiguousarray(ego, dtype=np.float64), path.dt, a_min, a_max, jerk, v_max, settle, s, v, a)
+    return s, v, a
 
 
 @njit(cache=True)
-def _predict(progress, speed, ego, dt, a_min, a_max, jerk, v_max, settle, out_s, out_v) -> None:  # noqa: ANN001
+def _predict(progress, speed, ego, dt, a_min, a_max, jerk, v_max, settle, out_s, out_v, out_a) -> None:  # noqa: ANN001
     B, T = progress.shape
     kp, kv = 1.0 / (settle * settle), 2.0 / settle
     for p in range(B):
@@ -327,4 +328,4 @@ def _predict(progress, speed, ego, dt, a_min, a_max, jerk, v_max, settle, out_s,
                 step = 2.0 * (v_next - v) / dt - a
             s += dt * v + dt * dt / 3.0 * a + dt * dt / 6.0 * step
             v, a = v_next, step
-            out_s[p, k], out_v[p, k] = s, v
+            out_s[p, k], out_v[p, k], out_a[p, k] = s, v, a

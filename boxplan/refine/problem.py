@@ -53,9 +53,9 @@ implies a_lat <= kappa_max v^2 at whatever speed the solution drives (a bound at
 alone let the QP slow down and turn tighter). Its tangent point is capped at the speed v_cross =
 yaw_rate_max / kappa_max above which the yaw-rate line is the tighter one, so that it only binds at low
 speed. Where the reference speed is below `speed_floor` the curvature and lateral-jerk bounds are their
-secants from standstill to the floor (kappa_max floor t.v, kappa_rate_max floor t.v): lines through
-v = 0, like the yaw-rate line, so that all three vanish at rest and a car near standstill can neither
-shift sideways nor set off in a direction it is not heading. The lateral rows are pairs
+secants through standstill and the reference speed (kappa_max vs t.v, kappa_rate_max vs t.v, vs =
+max(vref, SECANT_MIN)): lines through v = 0, like the yaw-rate line, so that all three vanish at rest
+and a car near standstill can neither shift sideways nor set off in a direction it is not heading. The lateral rows are pairs
 n.a - beta t.v <= alpha and n.a + beta t.v >= -alpha (jerk_lat: n.j) that share one slack; the others
 are two-sided rows.
 
@@ -71,6 +71,15 @@ enter the accel_lon, jerk_lon (both knots) and lateral rows, inside their fixed 
 solution that wants more than a_max puts the rest of its acceleration sideways and turns its velocity,
 and the next linearisation chases it. The first pass has none: its headings are the raw path's, along
 which the stiff cross-track cost keeps the velocity.
+
+Lateral jerk stands for the steering rate: delta' = L kappa' / (1 + (L kappa)^2) and
+kappa' v^2 = n . j - 3 (n . a)(u . a) / |v|, so the row is g (n . j + c_n n . a + c_t t . a + c_0),
+the second term linearised at the reference motion (a_n, a_t, v: the prediction on the first pass,
+a_n = 0 there, the previous solution later): c_n = -3 a_t / v, c_t = -3 a_n / v, c_0 = 3 a_n a_t / v,
+v at least JERK_SPEED_FLOOR, and g = 1 / (1 + (L kappa_ref)^2), kappa_ref = a_n / v^2 (the steering's
+own gain: a tight turn may change its curvature faster). Without the braking term a plan that brakes
+in a curve, or to a stop, holds its lateral acceleration while the speed falls, and its curvature,
+and the steering, turn ever faster.
 
 Longitudinal jerk differentiates the projected signal (t_k . a_k - t_{k-1} . a_{k-1}), as
 boxplan.kinematics measures it (a circle at constant speed has none); lateral jerk is the jerk vector's
@@ -110,6 +119,26 @@ FAMILIES: tuple[str, ...] = ("speed", "accel_lon", "jerk_lon", "accel_lat", "cur
 
 LATERAL = (3, 4, 5)
 """Families whose bound is a line alpha + beta * (t . v) in the speed (a pair of one-sided rows)."""
+
+COUPLING_ROWS = 6
+"""Per-knot terms of the linearisation beyond heading and speed (`coupling`): 0, 1 how a . u(v) and
+a . n(v) turn with the velocity; 2, 3, 4 the lateral-jerk row's terms c_n n . a + c_t t . a + c_0
+(the braking term of the curvature's rate); 5 the gain g that row is multiplied by (1: none)."""
+
+def no_coupling(batch: int, horizon: int) -> np.ndarray:
+    """[B, COUPLING_ROWS, T+1] the coupling of rows at a fixed heading with no braking term (gain 1)."""
+    out = np.zeros((batch, COUPLING_ROWS, horizon + 1))
+    out[:, 5] = 1.0
+    return out
+
+
+SECANT_MIN = 0.3
+"""m/s. Below speed_floor the curvature and lateral-jerk bounds are secants of kappa v^2 through
+standstill and max(vref, SECANT_MIN): exact at the reference speed, and never below zero."""
+
+JERK_SPEED_FLOOR = 2.0
+"""m/s. The lateral-jerk row's braking term divides by at least this speed: below it 3 a / v grows
+without bound, and the row's coefficients with it."""
 
 
 @dataclass(frozen=True)
@@ -178,9 +207,9 @@ class LimitValues:
     kappa_max: float
     yaw_rate_max: float
     kappa_rate_max: float
-    speed_floor: float = 0.25
-    """m/s. Below this reference speed the curvature and lateral-jerk bounds are their secants from
-    standstill to this speed (`bounds`)."""
+    speed_floor: float = 0.5
+    """m/s. Below this reference speed the curvature and lateral-jerk bounds are their secants through
+    standstill and the reference speed (`bounds`)."""
     margin: float = 0.0
     """Fraction every bound is pulled inside its limit, once grown in (`inside`)."""
     margin_ramp: float = 1.0
@@ -216,11 +245,12 @@ class LimitValues:
         speed [0, v_max]; accel_lon [a_min, a_max]; jerk_lon +-j_lon; accel_lat the tighter of a_lat and
         the yaw-rate line yaw_rate_max * v (exact, where it is the tighter); curvature the tangent of
         kappa_max v^2 at vh = clip(vref, 0, v_cross); jerk_lat +-kappa_rate_max vref^2. Below
-        speed_floor the last two are their secants from v = 0 to the floor, kappa_max floor v and
-        kappa_rate_max floor v: lines through v = 0, so that near standstill a millimetre sideways is
-        not free (a constant bound there allowed curvatures of several 1/m at walking pace, and a
-        car that starts from rest could set off in any direction). The cone they make with speed >= 0
-        has its tip at rest, where the interior point's slacks keep it strictly feasible. Every bound
+        speed_floor the last two are their secants through v = 0 and vs = max(vref, SECANT_MIN),
+        kappa_max vs v and kappa_rate_max vs v: exact at the reference speed and lines through v = 0,
+        so that near standstill a millimetre sideways is not free (a constant bound there allowed
+        curvatures of several 1/m at walking pace, and a car that starts from rest could set off in
+        any direction), and, unlike a tangent at a small vh (which is negative below vh / 2), never
+        infeasible. The cone they make with speed >= 0 has its tip at rest. Every bound
         of knot k is then multiplied by inside [T] (the margin; default: `inside(T, 0.1)`).
         Compiled (`_bounds`).
         """
@@ -491,6 +521,7 @@ class RefineProblem:
         self.horizon, self.dt, self.weights = int(horizon), float(dt), weights
         self.cost_scale = float(cost_scale)
         self.limits = LimitValues.from_params(params, limits, margin)
+        self.wheelbase = float(params.wheelbase)
         self.inside = self.limits.inside(self.horizon, self.dt)
         self.stencils = Stencils.of(self.dt)
         T = self.horizon
@@ -709,14 +740,14 @@ class RefineProblem:
         """Unscaled limit-row coefficients W [B, 2, F, T, 4, 2] over (point j, xy) of each knot.
 
         theta [B, T+1] headings at knots 0..T; beta [B, F, T] speed coefficients of the lateral lines;
-        coupling [B, 2, T+1] (see `coupling`) or None (the rows of a fixed heading).
+        coupling [B, COUPLING_ROWS, T+1] (see `coupling`) or None (the rows of a fixed heading).
         Side 0 holds r_up (r - beta t.v), side 1 r_lo (r + beta t.v). Compiled (`_forms`): numpy took
         about 50 us a plan in small broadcasts.
         """
         st = self.stencils
         B = theta.shape[0]
         if coupling is None:
-            coupling = np.zeros((B, 2, self.horizon + 1))
+            coupling = no_coupling(B, self.horizon)
         W = np.empty((B, 2, len(FAMILIES), self.horizon, 4, 2))
         _forms(
             np.ascontiguousarray(theta, dtype=np.float64), np.ascontiguousarray(beta, dtype=np.float64),
@@ -742,7 +773,7 @@ class RefineProblem:
         tracking: the cost's targets and frames (`path.Tracking`, [B, T] each);
         theta: [B, T+1] the limits' reference headings at knots 0..T (knot 0: the ego's yaw);
         vref: [B, T] their reference speeds (m/s) at knots 1..T. soft=False pins every slack at 0.
-        coupling: [B, 2, T+1] or None (see `coupling`): the heading's dependence on the velocity.
+        coupling: [B, COUPLING_ROWS, T+1] or None (see `coupling`): the heading's dependence on the velocity.
         base: `base_points(raw_xy, x0)` when the caller has them (they are not modified).
         """
         B, T, F = raw_xy.shape[0], self.horizon, len(FAMILIES)
@@ -750,7 +781,7 @@ class RefineProblem:
         pts = self.base_points(raw_xy, x0) if base is None else base
         bnd = self.limits.bounds(vref, self.inside)
         if coupling is None:
-            coupling = np.zeros((B, 2, T + 1))
+            coupling = no_coupling(B, T)
         st = self.stencils
         H, b = np.empty((B, T, 2 * F, 8)), np.empty((B, T, 2 * F))
         _one_sided_rows(
@@ -809,14 +840,25 @@ class RefineProblem:
         """How the along- and across-heading accelerations turn with the velocity, at a linearisation point.
 
         velocity, accel [B, T, 2] at knots 1..T of the point (a previous solution); moving [B, T]
-        (False: no coupling there). -> [B, 2, T+1] (knot 0: 0, its velocity is fixed): with u, n the
+        (False: no coupling there). -> [B, COUPLING_ROWS, T+1], rows 0 and 1 set (knot 0: 0, its
+        velocity is fixed), the others 0: with u, n the
         point's unit heading and normal, a . u(v) ~ u . a + (n . a_ref / |v_ref|) n . v and
         a . n(v) ~ n . a - (u . a_ref / |v_ref|) n . v (first order in v; n . v_ref = 0). Without these
         terms the rows of a fixed heading let a solution that wants more than a_max put the rest of its
         acceleration sideways, which turns its velocity: measured, 0.3 rad and 1.3 m/s^2 over a_max.
         """
-        out = np.empty((velocity.shape[0], 2, velocity.shape[1] + 1))
+        out = no_coupling(velocity.shape[0], velocity.shape[1])
         _coupling(np.ascontiguousarray(velocity, dtype=np.float64), np.ascontiguousarray(accel, dtype=np.float64), moving, out)
+        return out
+
+    def jerk_terms(self, a_lon: np.ndarray, a_lat: np.ndarray, speed: np.ndarray, coupling: np.ndarray) -> np.ndarray:
+        """coupling [B, COUPLING_ROWS, T+1] with rows 2..4 set from reference accelerations along and
+        across the heading a_lon, a_lat [B, T] at speeds [B, T] (module docstring); a copy."""
+        out = np.array(coupling, dtype=np.float64)
+        _jerk_terms(
+            np.ascontiguousarray(a_lon, dtype=np.float64), np.ascontiguousarray(a_lat, dtype=np.float64),
+            np.ascontiguousarray(speed, dtype=np.float64), JERK_SPEED_FLOOR, self.wheelbase, self.limits.kappa_max, out,
+        )
         return out
 
     def relinearise(
@@ -830,18 +872,20 @@ class RefineProblem:
         (faster than moving_speed, and ok) the heading is its velocity's and the coupling
         (`coupling`) is its own; the speed is its own wherever ok. -> (excess [B, F]: each family's
         largest excess of the limits linearised at the new headings and speeds (no coupling: n . v = 0
-        there), as a multiple of `tolerance`; theta [B, T+1]; vref [B, T]; coupling [B, 2, T+1]).
+        there, its jerk terms kept), as a multiple of `tolerance`; theta [B, T+1]; vref [B, T];
+        coupling [B, COUPLING_ROWS, T+1]).
         """
         B, T = vref.shape
         new_theta, new_vref = np.empty((B, T + 1)), np.empty((B, T))
-        coupling, excess = np.empty((B, 2, T + 1)), np.empty((B, len(FAMILIES)))
+        coupling, excess = np.empty((B, COUPLING_ROWS, T + 1)), np.empty((B, len(FAMILIES)))
         lim = self.limits
         _relinearise(
             np.ascontiguousarray(velocity, dtype=np.float64), np.ascontiguousarray(accel, dtype=np.float64),
             np.ascontiguousarray(x0, dtype=np.float64), np.ascontiguousarray(theta, dtype=np.float64),
             np.ascontiguousarray(vref, dtype=np.float64), ok, moving_speed, np.asarray(tolerance, dtype=np.float64),
             lim.v_max, lim.a_min, lim.a_max, lim.j_lon, lim.a_lat, lim.kappa_max, lim.yaw_rate_max,
-            lim.kappa_rate_max, lim.speed_floor, lim.v_cross, self.inside, self.dt, excess, new_theta, new_vref, coupling,
+            lim.kappa_rate_max, lim.speed_floor, lim.v_cross, self.inside, JERK_SPEED_FLOOR, self.wheelbase, self.dt,
+            excess, new_theta, new_vref, coupling,
         )
         return excess, new_theta, new_vref, coupling
 
@@ -857,7 +901,7 @@ class RefineProblem:
         """The linearised limits' row values (r_up, r_lo) per family at knots 1..T, physical units.
 
         velocity, accel [B, T, 2]; x0 [B, 6]; theta [B, T+1] (knot 0 first); beta [B, F, T];
-        coupling [B, 2, T+1] or None, as the rows were built with (`values`).
+        coupling [B, COUPLING_ROWS, T+1] or None, as the rows were built with (`values`).
         """
         B, F, T = len(x0), len(FAMILIES), self.horizon
         r_up, r_lo = np.empty((B, F, T)), np.empty((B, F, T))
@@ -865,7 +909,7 @@ class RefineProblem:
             np.ascontiguousarray(velocity, dtype=np.float64), np.ascontiguousarray(accel, dtype=np.float64),
             np.ascontiguousarray(x0, dtype=np.float64), np.ascontiguousarray(theta, dtype=np.float64),
             np.ascontiguousarray(beta, dtype=np.float64),
-            np.zeros((B, 2, T + 1)) if coupling is None else np.ascontiguousarray(coupling, dtype=np.float64),
+            no_coupling(B, T) if coupling is None else np.ascontiguousarray(coupling, dtype=np.float64),
             self.dt, r_up, r_lo,
         )
         return r_up, r_lo
@@ -896,19 +940,21 @@ class RefineProblem:
 @njit(cache=True)
 def _knot_forms(cos_t, sin_t, beta, coupling, k, vel, acc, accp, velp, dt, out) -> None:  # noqa: ANN001
     """out [2, F, 4, 2] <- one plan's limit rows at knot k + 1 (cos_t, sin_t [T+1]: its headings' cosines
-    and sines; beta [F, T], coupling [2, T+1]).
+    and sines; beta [F, T], coupling [COUPLING_ROWS, T+1]).
 
     With unit heading t_k, normal n_k and coupling (w_lon, w_lat) at k:
       speed     vel . t_k
       accel_lon acc . t_k + w_lon_k vel . n_k                 (a . u(v) to first order in v)
       jerk_lon  (accel_lon_k - accel_lon_{k-1}) / dt,  accel_lon_{k-1} = accp . t_{k-1} + w_lon_{k-1} velp . n_{k-1}
       lateral   acc . n_k + w_lat_k vel . n_k  -+ beta vel . t_k  (side 0 / side 1)
-      jerk_lat  (acc - accp) . n_k / dt  -+ beta vel . t_k
-    Families other than the lateral lines have the same row on both sides.
+      jerk_lat  (acc - accp) . n_k / dt + c_n acc . n_k + c_t acc . t_k  -+ beta vel . t_k
+    Families other than the lateral lines have the same row on both sides; the constant c_0 of the
+    lateral-jerk row is added where the rows are evaluated (`_one_sided_rows`, `_limit_rows`).
     """
     ck, sk = cos_t[k + 1], sin_t[k + 1]
     cq, sq = cos_t[k], sin_t[k]
     wl_k, wl_q, wt_k = coupling[0, k + 1], coupling[0, k], coupling[1, k + 1]
+    jn, jt, jg = coupling[2, k + 1], coupling[3, k + 1], coupling[5, k + 1]
     for d in range(2):
         t_k = ck if d == 0 else sk
         n_k = -sk if d == 0 else ck
@@ -919,7 +965,7 @@ def _knot_forms(cos_t, sin_t, beta, coupling, k, vel, acc, accp, velp, dt, out) 
             a_lon = acc[j] * t_k + wl_k * (vel[j] * n_k)
             a_lon_prev = accp[j] * t_q + wl_q * (velp[j] * n_q)
             across = acc[j] * n_k + wt_k * (vel[j] * n_k)
-            jerk_lat = (acc[j] * n_k - accp[j] * n_k) / dt
+            jerk_lat = jg * ((acc[j] * n_k - accp[j] * n_k) / dt + jn * (acc[j] * n_k) + jt * (acc[j] * t_k))
             for side in range(2):
                 out[side, 0, j, d] = along_v
                 out[side, 1, j, d] = a_lon
@@ -969,7 +1015,7 @@ def _one_sided_rows(theta, beta, coupling, vel, acc, accp, velp, dt, scale, free
                             H[p, k, F + f, c] = -H[p, k, f, c]
                     else:
                         sign = 1.0 if side == 0 else -1.0
-                        r0 = 0.0
+                        r0 = coupling[p, 5, k + 1] * coupling[p, 4, k + 1] * sc if f == 5 else 0.0  # the lateral-jerk row's constant
                         for j in range(4):
                             for d in range(2):
                                 h = out[side, f, j, d] * sc
@@ -988,7 +1034,8 @@ def _limit_rows(velocity, accel, x0, theta, beta, coupling, dt, r_up, r_lo) -> N
 
     With t_k, n_k the heading and normal at knot k and v_across_k = v_k . n_k (0 at knot 0 but for x0's):
       speed v_k . t_k; accel_lon a_k . t_k + w_lon_k v_across_k; jerk_lon its difference over dt;
-      lateral a_k . n_k + w_lat_k v_across_k -+ beta v_k . t_k; jerk_lat (a_k - a_{k-1}) . n_k / dt.
+      lateral a_k . n_k + w_lat_k v_across_k -+ beta v_k . t_k; jerk_lat (a_k - a_{k-1}) . n_k / dt
+      + c_n a_k . n_k + c_t a_k . t_k + c_0, times g (coupling rows 2 .. 5).
     """
     B, T, _ = velocity.shape
     for p in range(B):
@@ -1004,6 +1051,8 @@ def _limit_rows(velocity, accel, x0, theta, beta, coupling, dt, r_up, r_lo) -> N
             a_lon = bx * c + by * s + coupling[p, 0, k + 1] * across
             a_lat = -bx * s + by * c + coupling[p, 1, k + 1] * across
             jerk_lat = (-(bx - ax) * s + (by - ay) * c) / dt
+            jerk_lat += coupling[p, 2, k + 1] * (-bx * s + by * c) + coupling[p, 3, k + 1] * (bx * c + by * s) + coupling[p, 4, k + 1]
+            jerk_lat *= coupling[p, 5, k + 1]
             rows = (v_lon, a_lon, (a_lon - lon_prev) / dt, a_lat, a_lat, jerk_lat)
             for f in range(6):
                 shift = beta[p, f, k] * v_lon
@@ -1058,8 +1107,9 @@ def _bounds(vref, v_max, a_min, a_max, j_lon, a_lat, kappa_max, yaw_rate_max, ka
                 hi[p, 3, k], beta[p, 3, k] = 0.0, yaw_rate_max
             else:
                 hi[p, 3, k] = a_lat
-            if slow:  # kappa_max v^2 and kappa_rate_max v^2 by their secants from 0 to the floor
-                beta[p, 4, k], beta[p, 5, k] = kappa_max * floor, kappa_rate_max * floor
+            if slow:  # kappa_max v^2 and kappa_rate_max v^2 by their secants from 0 to vref
+                vs = max(vr, SECANT_MIN)
+                beta[p, 4, k], beta[p, 5, k] = kappa_max * vs, kappa_rate_max * vs
             else:
                 vh = min(vr, v_cross)
                 hi[p, 4, k], beta[p, 4, k] = -kappa_max * vh * vh, 2.0 * kappa_max * vh
@@ -1074,11 +1124,30 @@ def _bounds(vref, v_max, a_min, a_max, j_lon, a_lat, kappa_max, yaw_rate_max, ka
 
 
 @njit(cache=True)
+def _jerk_terms(a_lon, a_lat, speed, floor, wheelbase, kappa_max, out) -> None:  # noqa: ANN001
+    """out [B, COUPLING_ROWS, T+1] rows 2..5 <- the lateral-jerk row's terms and gain (module
+    docstring) at the reference accelerations along and across a_lon, a_lat [B, T] and speeds [B, T]
+    (knot 0: none)."""
+    B, T = speed.shape
+    for p in range(B):
+        out[p, 2:5, 0] = 0.0
+        out[p, 5, 0] = 1.0
+        for k in range(T):
+            v = max(speed[p, k], floor)
+            inv = 3.0 / v
+            out[p, 2, k + 1] = -a_lon[p, k] * inv
+            out[p, 3, k + 1] = -a_lat[p, k] * inv
+            out[p, 4, k + 1] = a_lat[p, k] * a_lon[p, k] * inv
+            kappa = min(abs(a_lat[p, k]) / (v * v), kappa_max)
+            out[p, 5, k + 1] = 1.0 / (1.0 + (wheelbase * kappa) ** 2)
+
+
+@njit(cache=True)
 def _coupling(velocity, accel, moving, out) -> None:  # noqa: ANN001
-    """out [B, 2, T+1] <- `RefineProblem.coupling` (knot 0 and knots not moving: 0)."""
+    """out [B, COUPLING_ROWS, T+1] rows 0, 1 <- `RefineProblem.coupling` (knot 0 and knots not moving: 0)."""
     B, T, _ = velocity.shape
     for p in range(B):
-        out[p, :, 0] = 0.0
+        out[p, 0:2, 0] = 0.0
         for k in range(T):
             vx, vy, ax, ay = velocity[p, k, 0], velocity[p, k, 1], accel[p, k, 0], accel[p, k, 1]
             if not moving[p, k]:
@@ -1091,7 +1160,7 @@ def _coupling(velocity, accel, moving, out) -> None:  # noqa: ANN001
 
 
 @njit(cache=True)
-def _relinearise(velocity, accel, x0, theta, vref, ok, moving_speed, tolerance, v_max, a_min, a_max, j_lon, a_lat, kappa_max, yaw_rate_max, kappa_rate_max, floor, v_cross, inside, dt, excess, new_theta, new_vref, coupling) -> None:  # noqa: ANN001
+def _relinearise(velocity, accel, x0, theta, vref, ok, moving_speed, tolerance, v_max, a_min, a_max, j_lon, a_lat, kappa_max, yaw_rate_max, kappa_rate_max, floor, v_cross, inside, jerk_floor, wheelbase, dt, excess, new_theta, new_vref, coupling) -> None:  # noqa: ANN001
     """`RefineProblem.relinearise`: the new linearisation, then the rows of `_limit_rows` at it against
     the bounds of `_bounds` at its speeds."""
     B, T, _ = velocity.shape
@@ -1106,10 +1175,19 @@ def _relinearise(velocity, accel, x0, theta, vref, ok, moving_speed, tolerance, 
             new_theta[p, k + 1] = np.arctan2(vy, vx) if moving[p, k] else theta[p, k + 1]
             new_vref[p, k] = speed if ok[p] else vref[p, k]
     _coupling(velocity, accel, moving, coupling)
+    a_lon, a_lat_ = np.empty((B, T)), np.empty((B, T))
+    for p in range(B):
+        for k in range(T):
+            c, s = np.cos(new_theta[p, k + 1]), np.sin(new_theta[p, k + 1])
+            a_lon[p, k] = accel[p, k, 0] * c + accel[p, k, 1] * s
+            a_lat_[p, k] = -accel[p, k, 0] * s + accel[p, k, 1] * c
+    _jerk_terms(a_lon, a_lat_, new_vref, jerk_floor, wheelbase, kappa_max, coupling)
     lo, hi, beta = np.zeros((B, F, T)), np.zeros((B, F, T)), np.zeros((B, F, T))
     _bounds(new_vref, v_max, a_min, a_max, j_lon, a_lat, kappa_max, yaw_rate_max, kappa_rate_max, floor, v_cross, inside, lo, hi, beta)
     r_up, r_lo = np.empty((B, F, T)), np.empty((B, F, T))
-    _limit_rows(velocity, accel, x0, new_theta, beta, np.zeros((B, 2, T + 1)), dt, r_up, r_lo)
+    own = coupling.copy()  # at its own heading: no turn with the velocity (n . v = 0), the jerk terms kept
+    own[:, 0:2] = 0.0
+    _limit_rows(velocity, accel, x0, new_theta, beta, own, dt, r_up, r_lo)
     for p in range(B):
         for f in range(F):
             inv_tol = 1.0 / tolerance[f]

@@ -59,7 +59,7 @@ from boxplan.refine import interior
 from boxplan.refine.backends import PiqpSolver
 from boxplan.refine.fallback import kinematic_clamp
 from boxplan.refine.path import RawPath, Tracking, predict_progress
-from boxplan.refine.problem import FAMILIES, Bounds, PlanValues, RefineProblem, RefineWeights
+from boxplan.refine.problem import FAMILIES, Bounds, PlanValues, RefineProblem, RefineWeights, no_coupling
 from boxplan.refine.violations import measured_violations
 
 OSQP_SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)  # 1
@@ -77,7 +77,7 @@ INTERIOR_SCREEN_MARGIN = 4.0
 units) is left out of the solve, and put back if the solution breaks it (`interior.solve_one`: the
 answer is the whole QP's either way). On the 60 harsh benchmark plans at T = 80: 56 % of the families
 kept, 1.22x faster at the median and 1.12x in total (2: 1.31x and 1.02x, more re-solves; 8: 1.06x)."""
-INTERIOR_TOLERANCES = dict(tol_p=1e-5, tol_d=1e-7, tol_gap=1e-6)
+INTERIOR_TOLERANCES = dict(tol_p=1e-5, tol_d=1e-8, tol_gap=1e-6)
 """Stopping rule of the interior-point back end (`interior.solve_one`). The complementarity gap is the
 one that sets the position error: along the raw path the cost is soft (`RefineWeights.along`), so a
 small gap still leaves the progress loosely pinned; bench/refine.py measures the error against a
@@ -547,9 +547,13 @@ class QPRefiner:
         return r.x, r.iterations, (OSQP_SOLVED if r.x is not None else PIQP_FAILED), "piqp"
 
     # ----------------------------------------------------------------- the API
-    def first_pass(self, raw: np.ndarray, ego: np.ndarray) -> tuple[RawPath, np.ndarray, Tracking, np.ndarray, np.ndarray]:
+    def first_pass(
+        self, raw: np.ndarray, ego: np.ndarray
+    ) -> tuple[RawPath, np.ndarray, Tracking, np.ndarray, np.ndarray, np.ndarray]:
         """The raw plans' paths and the first pass's linearisation, for raw [B, T, 3] and ego [B, 5]:
-        (paths, predicted progress [B, T], tracking, theta [B, T+1], vref [B, T]).
+        (paths, predicted progress [B, T], tracking, theta [B, T+1], vref [B, T], coupling
+        [B, COUPLING_ROWS, T+1]: no turn with the velocity, the lateral-jerk row's braking term at the
+        predicted acceleration, straight: a_n = 0).
 
         The car is predicted along each path by chasing the raw progress under the longitudinal limits
         (`path.predict_progress`); the tracking frames are matched there, and the limits are linearised
@@ -559,17 +563,19 @@ class QPRefiner:
         """
         lim = self.problem.limits
         path = RawPath.of(raw[..., :2], ego, self.dt)
-        progress, speed = predict_progress(path, ego, lim.a_min, lim.a_max, lim.j_lon, lim.v_max)
+        progress, speed, accel = predict_progress(path, ego, lim.a_min, lim.a_max, lim.j_lon, lim.v_max)
         tracking = path.at(progress)
         theta = np.empty((len(raw), self.horizon + 1))
         _drivable_headings(np.ascontiguousarray(ego[:, 2]), tracking.heading, progress, lim.kappa_max, theta)
-        return path, progress, tracking, theta, speed
+        coupling = self.problem.jerk_terms(accel, np.zeros_like(accel), speed, no_coupling(len(raw), self.horizon))
+        return path, progress, tracking, theta, speed, coupling
 
-    def reference(self, raw: np.ndarray, ego: np.ndarray) -> tuple[Tracking, np.ndarray, np.ndarray]:
-        """The first pass's QP data beyond (raw, x0): (tracking, theta [B, T+1], vref [B, T]) (`first_pass`)."""
+    def reference(self, raw: np.ndarray, ego: np.ndarray) -> tuple[Tracking, np.ndarray, np.ndarray, np.ndarray]:
+        """The first pass's QP data beyond (raw, x0): (tracking, theta [B, T+1], vref [B, T], coupling
+        [B, COUPLING_ROWS, T+1]) (`first_pass`)."""
         raw, ego = _check_input(raw, ego, self.horizon)
-        _, _, tracking, theta, vref = self.first_pass(raw, ego)
-        return tracking, theta, vref
+        _, _, tracking, theta, vref, coupling = self.first_pass(raw, ego)
+        return tracking, theta, vref, coupling
 
     def refine(self, raw: np.ndarray, ego_state: np.ndarray) -> RefinedTrajectory:
         """Refine raw plans.
@@ -584,8 +590,7 @@ class QPRefiner:
             return self._empty(ego)
         x0 = initial_state(ego)
         base = pb.base_points(raw[..., :2], x0)  # shared by every pass
-        path, progress, tracking, theta, vref = self.first_pass(raw, ego)
-        coupling = np.zeros((B, 2, self.horizon + 1))  # pass 1: along the path's tangents
+        path, progress, tracking, theta, vref, coupling = self.first_pass(raw, ego)
         iters, seconds = np.zeros(B, dtype=np.int64), np.zeros(B)
         first_status = np.zeros(B, dtype=np.int64)  # a plan that no pass solves reports its first
         # Each plan keeps the pass whose solution breaks its limits least when they are linearised

@@ -23,7 +23,7 @@ import cvxpy as cp
 import numpy as np
 
 from boxplan.refine.path import Tracking
-from boxplan.refine.problem import FAMILIES, LATERAL, RefineProblem
+from boxplan.refine.problem import FAMILIES, LATERAL, RefineProblem, no_coupling
 
 
 @dataclass
@@ -77,7 +77,10 @@ class _Model:
             (a_lon - a_lon_prev) / dt,  # jerk_lon: derivative of the projected signal
             a_lat,  # accel_lat:  |n.a| <= alpha + beta t.v
             a_lat,  # curvature: the same form, the tangent line's alpha and beta
-            across(jerk),  # jerk_lat: the jerk vector's normal component
+            # jerk_lat: the jerk vector's normal component and the linearised braking term of the curvature's rate
+            # (times its gain g: jg, and g folded into the other Parameters)
+            across(jerk, data["jg_cos"], data["jg_sin"], everything) + across(self.a, data["jn_cos"], data["jn_sin"], everything)
+            + along(self.a, data["jt_cos"], data["jt_sin"], everything) + data["j0"],
         ]
         lo, hi, scale = data["lo"], data["hi"], problem.scale
         constraints = [
@@ -120,12 +123,13 @@ class _Model:
 def _inputs(
     problem: RefineProblem, x0: np.ndarray, tracking: Tracking, theta: np.ndarray, vref: np.ndarray, coupling: np.ndarray | None
 ) -> dict:
-    """One plan's Parameter values: tracking with [T] fields, theta [T+1], vref [T], coupling [2, T+1]."""
+    """One plan's Parameter values: tracking with [T] fields, theta [T+1], vref [T], coupling
+    [COUPLING_ROWS, T+1]."""
     bnd = problem.limits.bounds(np.asarray(vref, float)[None], problem.inside)
     c, s = np.cos(theta), np.sin(theta)
     fc, fs = np.cos(tracking.heading), np.sin(tracking.heading)
     g = np.asarray(tracking.target, float)
-    w = np.zeros((2, len(theta))) if coupling is None else np.asarray(coupling, float)
+    w = no_coupling(1, len(theta) - 1)[0] if coupling is None else np.asarray(coupling, float)
     weights, T = problem.weights, len(vref)
     ramp = 1.0 + (weights.position_end - 1.0) * np.arange(T) / (T - 1)
     # Huber on the progress error: its square, weighted down by huber / |lead| past the Huber width
@@ -145,6 +149,13 @@ def _inputs(
         "lon_sin": w[0, 1:] * s[1:],
         "lat_cos": w[1, 1:] * c[1:],
         "lat_sin": w[1, 1:] * s[1:],
+        "jg_cos": w[5, 1:] * c[1:],
+        "jg_sin": w[5, 1:] * s[1:],
+        "jn_cos": w[5, 1:] * w[2, 1:] * c[1:],
+        "jn_sin": w[5, 1:] * w[2, 1:] * s[1:],
+        "jt_cos": w[5, 1:] * w[3, 1:] * c[1:],
+        "jt_sin": w[5, 1:] * w[3, 1:] * s[1:],
+        "j0": w[5, 1:] * w[4, 1:],
         "frame_cos": fc,
         "frame_sin": fs,
         "target_along": root * (fc * g[:, 0] + fs * g[:, 1]),
@@ -176,6 +187,7 @@ class CvxpyRefineQP:
             "beta_cos": {f: cp.Parameter(T) for f in LATERAL},
             "beta_sin": {f: cp.Parameter(T) for f in LATERAL},
             **{name: cp.Parameter(T) for name in ("lon_cos", "lon_sin", "lat_cos", "lat_sin", "frame_cos", "frame_sin")},
+            **{name: cp.Parameter(T) for name in ("jg_cos", "jg_sin", "jn_cos", "jn_sin", "jt_cos", "jt_sin", "j0")},
             **{name: cp.Parameter(T) for name in ("target_along", "target_across", "speed")},
             "along_cos": cp.Parameter(T),
             "along_sin": cp.Parameter(T),
@@ -195,7 +207,7 @@ class CvxpyRefineQP:
         **options: Any,
     ) -> ReferenceSolution:
         """One plan: x0 [6] (p0, v0, a0), tracking (`one_plan`: [T] fields), theta [T+1] (knot 0
-        first), vref [T], coupling [2, T+1] or None."""
+        first), vref [T], coupling [COUPLING_ROWS, T+1] or None."""
         for key, value in _inputs(self.problem, x0, tracking, theta, vref, coupling).items():
             if isinstance(value, dict):
                 for f, v in value.items():

@@ -203,8 +203,8 @@ def test_solutions_meet_the_optimality_conditions(seed: int, margin: float) -> N
     refiner = QPRefiner(horizon=30, dt=DT, sqp_passes=1)
     pb = refiner.problem
     raw, ego = random_plans(np.random.default_rng(seed), 4, 30, DT, harsh=True)
-    tracking, theta, vref = refiner.reference(raw, ego)
-    vals = pb.values(raw[..., :2], initial_state(ego), tracking, theta, vref)
+    tracking, theta, vref, coupling = refiner.reference(raw, ego)
+    vals = pb.values(raw[..., :2], initial_state(ego), tracking, theta, vref, coupling=coupling)
     F = len(FAMILIES)
     for b in range(len(raw)):
         H, bounds = vals.Hk[b], vals.bk[b]
@@ -225,8 +225,8 @@ def test_problem_order_rows_are_the_knot_major_rows() -> None:
     F, T = len(FAMILIES), 12
     pb = RefineProblem(T, DT)
     raw, ego = random_plans(np.random.default_rng(2), 3, T, DT, harsh=True)
-    tracking, theta, vref = QPRefiner(horizon=T, dt=DT).reference(raw, ego)
-    vals = pb.values(raw[..., :2], initial_state(ego), tracking, theta, vref)
+    tracking, theta, vref, coupling = QPRefiner(horizon=T, dt=DT).reference(raw, ego)
+    vals = pb.values(raw[..., :2], initial_state(ego), tracking, theta, vref, coupling=coupling)
     H, b = vals.H, vals.b
     for side in range(2):
         for f in range(F):

@@ -46,8 +46,8 @@ def test_a_primal_infeasible_solve_reports_3_and_falls_back_without_raising() ->
 
 def _values(refiner: QPRefiner, seed: int = 0):
     raw, ego = random_plans(np.random.default_rng(seed), 1, refiner.horizon, DT, harsh=True)
-    tracking, theta, vref = refiner.reference(raw, ego)
-    return refiner.problem.values(raw[..., :2], initial_state(ego), tracking, theta, vref)
+    tracking, theta, vref, coupling = refiner.reference(raw, ego)
+    return refiner.problem.values(raw[..., :2], initial_state(ego), tracking, theta, vref, coupling=coupling)
 
 
 def test_a_matrix_in_another_pattern_is_detected(refiner30: QPRefiner) -> None:

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from boxplan.kinematics import Limits, VehicleParams
 from boxplan.refine.path import Tracking
-from boxplan.refine.problem import FAMILIES, LimitValues, RefineProblem, initial_points
+from boxplan.refine.problem import FAMILIES, SECANT_MIN, LimitValues, RefineProblem, initial_points
 
 from .conftest import DT
 
@@ -109,12 +109,14 @@ def test_curvature_row_is_the_tangent_of_kappa_v_squared() -> None:
     assert np.all(line <= lim.kappa_max * v**2 + 1e-12)
     vh = np.minimum(vref[0], lim.v_cross)
     np.testing.assert_allclose(bnd.hi[0, f] + bnd.beta[0, f] * vh, lim.kappa_max * vh**2)  # touches at vh
-    # Below the floor: the secant from standstill to the floor, a line through v = 0 that meets the
-    # parabola at the floor (a car at rest cannot turn); likewise the lateral-jerk bound.
-    slow = lim.bounds(np.array([[0.5 * lim.speed_floor]]))
-    assert slow.hi[0, f, 0] == 0.0 and slow.beta[0, f, 0] == pytest.approx(lim.kappa_max * lim.speed_floor)
+    # Below the floor: the secant through standstill and the reference speed (at least SECANT_MIN), a
+    # line through v = 0 that meets the parabola there (a car at rest cannot turn); likewise lateral jerk.
     jerk = FAMILIES.index("jerk_lat")
-    assert slow.hi[0, jerk, 0] == 0.0 and slow.beta[0, jerk, 0] == pytest.approx(lim.kappa_rate_max * lim.speed_floor)
+    for v_slow in (0.8 * lim.speed_floor, 0.01):
+        vs = max(v_slow, SECANT_MIN)
+        slow = lim.bounds(np.array([[v_slow]]))
+        assert slow.hi[0, f, 0] == 0.0 and slow.beta[0, f, 0] == pytest.approx(lim.kappa_max * vs)
+        assert slow.hi[0, jerk, 0] == 0.0 and slow.beta[0, jerk, 0] == pytest.approx(lim.kappa_rate_max * vs)
 
 
 def test_yaw_rate_line_goes_through_standstill() -> None:

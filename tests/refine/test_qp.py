@@ -118,7 +118,7 @@ def test_model_violations_are_the_linearised_limits_at_the_solution(refiner30: Q
     """Recompute the QP's own limits from the returned vectors by hand (first pass: the reference)."""
     raw, ego = random_plans(np.random.default_rng(6), 3, 30, DT, harsh=True)
     out = refiner30.refine(raw, ego)
-    _, theta, _ = refiner30.reference(raw, ego)
+    _, theta, _, _ = refiner30.reference(raw, ego)
     t = np.stack((np.cos(theta), np.sin(theta)), -1)
     acc = np.concatenate((initial_state(ego)[:, None, 4:6], out.accel_xy), axis=1)
     a_lon = (acc * t).sum(-1)
@@ -139,7 +139,7 @@ def test_worst_violations_reduce_the_model_violations(refiner30: QPRefiner) -> N
     rng = np.random.default_rng(8)
     pb = refiner30.problem
     raw, ego = random_plans(rng, 4, 30, DT, harsh=True)
-    _, theta, vref = refiner30.reference(raw, ego)
+    _, theta, vref, _ = refiner30.reference(raw, ego)
     bounds = pb.limits.bounds(vref)
     vel, acc = rng.normal(0, 8, (4, 30, 2)), rng.normal(0, 6, (4, 30, 2))  # limits broken here and there
     x0 = initial_state(ego)
@@ -162,7 +162,7 @@ def test_reference_heading_is_held_where_the_raw_plan_stops(refiner30: QPRefiner
     yaw = np.where(np.arange(T) < 10, 0.0, rng.normal(0.0, 0.3, T))
     y = np.where(np.arange(T) < 10, 0.0, rng.normal(0.0, 0.01, T))  # 1 cm jitter at the stop
     raw = np.stack((x, y, yaw), axis=-1)
-    tracking, theta, vref = refiner30.reference(raw[None], np.array([[0.0, 0.0, 0.0, 3.0, 0.0]]))
+    tracking, theta, vref, _ = refiner30.reference(raw[None], np.array([[0.0, 0.0, 0.0, 3.0, 0.0]]))
     stopped = np.flatnonzero(vref[0] < refiner30.problem.limits.speed_floor) + 1
     assert len(stopped) > 10
     np.testing.assert_allclose(theta[0, stopped], 0.0, atol=0.03)  # 1 cm over the 1 m chord
@@ -195,8 +195,8 @@ def test_output_is_always_finite_and_never_raises(refiner30: QPRefiner, case: tu
 def test_every_limit_holds_when_the_hard_problem_is_feasible(refiner30, cvxpy30_hard, seed: int, harsh: bool) -> None:
     raw, ego = random_plans(np.random.default_rng(seed), 1, 30, DT, harsh=harsh)
     x0 = initial_state(ego)
-    tracking, theta, vref = refiner30.reference(raw, ego)
-    hard = cvxpy30_hard.solve(x0[0], one_plan(tracking, 0), theta[0], vref[0])
+    tracking, theta, vref, coupling = refiner30.reference(raw, ego)
+    hard = cvxpy30_hard.solve(x0[0], one_plan(tracking, 0), theta[0], vref[0], coupling[0])
     if hard.status != "optimal":
         return  # the property says nothing about infeasible hard problems
     out = refiner30.refine(raw, ego)

@@ -17,10 +17,10 @@ from .conftest import DT, TIGHT
 def _agreement(refiner: QPRefiner, reference: CvxpyRefineQP, raw: np.ndarray, ego: np.ndarray) -> np.ndarray:
     out = refiner.refine(raw, ego)
     x0 = initial_state(ego)
-    tracking, theta, vref = refiner.reference(raw, ego)
+    tracking, theta, vref, coupling = refiner.reference(raw, ego)
     errors = []
     for b in range(raw.shape[0]):
-        sol = reference.solve(x0[b], one_plan(tracking, b), theta[b], vref[b], **TIGHT)
+        sol = reference.solve(x0[b], one_plan(tracking, b), theta[b], vref[b], coupling[b], **TIGHT)
         # Clarabel at 1e-10 stalls just short of its tolerance on 1 of the 200 slow-test plans
         # ("optimal_inaccurate"); its answer is still good to well under the 1 cm compared here.
         assert sol.status in ("optimal", "optimal_inaccurate")
@@ -50,9 +50,9 @@ def test_rebuilt_and_dpp_references_agree() -> None:
     pb = RefineProblem(12, DT)
     raw, ego = random_plans(np.random.default_rng(3), 1, 12, DT, harsh=True)
     x0 = initial_state(ego)
-    tracking, theta, vref = QPRefiner(horizon=12, dt=DT).reference(raw, ego)
-    a = CvxpyRefineQP(pb).solve(x0[0], one_plan(tracking, 0), theta[0], vref[0], **TIGHT)
-    b = solve_rebuilt(pb, x0[0], one_plan(tracking, 0), theta[0], vref[0], **TIGHT)
+    tracking, theta, vref, coupling = QPRefiner(horizon=12, dt=DT).reference(raw, ego)
+    a = CvxpyRefineQP(pb).solve(x0[0], one_plan(tracking, 0), theta[0], vref[0], coupling[0], **TIGHT)
+    b = solve_rebuilt(pb, x0[0], one_plan(tracking, 0), theta[0], vref[0], coupling[0], **TIGHT)
     # Clarabel stops within 2e-6 of the optimum's value here, and the positions follow to about 1e-5 m (a
     # 1e-12 change of theta moved the two solves 3e-5 m apart, and OSQP, piqp and the interior point
     # land within that spread too).
