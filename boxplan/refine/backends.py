@@ -12,20 +12,33 @@ Both take the sparse form of the QP that the OSQP back end solves (`PlanValues.P
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import piqp
-import qpsolvers
 import scipy.sparse as sp
 
 from boxplan.refine.problem import PlanValues, RefineProblem
 
+if TYPE_CHECKING:
+    import qpsolvers
+
 PREFERRED: tuple[str, ...] = ("piqp", "clarabel", "proxqp", "osqp")
+
+
+def _qpsolvers():
+    """qpsolvers, which only the comparisons use ([reference] extra): loaded on first use."""
+    from boxplan.extras import require
+
+    require("reference", "qpsolvers")
+    import qpsolvers
+
+    return qpsolvers
 
 
 def available_backends() -> list[str]:
     """The preferred sparse back ends that qpsolvers finds installed here."""
-    return [s for s in PREFERRED if s in qpsolvers.available_solvers]
+    return [s for s in PREFERRED if s in _qpsolvers().available_solvers]
 
 
 def full_p(problem: RefineProblem, vals: PlanValues, b: int) -> sp.csc_matrix:
@@ -43,12 +56,12 @@ def to_qpsolvers(problem: RefineProblem, vals: PlanValues, b: int) -> qpsolvers.
     down = np.isfinite(lo) & ~eq
     G = sp.vstack((A[up], -A[down])).tocsc()
     h = np.concatenate((hi[up], -lo[down]))
-    return qpsolvers.Problem(full_p(problem, vals, b), vals.q[b].copy(), G, h, A[eq].tocsc(), hi[eq].copy())
+    return _qpsolvers().Problem(full_p(problem, vals, b), vals.q[b].copy(), G, h, A[eq].tocsc(), hi[eq].copy())
 
 
 def solve_backend(problem: RefineProblem, vals: PlanValues, b: int, solver: str, **options: float) -> np.ndarray | None:
     """Solve plan b with a qpsolvers back end; the solution [n] in the QP's layout, or None."""
-    solution = qpsolvers.solve_problem(to_qpsolvers(problem, vals, b), solver=solver, **options)
+    solution = _qpsolvers().solve_problem(to_qpsolvers(problem, vals, b), solver=solver, **options)
     if not solution.found or solution.x is None or not np.all(np.isfinite(solution.x)):
         return None
     return np.asarray(solution.x)
