@@ -24,7 +24,7 @@ def checkpoint(tmp_path_factory):
         for p in model.parameters():
             p.add_(0.05 * torch.randn_like(p))
     path = tmp_path_factory.mktemp("ckpt") / "planner.pt"
-    save_checkpoint(path, model, {"model": CONFIG.to_dict(), "features": FeatureConfig().to_dict()})
+    save_checkpoint(path, model, {"model": CONFIG.to_dict(), "features": FeatureConfig(agent_repr="bev").to_dict()})
     return path, model
 
 
@@ -35,7 +35,7 @@ def test_checkpoint_planner_matches_the_network(checkpoint):
     plan = planner.plan((scenario, 3.0))
     sample = build_sample(scenario, 30)
     with torch.no_grad():
-        expected = model.eval()(collate([sample])).double().numpy()[0]
+        expected = model.eval()(collate([sample], FeatureConfig(agent_repr="bev"))).double().numpy()[0]
     np.testing.assert_allclose(plan.raw, expected, atol=1e-6)
     # bf16 matmuls in the GNN (the default on CPUs with AMX) move the plan by far less than a metre.
     fast = Planner.from_checkpoint(path, precision="bf16").plan((scenario, 3.0))
@@ -135,7 +135,7 @@ JERK_STEP = Limits().max_abs_lon_jerk * DT**3 / 6  # the most one step's jerk ca
 
 
 def scripted_planner() -> Planner:
-    return Planner(ScriptedNet(accelerating_plan(12.0, 1.0)), FeatureConfig(), QPRefiner())
+    return Planner(ScriptedNet(accelerating_plan(12.0, 1.0)), FeatureConfig(agent_repr="bev"), QPRefiner())
 
 
 def test_a_given_ego_state_is_where_the_refined_plan_starts():
@@ -213,7 +213,7 @@ def test_malformed_ego_states_are_refused_by_name():
 
 def test_a_failed_solve_from_a_given_state_never_raises():
     planner = Planner(
-        ScriptedNet(accelerating_plan(12.0, 1.0)), FeatureConfig(), QPRefiner(time_limit=1e-7, backend="osqp")
+        ScriptedNet(accelerating_plan(12.0, 1.0)), FeatureConfig(agent_repr="bev"), QPRefiner(time_limit=1e-7, backend="osqp")
     )
     plan = planner.plan((straight_scenario(steps=150), 3.0), EgoState(25.0, -3.0, 0.3))
     assert plan.status == RefineStatus.FALLBACK_CLAMP.value and plan.start_source == GIVEN

@@ -80,6 +80,12 @@ AGENT_TYPE_TO_CLASS = np.array(
 """[12] int64: detector class id (or NO_CLASS) indexed by agent type id."""
 AGENT_TYPE_TO_CLASS.setflags(write=False)
 
+CLASS_TO_AGENT_TYPE = np.array(
+    [int(np.flatnonzero(AGENT_TYPE_TO_CLASS == c)[0]) for c in DetClass], dtype=np.int64
+)
+"""[10] int64: the agent type id of each detector class (a track's type comes from what was detected)."""
+CLASS_TO_AGENT_TYPE.setflags(write=False)
+
 
 def agent_type_to_class(agent_type: np.ndarray) -> np.ndarray:
     """Map agent type ids to detector class ids.

@@ -46,21 +46,29 @@ class NoisyBoxes:
 
 
 def jitter_boxes(
-    features: np.ndarray, visible: np.ndarray, sigma_px: float, rng: np.random.Generator, min_size_px: float = 1.0
+    features: np.ndarray,
+    visible: np.ndarray,
+    sigma_px: float,
+    rng: np.random.Generator,
+    min_size_px: float = 1.0,
+    relative_sigma: float = 0.0,
 ) -> np.ndarray:
     """Gaussian noise on the corners of visible boxes.
 
-    features: [..., 5] (class, x_tl, y_tl, w, h); visible: [...] bool. Returns a float32 copy; the class
-    and invisible entries are unchanged; each box keeps w, h >= min_size_px (about its noisy centre).
+    features: [..., 5] (class, x_tl, y_tl, w, h); visible: [...] bool. Each corner coordinate gets noise
+    of standard deviation sigma_px + relative_sigma * (the box's w for x, h for y): a detector's error
+    grows with the object's size in the image. Returns a float32 copy; the class and invisible entries
+    are unchanged; each box keeps w, h >= min_size_px (about its noisy centre).
     """
     out = np.array(features, dtype=np.float32, copy=True)
-    if sigma_px == 0:
+    if sigma_px == 0 and relative_sigma == 0:
         return out
     vis = np.asarray(visible, dtype=bool)
     b = out[vis].astype(np.float64)
     x0, y0 = b[:, 1], b[:, 2]
     x1, y1 = x0 + b[:, 3], y0 + b[:, 4]
-    n = rng.normal(0.0, sigma_px, size=(b.shape[0], 4))
+    sx, sy = sigma_px + relative_sigma * b[:, 3], sigma_px + relative_sigma * b[:, 4]
+    n = rng.standard_normal(size=(b.shape[0], 4)) * np.stack([sx, sy, sx, sy], axis=1)
     x0, y0, x1, y1 = x0 + n[:, 0], y0 + n[:, 1], x1 + n[:, 2], y1 + n[:, 3]
     cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
     w = np.maximum(np.abs(x1 - x0), min_size_px)

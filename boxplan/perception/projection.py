@@ -79,6 +79,10 @@ class Projection:
     camera:   [...] int64 rig camera index the box was taken from, -1 where not visible.
     distance: [...] float32 distance from that camera to the box centre, m; NaN where not visible.
     occluded: [...] bool, true where the box was seen but hidden by a nearer one.
+    second_features: [..., 5] float32, the box in the camera where it shows second largest (an object
+        in the overlap of two cameras appears in both cells of the mosaic); zeros where none.
+    second_visible: [...] bool, true where that second view is at least min_size_px (and the main view
+        is visible).
     """
 
     features: np.ndarray
@@ -86,6 +90,8 @@ class Projection:
     camera: np.ndarray
     distance: np.ndarray
     occluded: np.ndarray
+    second_features: np.ndarray
+    second_visible: np.ndarray
 
 
 def project_boxes(
@@ -143,9 +149,11 @@ def project_boxes_detailed(
     keep = cls != NO_CLASS
     sel, sel_boxes, cls = sel[keep], sel_boxes[keep], cls[keep]
 
-    rect, cam, dist = _best_camera_rects(sel_boxes, mosaic, config)
+    rect, cam, dist, rect2, cam2, _ = _best_camera_rects(sel_boxes, mosaic, config)
     w, h = rect[:, 2] - rect[:, 0], rect[:, 3] - rect[:, 1]
     seen = (cam >= 0) & (w >= config.min_size_px) & (h >= config.min_size_px)
+    w2, h2 = rect2[:, 2] - rect2[:, 0], rect2[:, 3] - rect2[:, 1]
+    seen2 = seen & (cam2 >= 0) & (w2 >= config.min_size_px) & (h2 >= config.min_size_px)
 
     # Scatter back to [frames * objects] and resolve occlusion per frame.
     m = n_frames * n_obj
@@ -167,6 +175,16 @@ def project_boxes_detailed(
     feats[~visible] = 0.0
     cam_all[~visible] = -1
     dist_all[~visible] = np.nan
+    # The other view of a box in two cameras' overlap: shown where the main view is (its occlusion is
+    # the main view's), so a detector on the mosaic can find the object in both cells.
+    feats2 = np.zeros((m, 5), dtype=np.float32)
+    vis2 = np.zeros(m, dtype=bool)
+    vis2[sel] = seen2
+    vis2 &= visible
+    feats2[sel, 0] = cls
+    feats2[sel, 1:3] = rect2[:, :2]
+    feats2[sel, 3:5] = rect2[:, 2:] - rect2[:, :2]
+    feats2[~vis2] = 0.0
 
     def back(a: np.ndarray, tail: tuple[int, ...] = ()) -> np.ndarray:
         if valid.ndim == 0:
@@ -181,6 +199,8 @@ def project_boxes_detailed(
         camera=back(cam_all),
         distance=back(dist_all.astype(np.float32)),
         occluded=back(seen_all & hidden),
+        second_features=back(feats2, (5,)),
+        second_visible=back(vis2),
     )
 
 
@@ -201,8 +221,10 @@ def _check_inputs(boxes: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.
 
 def _best_camera_rects(
     boxes: np.ndarray, mosaic: Mosaic, config: ProjectionConfig
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """For K boxes [K, 8]: (rect [K, 4] (x0, y0, x1, y1) mosaic px, cam [K] int64 or -1, dist [K] m).
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """For K boxes [K, 8]: (rect [K, 4] (x0, y0, x1, y1) mosaic px, cam [K] int64 or -1, dist [K] m) of
+    the camera where each box shows largest, then the same three of the camera where it shows second
+    largest (cam -1 where only one camera sees it).
 
     The cameras are level, so the near plane is vertical and the clipped box is a prism: its footprint
     (a quadrilateral clipped in 2D) times the box's height range. The image box's u range comes from
@@ -274,33 +296,41 @@ def _best_camera_rects(
     scale = np.abs(affine[:, 0] * affine[:, 4] - affine[:, 1] * affine[:, 3])  # mosaic px per camera px
     area = np.maximum(u1 - u0, 0.0) * np.maximum(v1 - v0, 0.0) * any_ok * take(scale, ci)
 
-    # Best camera per box: the pair of largest area.
+    # Best camera per box: the pair of largest area; the second largest is the other view of a box in
+    # the overlap of two cameras.
     dense = np.zeros(k * n_cams)
     lin_kc = ki * n_cams + ci
     dense[lin_kc] = area
     dense = dense.reshape(k, n_cams)
-    best_c = dense.argmax(axis=1)
-    rows = np.arange(k)
-    best_lin = rows * n_cams + best_c
-    has = take(dense, best_lin) > 0
     pair = np.zeros(k * n_cams, dtype=np.int64)
     pair[lin_kc] = np.arange(ki.size)
-    first = take(pair, best_lin[has])
-    kb = take(ki, first)
-    cf = take(ci, first)
-    # Map the chosen camera boxes into the mosaic (quarter turns keep boxes axis-aligned).
-    af = affine[cf].T
-    ua, va, ub, vb = take(u0, first), take(v0, first), take(u1, first), take(v1, first)
-    xa, ya = af[0] * ua + af[1] * va + af[2], af[3] * ua + af[4] * va + af[5]
-    xb, yb = af[0] * ub + af[1] * vb + af[2], af[3] * ub + af[4] * vb + af[5]
-    rect = np.zeros((k, 4))
-    rect[kb] = np.stack([np.minimum(xa, xb), np.minimum(ya, yb), np.maximum(xa, xb), np.maximum(ya, yb)], axis=1)
-    cam = np.full(k, -1, dtype=np.int64)
-    cam[kb] = take(shown, cf)
-    dist = np.full(k, np.nan)
-    lf = take(lin, first)
-    dist[kb] = np.sqrt(take(fwd, lf) ** 2 + take(right, lf) ** 2 + take(down, lf) ** 2)
-    return rect, cam, dist
+    rows = np.arange(k)
+    order = np.argsort(-dense, axis=1, kind="stable")
+
+    def view(rank: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(rect [K, 4], cam [K], dist [K]) of each box's camera of this area rank (-1 / NaN: none)."""
+        rect = np.zeros((k, 4))
+        cam = np.full(k, -1, dtype=np.int64)
+        dist = np.full(k, np.nan)
+        if rank >= n_cams:
+            return rect, cam, dist
+        chosen = rows * n_cams + order[:, rank]
+        has = take(dense, chosen) > 0
+        first = take(pair, chosen[has])
+        kb = take(ki, first)
+        cf = take(ci, first)
+        # Map the chosen camera boxes into the mosaic (quarter turns keep boxes axis-aligned).
+        af = affine[cf].T
+        ua, va, ub, vb = take(u0, first), take(v0, first), take(u1, first), take(v1, first)
+        xa, ya = af[0] * ua + af[1] * va + af[2], af[3] * ua + af[4] * va + af[5]
+        xb, yb = af[0] * ub + af[1] * vb + af[2], af[3] * ub + af[4] * vb + af[5]
+        rect[kb] = np.stack([np.minimum(xa, xb), np.minimum(ya, yb), np.maximum(xa, xb), np.maximum(ya, yb)], axis=1)
+        cam[kb] = take(shown, cf)
+        lf = take(lin, first)
+        dist[kb] = np.sqrt(take(fwd, lf) ** 2 + take(right, lf) ** 2 + take(down, lf) ** 2)
+        return rect, cam, dist
+
+    return view(0) + view(1)
 
 
 def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -44,12 +44,13 @@ from boxplan.scene.features import (
     sample_arrays,
     stack_arrays,
 )
+from boxplan.scene.image_boxes import PerceptionReport
 from boxplan.scene.samples import iter_samples
 from boxplan.scene.scenario import Scenario
 
 MANIFEST = "manifest.json"
 FORMAT = "boxplan-feature-cache"
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 SHARD_NAME = re.compile(r"^shard_\d{5}$")
 
 
@@ -64,6 +65,8 @@ class CacheSummary:
     agents_per_sample: float
     map_elements_per_sample: float
     skipped: tuple[str, ...]
+    perception: str | None = None
+    """The detector model's and tracker's report (`PerceptionReport.text`); None for logged agents."""
 
     def text(self) -> str:
         lines = [
@@ -74,6 +77,8 @@ class CacheSummary:
         ]
         if self.skipped:
             lines.append(f"skipped: {len(self.skipped)} ({'; '.join(self.skipped[:5])})")
+        if self.perception:
+            lines.append(self.perception)
         return "\n".join(lines)
 
 
@@ -197,6 +202,7 @@ class CacheWriter:
         self.skipped: list[str] = []
         self.agent_total = 0
         self.map_total = 0
+        self.perception = PerceptionReport() if config.tracked else None
         check_cache_folder(self.out)
         self._created = not self.out.exists()
         self.out.mkdir(parents=True, exist_ok=True)
@@ -217,7 +223,7 @@ class CacheWriter:
             self.sources.append(scenario.source)
         count = 0
         for sample in iter_samples(scenario, self.config.sample):
-            arrays = sample_arrays(sample, self.config)
+            arrays = sample_arrays(sample, self.config, self.perception)
             arrays["scenario_index"] = np.array(index, dtype=np.int64)
             arrays["t0_index"] = np.array(sample.t0_index, dtype=np.int64)
             self.agent_total += len(sample.agents_type)
@@ -250,6 +256,7 @@ class CacheWriter:
             agents_per_sample=self.agent_total / max(n, 1),
             map_elements_per_sample=self.map_total / max(n, 1),
             skipped=tuple(self.skipped),
+            perception=self.perception.text() if self.perception else None,
         )
         manifest = {
             "format": FORMAT,
@@ -268,6 +275,8 @@ class CacheWriter:
                 "skipped": list(summary.skipped),
             },
         }
+        if self.perception:
+            manifest["perception"] = self.perception.to_dict()
         manifest = json.loads(json.dumps(manifest))  # the checksum covers what a reader parses back
         manifest["checksum"] = manifest_checksum(manifest)
         replace_cache(self.out, self.staging)
@@ -439,6 +448,11 @@ def _read_manifest(path: Path) -> dict[str, Any]:
         raise CacheError(f"{path}: a cache of format 1 (no checksums); rebuild it with `boxplan data cache`")
     if manifest.get("format") != FORMAT:
         raise CacheError(f"{path}: not a boxplan feature cache (format {manifest.get('format')!r}, expected {FORMAT!r})")
+    if manifest.get("format_version") == 2:
+        raise CacheError(
+            f"{path}: a cache of format 2 (image boxes without the detector model and tracker, whose knobs "
+            "its feature config lacks); rebuild it with `boxplan data cache`"
+        )
     if manifest.get("format_version") != FORMAT_VERSION:
         raise CacheError(f"{path}: format_version {manifest.get('format_version')!r}, expected {FORMAT_VERSION}")
     if manifest.get("complete") is not True:

@@ -2,8 +2,11 @@
 
 Two agent representations:
 - `bev`: x, y, cos yaw, sin yaw, vx, vy, length, width, type one-hot (ego frame at t0).
-- `image_boxes`: the paper's class + 2D mosaic box (class, x_tl, y_tl, w, h), each history step seen
-  from the ego's own pose at that step through the 8-camera rig (boxplan.perception).
+- `image_boxes` (the default, the paper's input): class + 2D mosaic box (class, x_tl, y_tl, w, h), each
+  history step seen from the ego's own pose at that step through the 8-camera rig, then through the
+  detector model and ByteTrack (boxplan.perception.detection_model). Agent rows are then tracks: row n
+  of `agents` is track n while row n of `agents_future` (the collision loss's logged boxes) is logged
+  object n; both are padded to the larger count.
 """
 
 from __future__ import annotations
@@ -17,7 +20,9 @@ import torch
 
 from boxplan.checks import bool_field, choice_field, float_field, int_field, read_toml
 from boxplan.kinematics.derivatives import curvature_of, step_along
+from boxplan.perception.detection_model import DetectionModelConfig
 from boxplan.perception.noise import NoiseConfig
+from boxplan.perception.tracker import TrackerConfig
 from boxplan.scene.batch import MAP_FEATURES, Batch
 from boxplan.scene.samples import PlanningSample, SampleConfig
 from boxplan.scene.scenario import NUM_AGENT_TYPES
@@ -34,9 +39,15 @@ class FeatureConfig:
     """Sample geometry plus the agent representation: together, the identity of a feature cache."""
 
     sample: SampleConfig = field(default_factory=SampleConfig)
-    agent_repr: str = "bev"
+    agent_repr: str = "image_boxes"
+    detector: DetectionModelConfig = field(default_factory=DetectionModelConfig)
+    """The detector model between the projection and the features (`image_boxes`; enabled False:
+    perfect projected boxes with the logged identities)."""
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    """ByteTrack's thresholds, assigning the identities of the detector model's boxes."""
     noise: NoiseConfig = field(default_factory=NoiseConfig)
-    """Perception ablation knobs for `image_boxes` (box jitter, missed detections, id switches)."""
+    """Ablation knobs on perfect boxes (`image_boxes` with the detector model off): jitter, missed
+    detections, id switches."""
     noise_seed: int = 0
     ego_fit_window: float = EGO_FIT_WINDOW
     """Seconds of valid ego history behind the ego state's speed, acceleration and yaw rate (`ego_state`)."""
@@ -48,12 +59,23 @@ class FeatureConfig:
             raise ValueError(f"FeatureConfig.sample must be a SampleConfig, got {self.sample!r}")
         if not isinstance(self.noise, NoiseConfig):
             raise ValueError(f"FeatureConfig.noise must be a NoiseConfig, got {self.noise!r}")
+        if not isinstance(self.detector, DetectionModelConfig):
+            raise ValueError(f"FeatureConfig.detector must be a DetectionModelConfig, got {self.detector!r}")
+        if not isinstance(self.tracker, TrackerConfig):
+            raise ValueError(f"FeatureConfig.tracker must be a TrackerConfig, got {self.tracker!r}")
         choice_field(self, "agent_repr", AGENT_REPRS)
         if self.noise != NoiseConfig() and self.agent_repr != "image_boxes":
             raise ValueError("FeatureConfig.noise applies to agent_repr 'image_boxes' only")
+        if self.noise != NoiseConfig() and self.tracked:
+            raise ValueError("FeatureConfig.noise perturbs perfect boxes: set detector.enabled = false to use it")
         int_field(self, "noise_seed", low=0)
         float_field(self, "ego_fit_window", above=0.0)
         bool_field(self, "route")
+
+    @property
+    def tracked(self) -> bool:
+        """Agents are the detector model's boxes grouped by ByteTrack (not the logged objects)."""
+        return self.agent_repr == "image_boxes" and self.detector.enabled
 
     @property
     def agent_features(self) -> int:
@@ -68,6 +90,8 @@ class FeatureConfig:
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["sample"]["map_types"] = [int(t) for t in self.sample.map_types]
+        for name in ("false_positive_size_px", "false_positive_score"):  # as JSON reads them back
+            d["detector"][name] = list(d["detector"][name])
         return d
 
     @staticmethod
@@ -75,21 +99,27 @@ class FeatureConfig:
         """From `to_dict`'s layout ({"sample": {...}, "agent_repr": ...}); unknown keys are refused, and a
         bad value is refused naming `where` and the field."""
         tables = {"": d, "sample": d.get("sample", {}) if isinstance(d, dict) else None}
-        tables["noise"] = d.get("noise", {}) if isinstance(d, dict) else None
+        kinds = {"noise": NoiseConfig, "detector": DetectionModelConfig, "tracker": TrackerConfig}
+        for name in kinds:
+            tables[name] = d.get(name, {}) if isinstance(d, dict) else None
         for name, table in tables.items():
             if not isinstance(table, dict):
                 raise ValueError(f"{where}{' ' + name if name else ''} must be a table, got {table!r}")
-        sample, noise = tables["sample"], tables["noise"]
-        unknown = sorted(set(d) - {"sample", "agent_repr", "noise", "noise_seed", "ego_fit_window", "route"})
+        sample = tables["sample"]
+        top = {"sample", "agent_repr", "noise_seed", "ego_fit_window", "route", *kinds}
+        unknown = sorted(set(d) - top)
         unknown += [f"sample.{k}" for k in sorted(set(sample) - {f.name for f in fields(SampleConfig)})]
-        unknown += [f"noise.{k}" for k in sorted(set(noise) - {f.name for f in fields(NoiseConfig)})]
+        for name, kind in kinds.items():
+            unknown += [f"{name}.{k}" for k in sorted(set(tables[name]) - {f.name for f in fields(kind)})]
         if unknown:
             raise ValueError(f"{where}: unknown field(s) {unknown}")
         try:
             return FeatureConfig(
                 sample=SampleConfig(**sample),
-                agent_repr=d.get("agent_repr", "bev"),
-                noise=NoiseConfig(**noise),
+                agent_repr=d.get("agent_repr", "image_boxes"),
+                detector=DetectionModelConfig(**tables["detector"]),
+                tracker=TrackerConfig(**tables["tracker"]),
+                noise=NoiseConfig(**tables["noise"]),
                 noise_seed=d.get("noise_seed", 0),
                 ego_fit_window=d.get("ego_fit_window", EGO_FIT_WINDOW),
                 route=d.get("route", False),
@@ -155,11 +185,23 @@ def bev_agent_features(sample: PlanningSample) -> np.ndarray:
     return np.where(sample.agents_history_valid[..., None], out, 0.0)
 
 
-def image_box_agent_features(sample: PlanningSample, config: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
-    """[N, H, 5] mosaic boxes and [N, H] visibility (see boxplan.scene.image_boxes)."""
-    from boxplan.scene.image_boxes import image_box_features
+def image_box_agent_features(
+    sample: PlanningSample, config: FeatureConfig, report: Any = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """[K, H, 5] mosaic boxes, [K, H] visibility and [K] AgentType (see boxplan.scene.image_boxes): K
+    tracks with the detector model on, else the N logged objects (and their logged types). `report`: a
+    `PerceptionReport` to add the sample's switches and misses to."""
+    from boxplan.scene.image_boxes import image_box_features, tracked_box_features
 
-    return image_box_features(sample, config.noise, config.noise_seed)
+    if config.tracked:
+        tracked = tracked_box_features(
+            sample, config.detector, config.tracker, config.noise_seed, config.sample.max_agents
+        )
+        if report is not None:
+            report.add(tracked)
+        return tracked.features, tracked.visible, tracked.agent_type
+    feats, vis = image_box_features(sample, config.noise, config.noise_seed)
+    return feats, vis, sample.agents_type
 
 
 def map_features(sample: PlanningSample, route: bool = False) -> np.ndarray:
@@ -179,24 +221,30 @@ def map_features(sample: PlanningSample, route: bool = False) -> np.ndarray:
     return np.where(sample.map_valid[..., None], np.concatenate(parts, axis=-1), 0.0)
 
 
-def sample_arrays(sample: PlanningSample, config: FeatureConfig) -> dict[str, np.ndarray]:
-    """The Batch fields of one sample, unpadded (leading N and M are the sample's own counts)."""
+def sample_arrays(sample: PlanningSample, config: FeatureConfig, report: Any = None) -> dict[str, np.ndarray]:
+    """The Batch fields of one sample, unpadded (leading N and M are the sample's own counts); `report`:
+    see `image_box_agent_features`."""
     if config.agent_repr == "bev":
-        agents, agents_mask = bev_agent_features(sample), sample.agents_history_valid
+        agents, agents_mask, agents_type = bev_agent_features(sample), sample.agents_history_valid, sample.agents_type
     else:
-        agents, agents_mask = image_box_agent_features(sample, config)
+        agents, agents_mask, agents_type = image_box_agent_features(sample, config, report)
     fut = sample.agents_future
     size = np.broadcast_to(sample.agents_size[:, None, :], fut.shape[:2] + (2,))
     agents_future = np.where(sample.agents_future_valid[..., None], np.concatenate([fut[..., :3], size], -1), 0.0)
+    agents_future_mask = sample.agents_future_valid
+    # Tracks and logged objects differ in number: both padded to the larger.
+    rows = max(len(agents), len(agents_future))
+    agents, agents_mask, agents_type = (_pad(a, rows) for a in (agents, agents_mask, agents_type))
+    agents_future, agents_future_mask = _pad(agents_future, rows), _pad(agents_future_mask, rows)
     return {
         "ego_history": ego_features(sample),
         "ego_history_mask": sample.ego_history_valid,
         "ego_state": ego_state(sample, config.sample.dt, config.ego_fit_window),
         "agents": agents,
         "agents_mask": agents_mask,
-        "agents_type": sample.agents_type,
+        "agents_type": agents_type,
         "agents_future": agents_future,
-        "agents_future_mask": sample.agents_future_valid,
+        "agents_future_mask": agents_future_mask,
         "map_points": map_features(sample, config.route),
         "map_mask": sample.map_valid,
         "map_type": sample.map_types,

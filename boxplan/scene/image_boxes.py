@@ -1,15 +1,28 @@
 """The paper's agent input: each agent's 3D box, seen from the ego's own pose at every history step
-through the 8-camera rig, as a 2D mosaic box (class, x_tl, y_tl, w, h). Scene calls perception, never
-the other way round."""
+through the 8-camera rig, as a 2D mosaic box (class, x_tl, y_tl, w, h). By default the boxes then go
+through the detector model and ByteTrack (`tracked_box_features`): rows are tracks, not objects, and
+the objects' own identities never reach the features. Scene calls perception, never the other way round."""
 
 from __future__ import annotations
 
 import zlib
+from dataclasses import dataclass
 
 import numpy as np
 
+from boxplan.perception.classes import CLASS_TO_AGENT_TYPE
+from boxplan.perception.detection_model import (
+    DISTANCE_BINS,
+    DetectionModelConfig,
+    detect,
+    identity_switches,
+    miss_counts,
+    track_detections,
+    tracked_rows,
+)
 from boxplan.perception.noise import NoiseConfig, apply_noise
-from boxplan.perception.projection import project_boxes
+from boxplan.perception.projection import project_boxes, project_boxes_detailed
+from boxplan.perception.tracker import TrackerConfig
 from boxplan.scene.frames import wrap_angle
 from boxplan.scene.samples import PlanningSample
 from boxplan.scene.scenario import AgentType
@@ -69,11 +82,105 @@ def image_box_features(
     features, visible = project_boxes(boxes_in_step_frames(sample), valid)
     visible = visible & valid
     if noise != NoiseConfig():
-        rng = np.random.default_rng([seed, zlib.crc32(sample.scenario_id.encode()), sample.t0_index])
+        rng = sample_rng(sample, seed)
         noisy = apply_noise(features, visible, noise, rng)
         current = noisy.track_ids == noisy.track_ids[np.arange(len(visible)), _last_visible(noisy.visible)][:, None]
         features, visible = noisy.features, noisy.visible & current
     return np.where(visible[..., None], features, 0.0).astype(np.float64), visible
+
+
+@dataclass(frozen=True)
+class TrackedBoxes:
+    """A sample's tracked mosaic boxes and what perception got wrong in it.
+
+    features [K, H, 5] float64 (class, x_tl, y_tl, w, h), zero where the track was not matched;
+    visible [K, H] bool; agent_type [K] int64 AgentType of each track's detected class.
+    id_switches: identity switches of the objects' main views; shown, missed: [len(DISTANCE_BINS) - 1]
+    int64 objects in view and those the detector model missed, by camera distance (`miss_counts`).
+    """
+
+    features: np.ndarray
+    visible: np.ndarray
+    agent_type: np.ndarray
+    id_switches: int
+    shown: np.ndarray
+    missed: np.ndarray
+
+
+def sample_rng(sample: PlanningSample, seed: int) -> np.random.Generator:
+    """The generator of a sample's perception draws: seeded by (seed, scenario id, t0), so a cache is
+    reproducible sample by sample."""
+    return np.random.default_rng([seed, zlib.crc32(sample.scenario_id.encode()), sample.t0_index])
+
+
+def tracked_box_features(
+    sample: PlanningSample,
+    detector: DetectionModelConfig = DetectionModelConfig(),
+    tracker: TrackerConfig = TrackerConfig(),
+    seed: int = 0,
+    max_tracks: int | None = None,
+) -> TrackedBoxes:
+    """Project every agent over the history, draw the detector model's output and track it (from a
+    fresh tracker at the window's first step). With `max_tracks`, only that many tracks are kept: the
+    most recently matched first, and among those the largest boxes (the nearest objects)."""
+    valid = sample.agents_history_valid & sample.ego_history_valid[None, :]
+    n, h = valid.shape
+    if n == 0:
+        valid = np.zeros((0, h), dtype=bool)
+    proj = project_boxes_detailed(boxes_in_step_frames(sample), valid)
+    det = detect(proj, sample_rng(sample, seed), detector)
+    ids = track_detections(det, tracker)
+    feats, vis, cls = tracked_rows(det, ids)
+    if max_tracks is not None and len(feats) > max_tracks:
+        last = _last_visible(vis)
+        area = feats[np.arange(len(feats)), last, 3] * feats[np.arange(len(feats)), last, 4]
+        keep = np.sort(np.lexsort((-area, -last))[:max_tracks])
+        feats, vis, cls = feats[keep], vis[keep], cls[keep]
+    shown, missed = miss_counts(proj.distance, det.shown, det.detected, DISTANCE_BINS)
+    return TrackedBoxes(
+        features=np.where(vis[..., None], feats, 0.0).astype(np.float64),
+        visible=vis,
+        agent_type=CLASS_TO_AGENT_TYPE[cls] if cls.size else np.zeros(0, dtype=np.int64),
+        id_switches=identity_switches(ids, n),
+        shown=shown,
+        missed=missed,
+    )
+
+
+class PerceptionReport:
+    """What the detector model and tracker did over many samples: identity switches, and objects in
+    view and missed by distance bin. Each sample's window is tracked from a fresh tracker, so overlapping
+    windows count a switch once per window that holds it."""
+
+    def __init__(self) -> None:
+        self.samples = 0
+        self.id_switches = 0
+        self.shown = np.zeros(len(DISTANCE_BINS) - 1, dtype=np.int64)
+        self.missed = np.zeros(len(DISTANCE_BINS) - 1, dtype=np.int64)
+
+    def add(self, tracked: TrackedBoxes) -> None:
+        self.samples += 1
+        self.id_switches += tracked.id_switches
+        self.shown += tracked.shown
+        self.missed += tracked.missed
+
+    def to_dict(self) -> dict:
+        """JSON-ready: samples, id_switches, and per bin its edges (m), objects in view and missed."""
+        edges = [float(e) if np.isfinite(e) else None for e in DISTANCE_BINS]
+        bins = [
+            {"from_m": edges[i], "to_m": edges[i + 1], "shown": int(self.shown[i]), "missed": int(self.missed[i])}
+            for i in range(len(self.shown))
+        ]
+        return {"samples": self.samples, "id_switches": self.id_switches, "miss_by_distance": bins}
+
+    def text(self) -> str:
+        lines = [f"tracker identity switches: {self.id_switches} in {self.samples} sample windows"]
+        lines.append("detector model misses by distance:")
+        for b in self.to_dict()["miss_by_distance"]:
+            upper = f"{b['to_m']:.0f} m" if b["to_m"] is not None else "beyond"
+            rate = f"{b['missed'] / b['shown']:.1%}" if b["shown"] else "-"
+            lines.append(f"  {b['from_m']:.0f} - {upper}: {rate} of {b['shown']} boxes in view missed")
+        return "\n".join(lines)
 
 
 def _last_visible(visible: np.ndarray) -> np.ndarray:

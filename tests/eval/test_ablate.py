@@ -286,7 +286,7 @@ def highway_cache(tmp_path_factory) -> Path:
 
     path = tmp_path_factory.mktemp("ablate") / "cache"
     scenarios = record_highway("merge-v0", 2, seed=0, duration_s=12, progress=False)
-    build_cache(scenarios, path, FeatureConfig(sample=SampleConfig(window_stride=2)), progress=False)
+    build_cache(scenarios, path, FeatureConfig(sample=SampleConfig(window_stride=2), agent_repr="bev"), progress=False)
     return path
 
 
@@ -449,7 +449,7 @@ def test_log_cache_replays_its_validation_scenarios(tmp_path):
 def _log_task(tmp_path: Path, logs: Path, cache: Path) -> RunTask:
     scenarios = 3
     return RunTask(
-        variant="l1", seed=0, train=TrainConfig(), features=FeatureConfig().to_dict(), cache=cache,
+        variant="l1", seed=0, train=TrainConfig(), features=FeatureConfig(agent_repr="bev").to_dict(), cache=cache,
         run_dir=tmp_path / "run", train_hash="train", config_hash="config",
         eval=EvalConfig(closed_loop_scenarios=scenarios, duration_s=1.0, refine=False),
         closed_loop=ClosedLoopPlan((), (str(logs),), scenarios),
@@ -468,7 +468,7 @@ def test_a_corrupt_log_fails_only_its_own_closed_loop_row(tmp_path):
     held_out = np.flatnonzero(np.isin(cache.sample_keys()[:, 0], [1, 2]))  # scene-b and scene-c
     config = ModelConfig(hidden=32, context=32, heads=2)
     checkpoint = tmp_path / "planner.pt"
-    save_checkpoint(checkpoint, PlannerNet(config), {"model": config.to_dict(), "features": FeatureConfig().to_dict()})
+    save_checkpoint(checkpoint, PlannerNet(config), {"model": config.to_dict(), "features": FeatureConfig(agent_repr="bev").to_dict()})
     task = _log_task(tmp_path, logs, cache_path)
 
     def closed_loop_rows() -> tuple[list[dict], list[tuple[str, str]]]:

@@ -240,9 +240,9 @@ def test_a_feature_cache_for_another_model_is_refused(tmp_path):
     with pytest.raises(ValueError, match="agent features"):
         train(config, Cache(data.batch, FeatureConfig(agent_repr="image_boxes")), tmp_path, progress=False)
     with pytest.raises(ValueError, match="horizon"):
-        train(config, Cache(data.batch, FeatureConfig()), tmp_path, progress=False)
+        train(config, Cache(data.batch, FeatureConfig(agent_repr="bev")), tmp_path, progress=False)
     with pytest.raises(ValueError, match="dt"):
-        train(config, Cache(data.batch, FeatureConfig(SampleConfig(future_steps=20, dt=0.2))), tmp_path,
+        train(config, Cache(data.batch, FeatureConfig(SampleConfig(future_steps=20, dt=0.2), agent_repr="bev")), tmp_path,
               progress=False)
 
 

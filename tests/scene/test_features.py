@@ -17,7 +17,7 @@ from tests.conftest import straight_scenario
 
 def one_batch():
     s = straight_scenario()
-    return collate([build_sample(s, 20), build_sample(s, 30)])
+    return collate([build_sample(s, 20), build_sample(s, 30)], FeatureConfig(agent_repr="bev"))
 
 
 def test_sliding_windows_cover_every_valid_t0():
@@ -78,7 +78,7 @@ def test_densify_and_resample():
 
 def test_features_and_ego_state():
     b = one_batch()
-    assert b.agents.shape == (2, 3, 21, FeatureConfig().agent_features)
+    assert b.agents.shape == (2, 3, 21, FeatureConfig(agent_repr="bev").agent_features)
     torch.testing.assert_close(b.ego_state[:, 0], torch.tensor([10.0, 10.0]))
     assert b.ego_state[:, 1:].abs().max() < 1e-4  # no acceleration, no turning
     # bev: cos/sin of the agents' relative yaw (0) and their one-hot type sum to 1
