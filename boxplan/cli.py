@@ -177,14 +177,17 @@ def ablate_cmd(args: argparse.Namespace) -> int:
 def report_cmd(args: argparse.Namespace) -> int:
     from boxplan.eval.report import report_command
 
-    return report_command(args.run, args.out)
+    if args.config is None:
+        return report_command(args.run, args.out)
+    config = run_config_from(args)  # the file's limits, and its vehicle for every run when it has one
+    return report_command(args.run, args.out, limits=config.limits, params=config.vehicle)
 
 
 @command("demo")
 def demo_command(args: argparse.Namespace) -> int:
     from boxplan.eval.demo import run_demo
 
-    run_demo(args.out, quick=args.quick, data=args.data, progress=not args.quiet)
+    run_demo(args.out, quick=args.quick, data=args.data, progress=not args.quiet, run_config=run_config_from(args))
     return 0
 
 
@@ -280,12 +283,14 @@ def build_parser() -> argparse.ArgumentParser:
     rep = sub.add_parser("report", help="the comfort and feasibility report of simulate runs")
     rep.add_argument("--run", required=True, type=Path, action="append", help="a simulate output folder (repeatable)")
     rep.add_argument("--out", required=True, type=Path, help="folder for report.html, report.csv, report.json")
+    rep.add_argument("--config", type=Path, help="TOML with [limits] (and [vehicle]) to check against; default: each run's run.json")
 
     demo = sub.add_parser("demo", help="record, train, evaluate and report, on highway-env (nothing to download)")
     demo.add_argument("--quick", action="store_true", help="a run of about a minute")
     demo.add_argument("--data", type=Path, help="real logs for log replay (default ../shared/data)")
     demo.add_argument("--out", type=Path, default=Path("runs/demo"), help="where everything goes")
     demo.add_argument("--quiet", action="store_true", help="no progress bars")
+    demo.add_argument("--config", type=Path, help=RUN_CONFIG_HELP + " for the demo's log replay and report")
 
     perception = sub.add_parser("perception", help="the 8-camera mosaic and its 2D boxes")
     perception_sub = perception.add_subparsers(dest="perception_command", required=True)

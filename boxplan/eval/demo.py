@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from boxplan.eval.open_loop import open_loop_eval
+from boxplan.eval.run_config import RunConfig
 from boxplan.eval.runner import PolicySpec, run_simulations
 from boxplan.eval.simulate import SimConfig
 from boxplan.losses import LossWeights
@@ -69,7 +70,10 @@ def say(text: str) -> None:
     print(f"[demo] {text}", flush=True)
 
 
-def run_demo(out: str | Path = "runs/demo", quick: bool = False, data: str | Path | None = None, progress: bool = True) -> Path:
+def run_demo(
+    out: str | Path = "runs/demo", quick: bool = False, data: str | Path | None = None, progress: bool = True,
+    run_config: RunConfig = RunConfig(),
+) -> Path:
     """Run everything; returns the report's path."""
     plan = QUICK if quick else FULL
     out = Path(out)
@@ -108,7 +112,8 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False, data: str | Pat
         env = source.split(":")[1]
         for policy in POLICIES:
             run_dir = out / "highway" / env / policy
-            rows, s = _simulate(policy, checkpoint, source, run_dir, sim, progress)
+            # highway-env drives its own car: the config's [vehicle] is for log replay
+            rows, s = _simulate(policy, checkpoint, source, run_dir, sim, progress, replace(run_config, vehicle=None))
             summary["highway"][f"{env}/{policy}"] = _headline(s, ("crashed", "off_road", "progress_m", "ego_is_comfortable"))
             if policy in ("planner", "planner-raw"):
                 runs.append(run_dir)
@@ -120,7 +125,7 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False, data: str | Pat
         subset = _log_subset(logs, plan.log_scenarios, out / "logs")
         for policy in ("planner", "expert"):
             run_dir = out / "log_replay" / policy
-            rows, s = _simulate(policy, checkpoint, str(subset), run_dir, sim, progress)
+            rows, s = _simulate(policy, checkpoint, str(subset), run_dir, sim, progress, run_config)
             summary["log_replay"][policy] = _headline(s, ("score", "no_ego_at_fault_collisions", "drivable_area_compliance", "ego_is_comfortable"))
             runs.append(run_dir)
     else:
@@ -144,12 +149,14 @@ def _spec(policy: str, checkpoint: Path) -> PolicySpec:
     return PolicySpec(policy)
 
 
-def _simulate(policy: str, checkpoint: Path, source: str, run_dir: Path, sim: SimConfig, progress: bool) -> tuple[list, dict]:
+def _simulate(
+    policy: str, checkpoint: Path, source: str, run_dir: Path, sim: SimConfig, progress: bool, run_config: RunConfig
+) -> tuple[list, dict]:
     """A simulate run that replaces the demo's own earlier one in `run_dir` (which `simulate` refuses
     when it ran on other scenarios: --quick and full demos drive different episodes)."""
     if (run_dir / "run.json").is_file():
         shutil.rmtree(run_dir)
-    return run_simulations(_spec(policy, checkpoint), source, run_dir, sim, progress=progress)
+    return run_simulations(_spec(policy, checkpoint), source, run_dir, sim, progress=progress, run_config=run_config)
 
 
 def _headline(summary: dict, keys: tuple[str, ...]) -> dict:
@@ -157,7 +164,8 @@ def _headline(summary: dict, keys: tuple[str, ...]) -> dict:
 
 
 def _log_subset(logs: Path, count: int, folder: Path) -> Path:
-    """A folder of links to the first `count` log files, so the run stays short."""
+    """A folder holding copies of the first `count` log files, so the run stays short (copies, not
+    links: the readers refuse links that lead out of a log folder)."""
     from boxplan.scene.readers import read_scenarios
 
     if count >= 12:
@@ -167,7 +175,7 @@ def _log_subset(logs: Path, count: int, folder: Path) -> Path:
     for old in folder.glob("*.pkl"):
         old.unlink()
     for i, path in enumerate(first[:count]):
-        (folder / f"{i}_{path.name}").symlink_to(path.resolve())
+        shutil.copyfile(path, folder / f"{i}_{path.name}")
     if not first:
         read_scenarios(logs)  # no pickles: let the reader say what it found
         return logs

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from boxplan.kinematics import Limits
+from boxplan.kinematics import Limits, VehicleParams
 from boxplan.scene.cache import write_bytes_atomic, write_json_atomic
 
 from .aggregate import RunReport, ScenarioReport, analyse_run, finite_or_none, one_thread
@@ -214,12 +214,15 @@ def build_report(
     out_dir: Path | str,
     *,
     limits: Limits | None = None,
+    params: VehicleParams | None = None,
     rank_by: str = "violation",
     progress: bool = False,
     figures: bool = True,
 ) -> ReportSummary:
     """Check every plan of every run and write report.html, report.csv, report.json, pass_rates.csv.
 
+    limits, params: what plans are checked against (`--config`); None: what each run recorded in its
+    run.json (the defaults for runs that recorded none).
     rank_by: 'violation' (share of refined plans failing, then the worst peak over a bound) or
     'score' (lowest closed-loop score) picks the worst scenarios drawn.
     progress: a progress bar over each run's scenarios. figures: False leaves the plots out (a page of
@@ -236,7 +239,7 @@ def build_report(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     inputs = [load_run(p) for p in run_dirs]
-    reports = [analyse_run(run, f"run{i + 1}", limits, progress=progress) for i, run in enumerate(inputs)]
+    reports = [analyse_run(run, f"run{i + 1}", limits, params, progress=progress) for i, run in enumerate(inputs)]
     for r, label in zip(reports, run_labels(inputs)):
         r.title = label
     sections = []
@@ -273,13 +276,18 @@ def _line(h: RunHeadline) -> str:
     return text
 
 
-def report_command(run: list[Path], out: Path, rank_by: str = "violation") -> int:
-    """`boxplan report --run DIR [--run DIR ...] --out DIR`: write the report and print where it is.
+def report_command(
+    run: list[Path], out: Path, rank_by: str = "violation", limits: Limits | None = None,
+    params: VehicleParams | None = None,
+) -> int:
+    """`boxplan report --run DIR [--run DIR ...] --out DIR [--config TOML]`: write the report and print
+    where it is.
 
-    rank_by: 'violation' or 'score' (see build_report). Returns 0, or 2 for a folder it cannot read.
+    rank_by: 'violation' or 'score' (see build_report); limits, params: from --config (None: each run's
+    own). Returns 0, or 2 for a folder it cannot read.
     """
     try:
-        summary = build_report(run, out, rank_by=rank_by, progress=True)
+        summary = build_report(run, out, limits=limits, params=params, rank_by=rank_by, progress=True)
     except ReportError as err:
         print(f"boxplan report: {err}", file=sys.stderr)
         return 2

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from boxplan.kinematics import Limits, VehicleParams
+from boxplan.kinematics.params import from_dict
 
 from .analysis import (
     CHECKS,
@@ -170,12 +171,22 @@ class RunReport:
 
 
 def run_params(run: RunInput) -> VehicleParams:
-    """The ego's parameters: highway-env's vehicle for highway-env runs, else the default (nuPlan's)."""
+    """The ego's parameters: those the run recorded in its run.json, else highway-env's vehicle for
+    highway-env runs and the default (nuPlan's) for log replay."""
+    if isinstance(run.info.get("vehicle"), dict):
+        return from_dict(VehicleParams, run.info["vehicle"], f"{run.path / 'run.json'} vehicle")
     if run.is_highway:
         from boxplan.eval.highway import HIGHWAY_VEHICLE  # imports highway-env: only when needed
 
         return HIGHWAY_VEHICLE
     return VehicleParams()
+
+
+def run_limits(run: RunInput) -> Limits:
+    """The limits the run recorded in its run.json, else the defaults."""
+    if isinstance(run.info.get("limits"), dict):
+        return from_dict(Limits, run.info["limits"], f"{run.path / 'run.json'} limits")
+    return Limits()
 
 
 def _share(passed: np.ndarray) -> float | None:
@@ -300,7 +311,7 @@ def analyse_run(
     rollouts become failed scenario rows; they never abort the report."""
     from tqdm import tqdm
 
-    limits = limits or Limits()
+    limits = limits or run_limits(run)
     params = params or run_params(run)
     acc = _Accumulator(params, limits)
     scenarios: list[ScenarioReport] = []

@@ -521,3 +521,44 @@ def test_rollouts_without_a_recorded_row_are_matched_by_name(tmp_path):
     assert load_rollout(path).scenario_id is None
     summary = build_report([run], tmp_path / "report", figures=False)
     assert read(summary)[1][0]["status"] == "ok"
+
+
+def test_plans_are_checked_against_the_limits_and_vehicle_a_run_recorded(tmp_path):
+    from dataclasses import asdict, replace
+
+    from boxplan.kinematics import Limits, VehicleParams
+
+    # 3 m/s^2 plans: over the default 2.4 bound, within a run's recorded 3.5 m/s^2
+    scenarios = [FakeScenario("accel", raw=accelerating_plans(EGO, 3.0), plans=constant_speed_plans(EGO), expert=False)]
+    default = write_run(tmp_path / "default", scenarios)
+    recorded = write_run(tmp_path / "recorded", scenarios)
+    info = json.loads((recorded / "run.json").read_text())
+    info["limits"] = asdict(replace(Limits(), max_lon_accel=3.5))
+    info["vehicle"] = asdict(replace(VehicleParams(), wheelbase=2.5))
+    (recorded / "run.json").write_text(json.dumps(info))
+    summary = build_report([default, recorded], tmp_path / "report", figures=False)
+    _, _, data, _ = read(summary)
+    assert data["runs"][0]["pass_rates"]["raw"]["feasibility.lon_accel"] == 0.0
+    assert data["runs"][1]["pass_rates"]["raw"]["feasibility.lon_accel"] == 1.0
+    # limits given to the report (--config) override what the runs recorded
+    strict = build_report([recorded], tmp_path / "strict", limits=Limits(), figures=False)
+    assert read(strict)[2]["runs"][0]["pass_rates"]["raw"]["feasibility.lon_accel"] == 0.0
+    bad = write_run(tmp_path / "bad", scenarios)
+    (bad / "run.json").write_text(json.dumps({**info, "limits": {"max_lon_accel": "fast"}}))
+    with pytest.raises(ValueError, match="run.json limits"):
+        build_report([bad], tmp_path / "bad-report", figures=False)
+
+
+def test_report_config_sets_the_limits_from_the_command_line(tmp_path, capsys):
+    from boxplan.cli import main
+
+    scenarios = [FakeScenario("accel", raw=accelerating_plans(EGO, 3.0), plans=constant_speed_plans(EGO), expert=False)]
+    run = write_run(tmp_path / "run", scenarios)
+    config = tmp_path / "limits.toml"
+    config.write_text("[limits]\nmax_lon_accel = 3.5\n")
+    assert main(["report", "--run", str(run), "--out", str(tmp_path / "report"), "--config", str(config)]) == 0
+    data = json.loads((tmp_path / "report" / "report.json").read_text())
+    assert data["runs"][0]["pass_rates"]["raw"]["feasibility.lon_accel"] == 1.0
+    config.write_text("[limits]\nmax_lon_accel = 'fast'\n")
+    assert main(["report", "--run", str(run), "--out", str(tmp_path / "again"), "--config", str(config)]) == 1
+    assert "max_lon_accel" in capsys.readouterr().err and not (tmp_path / "again").exists()
