@@ -11,8 +11,10 @@ is. The first SQP pass takes m_k from a predicted progress (`predict_progress`: 
 under the longitudinal limits), later passes from the previous solution (`RawPath.match`).
 
 The path is the polyline from the ego's position through the raw positions, forward only: a raw knot
-that backs up (moves against the heading it came with) keeps its signed progress, but adds no vertex,
-so the geometry never folds back on itself and progress along it is monotone. Tangents are least-squares
+is the next vertex when it is at least SPACING ahead of the last one; one that is not (a stop's
+jitter, a plan that backs up) adds no vertex and has the signed progress of its projection onto the
+direction the path arrived with, so the geometry never folds back on itself, jitter at a stop adds
+no path, and progress along it is monotone. Tangents are least-squares
 directions of the vertices within WINDOW metres of path on either side, weighted by a triangle that
 falls to zero at the window's edge: they turn smoothly as the window slides, so the centimetre
 jitter of a slow raw plan does not become curvature (at walking pace a tangent that jumps by
@@ -37,6 +39,8 @@ WINDOW_MIN = 0.1
 """m. A chord shorter than this does not define a direction: the tangent before it is held."""
 END_WINDOW = 5.0
 """m of path near either end over which the heading is fitted as a line in arc length (`_fit_ends`)."""
+SPACING = 0.05
+"""m a raw knot must be ahead of the last vertex to be the next one (more than a stop's jitter)."""
 LOOKAHEAD = 16
 """Segments searched past the previous knot's match before the search is extended."""
 
@@ -77,7 +81,7 @@ class RawPath:
         count, progress, speed = np.empty(B, dtype=np.int64), np.empty((B, T)), np.empty((B, T))
         _paths(
             np.ascontiguousarray(raw_xy, dtype=np.float64), np.ascontiguousarray(ego, dtype=np.float64), dt,
-            WINDOW, WINDOW_MIN, END_WINDOW, vertices, vs, vh, count, progress, speed,
+            WINDOW, WINDOW_MIN, END_WINDOW, SPACING, vertices, vs, vh, count, progress, speed,
         )
         return RawPath(vertices, vs, vh, count, progress, speed, float(dt))
 
@@ -108,30 +112,26 @@ def _wrap(a: float) -> float:
 
 
 @njit(cache=True)
-def _path(raw, ego, dt, window, window_min, end_window, vertices, vs, vh, progress, speed) -> int:  # noqa: ANN001
+def _path(raw, ego, dt, window, window_min, end_window, spacing, vertices, vs, vh, progress, speed) -> int:  # noqa: ANN001
     """One plan's path (`RawPath.of`): raw [T, 2], ego [5] -> the number of vertices."""
     T = raw.shape[0]
     vertices[0, 0], vertices[0, 1], vs[0] = ego[0], ego[1], 0.0
-    # A step counts as forward when it goes along (dx, dy): the direction of the last window_min of
-    # forward travel (the ego's yaw before that), so that a stop's jitter cannot turn it round.
+    # Progress is measured from the last vertex along the direction the path arrived at it (the ego's
+    # yaw at first): a knot at least `spacing` ahead of it is the next vertex, one that is not (a stop's
+    # jitter, a plan that backs up) only projects onto that direction, so jitter adds no path.
     dx, dy = np.cos(ego[2]), np.sin(ego[2])
-    s, s_top, n = 0.0, 0.0, 1
-    px, py = ego[0], ego[1]
-    anchor_x, anchor_y = px, py
+    n = 1
     for k in range(T):
-        ex, ey = raw[k, 0] - px, raw[k, 1] - py
+        ex, ey = raw[k, 0] - vertices[n - 1, 0], raw[k, 1] - vertices[n - 1, 1]
+        ahead = ex * dx + ey * dy
         length = np.sqrt(ex * ex + ey * ey)
-        s += length if ex * dx + ey * dy >= 0.0 else -length
-        progress[k] = s
-        px, py = raw[k, 0], raw[k, 1]
-        fx, fy = px - anchor_x, py - anchor_y
-        far = np.sqrt(fx * fx + fy * fy)
-        if far >= window_min and fx * dx + fy * dy > 0.0:
-            dx, dy, anchor_x, anchor_y = fx / far, fy / far, px, py
-        if s > s_top:  # a new furthest point: a vertex
-            s_top = s
-            vertices[n, 0], vertices[n, 1], vs[n] = px, py, s
+        if length >= spacing and ahead > 0.0:
+            dx, dy = ex / length, ey / length
+            vertices[n, 0], vertices[n, 1], vs[n] = raw[k, 0], raw[k, 1], vs[n - 1] + length
+            progress[k] = vs[n]
             n += 1
+        else:
+            progress[k] = vs[n - 1] + ahead
     for k in range(T):  # speed along the path: central differences of progress (s = 0 at t0)
         before = progress[k - 1] if k > 0 else 0.0
         after = progress[k + 1] if k + 1 < T else 2.0 * progress[k] - before
@@ -155,7 +155,7 @@ def _path(raw, ego, dt, window, window_min, end_window, vertices, vs, vh, progre
         if vs[hi] - vs[lo] >= window_min:
             held = _principal(vertices, vs, lo, hi + 1, vs[i], reach, held)
         vh[i] = held
-    _fit_ends(vs, vh, n, window, end_window)
+    _fit_ends(vertices, vs, vh, n, window, window_min, end_window)
     return n
 
 
@@ -185,38 +185,52 @@ def _principal(vertices, vs, first, stop, centre, reach, fallback) -> float:  # 
 
 
 @njit(cache=True)
-def _fit_ends(vs, vh, n, window, fit) -> None:  # noqa: ANN001
+def _heading_line(vs, vh, first, last, anchor, fit) -> tuple[float, float]:  # noqa: ANN001
+    """(offset, slope) of the least-squares line h(s) - vh[anchor] ~ offset + slope (s - vs[anchor])
+    through the headings of vertices first..last within `fit` metres of the anchor."""
+    total = sx = sy = sxx = sxy = 0.0
+    for j in range(first, last + 1):
+        if abs(vs[j] - vs[anchor]) > fit:
+            continue
+        x, y = vs[j] - vs[anchor], _wrap(vh[j] - vh[anchor])
+        total, sx, sy, sxx, sxy = total + 1.0, sx + x, sy + y, sxx + x * x, sxy + x * y
+    var = sxx - sx * sx / total
+    slope = (sxy - sx * sy / total) / var if var > 1e-9 else 0.0
+    return sy / total - slope * sx / total, slope
+
+
+@njit(cache=True)
+def _fit_ends(vertices, vs, vh, n, window, window_min, fit) -> None:  # noqa: ANN001
     """In place: the headings of the vertices within `window` of either end of the path (their windows are
     one-sided, so a curve biases them) <- the least-squares line h(s) through the symmetric-window
     headings within `fit` metres of the end, evaluated there: exact on a circle, and it averages the
-    jitter of a straight path over `fit` metres (past the last vertex the path goes on along it)."""
+    jitter of a straight path over `fit` metres (past the last vertex the path goes on along it). A path
+    too short for any symmetric window is one direction: the principal one of all its vertices (a
+    curvature fitted to a metre or two of jittered points is noise, and a car that overshoots the
+    plan's end drives on along it)."""
     first, last = 0, n - 1
     while first < n and vs[first] - vs[0] < window:
         first += 1
     while last >= 0 and vs[n - 1] - vs[last] < window:
         last -= 1
-    if first > last:  # no vertex has a full window on both sides: a short path keeps its headings
+    if first > last:
+        if n >= 3 and vs[n - 1] - vs[0] >= window_min:
+            h = _principal(vertices, vs, 0, n, 0.0, np.inf, vh[0])
+            for i in range(n):
+                vh[i] = h
         return
     for end in range(2):
         anchor = last if end == 1 else first
-        total = sx = sy = sxx = sxy = 0.0
-        for j in range(first, last + 1):
-            if abs(vs[j] - vs[anchor]) > fit:
-                continue
-            x, y = vs[j] - vs[anchor], _wrap(vh[j] - vh[anchor])
-            total, sx, sy, sxx, sxy = total + 1.0, sx + x, sy + y, sxx + x * x, sxy + x * y
-        var = sxx - sx * sx / total
-        slope = (sxy - sx * sy / total) / var if var > 1e-9 else 0.0
-        offset = sy / total - slope * sx / total
-        rng = range(last + 1, n) if end == 1 else range(0, first)
-        for i in rng:
-            vh[i] = _wrap(vh[anchor] + offset + slope * (vs[i] - vs[anchor]))
+        offset, slope = _heading_line(vs, vh, first, last, anchor, fit)
+        ref = vh[anchor]
+        for i in (range(last + 1, n) if end == 1 else range(0, first)):
+            vh[i] = _wrap(ref + offset + slope * (vs[i] - vs[anchor]))
 
 
 @njit(cache=True)
-def _paths(raw, ego, dt, window, window_min, end_window, vertices, vs, vh, count, progress, speed) -> None:  # noqa: ANN001
+def _paths(raw, ego, dt, window, window_min, end_window, spacing, vertices, vs, vh, count, progress, speed) -> None:  # noqa: ANN001
     for p in range(raw.shape[0]):
-        count[p] = _path(raw[p], ego[p], dt, window, window_min, end_window, vertices[p], vs[p], vh[p], progress[p], speed[p])
+        count[p] = _path(raw[p], ego[p], dt, window, window_min, end_window, spacing, vertices[p], vs[p], vh[p], progress[p], speed[p])
 
 
 @njit(cache=True)
@@ -294,6 +308,18 @@ def _match(vertices, vs, vh, count, positions, out) -> None:  # noqa: ANN001
             j0 = best_j
 
 
+def stopping_progress(path: RawPath, ego: np.ndarray, a_min: float, jerk: float, v_max: float) -> np.ndarray:
+    """[B, T] the least progress the car can make from its state ego [B, 5]: braking as hard as the
+    limits allow (acceleration and jerk), down to rest. The tracking never targets less: a raw plan
+    that stays behind it cannot be met, and pulling toward it asks the car to reverse, or, since it
+    cannot, to loop back (a car at walking pace circled)."""
+    B, T = path.progress.shape
+    s, v, a = np.empty((B, T)), np.empty((B, T)), np.empty((B, T))
+    zero = np.zeros((B, T))
+    _predict(zero, zero, np.ascontiguousarray(ego, dtype=np.float64), path.dt, a_min, 0.0, jerk, v_max, 1.0, 0.0, s, v, a)
+    return s
+
+
 def predict_progress(
     path: RawPath, ego: np.ndarray, a_min: float, a_max: float, jerk: float, v_max: float, settle: float = 1.0
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -307,14 +333,17 @@ def predict_progress(
     """
     B, T = path.progress.shape
     s, v, a = np.empty((B, T)), np.empty((B, T)), np.empty((B, T))
-    _predict(path.progress, path.speed, np.ascontiguousarray(ego, dtype=np.float64), path.dt, a_min, a_max, jerk, v_max, settle, s, v, a)
+    _predict(path.progress, path.speed, np.ascontiguousarray(ego, dtype=np.float64), path.dt, a_min, a_max, jerk, v_max, settle, 0.1, s, v, a)
     return s, v, a
 
 
 @njit(cache=True)
-def _predict(progress, speed, ego, dt, a_min, a_max, jerk, v_max, settle, out_s, out_v, out_a) -> None:  # noqa: ANN001
+def _predict(progress, speed, ego, dt, a_min, a_max, jerk, v_max, settle, catch_up, out_s, out_v, out_a) -> None:  # noqa: ANN001
+    """A critically damped chase of the raw progress [B, T] and speed [B, T] from the ego's state, its
+    position gain `catch_up` times that of critical damping (the QP, soft on progress, does not race
+    to catch up either)."""
     B, T = progress.shape
-    kp, kv = 1.0 / (settle * settle), 2.0 / settle
+    kp, kv = catch_up / (settle * settle), 2.0 / settle
     for p in range(B):
         s, v = 0.0, min(max(ego[p, 3], 0.0), v_max)
         a = min(max(ego[p, 4], a_min), a_max)

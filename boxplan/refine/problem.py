@@ -149,10 +149,13 @@ class RefineWeights:
     """Per m^2 of distance from the raw path (across it) at the first knot."""
     position_end: float = 4.0
     """Position weight at the last knot, as a multiple of `position` (linear ramp in between)."""
-    along: float = 0.02
+    along: float = 0.3
     """Weight of the errors along the raw path (progress, speed) as a fraction of those across it:
     small, so that a raw plan the car cannot meet in time is followed later (or earlier) on its path
     rather than beside it."""
+    progress: float = 0.005
+    """Weight of the progress error along the raw path (being behind or ahead of it) as a fraction of
+    the cross-track weight (`along` weighs the speed along it)."""
     along_huber: float = 2.0
     """m. Beyond this lead or lag the progress error weighs as its distance, not its square (Huber; as
     a square reweighted by along_huber / |lead| at each pass's linearisation): a raw plan far out of
@@ -172,7 +175,7 @@ class RefineWeights:
     """Per unit^2 of violation (scaled units): keeps the slack columns well conditioned."""
 
     def __post_init__(self) -> None:
-        for name in ("position", "position_end", "along", "along_huber", "accel", "jerk", "heading", "slack", "slack_quadratic"):
+        for name in ("position", "position_end", "along", "progress", "along_huber", "accel", "jerk", "heading", "slack", "slack_quadratic"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"RefineWeights.{name} must be finite and >= 0, got {value!r}")
@@ -433,7 +436,7 @@ def _sparse_rows(indptr, indices, data, X, out) -> None:  # noqa: ANN001
 
 
 @njit(cache=True)
-def _cost(points, target, heading, speed, lead, w_pos, along, huber, w_acc, w_jerk, w_head, dt, common, band, q) -> None:  # noqa: ANN001
+def _cost(points, target, heading, speed, lead, w_pos, progress, along, huber, w_acc, w_jerk, w_head, dt, common, band, q) -> None:  # noqa: ANN001
     """band [B, 2T, KD+1], q [B, 2T] <- each plan's cost Hessian band and gradient at its warm-start
     points [B, T+3, 2] (module docstring: the tracking cost in the frames heading [B, T] toward the
     targets [B, T, 2] and speeds [B, T], the along-track position weight reweighted by the lead
@@ -452,7 +455,7 @@ def _cost(points, target, heading, speed, lead, w_pos, along, huber, w_acc, w_je
         q[p] = 0.0
         for i in range(T):
             c, s = np.cos(heading[p, i]), np.sin(heading[p, i])
-            along_p = along * min(1.0, huber / max(abs(lead[p, i]), 1e-12))  # Huber, as a reweighted square
+            along_p = progress * min(1.0, huber / max(abs(lead[p, i]), 1e-12))  # Huber, as a reweighted square
             # the knot's 2x2 weights a t t' + n n' (t = (c, s), n = (-s, c)) for position and velocity
             pxx, pxy, pyy = along_p * c * c + s * s, (along_p - 1.0) * c * s, along_p * s * s + c * c
             vxx, vxy, vyy = along * c * c + s * s, (along - 1.0) * c * s, along * s * s + c * c
@@ -568,7 +571,7 @@ class RefineProblem:
         _cost(
             np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(tracking.target, dtype=np.float64),
             np.ascontiguousarray(tracking.heading, dtype=np.float64), np.ascontiguousarray(tracking.speed, dtype=np.float64),
-            np.ascontiguousarray(tracking.lead, dtype=np.float64), self.w_pos, w.along, w.along_huber, w.accel, w.jerk,
+            np.ascontiguousarray(tracking.lead, dtype=np.float64), self.w_pos, w.progress, w.along, w.along_huber, w.accel, w.jerk,
             w.heading, self.dt, self.common_band, band, q,
         )
         return band, q

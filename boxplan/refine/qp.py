@@ -58,7 +58,7 @@ from boxplan.kinematics.params import Limits, VehicleParams
 from boxplan.refine import interior
 from boxplan.refine.backends import PiqpSolver
 from boxplan.refine.fallback import kinematic_clamp
-from boxplan.refine.path import RawPath, Tracking, predict_progress
+from boxplan.refine.path import RawPath, Tracking, predict_progress, stopping_progress
 from boxplan.refine.problem import FAMILIES, Bounds, PlanValues, RefineProblem, RefineWeights, no_coupling
 from boxplan.refine.violations import measured_violations
 
@@ -563,6 +563,7 @@ class QPRefiner:
         """
         lim = self.problem.limits
         path = RawPath.of(raw[..., :2], ego, self.dt)
+        path.progress = np.maximum(path.progress, stopping_progress(path, ego, lim.a_min, lim.j_lon, lim.v_max))
         progress, speed, accel = predict_progress(path, ego, lim.a_min, lim.a_max, lim.j_lon, lim.v_max)
         tracking = path.at(progress)
         theta = np.empty((len(raw), self.horizon + 1))

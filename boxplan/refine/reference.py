@@ -134,7 +134,7 @@ def _inputs(
     ramp = 1.0 + (weights.position_end - 1.0) * np.arange(T) / (T - 1)
     # Huber on the progress error: its square, weighted down by huber / |lead| past the Huber width
     huber = np.minimum(1.0, weights.along_huber / np.maximum(np.abs(np.asarray(tracking.lead, float)), 1e-12))
-    root = np.sqrt(ramp * weights.along * huber)
+    root = np.sqrt(ramp * weights.progress * huber)
     return {
         "along_cos": root * fc,
         "along_sin": root * fs,

@@ -63,7 +63,7 @@ def test_cost_at_zero_offset_is_the_gradient_of_the_path_frame_cost() -> None:
         ramp = 1.0 + (w.position_end - 1.0) * np.arange(T) / (T - 1)
         e = sig["positions"][0] - tracking.target[0]
         v = sig["velocity"][0]
-        along = w.along * np.minimum(1.0, w.along_huber / np.abs(lead[0]))
+        along = w.progress * np.minimum(1.0, w.along_huber / np.abs(lead[0]))
         return float(
             w.position * (ramp * (along * (e * t).sum(-1) ** 2 + (e * n).sum(-1) ** 2)).sum()
             + w.heading * (w.along * ((v * t).sum(-1) - tracking.speed[0]) ** 2 + (v * n).sum(-1) ** 2).sum()
