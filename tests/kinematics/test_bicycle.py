@@ -96,7 +96,8 @@ def test_batched_broadcast_and_numpy_torch_identical() -> None:
     for lags in (False, True):
         batched = rollout(state0, controls, DT, P, lags=lags)
         t = rollout(torch.from_numpy(state0), torch.from_numpy(controls), DT, P, lags=lags)
-        np.testing.assert_array_equal(batched, t.numpy())
+        # one formula over both array libraries; numpy and torch may round a transcendental 1 ulp apart
+        np.testing.assert_allclose(batched, t.numpy(), rtol=1e-14, atol=1e-13)
         single = rollout(state0[2, 1], controls[2, 1], DT, P, lags=lags)
         np.testing.assert_allclose(batched[2, 1], single, atol=1e-12)
     # one state, several control sequences

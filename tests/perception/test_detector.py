@@ -44,6 +44,7 @@ class ConstantYolo(torch.nn.Module):
 
 @pytest.fixture(scope="module")
 def onnx_path(tmp_path_factory) -> Path:
+    pytest.importorskip("onnx", reason="exporting the test's model needs onnx (the [dev] extra)")
     path = tmp_path_factory.mktemp("yolo") / "tiny_yolov8.onnx"
     torch.onnx.export(
         ConstantYolo(yolo_output()), (torch.zeros(1, 3, 640, 640),), str(path),
