@@ -68,6 +68,7 @@ except ModuleNotFoundError as e:
         ("highway_env", "import boxplan.scene.highway_env_world", "sim"),
         ("pandas", "import boxplan.scene.readers.av2 as m; m.read_av2_motion_forecasting('scenario_x.parquet')", "av2"),
         ("matplotlib", "import boxplan.eval.report.plots", "report"),
+        ("cvxpy", "import boxplan.refine.reference", "reference"),
     ],
 )
 def test_a_missing_extra_names_its_pip_line(module: str, code: str, extra: str) -> None:

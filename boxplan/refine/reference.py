@@ -19,11 +19,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-import cvxpy as cp
 import numpy as np
 
+from boxplan.extras import require
 from boxplan.refine.path import Tracking
 from boxplan.refine.problem import FAMILIES, LATERAL, RefineProblem, no_coupling
+
+require("reference", "cvxpy")  # the reference formulation serves checks and benchmarks, not the control path
+import cvxpy as cp  # noqa: E402
 
 
 @dataclass

@@ -6,9 +6,16 @@ import numpy as np
 import pytest
 
 from boxplan.refine.qp import QPRefiner
-from boxplan.refine.reference import CvxpyRefineQP
 
 DT = 0.1
+
+
+def _reference():  # noqa: ANN202
+    """The cvxpy reference; tests that compare with it skip where the [reference] extra is absent."""
+    pytest.importorskip("cvxpy", reason="the cvxpy reference needs the [reference] extra")
+    from boxplan.refine import reference
+
+    return reference
 TIGHT = dict(tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
 
 
@@ -23,13 +30,13 @@ def refiner30() -> QPRefiner:
 
 
 @pytest.fixture(scope="session")
-def cvxpy30(refiner30: QPRefiner) -> CvxpyRefineQP:
-    return CvxpyRefineQP(refiner30.problem)
+def cvxpy30(refiner30: QPRefiner):  # noqa: ANN201
+    return _reference().CvxpyRefineQP(refiner30.problem)
 
 
 @pytest.fixture(scope="session")
-def cvxpy30_hard(refiner30: QPRefiner) -> CvxpyRefineQP:
-    return CvxpyRefineQP(refiner30.problem, hard=True)
+def cvxpy30_hard(refiner30: QPRefiner):  # noqa: ANN201
+    return _reference().CvxpyRefineQP(refiner30.problem, hard=True)
 
 
 def line(T: int, speed: float, yaw: float = 0.0) -> tuple[np.ndarray, np.ndarray]:

@@ -9,7 +9,6 @@ from hypothesis import strategies as st
 
 from boxplan.kinematics import Limits, VehicleParams, rear_axle_from_center, trajectory_derivatives
 from boxplan.refine.qp import NOT_CALLED, QPRefiner, RefineStatus, initial_state
-from boxplan.refine.reference import one_plan
 from boxplan.refine.samples import random_plans
 
 from .conftest import DT, line
@@ -193,6 +192,8 @@ def test_output_is_always_finite_and_never_raises(refiner30: QPRefiner, case: tu
 @settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.integers(0, 2**31 - 1), st.booleans())
 def test_every_limit_holds_when_the_hard_problem_is_feasible(refiner30, cvxpy30_hard, seed: int, harsh: bool) -> None:
+    from boxplan.refine.reference import one_plan  # the reference needs the [reference] extra
+
     raw, ego = random_plans(np.random.default_rng(seed), 1, 30, DT, harsh=harsh)
     x0 = initial_state(ego)
     tracking, theta, vref, coupling = refiner30.reference(raw, ego)

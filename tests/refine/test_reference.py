@@ -8,7 +8,10 @@ import pytest
 
 from boxplan.refine.problem import RefineProblem
 from boxplan.refine.qp import QPRefiner, initial_state
-from boxplan.refine.reference import CvxpyRefineQP, one_plan, solve_rebuilt
+
+pytest.importorskip("cvxpy", reason="the cvxpy reference needs the [reference] extra")
+
+from boxplan.refine.reference import CvxpyRefineQP, one_plan, solve_rebuilt  # noqa: E402
 from boxplan.refine.samples import random_plans
 
 from .conftest import DT, TIGHT
