@@ -32,7 +32,7 @@ from boxplan.kinematics import Limits, LQRTracker, VehicleParams, rear_axle_from
 from boxplan.model import PlannerNet, load_checkpoint
 from boxplan.refine import QPRefiner, RefinedTrajectory
 from boxplan.refine.fallback import kinematic_clamp
-from boxplan.scene.features import FeatureConfig, batch_from_arrays, sample_arrays, stack_arrays
+from boxplan.scene.features import AgentRows, FeatureConfig, batch_from_arrays, sample_arrays, stack_arrays
 from boxplan.scene.sample_checks import check_sample
 from boxplan.scene.samples import MapIndex, PlanningSample, build_sample
 from boxplan.scene.scenario import Scenario
@@ -183,25 +183,38 @@ class Planner:
             self._map_index = (features, MapIndex.build(scenario, self.features.sample.map_types))
         return self._map_index[1]
 
-    def plan(self, observation: Observation, ego_state: EgoState | None = None, controls: bool = True) -> Plan:
-        """Plan for one observation; `ego_state` is the vehicle's current state (None: estimate it)."""
-        return self.plan_batch([observation], controls, [ego_state])[0]
+    def plan(
+        self,
+        observation: Observation,
+        ego_state: EgoState | None = None,
+        controls: bool = True,
+        agents: AgentRows | None = None,
+    ) -> Plan:
+        """Plan for one observation; `ego_state` is the vehicle's current state (None: estimate it);
+        `agents`: see `plan_batch`."""
+        return self.plan_batch([observation], controls, [ego_state], None if agents is None else [agents])[0]
 
     def plan_batch(
         self,
         observations: Sequence[Observation],
         controls: bool = True,
         ego_states: Sequence[EgoState | None] | None = None,
+        agents: Sequence[AgentRows | None] | None = None,
     ) -> list[Plan]:
         """Plan for several observations at once (one network call, one refiner call); `controls`
         False skips the tracker (Plan.controls None). ego_states: one per observation, each an
-        EgoState, a [3] array (speed, accel, steering) or None (estimate that one's state)."""
+        EgoState, a [3] array (speed, accel, steering) or None (estimate that one's state).
+        agents: one per observation, the agent rows the network reads (a closed loop's tracks,
+        `scene.image_boxes.ClosedLoopTracks`), or None (built from the observation as the cache does)."""
         if not observations:
             return []
         given = self._given_states(len(observations), ego_states)
+        if agents is not None and len(agents) != len(observations):
+            raise ValueError(f"agents: expected one per observation ({len(observations)}), got {len(agents)}")
         start = time.perf_counter()
         samples = [self.sample(o) for o in observations]
-        arrays = [sample_arrays(s, self.features) for s in samples]
+        rows = agents if agents is not None else [None] * len(samples)
+        arrays = [sample_arrays(s, self.features, agents=a) for s, a in zip(samples, rows)]
         for s, a in zip(samples, arrays):
             _check_finite(s, a)
         batch = batch_from_arrays(stack_arrays(arrays))

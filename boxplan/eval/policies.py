@@ -15,6 +15,7 @@ from boxplan.eval.metrics.measured import measured_track
 from boxplan.kinematics.control import extend_reference
 from boxplan.planner import EgoState
 from boxplan.scene.frames import ego_from_world, transform_points, transform_poses, transform_vectors
+from boxplan.scene.image_boxes import ClosedLoopTracks
 from boxplan.scene.scenario import MapType, Scenario
 
 
@@ -38,17 +39,30 @@ class Policy(Protocol):
 
 
 class PlannerPolicy:
-    """The learned planner through boxplan.planner.Planner (refined when it has a refiner)."""
+    """The learned planner through boxplan.planner.Planner (refined when it has a refiner).
+
+    On tracked image boxes (`FeatureConfig.tracked`) the agents the planner reads come from one
+    `ClosedLoopTracks` per run: its tracker is carried from step to step and fed only each step's new
+    detections; a plan at a step that does not follow the last one (a new scenario, open loop) starts
+    it again from the sample's history window, as the cache builds a sample.
+    """
 
     def __init__(self, planner, name: str | None = None):
         self.planner = planner
         self.name = name or ("planner" if planner.refiner is not None else "planner-raw")
+        f = planner.features
+        self.tracks = ClosedLoopTracks(f.detector, f.tracker, f.noise_seed, f.sample.max_agents) if f.tracked else None
 
     def plan(self, scene: Scenario, step: int, ego_state: EgoState | None = None) -> PolicyOutput:
         """The refiner starts from `ego_state` when given, else from the planner's estimate."""
+        observation = (scene, float(scene.timestamps[step]))
+        agents = None
+        if self.tracks is not None:
+            observation = self.planner.sample(observation)
+            agents = self.tracks.rows(observation)
         # The simulator tracks the plan from its own exact vehicle state: the planner's controls
         # would be thrown away.
-        p = self.planner.plan((scene, float(scene.timestamps[step])), ego_state, controls=False)
+        p = self.planner.plan(observation, ego_state, controls=False, agents=agents)
         return PolicyOutput(p.trajectory, p.raw, p.status, p.timings.get("total", 0.0))
 
 

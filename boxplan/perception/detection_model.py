@@ -198,7 +198,15 @@ def track_detections(detections: DetectedBoxes, config: TrackerConfig | None = N
 def tracked_rows(detections: DetectedBoxes, track_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(features [K, T, 5], visible [K, T], class [K] int64): one row per track, the detector's boxes
     where the track was matched; class: the track's most recent detected class."""
-    feats, vis, _ = tracks_to_rows(detections.features, detections.visible & (track_ids >= 0), track_ids)
+    return rows_of_tracks(detections.features, detections.visible, track_ids)
+
+
+def rows_of_tracks(
+    features: np.ndarray, visible: np.ndarray, track_ids: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`tracked_rows` of per-step detections features [R, T, 5], visible [R, T], track_ids [R, T] (as
+    `TrackWindow.rows` gives them)."""
+    feats, vis, _ = tracks_to_rows(features, visible & (track_ids >= 0), track_ids)
     last = np.where(vis.any(axis=1), vis.shape[1] - 1 - np.argmax(vis[:, ::-1], axis=1), 0)
     cls = feats[np.arange(len(feats)), last, 0].astype(np.int64)
     return feats, vis, cls

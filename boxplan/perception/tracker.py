@@ -260,6 +260,65 @@ class ByteTracker:
         return ids
 
 
+class TrackWindow:
+    """A ByteTracker fed one frame at a time that remembers the last `frames` frames' detections and
+    the ids they were given, so the window's tracks can be read at every step (a closed loop reads them
+    each step; `track_sequence` reads a whole recorded sequence once).
+
+    A track's first detection, made while the track was still tentative, is reported with the id the
+    track was confirmed with one frame later.
+    """
+
+    def __init__(self, frames: int, config: TrackerConfig | None = None) -> None:
+        if frames < 1:
+            raise ValueError(f"TrackWindow: frames must be >= 1, got {frames}")
+        self.frames = frames
+        self.tracker = ByteTracker(config)
+        self._features: list[np.ndarray] = []  # per frame [D, 5]
+        self._ids: list[np.ndarray] = []  # per frame [D] confirmed id or -1
+        self._tentative: list[np.ndarray] = []  # per frame [D] tentative id or -1
+
+    def push(self, features: np.ndarray, scores: np.ndarray | None = None) -> TrackUpdate:
+        """Track one frame's detections: features [D, 5] (class, x_tl, y_tl, w, h), scores [D] or None (1)."""
+        features = np.asarray(features)
+        if features.size == 0:
+            features = features.reshape(0, 5)
+        if features.ndim != 2 or features.shape[1] != 5:
+            raise ValueError(f"TrackWindow.push: features must be [D, 5] (class, x_tl, y_tl, w, h), got {features.shape}")
+        up = self.tracker.update(features[:, 1:5], scores, features[:, 0].astype(np.int64))
+        self._features.append(features)
+        self._ids.append(up.det_track_id)
+        self._tentative.append(up.det_tentative_id)
+        if len(self._features) > self.frames:
+            del self._features[0], self._ids[0], self._tentative[0]
+        return up
+
+    def frame_ids(self) -> list[np.ndarray]:
+        """Per remembered frame, oldest first, [D] int64 track id of each detection (-1: none)."""
+        confirmed = np.concatenate(self._ids + [np.zeros(0, dtype=np.int64)])
+        confirmed = confirmed[confirmed >= 0]
+        out = []
+        for ids, tentative in zip(self._ids, self._tentative):
+            late = (tentative >= 0) & np.isin(tentative, confirmed)
+            out.append(np.where(late, tentative, ids))
+        return out
+
+    def rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The window as per-step detections, (features [D, F, 5], visible [D, F], ids [D, F]) with F the
+        frames remembered and D the most detections of one frame: `track_sequence`'s layout."""
+        d = max((len(f) for f in self._features), default=0)
+        f = len(self._features)
+        dtype = self._features[0].dtype if self._features else np.float64
+        features = np.zeros((d, f, 5), dtype=dtype)
+        visible = np.zeros((d, f), dtype=bool)
+        ids = np.full((d, f), -1, dtype=np.int64)
+        for t, (feat, frame_ids) in enumerate(zip(self._features, self.frame_ids())):
+            features[: len(feat), t] = feat
+            visible[: len(feat), t] = True
+            ids[: len(feat), t] = frame_ids
+        return features, visible, ids
+
+
 def track_sequence(
     features: np.ndarray, visible: np.ndarray, scores: np.ndarray | None = None, config: TrackerConfig | None = None
 ) -> np.ndarray:
@@ -273,19 +332,13 @@ def track_sequence(
     features, visible = np.asarray(features), np.asarray(visible)
     if features.ndim != 3 or features.shape[-1] != 5 or visible.shape != features.shape[:2]:
         raise ValueError(f"track_sequence: features must be [N, T, 5] and visible [N, T], got {features.shape}, {visible.shape}")
-    tracker = ByteTracker(config)
+    window = TrackWindow(max(visible.shape[1], 1), config)
+    rows = [np.flatnonzero(visible[:, t]) for t in range(visible.shape[1])]
+    for t, r in enumerate(rows):
+        window.push(features[r, t], None if scores is None else np.asarray(scores)[r, t])
     out = np.full(visible.shape, -1, dtype=np.int64)
-    tentative = np.full(visible.shape, -1, dtype=np.int64)
-    for t in range(visible.shape[1]):
-        rows = np.flatnonzero(visible[:, t])
-        f = features[rows, t]
-        s = None if scores is None else np.asarray(scores)[rows, t]
-        up = tracker.update(f[:, 1:5], s, f[:, 0].astype(np.int64))
-        out[rows, t] = up.det_track_id
-        tentative[rows, t] = up.det_tentative_id
-    # A track's first detection (when it was still tentative) gets the id it was later confirmed with.
-    confirmed = np.isin(tentative, out[out >= 0]) & (tentative >= 0)
-    out[confirmed] = tentative[confirmed]
+    for t, (r, ids) in enumerate(zip(rows, window.frame_ids())):
+        out[r, t] = ids
     return out
 
 

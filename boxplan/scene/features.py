@@ -221,10 +221,19 @@ def map_features(sample: PlanningSample, route: bool = False) -> np.ndarray:
     return np.where(sample.map_valid[..., None], np.concatenate(parts, axis=-1), 0.0)
 
 
-def sample_arrays(sample: PlanningSample, config: FeatureConfig, report: Any = None) -> dict[str, np.ndarray]:
+AgentRows = tuple[np.ndarray, np.ndarray, np.ndarray]
+"""An agent representation's rows: features [K, H, Fa], visible [K, H] bool, type [K] int64."""
+
+
+def sample_arrays(
+    sample: PlanningSample, config: FeatureConfig, report: Any = None, agents: AgentRows | None = None
+) -> dict[str, np.ndarray]:
     """The Batch fields of one sample, unpadded (leading N and M are the sample's own counts); `report`:
-    see `image_box_agent_features`."""
-    if config.agent_repr == "bev":
+    see `image_box_agent_features`. `agents`: rows made elsewhere in `config`'s representation (a closed
+    loop's tracks, `image_boxes.ClosedLoopTracks`), used instead of the sample's own."""
+    if agents is not None:
+        agents, agents_mask, agents_type = agents
+    elif config.agent_repr == "bev":
         agents, agents_mask, agents_type = bev_agent_features(sample), sample.agents_history_valid, sample.agents_type
     else:
         agents, agents_mask, agents_type = image_box_agent_features(sample, config, report)

@@ -13,16 +13,18 @@ import numpy as np
 from boxplan.perception.classes import CLASS_TO_AGENT_TYPE
 from boxplan.perception.detection_model import (
     DISTANCE_BINS,
+    DetectedBoxes,
     DetectionModelConfig,
     detect,
     identity_switches,
     miss_counts,
+    rows_of_tracks,
     track_detections,
     tracked_rows,
 )
 from boxplan.perception.noise import NoiseConfig, apply_noise
-from boxplan.perception.projection import project_boxes, project_boxes_detailed
-from boxplan.perception.tracker import TrackerConfig
+from boxplan.perception.projection import Projection, project_boxes, project_boxes_detailed
+from boxplan.perception.tracker import TrackerConfig, TrackWindow
 from boxplan.scene.frames import wrap_angle
 from boxplan.scene.samples import PlanningSample
 from boxplan.scene.scenario import AgentType
@@ -123,28 +125,100 @@ def tracked_box_features(
     """Project every agent over the history, draw the detector model's output and track it (from a
     fresh tracker at the window's first step). With `max_tracks`, only that many tracks are kept: the
     most recently matched first, and among those the largest boxes (the nearest objects)."""
-    valid = sample.agents_history_valid & sample.ego_history_valid[None, :]
-    n, h = valid.shape
-    if n == 0:
-        valid = np.zeros((0, h), dtype=bool)
-    proj = project_boxes_detailed(boxes_in_step_frames(sample), valid)
-    det = detect(proj, sample_rng(sample, seed), detector)
+    proj, det = window_detections(sample, detector, seed)
     ids = track_detections(det, tracker)
-    feats, vis, cls = tracked_rows(det, ids)
-    if max_tracks is not None and len(feats) > max_tracks:
-        last = _last_visible(vis)
-        area = feats[np.arange(len(feats)), last, 3] * feats[np.arange(len(feats)), last, 4]
-        keep = np.sort(np.lexsort((-area, -last))[:max_tracks])
-        feats, vis, cls = feats[keep], vis[keep], cls[keep]
+    feats, vis, cls = keep_tracks(*tracked_rows(det, ids), max_tracks)
     shown, missed = miss_counts(proj.distance, det.shown, det.detected, DISTANCE_BINS)
     return TrackedBoxes(
         features=np.where(vis[..., None], feats, 0.0).astype(np.float64),
         visible=vis,
-        agent_type=CLASS_TO_AGENT_TYPE[cls] if cls.size else np.zeros(0, dtype=np.int64),
-        id_switches=identity_switches(ids, n),
+        agent_type=_agent_types(cls),
+        id_switches=identity_switches(ids, len(proj.visible)),
         shown=shown,
         missed=missed,
     )
+
+
+def window_detections(
+    sample: PlanningSample, detector: DetectionModelConfig, seed: int, last_only: bool = False
+) -> tuple[Projection, DetectedBoxes]:
+    """Every agent projected over the sample's history ([N, H] arrays) and the detector model's draw
+    from `sample_rng`; `last_only`: t0's frame alone ([N, 1])."""
+    valid = sample.agents_history_valid & sample.ego_history_valid[None, :]
+    n, h = valid.shape
+    if n == 0:
+        valid = np.zeros((0, h), dtype=bool)
+    boxes = boxes_in_step_frames(sample)
+    if last_only:
+        boxes, valid = boxes[:, -1:], valid[:, -1:]
+    proj = project_boxes_detailed(boxes, valid)
+    return proj, detect(proj, sample_rng(sample, seed), detector)
+
+
+def keep_tracks(
+    feats: np.ndarray, vis: np.ndarray, cls: np.ndarray, max_tracks: int | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """At most `max_tracks` of the tracks (features [K, H, 5], visible [K, H], class [K]): the most
+    recently matched first, and among those the largest boxes (the nearest objects); order kept."""
+    if max_tracks is None or len(feats) <= max_tracks:
+        return feats, vis, cls
+    last = _last_visible(vis)
+    area = feats[np.arange(len(feats)), last, 3] * feats[np.arange(len(feats)), last, 4]
+    keep = np.sort(np.lexsort((-area, -last))[:max_tracks])
+    return feats[keep], vis[keep], cls[keep]
+
+
+def _agent_types(cls: np.ndarray) -> np.ndarray:
+    return CLASS_TO_AGENT_TYPE[cls] if cls.size else np.zeros(0, dtype=np.int64)
+
+
+class ClosedLoopTracks:
+    """The agent rows of one closed-loop run: one `TrackWindow` (one ByteTracker) for the whole run,
+    fed only each new step's detections.
+
+    A step's detections are the detector model applied to that step's projected boxes, drawn from
+    `sample_rng` of the sample at that step (seeded by seed, scenario and step). The rows are each
+    track's boxes over the last H frames, built by the cache's own functions (`rows_of_tracks`,
+    `keep_tracks`).
+
+    The first step of a run warms the tracker up over that sample's history window exactly as the cache
+    builds a sample (the same detections, a fresh tracker at the window's first frame), so the first
+    plan reads what a cached sample at the same t0 holds. Later steps can differ from a cached sample
+    at their t0, whose window starts from a fresh tracker: the closed loop remembers tracks born before
+    the window (a track lost before it may be found again under its old id), and a fresh tracker
+    confirms every confident box of its first frame at once where the closed loop needs a second match.
+    With every object detected throughout, both hold the same boxes in the same rows.
+    A sample of another scenario, or one not at the step after the last, starts a new run.
+    """
+
+    def __init__(
+        self,
+        detector: DetectionModelConfig = DetectionModelConfig(),
+        tracker: TrackerConfig = TrackerConfig(),
+        seed: int = 0,
+        max_tracks: int | None = None,
+    ) -> None:
+        self.detector, self.tracker, self.seed, self.max_tracks = detector, tracker, seed, max_tracks
+        self.window: TrackWindow | None = None
+        self._run: tuple[str, int] | None = None  # (scenario id, t0 index of the last step)
+
+    def rows(self, sample: PlanningSample) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Advance to `sample`'s t0 and return ([K, H, 5] float64 boxes, [K, H] visible, [K] AgentType)."""
+        if self.window is None or self._run != (sample.scenario_id, sample.t0_index - 1):
+            self._warm_up(sample)
+        else:
+            _, det = window_detections(sample, self.detector, self.seed, last_only=True)
+            self.window.push(det.features[det.visible[:, 0], 0], det.scores[det.visible[:, 0], 0])
+        self._run = (sample.scenario_id, sample.t0_index)
+        feats, vis, cls = keep_tracks(*rows_of_tracks(*self.window.rows()), self.max_tracks)
+        return np.where(vis[..., None], feats, 0.0).astype(np.float64), vis, _agent_types(cls)
+
+    def _warm_up(self, sample: PlanningSample) -> None:
+        _, det = window_detections(sample, self.detector, self.seed)
+        self.window = TrackWindow(det.visible.shape[1], self.tracker)
+        for t in range(det.visible.shape[1]):
+            seen = det.visible[:, t]
+            self.window.push(det.features[seen, t], det.scores[seen, t])
 
 
 class PerceptionReport:

@@ -7,6 +7,7 @@ from boxplan.perception.noise import jitter_boxes
 from boxplan.perception.tracker import (
     ByteTracker,
     TrackerConfig,
+    TrackWindow,
     iou_matrix,
     match,
     track_sequence,
@@ -149,3 +150,28 @@ def test_bad_detections_raise():
         ByteTracker().update(np.array([[0.0, 0.0, 0.0, 5.0]]))
     with pytest.raises(ValueError, match=r"\[N, T, 5\]"):
         track_sequence(np.zeros((2, 3, 4)), np.ones((2, 3), bool))
+
+
+def test_a_track_window_remembers_its_last_frames_and_their_ids():
+    f, vis = crossing(t_steps=10, gap=(4, 6))
+    window = TrackWindow(3)
+    for t in range(10):
+        window.push(f[vis[:, t], t])
+    feats, seen, ids = window.rows()
+    # the last three frames (7, 8, 9), both objects in each; the carried tracker kept both ids
+    assert feats.shape == (2, 3, 5) and seen.all()
+    np.testing.assert_array_equal(feats, f[:, 7:])
+    np.testing.assert_array_equal(ids, track_sequence(f, vis)[:, 7:])
+    assert window.tracker.frame == 10
+
+
+def test_a_tentative_first_detection_is_reported_once_confirmed():
+    window = TrackWindow(5)
+    box = np.array([[0, 10.0, 10.0, 20.0, 20.0]])
+    window.push(box)  # frame 1: confirmed at once
+    window.push(np.zeros((0, 5)))
+    window.push(box + [0, 300.0, 0, 0, 0])  # a new object: tentative
+    assert window.rows()[2][0].tolist() == [0, -1, -1]
+    window.push(box + [0, 301.0, 0, 0, 0])  # matched: confirmed, and its first box joins the track
+    ids = window.rows()[2]
+    assert ids[0].tolist() == [0, -1, 1, 1]
