@@ -132,7 +132,8 @@ def simulate_command(args: argparse.Namespace) -> int:
         raise FileNotFoundError(f"--planner {args.planner}: no such checkpoint (or use expert, constant-velocity, idm)")
     config = SimConfig(duration_s=args.duration, reactive=args.reactive)
     rows, summary = run_simulations(
-        spec, args.scenarios, args.out, config, progress=not args.quiet, run_config=run_config_from(args)
+        spec, args.scenarios, args.out, config, progress=not args.quiet, run_config=run_config_from(args),
+        workers=args.workers, resume=args.resume,
     )
     print(f"simulate: {summary['policy']} on {args.scenarios}: {summary['ok']} ok, {summary['failed']} failed")
     for key, value in summary.items():
@@ -263,6 +264,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--duration", type=positive_float, default=15.0, help="simulated seconds per scenario")
     sim.add_argument("--reactive", action="store_true", help="IDM agents along their logged paths")
     sim.add_argument("--config", type=Path, help=RUN_CONFIG_HELP)
+    sim.add_argument("--workers", type=positive_int, default=1, help="scenarios in this many processes (one torch thread each)")
+    sim.add_argument("--resume", action="store_true", help="keep the finished rows of this same run in --out, run the rest")
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
 
     ev = sub.add_parser("evaluate", help="open loop: plans from the logged past against the logged expert future")

@@ -204,6 +204,11 @@ class ScenarioSource:
         return self.load()
 
 
+def policy_label(spec: PolicySpec) -> str:
+    """The row's policy: a baseline's name, or planner / planner-raw."""
+    return spec.name if not spec.is_planner else ("planner" if spec.refine else "planner-raw")
+
+
 def _error_text(error: Exception, where: str) -> str:
     """'Type: message', led by the scenario's file when the message does not name it."""
     text = f"{type(error).__name__}: {error}"
@@ -219,7 +224,7 @@ def run_one(
     scenario_source: a ScenarioSource (its `where` becomes the row's source), or any zero-argument loader.
     """
     where = getattr(scenario_source, "where", "")
-    row: dict[str, Any] = {"index": index, "scenario_id": "", "source": where, "policy": spec.name if not spec.is_planner else ("planner" if spec.refine else "planner-raw")}
+    row: dict[str, Any] = {"index": index, "scenario_id": "", "source": where, "policy": policy_label(spec)}
     wall = time.perf_counter()
     try:
         kind, item = scenario_source()
@@ -407,14 +412,69 @@ def prepare_out_folder(out: Path, identity: dict[str, Any]) -> None:
             path.unlink()
 
 
+def run_record(spec: PolicySpec, scenarios: str, config: SimConfig, drives: dict[str, Any]) -> dict[str, Any]:
+    """run.json: the run's identity, its simulation config and what it drove with."""
+    return json.loads(json.dumps({**run_identity(spec, scenarios), "config": asdict(config), **drives}))
+
+
+def _same_record(earlier: dict[str, Any], record: dict[str, Any]) -> list[str]:
+    """The keys in which an earlier run.json differs from `record` (identity paths compared resolved)."""
+    keys = sorted(set(earlier) | set(record))
+    return [k for k in keys if _comparable(k, earlier.get(k)) != _comparable(k, record.get(k))]
+
+
+def finished_rows(out: Path, record: dict[str, Any], sources: list[ScenarioSource]) -> dict[int, dict[str, Any]]:
+    """For `--resume`: the ok rows of this very run (run.json equal to `record`: policy, source, config,
+    vehicle, refiner settings and version) whose scenario is still at its index and whose rollout is
+    there; every other rollout is removed. An empty or missing folder resumes nothing; a folder of
+    anything else, or of another run, raises RunFolderError."""
+    if not out.is_dir() or not any(out.iterdir()):
+        return {}
+    earlier = _earlier_run(out)
+    if earlier is None:
+        prepare_out_folder(out, {k: record[k] for k in ("policy", "refine", "scenarios")})  # raises
+    differs = _same_record(earlier or {}, record)
+    if differs:
+        raise RunFolderError(
+            f"--out {out}: --resume continues only the same run, but this folder's {RUN_FILE} differs in "
+            f"{', '.join(differs)}; drop --resume to replace it, or pass another folder"
+        )
+    strangers = _strangers(out)
+    if strangers:
+        raise RunFolderError(f"--out {out}: an earlier run, but it also holds {_listing(strangers)}; move them away")
+    try:
+        saved = json.loads((out / "results.json").read_text())
+    except (OSError, ValueError):
+        saved = []
+    kept: dict[int, dict[str, Any]] = {}
+    for row in saved if isinstance(saved, list) else []:
+        index = row.get("index") if isinstance(row, dict) else None
+        if not isinstance(index, int) or not 0 <= index < len(sources) or row.get("status") != "ok":
+            continue
+        rollout = out / ROLLOUTS / rollout_name(index, row.get("scenario_id", ""))
+        if row.get("source") == sources[index].where and (rollout.is_file() or row.get("end_reason") is not None):
+            kept[index] = row
+    wanted = {rollout_name(i, r["scenario_id"]) for i, r in kept.items()}
+    rollouts = out / ROLLOUTS
+    for path in rollouts.iterdir() if rollouts.is_dir() else []:
+        if path.name not in wanted:
+            path.unlink()
+    return kept
+
+
 def run_simulations(
     spec: PolicySpec, scenarios: str, out: str | Path, config: SimConfig = SimConfig(), progress: bool = True,
-    run_config: RunConfig = RunConfig(),
+    run_config: RunConfig = RunConfig(), workers: int = 1, resume: bool = False, task: Callable | None = None,
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Run `spec` on every scenario of `scenarios`; write results to `out` as they come.
 
     run_config: the vehicle, limits and refiner settings (`--config`); run.json records them in full,
     with the package version.
+
+    workers > 1: scenarios run in that many processes (`boxplan.eval.pool`), each on one torch thread;
+    the rows, row files and rollouts are those of a serial run. resume: keep the finished (ok) rows of
+    this same run in `out` (`finished_rows`) and run only the others. task: what a worker runs per
+    scenario (`pool.run_index`; a module-level function, swapped by tests).
 
     `out` is missing, empty, or an earlier run of the same policy, refine flag and source, which is
     replaced (see the module doc); anything else raises RunFolderError before a scenario runs. run.json
@@ -426,19 +486,38 @@ def run_simulations(
     sources = scenario_sources(scenarios)
     identity = run_identity(spec, scenarios)
     params = run_vehicle(run_config, parse_highway(scenarios) is not None)  # a misplaced [vehicle]: refused here
-    prepare_out_folder(out, identity)
     drives = run_config.record(params, refine=spec.is_planner and spec.refine)
-    write_json_atomic(out / RUN_FILE, {**identity, "config": asdict(config), **drives})
+    record = run_record(spec, scenarios, config, drives)
+    done = finished_rows(out, record, sources) if resume else {}
+    if not done:
+        prepare_out_folder(out, identity)
+    write_json_atomic(out / RUN_FILE, record)
     (out / ROLLOUTS).mkdir(exist_ok=True)
-    rows: list[dict[str, Any]] = []
-    cache: dict = {}
-    bar = tqdm(sources, desc=f"simulate {spec.name}", unit="scenario", disable=not progress)
-    for i, source in enumerate(bar):
-        rows.append(run_one(i, spec, source, out, config, cache, run_config))
-        summary = aggregate(rows)
-        write_rows(out, rows, summary)
+    rows = dict(done)
+    bar = tqdm(total=len(sources), initial=len(done), desc=f"simulate {spec.name}", unit="scenario", disable=not progress)
+
+    def on_row(row: dict[str, Any]) -> None:
+        rows[row["index"]] = row
+        summary = aggregate(list(rows.values()))
+        write_rows(out, [rows[i] for i in sorted(rows)], summary)
+        bar.update(1)
         bar.set_postfix(failed=summary["failed"], score=f"{summary.get('score', float('nan')):.3f}")
-    summary = aggregate(rows)
-    summary.update({"policy": rows[0]["policy"] if rows else spec.name, "scenarios_source": scenarios, "reactive": config.reactive})
-    write_rows(out, rows, summary)
-    return rows, summary
+
+    todo = [i for i in range(len(sources)) if i not in done]
+    if workers > 1 and len(todo) > 1:
+        from boxplan.eval import pool
+
+        pool.run_parallel(
+            todo, min(workers, len(todo)), scenarios, task or pool.run_index, (spec, out, config, run_config),
+            [s.where for s in sources], policy_label(spec), on_row,
+        )
+    else:
+        cache: dict = {}
+        for i in todo:
+            on_row(run_one(i, spec, sources[i], out, config, cache, run_config))
+    bar.close()
+    ordered = [rows[i] for i in sorted(rows)]
+    summary = aggregate(ordered)
+    summary.update({"policy": ordered[0]["policy"] if ordered else spec.name, "scenarios_source": scenarios, "reactive": config.reactive})
+    write_rows(out, ordered, summary)
+    return ordered, summary

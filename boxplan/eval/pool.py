@@ -1,0 +1,111 @@
+"""`boxplan simulate --workers N`: scenarios run in worker processes on this machine.
+
+Each worker lists the scenarios itself (the listing is deterministic, so index i is the same scenario
+everywhere) and runs `run_one` on the indices it is handed, writing its own rollout file; the rows come
+back to the parent, which writes the row files in index order, so the outputs are those of a serial run.
+A worker runs torch on one thread: N workers share N cores.
+
+At most N scenarios are in flight, so when a worker dies (a segfault, os._exit) and the pool breaks,
+the one that killed it is among those N. Each of them is then run again alone, in a pool of its own: the
+one that dies again gets a failed row, the others their real rows, and the rest of the run goes on in a
+fresh pool.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
+from typing import Any
+
+from boxplan.eval.run_config import RunConfig
+from boxplan.eval.simulate import SimConfig
+
+Task = Callable[[int, Any, Path, SimConfig, RunConfig], dict[str, Any]]
+"""What a worker runs for one scenario index: (index, spec, out, config, run_config) -> row. A
+module-level function, so that it can be sent to a worker."""
+
+_WORKER: dict[str, Any] = {}
+"""Per worker process: its scenario listing and its planner cache (one planner per process)."""
+
+
+def init_worker(scenarios: str) -> None:
+    import torch
+
+    from boxplan.eval.runner import scenario_sources
+
+    torch.set_num_threads(1)  # one core per worker; more threads only contend for the same cores
+    _WORKER["sources"] = scenario_sources(scenarios)
+    _WORKER["cache"] = {}
+
+
+def run_index(index: int, spec: Any, out: Path, config: SimConfig, run_config: RunConfig) -> dict[str, Any]:
+    """The row of scenario `index`, run in this worker (`init_worker` ran first)."""
+    from boxplan.eval.runner import run_one
+
+    return run_one(index, spec, _WORKER["sources"][index], out, config, _WORKER["cache"], run_config)
+
+
+def _context() -> multiprocessing.context.BaseContext:
+    # Never fork: the parent may hold torch's thread pools and open files.
+    methods = multiprocessing.get_all_start_methods()
+    return multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
+
+
+def _pool(workers: int, scenarios: str) -> ProcessPoolExecutor:
+    return ProcessPoolExecutor(workers, mp_context=_context(), initializer=init_worker, initargs=(scenarios,))
+
+
+def died_row(index: int, policy: str, where: str, wall: float) -> dict[str, Any]:
+    """The failed row of a scenario whose worker process died while running it."""
+    return {
+        "index": index, "scenario_id": "", "source": where, "policy": policy, "status": "failed",
+        "error": f"BrokenProcessPool: the worker process running {where or f'scenario {index}'} died (run alone, it died again)",
+        "wall_s": time.perf_counter() - wall,
+    }  # fmt: skip
+
+
+def _run_pool(
+    indices: Iterator[int], workers: int, scenarios: str, task: Task, args: tuple, on_row: Callable[[dict], None]
+) -> list[int]:
+    """Run `indices` on a pool of `workers`, at most `workers` in flight, handing each row to `on_row`.
+    Returns the indices that were in flight when the pool broke (empty when it never did)."""
+    in_flight: dict[Future, int] = {}
+    suspects: list[int] = []
+    with _pool(workers, scenarios) as pool:
+        try:
+            while True:
+                while len(in_flight) < workers and (index := next(indices, None)) is not None:
+                    in_flight[pool.submit(task, index, *args)] = index
+                if not in_flight:
+                    return []
+                done, _ = wait(in_flight, return_when=FIRST_COMPLETED)
+                for future in done:
+                    index = in_flight.pop(future)
+                    try:
+                        on_row(future.result())
+                    except BrokenProcessPool:
+                        suspects.append(index)
+                if suspects:
+                    return sorted(suspects + list(in_flight.values()))
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
+def run_parallel(
+    indices: list[int], workers: int, scenarios: str, task: Task, args: tuple, sources_where: list[str],
+    policy: str, on_row: Callable[[dict], None],
+) -> None:
+    """Run every index of `indices` in worker processes; a scenario whose worker dies gets a failed row."""
+    remaining = iter(indices)
+    while True:
+        suspects = _run_pool(remaining, workers, scenarios, task, args, on_row)
+        if not suspects:
+            return
+        for index in suspects:  # alone, so that a death is this scenario's own
+            wall = time.perf_counter()
+            if _run_pool(iter([index]), 1, scenarios, task, args, on_row):
+                on_row(died_row(index, policy, sources_where[index], wall))
