@@ -12,7 +12,7 @@ from boxplan.scene.features import FeatureConfig, collate, ego_state
 from boxplan.scene.samples import build_sample
 from tests.conftest import straight_scenario
 
-CONFIG = ModelConfig(hidden=32, context=32, heads=2)
+CONFIG = ModelConfig(hidden=32, context=32, heads=2, agent_repr="bev", agent_features=20)  # the checkpoint's bev features
 DT = 0.1
 
 

@@ -4,7 +4,10 @@ Each returns a new Batch and leaves its input as it was:
 
 - `mirror`: y -> -y of every input and of the target (headings, lateral velocities, yaw rate and
   curvature change sign), for the chosen samples. Left- and right-hand traffic both occur in the
-  logs, so the mirrored drive is a plausible one.
+  logs, so the mirrored drive is a plausible one. Image boxes mirror too: the default rig and mosaic
+  are left-right symmetric (each left camera is the mirror image of its right twin and sits in the
+  mirrored cell), so the mirrored world's mosaic is the horizontal flip of the mosaic, x_tl -> W - x_tl
+  - w (tests/perception/test_mirror_symmetry.py projects a mirrored world to check it).
 - `perturb_start` (ChauffeurNet): the ego, with its whole past, is put beside its logged pose at t0
   (a lateral offset and a heading error); the world and the logged future are re-expressed in the
   displaced ego's frame, and the target becomes a smooth recovery from the displaced start back onto
@@ -12,7 +15,7 @@ Each returns a new Batch and leaves its input as it was:
 - `drop_history` (ChauffeurNet, PlanTF): the ego's past steps are hidden, only its state at t0 is
   kept, so the plan cannot be an extrapolation of the past.
 
-Only `bev` agents can be transformed (mosaic boxes are pixels of a camera rig, not ego-frame geometry).
+`perturb_start` needs `bev` agents (a displaced ego's cameras would see other boxes, not moved ones).
 """
 
 from __future__ import annotations
@@ -25,8 +28,9 @@ from torch import Tensor
 from boxplan.scene.batch import Batch
 
 
-def mirror(batch: Batch, chosen: Tensor) -> Batch:
-    """Mirror the samples where chosen [B] bool is set (y -> -y); mirroring twice gives the batch back."""
+def mirror(batch: Batch, chosen: Tensor, agent_repr: str) -> Batch:
+    """Mirror the samples where chosen [B] bool is set (y -> -y); mirroring twice gives the batch back.
+    agent_repr: how Batch.agents [B, N, H, Fa] reads: `bev` or `image_boxes` (flipped in the mosaic)."""
     sign = 1.0 - 2.0 * chosen.to(batch.ego_history.dtype)  # [B]: -1 mirrors
 
     def flip(x: Tensor, columns: tuple[int, ...]) -> Tensor:
@@ -40,11 +44,22 @@ def mirror(batch: Batch, chosen: Tensor) -> Batch:
         batch,
         ego_history=flip(batch.ego_history, (1, 3, 5)),  # y, sin yaw, vy
         ego_state=flip(batch.ego_state, (2, 3)),  # yaw rate, curvature
-        agents=flip(batch.agents, (1, 3, 5)),
+        agents=flip(batch.agents, (1, 3, 5)) if agent_repr == "bev" else flip_boxes(batch.agents, batch.agents_mask, chosen),
         agents_future=flip(batch.agents_future, (1, 2)),  # y, yaw
         map_points=flip(batch.map_points, (1, 3)),  # y, tangent dy
         target=flip(batch.target, (1, 2)),
     )
+
+
+def flip_boxes(boxes: Tensor, mask: Tensor, chosen: Tensor) -> Tensor:
+    """Mosaic boxes [B, N, H, 5] (class, x_tl, y_tl, w, h) flipped left-right (x_tl -> W - x_tl - w, W the
+    default mosaic's width) where mask [B, N, H] and chosen [B] are set; padding stays zero."""
+    from boxplan.perception.mosaic import default_mosaic
+
+    width = float(default_mosaic().size[0])
+    on = mask & chosen.view(-1, 1, 1)
+    x = torch.where(on, width - boxes[..., 1] - boxes[..., 3], boxes[..., 1])
+    return torch.cat([boxes[..., :1], x.unsqueeze(-1), boxes[..., 2:]], dim=-1)
 
 
 def _smoothstep(x: Tensor) -> Tensor:
@@ -125,17 +140,20 @@ def augment(
     recovery_s: float = 3.0,
     history_dropout: float = 0.0,
     dt: float = 0.1,
+    agent_repr: str = "image_boxes",
 ) -> Batch:
     """All three, each drawn per sample from `generator`: mirrored with probability mirror_p, displaced
     with probability perturb_p (offset uniform in +-perturb_offset m, heading in +-perturb_yaw rad),
-    history hidden with probability history_dropout."""
+    history hidden with probability history_dropout. agent_repr: see `mirror`; `perturb_p` needs `bev`."""
+    if perturb_p > 0 and agent_repr != "bev":
+        raise ValueError("start perturbation moves ego-frame geometry: it needs `bev` agents")
     b = len(batch)
 
     def draw() -> Tensor:
         return torch.rand(b, generator=generator)
 
     if mirror_p > 0:
-        batch = mirror(batch, draw() < mirror_p)
+        batch = mirror(batch, draw() < mirror_p, agent_repr)
     if perturb_p > 0:
         on = (draw() < perturb_p).to(batch.target.dtype)
         offset = (2.0 * draw() - 1.0) * perturb_offset * on

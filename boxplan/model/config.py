@@ -50,7 +50,7 @@ class ModelConfig:
     heads:          attention heads; must divide `context`.
     context:        width of the attention output, the context vector (the paper: 128).
     horizon:        T, planned steps (80 = 8 s at 0.1 s).
-    agent_repr:     `bev` or `image_boxes` (see boxplan.scene.features).
+    agent_repr:     `image_boxes` (the paper's input, FeatureConfig's default) or `bev` (see boxplan.scene.features).
     agent_features: Fa, the last axis of Batch.agents; must match `agent_repr`.
     box_classes:    number of detector classes in `image_boxes` features (the paper's 10).
     dropout:        dropout on the attention weights and in the head (0 = none, deterministic).
@@ -66,8 +66,8 @@ class ModelConfig:
     heads: int = 8
     context: int = 128
     horizon: int = 80
-    agent_repr: str = "bev"
-    agent_features: int = BEV_FEATURES
+    agent_repr: str = "image_boxes"
+    agent_features: int = IMAGE_BOX_FEATURES
     box_classes: int = 10
     dropout: float = 0.0
     map_features: int = MAP_FEATURES
@@ -115,8 +115,8 @@ class ModelConfig:
         if unknown:
             raise ValueError(f"{where}: unknown field(s) {unknown}; known: {sorted(known)}")
         d = dict(d)
-        if d.get("agent_repr") == "image_boxes" and "agent_features" not in d:
-            d["agent_features"] = IMAGE_BOX_FEATURES
+        if "agent_features" not in d:  # it follows the representation
+            d["agent_features"] = BEV_FEATURES if d.get("agent_repr") == "bev" else IMAGE_BOX_FEATURES
         try:
             return ModelConfig(**d)
         except ValueError as e:

@@ -297,9 +297,8 @@ def _check_dataset(dataset: Dataset, config: TrainConfig) -> None:
     if isinstance(fm, int) and fm != config.model.map_features:
         raise ValueError(f"the data set has {fm} map point features (route {fm > 4}), "
                          f"[model] map_features is {config.model.map_features}")
-    augmented = config.mirror > 0 or config.perturb > 0
-    if augmented and getattr(feature_config, "agent_repr", "bev") != "bev":
-        raise ValueError("[train] mirror and perturb transform ego-frame geometry: they need `bev` agents")
+    if config.perturb > 0 and getattr(feature_config, "agent_repr", "bev") != "bev":
+        raise ValueError("[train] perturb moves the ego in ego-frame geometry: it needs `bev` agents")
     steps = getattr(sample, "future_steps", None)
     if isinstance(steps, int) and steps != config.model.horizon:
         raise ValueError(f"the data set has {steps} future steps, [model] horizon is {config.model.horizon}")
@@ -460,7 +459,8 @@ def _augment(batch: Batch, generator: torch.Generator, config: TrainConfig) -> B
         return batch
     return augment(batch, generator, mirror_p=config.mirror, perturb_p=config.perturb,
                    perturb_offset=config.perturb_offset, perturb_yaw=config.perturb_yaw,
-                   recovery_s=config.recovery_s, history_dropout=config.history_dropout, dt=config.dt)
+                   recovery_s=config.recovery_s, history_dropout=config.history_dropout, dt=config.dt,
+                   agent_repr=config.model.agent_repr)
 
 
 def _write_epoch(

@@ -466,7 +466,7 @@ def test_a_corrupt_log_fails_only_its_own_closed_loop_row(tmp_path):
     cache = FeatureCache(cache_path)
     assert cache.scenario_ids == ["scene-a", "scene-b", "scene-c", "scene-d"]
     held_out = np.flatnonzero(np.isin(cache.sample_keys()[:, 0], [1, 2]))  # scene-b and scene-c
-    config = ModelConfig(hidden=32, context=32, heads=2)
+    config = ModelConfig(hidden=32, context=32, heads=2, agent_repr="bev", agent_features=20)
     checkpoint = tmp_path / "planner.pt"
     save_checkpoint(checkpoint, PlannerNet(config), {"model": config.to_dict(), "features": FeatureConfig(agent_repr="bev").to_dict()})
     task = _log_task(tmp_path, logs, cache_path)

@@ -11,8 +11,9 @@ from boxplan.scene.batch import Batch
 
 
 def tiny_config(**overrides) -> ModelConfig:
-    """A narrow network over a 2 s horizon: fast enough for training tests."""
-    values = dict(hidden=32, context=16, heads=2, horizon=20)
+    """A narrow network over a 2 s horizon on `bev` agents (the synthetic batches'): fast enough for
+    training tests."""
+    values = dict(hidden=32, context=16, heads=2, horizon=20, agent_repr="bev", agent_features=20)
     values.update(overrides)
     return ModelConfig(**values)
 

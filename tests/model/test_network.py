@@ -13,6 +13,7 @@ from boxplan.model import ModelConfig, PlannerNet, count_parameters, describe, r
 from boxplan.model.config import PIXEL_SCALE, POSITION_SCALE, SIZE_SCALE, SPEED_SCALE
 from boxplan.model.network import PointEncoder, block_inputs, pool_points, sinusoidal_embedding
 from boxplan.scene.batch import Batch
+from boxplan.scene.features import FeatureConfig
 from tests.model.helpers import pad_with_garbage, tiny_config
 
 
@@ -202,7 +203,7 @@ def test_bad_input_names_the_field():
         ("readout", "median", "readout"),
         ("heads", 3, "heads"),
         ("hidden", 33, "hidden"),
-        ("agent_features", 5, "agent_features"),
+        ("agent_features", 20, "agent_features"),  # image boxes (the default) have 5
         ("dropout", 1.0, "dropout"),
         ("horizon", 0, "horizon"),
     ],
@@ -216,6 +217,9 @@ def test_config_dict_round_trip_and_unknown_keys():
     cfg = ModelConfig(readout="max", agent_repr="image_boxes", agent_features=5)
     assert ModelConfig.from_dict(cfg.to_dict()) == cfg
     assert ModelConfig.from_dict({"agent_repr": "image_boxes"}).agent_features == 5
+    assert ModelConfig.from_dict({"agent_repr": "bev"}).agent_features == 20
+    # the default agrees with FeatureConfig's: the paper's image boxes
+    assert (ModelConfig().agent_repr, ModelConfig().agent_features) == (FeatureConfig().agent_repr, FeatureConfig().agent_features)
     with pytest.raises(ValueError, match="hidden_size"):
         ModelConfig.from_dict({"hidden_size": 3})
 

@@ -57,8 +57,8 @@ def test_prior_plus_a_zero_residual_is_the_rollout(kind: str) -> None:
 def test_mirroring_twice_is_identity_and_mirrors_the_target() -> None:
     batch = _batch()
     chosen = torch.tensor([True, False, True, True, False, False])
-    once = mirror(batch, chosen)
-    _same(mirror(once, chosen), batch)
+    once = mirror(batch, chosen, "bev")
+    _same(mirror(once, chosen, "bev"), batch)
     torch.testing.assert_close(once.target[chosen, :, 1], -batch.target[chosen, :, 1])
     torch.testing.assert_close(once.target[chosen, :, 2], -batch.target[chosen, :, 2])
     torch.testing.assert_close(once.target[chosen, :, 0], batch.target[chosen, :, 0])
@@ -73,7 +73,7 @@ def test_mirrored_scene_is_the_mirror_image() -> None:
     a = batch.agents.clone()
     a[0, 0, -1, :6] = torch.tensor([5.0, 2.0, np.cos(0.5), np.sin(0.5), 3.0, 1.0], dtype=torch.float32)
     batch = replace(batch, agents=a)
-    got = mirror(batch, torch.ones(6, dtype=torch.bool)).agents[0, 0, -1, :6]
+    got = mirror(batch, torch.ones(6, dtype=torch.bool), "bev").agents[0, 0, -1, :6]
     torch.testing.assert_close(got, torch.tensor([5.0, -2.0, np.cos(0.5), -np.sin(0.5), 3.0, -1.0], dtype=torch.float32))
 
 
@@ -117,7 +117,7 @@ def test_history_dropout_keeps_only_t0() -> None:
 def test_augment_is_deterministic_for_a_generator_and_leaves_its_input() -> None:
     batch = _batch()
     before = {f.name: getattr(batch, f.name).clone() for f in fields(Batch)}
-    kw = dict(mirror_p=0.5, perturb_p=0.5, history_dropout=0.5)
+    kw = dict(mirror_p=0.5, perturb_p=0.5, history_dropout=0.5, agent_repr="bev")
     a = augment(batch, torch.Generator().manual_seed(1), **kw)
     b = augment(batch, torch.Generator().manual_seed(1), **kw)
     _same(a, b)
@@ -144,3 +144,49 @@ def test_training_with_every_lever_learns(tmp_path) -> None:
 def test_a_model_expecting_the_route_flag_refuses_a_batch_without_it() -> None:
     with pytest.raises(ValueError, match="map_points"):
         PlannerNet(tiny_config(map_features=5))(_batch())
+
+
+def _mirrored_world(scenario):
+    """The same drive reflected in the world's x axis (y -> -y, headings and lateral velocities negated)."""
+    from boxplan.scene.scenario import MapFeature
+
+    def states(a):
+        out = a.copy()
+        out[..., 1], out[..., 2], out[..., 4] = -a[..., 1], -a[..., 2], -a[..., 4]
+        return out
+
+    def points(p):
+        return None if p is None else p * np.array([1.0, -1.0])
+
+    features = tuple(MapFeature(f.id, f.type, points(f.polyline), points(f.polygon), f.speed_limit) for f in scenario.map_features)
+    return replace(scenario.with_tracks(ego=states(scenario.ego), agents=states(scenario.agents)),
+                   map_features=features, drivable_areas=tuple(points(a) for a in scenario.drivable_areas))
+
+
+def test_mirroring_image_boxes_is_the_batch_of_the_mirrored_world() -> None:
+    """A scene with cars ahead, ahead-left and beside-right, as perfect mosaic boxes: the mirrored
+    batch is the batch of the mirrored world (boxes flipped in the mosaic, cells swapped)."""
+    from boxplan.perception.detection_model import DetectionModelConfig
+    from boxplan.scene.features import FeatureConfig, collate
+    from boxplan.scene.samples import build_sample
+    from tests.conftest import straight_scenario
+
+    log = straight_scenario(agents=3, yaw=0.0, origin=(0.0, 0.0))
+    agents = log.agents.copy()
+    agents[1, :, :2] += [-4.0, 3.5]  # 20 m ahead, one lane to the left
+    agents[2, :, :2] += [-34.0, -4.0]  # 2 m ahead of the ego's centre, beside it on the right
+    log = log.with_tracks(agents=agents)
+    perfect = FeatureConfig(detector=DetectionModelConfig(enabled=False))
+    batch = collate([build_sample(log, 30)], perfect)
+    expected = collate([build_sample(_mirrored_world(log), 30)], perfect)
+    assert batch.agents_mask[0, :, -1].sum() == 3  # all three in view
+    got = mirror(batch, torch.ones(1, dtype=torch.bool), "image_boxes")
+    for f in fields(Batch):
+        torch.testing.assert_close(getattr(got, f.name), getattr(expected, f.name), rtol=0, atol=2e-3, msg=f.name)
+    assert not torch.equal(got.agents, batch.agents)
+    _same(mirror(got, torch.ones(1, dtype=torch.bool), "image_boxes"), batch)
+
+
+def test_start_perturbation_needs_bev_agents() -> None:
+    with pytest.raises(ValueError, match="bev"):
+        augment(_batch(), torch.Generator().manual_seed(0), perturb_p=0.5, agent_repr="image_boxes")

@@ -48,7 +48,7 @@ def test_toml_config(tmp_path):
     path = tmp_path / "run.toml"
     path.write_text(TOML)
     cfg = TrainConfig.from_toml(path)
-    assert cfg.model == replace(tiny_config(hidden=64, readout="max"), context=128, heads=8)
+    assert cfg.model == replace(tiny_config(hidden=64, readout="max"), context=128, heads=8, agent_repr="image_boxes", agent_features=5)
     assert (cfg.epochs, cfg.batch_size, cfg.lr, cfg.seed) == (3, 8, 0.002, 11)
     assert cfg.loss == LossWeights(imitation=1.0, jerk=0.1)
     assert TrainConfig.from_dict(cfg.to_dict()) == cfg
