@@ -133,7 +133,7 @@ def simulate_command(args: argparse.Namespace) -> int:
     config = SimConfig(duration_s=args.duration, reactive=args.reactive)
     rows, summary = run_simulations(
         spec, args.scenarios, args.out, config, progress=not args.quiet, run_config=run_config_from(args),
-        workers=args.workers, resume=args.resume,
+        workers=args.workers, resume=args.resume, lockstep=args.lockstep, network_batch=0 if args.batch_network else 1,
     )
     print(f"simulate: {summary['policy']} on {args.scenarios}: {summary['ok']} ok, {summary['failed']} failed")
     for key, value in summary.items():
@@ -266,6 +266,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--config", type=Path, help=RUN_CONFIG_HELP)
     sim.add_argument("--workers", type=positive_int, default=1, help="scenarios in this many processes (one torch thread each)")
     sim.add_argument("--resume", action="store_true", help="keep the finished rows of this same run in --out, run the rest")
+    sim.add_argument("--lockstep", type=positive_int, default=1, help="log replays stepped together, planned in one batch (with --workers 1)")
+    sim.add_argument("--batch-network", action="store_true", help="with --lockstep: one network call a step (faster; plans move by ~1e-5 m)")
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
 
     ev = sub.add_parser("evaluate", help="open loop: plans from the logged past against the logged expert future")

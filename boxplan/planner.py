@@ -32,6 +32,7 @@ from boxplan.kinematics import Limits, LQRTracker, VehicleParams, rear_axle_from
 from boxplan.model import PlannerNet, load_checkpoint
 from boxplan.refine import QPRefiner, RefinedTrajectory
 from boxplan.refine.fallback import kinematic_clamp
+from boxplan.scene.batch import Batch
 from boxplan.scene.features import AgentRows, FeatureConfig, batch_from_arrays, sample_arrays, stack_arrays
 from boxplan.scene.sample_checks import check_sample
 from boxplan.scene.samples import MapIndex, PlanningSample, build_sample
@@ -200,12 +201,16 @@ class Planner:
         controls: bool = True,
         ego_states: Sequence[EgoState | None] | None = None,
         agents: Sequence[AgentRows | None] | None = None,
+        network_batch: int = 0,
     ) -> list[Plan]:
         """Plan for several observations at once (one network call, one refiner call); `controls`
         False skips the tracker (Plan.controls None). ego_states: one per observation, each an
         EgoState, a [3] array (speed, accel, steering) or None (estimate that one's state).
         agents: one per observation, the agent rows the network reads (a closed loop's tracks,
-        `scene.image_boxes.ClosedLoopTracks`), or None (built from the observation as the cache does)."""
+        `scene.image_boxes.ClosedLoopTracks`), or None (built from the observation as the cache does).
+        network_batch: observations per network call (0: all in one). The network's float matmuls
+        round differently with the batch's size (plans move by about 1e-5 m), so 1 is what gives each
+        plan bit for bit what `plan` gives it; the refiner solves each plan alike in any batch."""
         if not observations:
             return []
         given = self._given_states(len(observations), ego_states)
@@ -219,8 +224,7 @@ class Planner:
             _check_finite(s, a)
         batch = batch_from_arrays(stack_arrays(arrays))
         t_features = time.perf_counter()
-        with torch.inference_mode():
-            raw = self.model(batch).double().numpy()
+        raw = self._network(batch, arrays, network_batch)
         t_network = time.perf_counter()
         estimated = batch.ego_state.double().numpy()  # [B, 4] speed, accel, yaw rate, curvature
         starts = [g if g is not None else self.estimated_state(e) for g, e in zip(given, estimated)]
@@ -255,6 +259,14 @@ class Planner:
         for p in plans:
             p.timings = dict(timings)
         return plans
+
+    def _network(self, batch: Batch, arrays: list[dict[str, np.ndarray]], network_batch: int) -> np.ndarray:
+        """[B, T, 3] raw plans: `batch` in one call, or `arrays` `network_batch` at a time."""
+        with torch.inference_mode():
+            if network_batch <= 0 or network_batch >= len(arrays):
+                return self.model(batch).double().numpy()
+            chunks = [arrays[i : i + network_batch] for i in range(0, len(arrays), network_batch)]
+            return np.concatenate([self.model(batch_from_arrays(stack_arrays(c))).double().numpy() for c in chunks])
 
     @staticmethod
     def _given_states(count: int, ego_states: Sequence[EgoState | None] | None) -> list[EgoState | None]:

@@ -13,7 +13,8 @@ import numpy as np
 
 from boxplan.eval.metrics.measured import measured_track
 from boxplan.kinematics.control import extend_reference
-from boxplan.planner import EgoState
+from boxplan.planner import EgoState, Observation, Plan
+from boxplan.scene.features import AgentRows
 from boxplan.scene.frames import ego_from_world, transform_points, transform_poses, transform_vectors
 from boxplan.scene.image_boxes import ClosedLoopTracks
 from boxplan.scene.scenario import MapType, Scenario
@@ -55,15 +56,23 @@ class PlannerPolicy:
 
     def plan(self, scene: Scenario, step: int, ego_state: EgoState | None = None) -> PolicyOutput:
         """The refiner starts from `ego_state` when given, else from the planner's estimate."""
-        observation = (scene, float(scene.timestamps[step]))
-        agents = None
-        if self.tracks is not None:
-            observation = self.planner.sample(observation)
-            agents = self.tracks.rows(observation)
+        observation, agents = self.observe(scene, step)
         # The simulator tracks the plan from its own exact vehicle state: the planner's controls
         # would be thrown away.
-        p = self.planner.plan(observation, ego_state, controls=False, agents=agents)
-        return PolicyOutput(p.trajectory, p.raw, p.status, p.timings.get("total", 0.0))
+        return self.output(self.planner.plan(observation, ego_state, controls=False, agents=agents))
+
+    def observe(self, scene: Scenario, step: int) -> tuple[Observation, AgentRows | None]:
+        """What the planner is handed at `step`: the observation, and the agent rows of this run's
+        tracker (None without one). Call it once per step: it steps the tracker."""
+        observation: Observation = (scene, float(scene.timestamps[step]))
+        if self.tracks is None:
+            return observation, None
+        sample = self.planner.sample(observation)
+        return sample, self.tracks.rows(sample)
+
+    @staticmethod
+    def output(plan: Plan) -> PolicyOutput:
+        return PolicyOutput(plan.trajectory, plan.raw, plan.status, plan.timings.get("total", 0.0))
 
 
 class ExpertPolicy:

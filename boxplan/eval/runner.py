@@ -36,7 +36,7 @@ from boxplan.eval.metrics import MetricMap, evaluate_closed_loop, mean_score
 from boxplan.eval.policies import ConstantVelocityPolicy, ExpertPolicy, IDMPolicy, PlannerPolicy, Policy
 from boxplan.eval.report.data import rollout_name
 from boxplan.eval.run_config import RunConfig
-from boxplan.eval.simulate import Rollout, SimConfig, check_sample_rate, simulate
+from boxplan.eval.simulate import LogReplay, Rollout, SimConfig, check_sample_rate, simulate
 from boxplan.kinematics import VehicleParams
 from boxplan.scene.cache import write_bytes_atomic, write_json_atomic
 from boxplan.scene.scenario import MapType, Scenario
@@ -215,6 +215,34 @@ def _error_text(error: Exception, where: str) -> str:
     return text if not where or where in text else f"{where}: {text}"
 
 
+def _new_row(index: int, spec: PolicySpec, where: str) -> dict[str, Any]:
+    return {"index": index, "scenario_id": "", "source": where, "policy": policy_label(spec)}
+
+
+def _fail(row: dict[str, Any], error: Exception, where: str) -> None:
+    row["status"] = "failed"
+    row["error"] = _error_text(error, where)
+    row["traceback"] = traceback.format_exc(limit=6)
+
+
+def _finish(row: dict[str, Any], statuses: list[str], seconds: np.ndarray) -> None:
+    row["plan_status"] = _status_counts(statuses)
+    row["plan_ms_mean"] = float(np.mean(seconds) * 1e3) if len(seconds) else None
+    row["status"] = "ok"
+
+
+def _log_row(row: dict[str, Any], index: int, log: Scenario, rollout: Rollout, out: Path, params: VehicleParams) -> None:
+    """Fill `row` from a finished log replay and write its rollout file."""
+    row.update(log_replay_row(log, rollout, params))
+    row["steps"] = len(rollout.steps) - 1
+    path = out / ROLLOUTS / rollout_name(index, log.scenario_id)
+    save_rollout(
+        path, rollout.scene, rollout.steps, rollout.ego, rollout.plans, rollout.raw, rollout.statuses, params, log,
+        index, rollout.driven,
+    )
+    _finish(row, rollout.statuses, rollout.plan_seconds)
+
+
 def run_one(
     index: int, spec: PolicySpec, scenario_source: Callable[[], tuple[str, Any]], out: Path, config: SimConfig,
     planner_cache: dict, run_config: RunConfig = RunConfig(),
@@ -224,7 +252,7 @@ def run_one(
     scenario_source: a ScenarioSource (its `where` becomes the row's source), or any zero-argument loader.
     """
     where = getattr(scenario_source, "where", "")
-    row: dict[str, Any] = {"index": index, "scenario_id": "", "source": where, "policy": policy_label(spec)}
+    row = _new_row(index, spec, where)
     wall = time.perf_counter()
     try:
         kind, item = scenario_source()
@@ -234,14 +262,7 @@ def run_one(
             check_sample_rate(log, config.dt)  # before any policy is built: every policy is refused alike
             policy = make_policy(spec, log, planner_cache, run_config)
             params = run_vehicle(run_config, highway=False)
-            rollout = simulate(log, policy, config, params)
-            row.update(log_replay_row(log, rollout, params))
-            row["steps"] = len(rollout.steps) - 1
-            plans, raw, statuses, seconds = rollout.plans, rollout.raw, rollout.statuses, rollout.plan_seconds
-            path = out / ROLLOUTS / rollout_name(index, log.scenario_id)
-            save_rollout(
-                path, rollout.scene, rollout.steps, rollout.ego, plans, raw, statuses, params, log, index, rollout.driven
-            )
+            _log_row(row, index, log, simulate(log, policy, config, params), out, params)
         else:
             env, seed = item
             policy = make_policy(spec, None, planner_cache, run_config)
@@ -249,22 +270,66 @@ def run_one(
             row["scenario_id"] = run.scenario_id
             row.update(highway_row(run))
             row["steps"] = len(run.steps) - 1
-            plans, raw, statuses, seconds = run.plans, run.raw, run.statuses, run.plan_seconds
-            if len(plans):
+            if len(run.plans):
                 path = out / ROLLOUTS / rollout_name(index, run.scenario_id)
                 save_rollout(
-                    path, run.scene, run.steps, run.scene.ego[run.steps], plans, raw, statuses, _highway().HIGHWAY_VEHICLE,
-                    None, index, run.driven,
+                    path, run.scene, run.steps, run.scene.ego[run.steps], run.plans, run.raw, run.statuses,
+                    _highway().HIGHWAY_VEHICLE, None, index, run.driven,
                 )
-        row["plan_status"] = _status_counts(statuses)
-        row["plan_ms_mean"] = float(np.mean(seconds) * 1e3) if len(seconds) else None
-        row["status"] = "ok"
+            _finish(row, run.statuses, run.plan_seconds)
     except Exception as e:  # a failing scenario is recorded, the run goes on
-        row["status"] = "failed"
-        row["error"] = _error_text(e, where)
-        row["traceback"] = traceback.format_exc(limit=6)
+        _fail(row, e, where)
     row["wall_s"] = time.perf_counter() - wall
     return row
+
+
+def run_lockstep(
+    indices: list[int], spec: PolicySpec, sources: list[ScenarioSource], out: Path, config: SimConfig,
+    planner_cache: dict, run_config: RunConfig = RunConfig(), network_batch: int = 1,
+) -> list[dict[str, Any]]:
+    """The rows of `indices`, their log replays stepped together (`boxplan.eval.lockstep`); rows and
+    rollouts as `run_one` makes them (network_batch 1: bit for bit; 0: one network call a step).
+    A highway-env scenario runs on its own; when a step of the group raises, every scenario of the
+    group runs again on its own, so that the error is one row's."""
+    from boxplan.eval.lockstep import simulate_lockstep
+
+    rows: dict[int, dict[str, Any]] = {}
+    members: list[tuple[int, dict[str, Any], Scenario]] = []
+    policies, runs = [], []
+    params = run_vehicle(run_config, highway=False)
+    wall = time.perf_counter()
+    for index in indices:
+        where = sources[index].where
+        row = _new_row(index, spec, where)
+        try:
+            kind, item = sources[index]()
+            if kind != "log":
+                rows[index] = run_one(index, spec, ScenarioSource(where, lambda loaded=(kind, item): loaded), out, config, planner_cache, run_config)
+                continue
+            row["scenario_id"] = item.scenario_id
+            check_sample_rate(item, config.dt)
+            policy = make_policy(spec, item, planner_cache, run_config)
+            runs.append(LogReplay(item, config, params))
+            policies.append(policy)
+            members.append((index, row, item))
+        except Exception as e:  # this scenario's row; the group goes on
+            _fail(row, e, where)
+            row["wall_s"] = time.perf_counter() - wall
+            rows[index] = row
+    try:
+        rollouts = simulate_lockstep(policies, runs, network_batch)
+    except Exception:
+        for index, _, _ in members:
+            rows[index] = run_one(index, spec, sources[index], out, config, planner_cache, run_config)
+        return [rows[i] for i in indices]
+    for (index, row, log), rollout in zip(members, rollouts):
+        try:
+            _log_row(row, index, log, rollout, out, params)
+        except Exception as e:
+            _fail(row, e, sources[index].where)
+        row["wall_s"] = (time.perf_counter() - wall) / max(len(members), 1)  # the group's, shared
+        rows[index] = row
+    return [rows[i] for i in indices]
 
 
 def _highway_source(env: str, seed: int) -> ScenarioSource:
@@ -465,6 +530,7 @@ def finished_rows(out: Path, record: dict[str, Any], sources: list[ScenarioSourc
 def run_simulations(
     spec: PolicySpec, scenarios: str, out: str | Path, config: SimConfig = SimConfig(), progress: bool = True,
     run_config: RunConfig = RunConfig(), workers: int = 1, resume: bool = False, task: Callable | None = None,
+    lockstep: int = 1, network_batch: int = 1,
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Run `spec` on every scenario of `scenarios`; write results to `out` as they come.
 
@@ -474,7 +540,10 @@ def run_simulations(
     workers > 1: scenarios run in that many processes (`boxplan.eval.pool`), each on one torch thread;
     the rows, row files and rollouts are those of a serial run. resume: keep the finished (ok) rows of
     this same run in `out` (`finished_rows`) and run only the others. task: what a worker runs per
-    scenario (`pool.run_index`; a module-level function, swapped by tests).
+    scenario (`pool.run_index`; a module-level function, swapped by tests). lockstep K > 1 (in this
+    process, with workers 1): K log replays at a time stepped together, their plans made in one
+    `Planner.plan_batch` call a step (`run_lockstep`; network_batch 1 keeps the rows bit for bit those
+    of a serial run, 0 puts each step's batch through the network in one call).
 
     `out` is missing, empty, or an earlier run of the same policy, refine flag and source, which is
     replaced (see the module doc); anything else raises RunFolderError before a scenario runs. run.json
@@ -482,6 +551,8 @@ def run_simulations(
     """
     from tqdm import tqdm
 
+    if workers > 1 and lockstep > 1:
+        raise ValueError("--lockstep runs in this process: pass it with --workers 1")
     out = Path(out)
     sources = scenario_sources(scenarios)
     identity = run_identity(spec, scenarios)
@@ -511,8 +582,13 @@ def run_simulations(
             todo, min(workers, len(todo)), scenarios, task or pool.run_index, (spec, out, config, run_config),
             [s.where for s in sources], policy_label(spec), on_row,
         )
-    else:
+    elif lockstep > 1:
         cache: dict = {}
+        for group in range(0, len(todo), lockstep):
+            for row in run_lockstep(todo[group : group + lockstep], spec, sources, out, config, cache, run_config, network_batch):
+                on_row(row)
+    else:
+        cache = {}
         for i in todo:
             on_row(run_one(i, spec, sources[i], out, config, cache, run_config))
     bar.close()

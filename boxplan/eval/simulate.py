@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from boxplan.eval.policies import IDMParams, Policy, idm_accel
+from boxplan.eval.policies import IDMParams, Policy, PolicyOutput, idm_accel
 from boxplan.kinematics import VehicleParams, center_from_rear_axle, rear_axle_from_center
 from boxplan.kinematics.bicycle import ACCEL, SPEED, STEER
 from boxplan.kinematics.bicycle import step as bicycle_step
@@ -80,57 +80,90 @@ def simulate(log: Scenario, policy: Policy, config: SimConfig = SimConfig(), par
     """Run `policy` closed loop on `log` from `config.start_s` for `config.duration_s`.
 
     Raises ScenarioError for a log not sampled at `config.dt` or too short to simulate."""
-    check_sample_rate(log, config.dt)
-    too_short = log.timestamps[-1] - log.timestamps[0] <= config.start_s
-    start = 0 if too_short else log.index_at(log.timestamps[0] + config.start_s)
-    stop = min(log.num_steps - 1, start + int(round(config.duration_s / config.dt)))
-    if too_short or stop <= start or not log.ego_valid[start]:
-        raise ScenarioError(f"scenario {log.scenario_id!r}: too short for closed loop from {config.start_s} s")
-    wall = time.perf_counter()
-    ego = _filled_ego(log)
-    valid = log.ego_valid.copy()
-    valid[start + 1 :] = False
-    scene = log.with_tracks(ego=ego, ego_valid=valid)
-    agents = _ReactiveAgents(log, start) if config.reactive else None
-    tracker = LQRTracker(params, config.dt)
-    state = _initial_state(log, start, params)
-    plans, raws, statuses, seconds, driven = [], [], [], [], []
-    for k in range(start, stop):
-        now = driven_state(state)
-        driven.append(now.as_array())
-        out = policy.plan(scene, k, now)
+    run = LogReplay(log, config, params)
+    while not run.done:
+        run.advance(policy.plan(run.scene, run.step, run.now))
+    return run.rollout(policy.name)
+
+
+class LogReplay:
+    """One closed-loop log replay, a step at a time, so that several can be stepped together (their
+    plans made in one batch, `boxplan.eval.lockstep`): at `step`, the policy plans on `scene` from the
+    vehicle state `now`, and `advance` drives that plan for one step.
+
+    Raises ScenarioError for a log not sampled at `config.dt` or too short to simulate."""
+
+    def __init__(self, log: Scenario, config: SimConfig = SimConfig(), params: VehicleParams = VehicleParams()):
+        check_sample_rate(log, config.dt)
+        too_short = log.timestamps[-1] - log.timestamps[0] <= config.start_s
+        start = 0 if too_short else log.index_at(log.timestamps[0] + config.start_s)
+        stop = min(log.num_steps - 1, start + int(round(config.duration_s / config.dt)))
+        if too_short or stop <= start or not log.ego_valid[start]:
+            raise ScenarioError(f"scenario {log.scenario_id!r}: too short for closed loop from {config.start_s} s")
+        self.wall = time.perf_counter()
+        self.log, self.config, self.params = log, config, params
+        self.start, self.stop, self.step = start, stop, start
+        self.ego = _filled_ego(log)
+        valid = log.ego_valid.copy()
+        valid[start + 1 :] = False
+        self.scene = log.with_tracks(ego=self.ego, ego_valid=valid)
+        self.agents = _ReactiveAgents(log, start) if config.reactive else None
+        self.tracker = LQRTracker(params, config.dt)
+        self.state = _initial_state(log, start, params)
+        self.plans: list[np.ndarray] = []
+        self.raws: list[np.ndarray] = []
+        self.statuses: list[str] = []
+        self.seconds: list[float] = []
+        self.driven: list[np.ndarray] = []
+        self.now = driven_state(self.state)
+
+    @property
+    def done(self) -> bool:
+        return self.step >= self.stop
+
+    def advance(self, out: PolicyOutput) -> None:
+        """Track `out` (planned at `step` from `now`) for one step; the scene then holds the next step."""
+        k, ego, config, params = self.step, self.ego, self.config, self.params
+        self.driven.append(self.now.as_array())
         world_from_ego = world_from_pose(*ego[k, :3])
         plan_world = transform_poses(world_from_ego, out.trajectory)
-        plans.append(plan_world)
-        raws.append(transform_poses(world_from_ego, out.raw))
-        statuses.append(out.status)
-        seconds.append(out.seconds)
-        state = _advance(state, plan_world, tracker, config, params)
-        centre = center_from_rear_axle(state[None, :3], params)[0]
-        ego[k + 1] = [centre[0], centre[1], centre[2], state[3] * math.cos(centre[2]), state[3] * math.sin(centre[2])]
-        valid = scene.ego_valid.copy()
+        self.plans.append(plan_world)
+        self.raws.append(transform_poses(world_from_ego, out.raw))
+        self.statuses.append(out.status)
+        self.seconds.append(out.seconds)
+        self.state = _advance(self.state, plan_world, self.tracker, config, params)
+        centre = center_from_rear_axle(self.state[None, :3], params)[0]
+        speed = self.state[3]
+        ego[k + 1] = [centre[0], centre[1], centre[2], speed * math.cos(centre[2]), speed * math.sin(centre[2])]
+        valid = self.scene.ego_valid.copy()
         valid[k + 1] = True
-        new_agents, new_valid = scene.agents, scene.agents_valid
-        if agents is not None:
-            new_agents, new_valid = agents.step(k, ego[k + 1], config.dt)
-        # Checked once after the loop: the planner refuses non-finite features by name anyway.
-        scene = scene.with_tracks(validate=False, ego=ego.copy(), ego_valid=valid, agents=new_agents, agents_valid=new_valid)
-    scene.validate_tracks()
-    steps = np.arange(start, stop + 1)
-    driven.append(driven_state(state).as_array())
-    return Rollout(
-        scenario_id=log.scenario_id,
-        policy=policy.name,
-        steps=steps,
-        ego=ego[steps],
-        driven=np.stack(driven),
-        plans=np.stack(plans),
-        raw=np.stack(raws),
-        statuses=statuses,
-        plan_seconds=np.array(seconds),
-        scene=scene,
-        wall_seconds=time.perf_counter() - wall,
-    )
+        new_agents, new_valid = self.scene.agents, self.scene.agents_valid
+        if self.agents is not None:
+            new_agents, new_valid = self.agents.step(k, ego[k + 1], config.dt)
+        # Checked once in `rollout`: the planner refuses non-finite features by name anyway.
+        self.scene = self.scene.with_tracks(
+            validate=False, ego=ego.copy(), ego_valid=valid, agents=new_agents, agents_valid=new_valid
+        )
+        self.step = k + 1
+        self.now = driven_state(self.state)
+
+    def rollout(self, policy: str) -> Rollout:
+        """The finished run (`done`)."""
+        self.scene.validate_tracks()
+        steps = np.arange(self.start, self.stop + 1)
+        return Rollout(
+            scenario_id=self.log.scenario_id,
+            policy=policy,
+            steps=steps,
+            ego=self.ego[steps],
+            driven=np.stack([*self.driven, self.now.as_array()]),
+            plans=np.stack(self.plans),
+            raw=np.stack(self.raws),
+            statuses=self.statuses,
+            plan_seconds=np.array(self.seconds),
+            scene=self.scene,
+            wall_seconds=time.perf_counter() - self.wall,
+        )
 
 
 def _filled_ego(log: Scenario) -> np.ndarray:

@@ -26,8 +26,9 @@ def without_timings(rows: list[dict]) -> list[dict]:
 
 
 def saved(out: Path) -> tuple[list[dict], str, dict[str, dict[str, np.ndarray]]]:
-    """results.json and results.csv without timings, and every rollout's arrays (npz bytes hold a clock)."""
-    rows = without_timings(json.loads((out / "results.json").read_text()))
+    """results.json (without timings and tracebacks: a failure's stack names the function that ran
+    it) and results.csv without timings, and every rollout's arrays (npz bytes hold a clock)."""
+    rows = [{k: v for k, v in r.items() if k != "traceback"} for r in without_timings(json.loads((out / "results.json").read_text()))]
     header, *lines = (out / "results.csv").read_text().splitlines()
     keep = [i for i, k in enumerate(header.split(",")) if k not in TIMINGS]
     csv = "\n".join(",".join(c for i, c in enumerate(line.split(",")) if i in keep) for line in [header, *lines])

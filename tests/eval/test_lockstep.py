@@ -1,0 +1,61 @@
+"""Lockstep log replay: scenarios stepped together, planned in one batch, rows those of a serial run."""
+
+from __future__ import annotations
+
+import pytest
+
+from boxplan import cli
+from boxplan.eval.runner import PolicySpec, run_simulations
+from boxplan.eval.simulate import SimConfig
+from tests.conftest import shared_data
+from tests.eval.test_pool import assert_same_outputs, checkpoint, logs, without_timings  # noqa: F401 (fixtures)
+
+SIM = SimConfig(duration_s=1.0)
+
+
+def rows_of(rows: list[dict]) -> list[dict]:
+    """Rows without timings or tracebacks (a failure's stack names the function that ran it)."""
+    return [{k: v for k, v in r.items() if k != "traceback"} for r in without_timings(rows)]
+
+
+def test_lockstep_rows_are_the_serial_runs_bit_for_bit(tmp_path, logs, checkpoint, one_thread):  # noqa: F811
+    spec = PolicySpec(str(checkpoint))
+    serial, _ = run_simulations(spec, str(logs), tmp_path / "serial", SIM, progress=False)
+    together, _ = run_simulations(spec, str(logs), tmp_path / "lockstep", SIM, progress=False, lockstep=3)
+    assert [r["status"] for r in together] == ["ok"] * 4 + ["failed"]
+    assert rows_of(together) == rows_of(serial)
+    assert_same_outputs(tmp_path / "serial", tmp_path / "lockstep")
+
+
+@pytest.mark.slow
+def test_lockstep_on_shared_logs_with_a_log_that_ends_first(tmp_path, checkpoint, one_thread):  # noqa: F811
+    folder = shared_data("scenarionet")
+    spec = PolicySpec(str(checkpoint))
+    config = SimConfig(duration_s=30.0)  # longer than some logs: runs leave the batch at their own end
+    serial, _ = run_simulations(spec, str(folder), tmp_path / "serial", config, progress=False)
+    together, _ = run_simulations(spec, str(folder), tmp_path / "lockstep", config, progress=False, lockstep=8)
+    assert len({r["steps"] for r in serial if r["status"] == "ok"}) > 1
+    assert rows_of(together) == rows_of(serial)
+    assert_same_outputs(tmp_path / "serial", tmp_path / "lockstep")
+
+
+def test_one_network_call_per_step_stays_within_a_hair_of_the_serial_run(tmp_path, logs, checkpoint, one_thread):  # noqa: F811
+    spec = PolicySpec(str(checkpoint))
+    serial, _ = run_simulations(spec, str(logs), tmp_path / "serial", SIM, progress=False)
+    batched, _ = run_simulations(
+        spec, str(logs), tmp_path / "batched", SIM, progress=False, lockstep=4, network_batch=0
+    )
+    for a, b in zip(serial, batched):
+        assert (a["status"], a.get("steps")) == (b["status"], b.get("steps"))
+        for key, value in a.items():
+            if isinstance(value, float) and key not in ("wall_s", "plan_ms_mean"):
+                assert b[key] == pytest.approx(value, abs=1e-3), key
+
+
+def test_the_cli_runs_lockstep(tmp_path, logs, capsys):  # noqa: F811
+    out = tmp_path / "run"
+    args = ["simulate", "--planner", "idm", "--scenarios", str(logs), "--out", str(out), "--quiet", "--duration", "1"]
+    assert cli.main([*args, "--lockstep", "3"]) == 0
+    assert "4 ok, 1 failed" in capsys.readouterr().out
+    with pytest.raises(ValueError, match="--workers 1"):
+        run_simulations(PolicySpec("idm"), str(logs), out, SIM, progress=False, workers=2, lockstep=3)
