@@ -283,7 +283,7 @@ def test_other_readouts_learn(readout):
 def test_full_size_network_overfits():
     """The paper's widths (256 / 128) and an 8 s horizon."""
     batch = random_batch(4, agents=16, map_elements=32, horizon=80, seed=2)
-    first, last = _overfit(ModelConfig(), 300, 1e-3, batch)
+    first, last = _overfit(ModelConfig(agent_repr="bev", agent_features=20), 300, 1e-3, batch)  # random_batch is bev
     assert first > 10.0
     assert last < 0.05
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from boxplan.kinematics import Limits, VehicleParams
@@ -111,6 +111,9 @@ def refiner() -> QPRefiner:
 @given(plans())
 def test_a_drivable_path_is_kept_whatever_the_speed_gap(refiner: QPRefiner, case) -> None:  # noqa: ANN001
     raw, ego, end = drivable_plan(*case)
+    # a raw path shorter than a metre has no direction of its own (its 1 cm jitter decides it): a car
+    # that cannot stop within it continues along a direction drawn from that jitter (README, known limitations)
+    assume(np.hypot(*(raw[-1, :2] - raw[0, :2])) >= 1.0)
     out = refiner.refine(raw, ego)
     assert out.status == [RefineStatus.SOLVED], (case, out.status)
     far = distance_to_path(out.positions[0], raw, end).max()
