@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -127,6 +128,10 @@ class Plan:
     timings: dict[str, float] = field(default_factory=dict)
 
 
+MAP_INDEXES = 64
+"""Maps whose index a Planner keeps (the least recently planned on is dropped first)."""
+
+
 class Planner:
     """A trained network plus an optional refiner and the LQR tracker that turns a plan into controls."""
 
@@ -145,7 +150,7 @@ class Planner:
         self.params = params
         self.dt = dt
         self.tracker = LQRTracker(params, dt)
-        self._map_index: tuple[tuple, MapIndex] | None = None
+        self._map_index: OrderedDict[int, tuple[tuple, MapIndex]] = OrderedDict()
 
     @staticmethod
     def from_checkpoint(
@@ -178,11 +183,17 @@ class Planner:
 
     def _index(self, scenario: Scenario) -> MapIndex:
         # Closed-loop runs ask about the same map every step (new track arrays, the same map features
-        # tuple): index it once. The tuple is kept, so its id cannot be reused while cached.
+        # tuple), lockstep runs about MAP_INDEXES maps in turn: index each once. The tuple is kept, so
+        # its id cannot be reused while cached.
         features = scenario.map_features
-        if self._map_index is None or self._map_index[0] is not features:
-            self._map_index = (features, MapIndex.build(scenario, self.features.sample.map_types))
-        return self._map_index[1]
+        cached = self._map_index.get(id(features))
+        if cached is None or cached[0] is not features:
+            cached = (features, MapIndex.build(scenario, self.features.sample.map_types))
+            self._map_index[id(features)] = cached
+            while len(self._map_index) > MAP_INDEXES:
+                self._map_index.popitem(last=False)
+        self._map_index.move_to_end(id(features))
+        return cached[1]
 
     def plan(
         self,

@@ -59,3 +59,18 @@ def test_the_cli_runs_lockstep(tmp_path, logs, capsys):  # noqa: F811
     assert "4 ok, 1 failed" in capsys.readouterr().out
     with pytest.raises(ValueError, match="--workers 1"):
         run_simulations(PolicySpec("idm"), str(logs), out, SIM, progress=False, workers=2, lockstep=3)
+
+
+def test_the_planner_indexes_each_map_of_a_lockstep_group_once(checkpoint, monkeypatch):  # noqa: F811
+    from boxplan.planner import Planner
+    from boxplan.scene import samples
+    from tests.conftest import straight_scenario
+
+    built = []
+    real = samples.MapIndex.build
+    monkeypatch.setattr(samples.MapIndex, "build", lambda *a, **k: built.append(1) or real(*a, **k))
+    planner = Planner.from_checkpoint(checkpoint)
+    scenes = [straight_scenario(yaw=0.1), straight_scenario(yaw=0.5)]  # two maps
+    for t in (2.0, 2.1, 2.2):
+        planner.plan_batch([(s, t) for s in scenes], controls=False)
+    assert len(built) == 2
