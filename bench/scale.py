@@ -1,0 +1,93 @@
+"""Scale of `boxplan simulate`: scenario-steps per second of log replay (the planner with its refiner),
+serial, on worker processes, and in lockstep batches in one process.
+
+    python bench/scale.py [--duration 15] [--copies 3] [--workers 2] [--checkpoint PATH] [--epochs 12]
+
+The shared ScenarioNet logs (copied `--copies` times into a temporary folder outside the checkout, so
+that a lockstep batch of 32 has 32 scenarios) are driven for `--duration` simulated seconds each by a
+network fitted to them (`_common.fitted_checkpoint`, `--epochs`; or `--checkpoint`). Every figure is a
+whole `run_simulations` call, start-up and row files included: 1 worker (in this process, one torch
+thread), `--workers` worker processes (one torch thread each: their start-up is timed, the numba
+cache on disk spares them the compiling), and lockstep batches of 1, 8 and 32 in
+this process with one network call a step (`--batch-network`), and 32 with the network observation by
+observation (rows bit for bit the serial run's). A one-log run first compiles what compiles on first
+use. The cores are shared with other work on this machine: figures vary from run to run. Last line: the `--workers` rate against one worker.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import torch  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import FIT_EPOCHS, SHARED, bench_logs, fitted_checkpoint  # noqa: E402
+
+from boxplan.eval.runner import PolicySpec, run_simulations  # noqa: E402
+from boxplan.eval.simulate import SimConfig  # noqa: E402
+
+
+def copied_logs(copies: int, into: Path) -> Path:
+    """A folder of `copies` copies of every shared log file (the readers take no links out of a folder)."""
+    files = sorted(p for p in SHARED.rglob("*.pkl") if not p.name.startswith("dataset_"))
+    into.mkdir()
+    for k in range(copies):
+        for f in files:
+            shutil.copyfile(f, into / f"{k}_{f.parent.name}_{f.name}")
+    return into
+
+
+def rate(label: str, scenarios: Path, checkpoint: Path, config: SimConfig, **kwargs) -> float:  # noqa: ANN003
+    """Scenario-steps per second of one whole run; prints its table row."""
+    with tempfile.TemporaryDirectory() as out:
+        start = time.perf_counter()
+        rows, summary = run_simulations(PolicySpec(str(checkpoint)), str(scenarios), out, config, progress=False, **kwargs)
+        wall = time.perf_counter() - start
+    steps = sum(r.get("steps", 0) for r in rows if r["status"] == "ok")
+    print(f"{label:<44}{steps / wall:10.1f} steps/s   ({steps} steps, {summary['ok']} ok, {summary['failed']} failed, {wall:.0f} s)")
+    return steps / wall
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=15.0, help="simulated seconds per scenario")
+    parser.add_argument("--copies", type=int, default=3, help="copies of the shared logs (32 scenarios need 3)")
+    parser.add_argument("--workers", type=int, default=2, help="worker processes to compare with one")
+    parser.add_argument("--checkpoint", default=None, help="a trained checkpoint (default: fit one to the logs)")
+    parser.add_argument("--epochs", type=int, default=FIT_EPOCHS, help="epochs of that fit (cached per count)")
+    args = parser.parse_args()
+    if not SHARED.exists():
+        print(f"scale: needs the shared logs at {SHARED}")
+        return 1
+    torch.set_num_threads(1)
+    logs, name = bench_logs()
+    suffix = "" if args.epochs == FIT_EPOCHS else f"-{args.epochs}ep"
+    checkpoint = Path(args.checkpoint) if args.checkpoint else fitted_checkpoint(logs, f"scenarionet{suffix}", args.epochs)
+    config = SimConfig(duration_s=args.duration)
+    print(f"log replay of {name}, {args.duration:g} s each, planner {checkpoint} with its refiner; {os.cpu_count()} CPUs")
+    with tempfile.TemporaryDirectory() as folder:
+        every = copied_logs(args.copies, Path(folder) / "logs")
+        warm = Path(folder) / "warm-up"
+        warm.mkdir()
+        shutil.copyfile(next(every.iterdir()), warm / "log.pkl")
+        # numba and oneDNN compile on first use (numba caches on disk, so workers reuse it): not timed
+        rate("warm-up (not a figure)", warm, checkpoint, config)
+        one = rate("1 worker (serial)", every, checkpoint, config)
+        many = rate(f"{args.workers} workers", every, checkpoint, config, workers=args.workers)
+        for k in (1, 8, 32):
+            rate(f"lockstep {k}, one network call a step", every, checkpoint, config, lockstep=k, network_batch=0)
+        rate("lockstep 32, network per observation", every, checkpoint, config, lockstep=32, network_batch=1)
+    print(f"scale: {many:.1f} scenario-steps/s on {args.workers} workers, {many / one:.2f}x one worker")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
