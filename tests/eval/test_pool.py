@@ -39,16 +39,46 @@ def saved(out: Path) -> tuple[list[dict], str, dict[str, dict[str, np.ndarray]]]
     return rows, csv, rollouts
 
 
+# Another process may round the network's float32 kernels differently (oneDNN picks its kernels per
+# process), so scores and poses agree to this relative tolerance; everything else is equal.
+REL = 1e-6
+
+
+def assert_rows_match(a: list[dict], b: list[dict]) -> None:
+    """Rows with the same keys, texts and counts, and numbers equal to REL."""
+    assert [sorted(r) for r in a] == [sorted(r) for r in b]
+    for ra, rb in zip(a, b):
+        for key, value in ra.items():
+            if isinstance(value, float):
+                assert rb[key] == pytest.approx(value, rel=REL, abs=1e-9), (ra["index"], key)
+            else:
+                assert rb[key] == value, (ra["index"], key)
+
+
+def _csv_rows(text: str) -> list[dict]:
+    def value(cell: str):  # noqa: ANN202
+        try:
+            return float(cell)
+        except ValueError:
+            return cell
+
+    header, *lines = text.splitlines()
+    return [dict(zip(header.split(","), map(value, line.split(",")))) | {"index": i} for i, line in enumerate(lines)]
+
+
 def assert_same_outputs(a: Path, b: Path) -> None:
     rows_a, csv_a, rollouts_a = saved(a)
     rows_b, csv_b, rollouts_b = saved(b)
-    assert rows_a == rows_b
-    assert csv_a == csv_b
+    assert_rows_match(rows_a, rows_b)
+    assert_rows_match(_csv_rows(csv_a), _csv_rows(csv_b))
     assert list(rollouts_a) == list(rollouts_b)
     for name, arrays in rollouts_a.items():
         assert list(arrays) == list(rollouts_b[name])
         for key, value in arrays.items():
-            np.testing.assert_array_equal(value, rollouts_b[name][key], err_msg=f"{name}: {key}")
+            if value.dtype.kind == "f":
+                np.testing.assert_allclose(rollouts_b[name][key], value, rtol=REL, atol=1e-6, err_msg=f"{name}: {key}")
+            else:
+                np.testing.assert_array_equal(value, rollouts_b[name][key], err_msg=f"{name}: {key}")
 
 
 def die_on_index_1(index: int, *args) -> dict:
@@ -94,7 +124,7 @@ def test_two_workers_give_the_serial_runs_rows_and_files(tmp_path, logs, checkpo
     serial, _ = run_simulations(spec, str(logs), tmp_path / "serial", SIM, progress=False)
     parallel, summary = run_simulations(spec, str(logs), tmp_path / "two", SIM, progress=False, workers=2)
     assert [r["status"] for r in serial] == ["ok"] * 4 + ["failed"]
-    assert without_timings(parallel) == without_timings(serial)
+    assert_rows_match(without_timings(parallel), without_timings(serial))
     assert_same_outputs(tmp_path / "serial", tmp_path / "two")
     assert (summary["ok"], summary["failed"]) == (4, 1)
 
@@ -106,7 +136,7 @@ def test_two_workers_on_shared_logs_give_the_serial_runs_rows(tmp_path, checkpoi
     serial, _ = run_simulations(spec, str(logs), tmp_path / "serial", SIM, progress=False)
     parallel, _ = run_simulations(spec, str(logs), tmp_path / "two", SIM, progress=False, workers=2)
     assert len(serial) >= 2 and all(r["status"] == "ok" for r in serial)
-    assert without_timings(parallel) == without_timings(serial)
+    assert_rows_match(without_timings(parallel), without_timings(serial))
     assert_same_outputs(tmp_path / "serial", tmp_path / "two")
 
 
