@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from boxplan.eval.metrics import ego_is_comfortable
+from boxplan.eval.metrics import MULTIPLIER_SCORES, ego_is_comfortable
 from boxplan.eval.metrics.measured import measured_poses
 from boxplan.eval.policies import ExpertPolicy
 from boxplan.eval.runner import log_replay_row
@@ -26,9 +26,6 @@ from boxplan.eval.simulate import simulate
 from boxplan.kinematics import VehicleParams
 from boxplan.scene.readers import list_scenarios
 
-MULTIPLIERS = ("no_ego_at_fault_collisions", "drivable_area_compliance", "ego_is_making_progress",
-               "driving_direction_compliance")  # fmt: skip
-"""The rows' multiplier metrics: any of them 0 makes the score 0."""
 NUPLAN_LOG_REPLAY = 0.94
 """nuPlan's log-replay CLS-NR on Val14 (tuplan_garage's published table)."""
 
@@ -62,7 +59,7 @@ def main() -> int:
         measured = measured_poses(poses)
         filtered = ego_is_comfortable(measured, log.dt).within.mean()
         print(
-            f"{log.scenario_id[:18]:<18} {row['score']:>6.3f} " + " ".join(f"{row[m]:>10.0f}" for m in MULTIPLIERS)
+            f"{log.scenario_id[:18]:<18} {row['score']:>6.3f} " + " ".join(f"{row[m]:>10.0f}" for m in MULTIPLIER_SCORES)
             + f" {row['time_to_collision_within_bound']:>4.0f} {row['ego_is_comfortable']:>4.0f} |"
             f" {100 * raw:5.1f} % / {100 * filtered:5.1f} % | {discomfort(measured, log.dt)}",
             flush=True,

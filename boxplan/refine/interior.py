@@ -20,15 +20,14 @@ lower band. Written that way every term is PSD: the textbook form (sum d g g' - 
 subtracts numbers of order d (1e12 near the end) and loses the digits that matter. Factor and
 solves cost about n KD^2 flops; Mehrotra's predictor-corrector takes 5-15 iterations.
 
-Why our own solver: OSQP (the issue's first choice, still a back end) needs 130-160 ADMM iterations
-on this QP with 30+ active limits, 5-7 ms at T = 80 (`bench/refine.py`); piqp's generic sparse
-interior point spends 4-5 ms on its generic KKT system. `../shared/reference/qp-solvers.md` puts the
-floating-point floor at tens of microseconds. numba compiles these loops to machine code (cached on
-disk after the first use, which compiles for about 10 s). The factor and the solves are chains of
-dependent multiply-adds, so their speed is latency: fixed trip counts (unrolled), the newest unknown
-last in every sum, and a right-looking factor (1.4x in all with two-sided rows computed once, measured).
-Families far from their bounds are screened out of the solve and put back if the answer breaks them
-(`solve_one`): on the harsh benchmark plans that keeps about half of them, 1.2x faster at the median.
+Why our own solver: OSQP (still a back end) needs a hundred or more ADMM iterations on this QP
+when many limits are active, and piqp's sparse interior point factors a generic KKT system, each
+several times slower than this banded one (`bench/refine.py` measures all three);
+`../shared/reference/qp-solvers.md` puts the floating-point floor at tens of microseconds. numba compiles these loops to machine code (cached on
+disk after the first use). The factor and the solves are chains of dependent multiply-adds, so their
+speed is latency: fixed trip counts (unrolled), the newest unknown last in every sum, and a
+right-looking factor, with two-sided rows computed once. Families far from their bounds are screened
+out of the solve and put back if the answer breaks them (`solve_one`).
 
 Statuses: SOLVED (1), MAX_ITER (7), NUMERICAL (10: the Newton matrix lost positive definiteness
 in rounding, or an iterate went non-finite). The caller restarts failures with another solver.

@@ -2,9 +2,9 @@
 
 `random_plans` draws plans the way a learned planner gets them wrong: speed and turn profiles that
 ask for more acceleration, jerk and curvature than the limits allow, plus per-step position and
-heading jitter. With `harsh=True` (the benchmark's set) many limits are active in the refined plan:
-at T = 80 the median plan has 44-54 active limit rows (seeds 0 and 1, 30 plans; the issue's regime is
-30 or more), most of them longitudinal jerk, with a tail of stop-and-go plans at 100 to 190.
+heading jitter. With `harsh=True` (the benchmark's set) the raw plans break the limits by more, so
+that limits are active in the refined plan, most of them longitudinal jerk, with a tail of
+stop-and-go plans where many are.
 """
 
 from __future__ import annotations

@@ -7,15 +7,13 @@ import dataclasses
 import numpy as np
 import pytest
 
+from boxplan.eval.metrics import MULTIPLIER_SCORES
 from boxplan.eval.policies import ExpertPolicy
 from boxplan.eval.runner import log_replay_row
 from boxplan.eval.simulate import simulate
 from boxplan.kinematics import VehicleParams
 from boxplan.scene.readers import list_scenarios
 from tests.conftest import shared_data
-
-MULTIPLIERS = ("no_ego_at_fault_collisions", "drivable_area_compliance", "ego_is_making_progress",
-               "driving_direction_compliance")  # fmt: skip
 
 
 @pytest.mark.slow
@@ -24,7 +22,7 @@ def test_the_expert_passes_every_multiplier_on_every_shared_log() -> None:
     for entry in list_scenarios(shared_data()):
         log = entry.read()
         row = log_replay_row(log, simulate(log, ExpertPolicy(log)), VehicleParams())
-        failed = [m for m in MULTIPLIERS if row[m] != 1.0]
+        failed = [m for m in MULTIPLIER_SCORES if row[m] != 1.0]
         assert not failed, f"{log.scenario_id}: the logged expert fails {failed}"
         scores[log.scenario_id] = row["score"]
     assert len(scores) >= 15
@@ -88,7 +86,7 @@ def test_on_each_kind_of_map_the_expert_passes_and_leaving_the_road_is_caught(ki
 
     log = _curved_road(kind)
     row = log_replay_row(log, simulate(log, ExpertPolicy(log)), VehicleParams())
-    assert all(row[m] == 1.0 for m in MULTIPLIERS), {m: row[m] for m in MULTIPLIERS}
+    assert all(row[m] == 1.0 for m in MULTIPLIER_SCORES), {m: row[m] for m in MULTIPLIER_SCORES}
     assert row["score"] >= 0.99
     road = MetricMap.from_scenario(log)
     poses = log.ego[:, :3]

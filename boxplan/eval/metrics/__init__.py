@@ -6,7 +6,12 @@ from `boxplan.kinematics.trajectory_derivatives`; `MetricMap` holds the scene's 
 The plain per-step shapely re-implementation they are tested against is `tests/eval/metrics/loop.py`.
 """
 
-from boxplan.eval.metrics.closed_loop import ClosedLoopMetrics, evaluate_closed_loop, evaluate_scenario
+from boxplan.eval.metrics.closed_loop import (
+    MULTIPLIER_SCORES,
+    ClosedLoopMetrics,
+    evaluate_closed_loop,
+    evaluate_scenario,
+)
 from boxplan.eval.metrics.collisions import (
     COLLISION_THRESHOLDS,
     CollisionClass,
@@ -38,6 +43,7 @@ from boxplan.eval.metrics.ttc import TTCResult, time_to_collision_within_bound
 __all__ = [
     "COLLISION_THRESHOLDS",
     "MULTIPLIERS",
+    "MULTIPLIER_SCORES",
     "WEIGHTS",
     "BoundCheck",
     "ClosedLoopMetrics",

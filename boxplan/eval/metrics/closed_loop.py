@@ -25,6 +25,11 @@ from boxplan.eval.metrics.ttc import TTCResult, time_to_collision_within_bound
 from boxplan.kinematics import Limits, VehicleParams, rear_axle_from_center, trajectory_derivatives
 from boxplan.scene.scenario import Scenario
 
+MULTIPLIER_SCORES = (
+    "no_ego_at_fault_collisions", "drivable_area_compliance", "ego_is_making_progress", "driving_direction_compliance",
+)  # fmt: skip
+"""The multiplier metrics among `ClosedLoopMetrics.scores()` (any of them 0 makes the score 0)."""
+
 
 @dataclass
 class ClosedLoopMetrics:

@@ -37,8 +37,7 @@ def measured_poses(poses: np.ndarray) -> np.ndarray:
     poses = np.asarray(poses, dtype=np.float64)
     if poses.ndim < 2 or poses.shape[-1] != 3:
         raise ValueError(f"poses must have shape [..., T, 3], got {poses.shape}")
-    steps = poses.shape[-2]
-    window = min(MEASURED_WINDOW, steps if steps % 2 else steps - 1)
+    window = _window(poses.shape[-2])
     if window <= MEASURED_POLY:
         return poses.copy()
     out = np.empty_like(poses)
@@ -60,13 +59,17 @@ def measured_track(track: np.ndarray, valid: np.ndarray, dt: float) -> np.ndarra
     out = track.copy()
     for start, stop in _runs(valid):
         out[start:stop, :3] = measured_poses(track[start:stop, :3])
-        n = stop - start
-        window = min(MEASURED_WINDOW, n if n % 2 else n - 1)
+        window = _window(stop - start)
         if window > MEASURED_POLY:
             out[start:stop, 3:5] = savgol_filter(
                 track[start:stop, :2], window, MEASURED_POLY, deriv=1, delta=dt, axis=0, mode="interp"
             )
     return out
+
+
+def _window(steps: int) -> int:
+    """The filter's window for a series of `steps`: MEASURED_WINDOW capped at the longest odd length."""
+    return min(MEASURED_WINDOW, steps if steps % 2 else steps - 1)
 
 
 def _runs(valid: np.ndarray) -> list[tuple[int, int]]:
