@@ -39,9 +39,12 @@ def saved(out: Path) -> tuple[list[dict], str, dict[str, dict[str, np.ndarray]]]
     return rows, csv, rollouts
 
 
-# Another process may round the network's float32 kernels differently (oneDNN picks its kernels per
-# process), so scores and poses agree to this relative tolerance; everything else is equal.
-REL = 1e-6
+# Another process may round the network's float32 kernels differently (BLAS and oneDNN pick kernels and
+# blockings per process and CPU; on CI's machine a fresh worker's first raw plan differed by 1e-4
+# relative), and a closed loop carries such a difference on. So numbers agree to these tolerances (far
+# below what another scenario or config gives); statuses, steps, texts and counts are equal.
+REL = 1e-4
+POSE_ABS = 1e-3  # metres and radians in the rollout files
 
 
 def assert_rows_match(a: list[dict], b: list[dict]) -> None:
@@ -50,7 +53,7 @@ def assert_rows_match(a: list[dict], b: list[dict]) -> None:
     for ra, rb in zip(a, b):
         for key, value in ra.items():
             if isinstance(value, float):
-                assert rb[key] == pytest.approx(value, rel=REL, abs=1e-9), (ra["index"], key)
+                assert rb[key] == pytest.approx(value, rel=REL, abs=1e-6), (ra["index"], key)
             else:
                 assert rb[key] == value, (ra["index"], key)
 
@@ -76,7 +79,7 @@ def assert_same_outputs(a: Path, b: Path) -> None:
         assert list(arrays) == list(rollouts_b[name])
         for key, value in arrays.items():
             if value.dtype.kind == "f":
-                np.testing.assert_allclose(rollouts_b[name][key], value, rtol=REL, atol=1e-6, err_msg=f"{name}: {key}")
+                np.testing.assert_allclose(rollouts_b[name][key], value, rtol=REL, atol=POSE_ABS, err_msg=f"{name}: {key}")
             else:
                 np.testing.assert_array_equal(value, rollouts_b[name][key], err_msg=f"{name}: {key}")
 
