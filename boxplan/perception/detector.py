@@ -19,14 +19,24 @@ from pathlib import Path
 import numpy as np
 
 from boxplan.checks import bool_field, float_field, int_field
-from boxplan.perception.classes import NUM_CLASSES
+from boxplan.perception.classes import NO_CLASS, NUM_CLASSES, DetClass
 from boxplan.perception.opencv import opencv
+
+COCO_CLASS_MAP: tuple[int, ...] = tuple(
+    {0: DetClass.PEDESTRIAN, 1: DetClass.BICYCLE, 2: DetClass.CAR, 3: DetClass.MOTORCYCLE, 5: DetClass.BUS, 7: DetClass.TRUCK}.get(i, NO_CLASS)
+    for i in range(80)
+)
+"""`DetectorConfig.class_map` for a YOLOv8 trained on COCO's 80 classes (ultralytics' stock weights):
+person, bicycle, car, motorcycle, bus and truck become the matching DetClass, the other 74 classes are
+dropped (NO_CLASS)."""
 
 
 @dataclass(frozen=True)
 class DetectorConfig:
-    """input_size: network input (width, height). class_map: model output class index -> DetClass id
-    (default: the model was trained with DetClass's order)."""
+    """input_size: network input (width, height). class_map: model output class index -> DetClass id,
+    or NO_CLASS (-1) for a class the planner does not use (its detections are dropped); its length is
+    the model's class count. Default: the model was trained on the 10 DetClass classes in their order;
+    `COCO_CLASS_MAP` for COCO-trained weights."""
 
     input_size: tuple[int, int] = (640, 640)
     conf_threshold: float = 0.25
@@ -49,8 +59,10 @@ class DetectorConfig:
             raise ValueError(f"DetectorConfig.class_map must hold integer DetClass ids, got {self.class_map!r}")
         if not 0.0 <= self.conf_threshold <= 1.0 or not 0.0 < self.nms_iou <= 1.0:
             raise ValueError(f"DetectorConfig: conf_threshold in [0, 1] and nms_iou in (0, 1] expected, got {self.conf_threshold}, {self.nms_iou}")
-        if any(c < 0 or c >= NUM_CLASSES for c in self.class_map):
-            raise ValueError(f"DetectorConfig.class_map entries must be DetClass ids in [0, {NUM_CLASSES}), got {self.class_map}")
+        if not self.class_map or any(c < NO_CLASS or c >= NUM_CLASSES for c in self.class_map):
+            raise ValueError(
+                f"DetectorConfig.class_map entries must be DetClass ids in [0, {NUM_CLASSES}) or NO_CLASS (-1), got {self.class_map}"
+            )
 
 
 @dataclass(frozen=True)
@@ -107,7 +119,9 @@ def decode_yolov8(output: np.ndarray, lb: Letterbox, config: DetectorConfig | No
     pred = out.T  # [N, 4 + C]
     cls_idx = pred[:, 4:].argmax(axis=1)
     score = pred[np.arange(pred.shape[0]), 4 + cls_idx]
-    keep = score >= config.conf_threshold
+    class_map = np.asarray(config.class_map, dtype=np.int64)
+    # An anchor whose best class is one the planner does not use is dropped, not relabelled.
+    keep = (score >= config.conf_threshold) & (class_map[cls_idx] != NO_CLASS)
     pred, cls_idx, score = pred[keep], cls_idx[keep], score[keep]
     # Centre boxes in input pixels -> top-left boxes in image pixels, clipped to the image.
     w_img, h_img = lb.image_size
@@ -116,7 +130,7 @@ def decode_yolov8(output: np.ndarray, lb: Letterbox, config: DetectorConfig | No
     x1 = np.clip((pred[:, 0] + 0.5 * pred[:, 2] - lb.pad_x) / lb.scale, 0, w_img)
     y1 = np.clip((pred[:, 1] + 0.5 * pred[:, 3] - lb.pad_y) / lb.scale, 0, h_img)
     boxes = np.stack([x0, y0, x1 - x0, y1 - y0], axis=1).astype(np.float32)
-    classes = np.asarray(config.class_map, dtype=np.int64)[cls_idx]
+    classes = class_map[cls_idx]
     if score.size:
         idx = np.asarray(
             opencv().dnn.NMSBoxesBatched(
@@ -131,7 +145,11 @@ def decode_yolov8(output: np.ndarray, lb: Letterbox, config: DetectorConfig | No
 
 
 class YoloV8Detector:
-    """A YOLOv8 ONNX model run by cv2.dnn. `detector(image_bgr)` -> Detections in image pixels."""
+    """A YOLOv8 ONNX model run by cv2.dnn. `detector(image_bgr)` -> Detections in image pixels.
+
+    A file that is missing, unreadable as ONNX, or whose network fails on an input of
+    `config.input_size` or gives another output than [1, 4 + len(class_map), N] raises at once,
+    naming the file (one forward pass on a blank input checks it)."""
 
     def __init__(self, onnx_path: str | Path, config: DetectorConfig | None = None) -> None:
         path = Path(onnx_path)
@@ -140,8 +158,26 @@ class YoloV8Detector:
                 f"YOLOv8 ONNX weights not found at {path}: pass your own exported model "
                 "(e.g. `yolo export model=best.pt format=onnx`); boxplan downloads nothing"
             )
+        self.path = path
         self.config = config or DetectorConfig()
-        self.net = opencv().dnn.readNetFromONNX(str(path))
+        cv2 = opencv()
+        try:
+            self.net = cv2.dnn.readNetFromONNX(str(path))
+        except cv2.error as e:
+            raise ValueError(f"{path}: not a readable ONNX model for OpenCV's DNN module ({_opencv_reason(e)})") from None
+        if self.net.empty():
+            raise ValueError(f"{path}: OpenCV's DNN module read no network from this file")
+        self._check_output()
+
+    def _check_output(self) -> None:
+        w, h = self.config.input_size
+        out, _ = self.raw(np.full((h, w, 3), self.config.pad_value, dtype=np.uint8))
+        n_cls = len(self.config.class_map)
+        if out.ndim != 3 or out.shape[0] != 1 or out.shape[1] != 4 + n_cls:
+            raise ValueError(
+                f"{self.path}: the model's output is {list(out.shape)}, expected YOLOv8's [1, {4 + n_cls}, N] "
+                f"(cx, cy, w, h and {n_cls} class scores; set DetectorConfig.class_map to the model's classes)"
+            )
 
     def preprocess(self, image: np.ndarray) -> tuple[np.ndarray, Letterbox]:
         """[H, W, 3] uint8 BGR -> ([1, 3, h_in, w_in] float32 blob, letterbox)."""
@@ -155,9 +191,22 @@ class YoloV8Detector:
     def raw(self, image: np.ndarray) -> tuple[np.ndarray, Letterbox]:
         """The network's raw output [1, 4 + C, N] for `image`, and the letterbox used."""
         blob, lb = self.preprocess(image)
-        self.net.setInput(blob)
-        return np.asarray(self.net.forward()), lb
+        cv2 = opencv()
+        try:
+            self.net.setInput(blob)
+            return np.asarray(self.net.forward()), lb
+        except cv2.error as e:
+            raise ValueError(
+                f"{self.path}: the network failed on a {list(blob.shape)} input ({_opencv_reason(e)}); "
+                "is DetectorConfig.input_size the size it was exported with?"
+            ) from None
 
     def __call__(self, image: np.ndarray) -> Detections:
         out, lb = self.raw(image)
         return decode_yolov8(out, lb, self.config)
+
+
+def _opencv_reason(err: Exception) -> str:
+    """OpenCV's error text is a multi-line traceback of its C++ side; its last non-empty line says why."""
+    lines = [ln.strip() for ln in str(err).splitlines() if ln.strip()]
+    return lines[-1] if lines else type(err).__name__
