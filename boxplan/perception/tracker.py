@@ -295,13 +295,13 @@ class TrackWindow:
 
     def frame_ids(self) -> list[np.ndarray]:
         """Per remembered frame, oldest first, [D] int64 track id of each detection (-1: none)."""
-        confirmed = np.concatenate(self._ids + [np.zeros(0, dtype=np.int64)])
-        confirmed = confirmed[confirmed >= 0]
-        out = []
-        for ids, tentative in zip(self._ids, self._tentative):
-            late = (tentative >= 0) & np.isin(tentative, confirmed)
-            out.append(np.where(late, tentative, ids))
-        return out
+        if not self._ids:
+            return []
+        empty = [np.zeros(0, dtype=np.int64)]
+        ids, tentative = np.concatenate(self._ids + empty), np.concatenate(self._tentative + empty)
+        late = (tentative >= 0) & np.isin(tentative, ids[ids >= 0])  # one isin over the window, not per frame
+        ends = np.cumsum([len(f) for f in self._ids])[:-1]
+        return np.split(np.where(late, tentative, ids), ends)
 
     def rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The window as per-step detections, (features [D, F, 5], visible [D, F], ids [D, F]) with F the
