@@ -48,7 +48,7 @@ class FrameDetections:
 
 @dataclass(frozen=True)
 class TrackedRows:
-    """The tracks of the last F frames: features [K, F, 5] float64 (class, x_tl, y_tl, w, h) in mosaic
+    """The tracks of the last F frames (F = the pipeline's `frames`): features [K, F, 5] float64 (class, x_tl, y_tl, w, h) in mosaic
     pixels, zero where the track was not matched; visible [K, F] bool; classes [K] int64 DetClass of
     each track's most recent detection. Rows are tracks, ascending by id; column F - 1 is the newest
     frame."""
@@ -220,6 +220,11 @@ class PerceptionPipeline:
         return self.rows()
 
     def rows(self) -> TrackedRows:
-        """The tracks over the last `frames` frames (fewer before that many frames were stepped)."""
+        """The tracks over the last `frames` frames; before that many frames were stepped, the
+        columns of the frames not yet seen are not visible (the newest frame is always the last)."""
         feats, vis, cls = rows_of_tracks(*self.window.rows())
+        missing = self.frames - vis.shape[1]
+        if missing:
+            feats = np.concatenate([np.zeros((len(feats), missing, 5), feats.dtype), feats], axis=1)
+            vis = np.concatenate([np.zeros((len(vis), missing), bool), vis], axis=1)
         return TrackedRows(np.where(vis[..., None], feats, 0.0).astype(np.float64), vis, cls)

@@ -210,7 +210,9 @@ SURE = DetectionModelConfig(enabled=False)
 
 def test_projected_boxes_with_a_perfect_detector_are_the_projection_tracked():
     pipe = PerceptionPipeline(frames=4, model=SURE)
-    for t in range(5):
+    first = pipe.step(boxes_at(0))  # one frame seen: the earlier three columns are not visible
+    assert first.features.shape == (2, 4, 5) and first.visible.tolist() == [[False, False, False, True]] * 2
+    for t in range(1, 5):
         rows = pipe.step(boxes_at(t))
     assert rows.visible.all() and rows.features.shape == (2, 4, 5)
     assert rows.classes.tolist() == [DetClass.CAR, DetClass.PEDESTRIAN]
