@@ -12,6 +12,7 @@ Each returns a new Batch and leaves its input as it was:
   (a lateral offset and a heading error); the world and the logged future are re-expressed in the
   displaced ego's frame, and the target becomes a smooth recovery from the displaced start back onto
   the logged path. The logged future alone would teach the network to continue its own past motion.
+  The route path moves with the world (it then starts where the logged ego stood).
 - `drop_history` (ChauffeurNet, PlanTF): the ego's past steps are hidden, only its state at t0 is
   kept, so the plan cannot be an extrapolation of the past.
 
@@ -48,6 +49,7 @@ def mirror(batch: Batch, chosen: Tensor, agent_repr: str) -> Batch:
         agents_future=flip(batch.agents_future, (1, 2)),  # y, yaw
         map_points=flip(batch.map_points, (1, 3)),  # y, tangent dy
         target=flip(batch.target, (1, 2)),
+        route_path=flip(batch.route_path, (1,)),
     )
 
 
@@ -106,6 +108,7 @@ def perturb_start(batch: Batch, offset: Tensor, yaw: Tensor, recovery_s: float, 
     tx, ty = rotate(m[..., 2], m[..., 3], shape)
     map_points = torch.where(batch.map_mask.unsqueeze(-1), torch.cat([torch.stack([mx, my, tx, ty], -1), m[..., 4:]], -1), m)
 
+    rx, ry = points(batch.route_path[..., 0], batch.route_path[..., 1], (len(c), 1))
     target = poses(batch.target, batch.target_mask)
     # Where the logged ego stood at t0, seen from the displaced one: the correction starts there.
     start_x, start_y = points(torch.zeros_like(offset), torch.zeros_like(offset), (len(c),))
@@ -119,6 +122,7 @@ def perturb_start(batch: Batch, offset: Tensor, yaw: Tensor, recovery_s: float, 
         agents_future=poses(batch.agents_future, batch.agents_future_mask),
         map_points=map_points,
         target=target,
+        route_path=torch.stack([rx, ry], dim=-1),
     )
 
 

@@ -36,7 +36,7 @@ EGO_SCALES = (POSITION_SCALE, POSITION_SCALE, 1.0, 1.0, SPEED_SCALE, SPEED_SCALE
 MAP_SCALES = (POSITION_SCALE, POSITION_SCALE, 1.0, 1.0)
 
 READOUTS = ("sum", "max", "mean")
-PRIORS = ("none", "constant_velocity", "constant_acceleration")
+PRIORS = ("none", "constant_velocity", "constant_acceleration", "route")
 
 
 @dataclass(frozen=True)
@@ -55,8 +55,13 @@ class ModelConfig:
     box_classes:    number of detector classes in `image_boxes` features (the paper's 10).
     dropout:        dropout on the attention weights and in the head (0 = none, deterministic).
     map_features:   Fm, the last axis of Batch.map_points: 4, or 5 with the route flag (FeatureConfig.route).
-    prior:          what the head's output is added to: `none` (the plan itself), or the rollout of
-                    `constant_velocity` / `constant_acceleration` from Batch.ego_state (boxplan.model.prior).
+    prior:          what the head's output is a residual to: `none` (the output is the plan itself),
+                    the straight rollout of `constant_velocity` / `constant_acceleration` from
+                    Batch.ego_state (x / y / yaw residual), or `route`: at constant velocity along
+                    Batch.route_path, the route's centre line ahead (a residual along / across the path;
+                    the path is built by FeatureConfig.route, else straight ahead). See boxplan.model.prior.
+    cruise_speed:   m/s; above 0 the prior's speed rises toward it at prior.CRUISE_ACCEL where the ego
+                    is slower (so a plan from standstill starts from a moving prior); 0: the ego's speed.
     dt:             the plan's step in seconds (the prior's rollout).
     """
 
@@ -72,6 +77,7 @@ class ModelConfig:
     dropout: float = 0.0
     map_features: int = MAP_FEATURES
     prior: str = "none"
+    cruise_speed: float = 0.0
     dt: float = 0.1
 
     def __post_init__(self) -> None:
@@ -83,6 +89,7 @@ class ModelConfig:
         choice_field(self, "agent_repr", AGENT_REPRS)
         float_field(self, "dropout", low=0.0, below=1.0)
         choice_field(self, "prior", PRIORS)
+        float_field(self, "cruise_speed", low=0.0)
         float_field(self, "dt", above=0.0)
         choice_field(self, "map_features", (MAP_FEATURES, MAP_FEATURES + 1))  # x, y, tangent (, route flag)
         if self.context % self.heads:

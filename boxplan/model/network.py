@@ -29,7 +29,8 @@ map element (P points). Data flow, with E = 1 + N + M elements and L = max(H, P)
    projection + attention output), [B, C].
 6. head: MLP to T x 3 (its last layer initialised to zero), scaled by OUTPUT_SCALE: the plan
    [B, T, 3] (x, y, yaw) in the ego frame at t0, or, with a kinematic prior (ModelConfig.prior), the
-   residual added to the prior's rollout from Batch.ego_state (boxplan.model.prior).
+   residual to the prior's rollout from Batch.ego_state: in x / y / yaw to the straight priors, along /
+   across Batch.route_path to the route prior (boxplan.model.prior).
 
 `forward` returns the plan only; losses live in boxplan.losses.
 """
@@ -53,7 +54,7 @@ from boxplan.model.config import (
     ModelConfig,
 )
 from boxplan.model.fused import fused_available, norm_relu_pool
-from boxplan.model.prior import kinematic_prior
+from boxplan.model.prior import apply_prior
 from boxplan.scene.batch import EGO_FEATURES, Batch
 from boxplan.scene.scenario import NUM_AGENT_TYPES, NUM_MAP_TYPES
 
@@ -314,10 +315,9 @@ class PlannerNet(nn.Module):
         self.check_batch(batch)
         desc, types, valid = self.encode_elements(batch)
         context = self.attend(desc, types, valid)
-        plan = self.head(context).view(-1, self.config.horizon, 3) * self.output_scale
-        if self.config.prior == "none":
-            return plan
-        return plan + kinematic_prior(batch.ego_state, self.config.horizon, self.config.dt, self.config.prior)
+        out = self.head(context).view(-1, self.config.horizon, 3) * self.output_scale
+        cfg = self.config
+        return apply_prior(out, batch.ego_state, cfg.dt, cfg.prior, batch.route_path, cfg.cruise_speed)
 
     def encode_elements(self, batch: Batch) -> tuple[Tensor, Tensor, Tensor]:
         """Element descriptors [B, E, D], type ids [B, E] and validity [B, E] (the ego always valid)."""

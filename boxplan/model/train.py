@@ -297,6 +297,9 @@ def _check_dataset(dataset: Dataset, config: TrainConfig) -> None:
     if isinstance(fm, int) and fm != config.model.map_features:
         raise ValueError(f"the data set has {fm} map point features (route {fm > 4}), "
                          f"[model] map_features is {config.model.map_features}")
+    if isinstance(fm, int) and fm == 4 and config.model.prior == "route":
+        raise ValueError("[model] prior 'route' follows Batch.route_path, which a data set without the route "
+                         "features holds as straight ahead: build the cache with [features] route = true")
     if config.perturb > 0 and getattr(feature_config, "agent_repr", "bev") != "bev":
         raise ValueError("[train] perturb moves the ego in ego-frame geometry: it needs `bev` agents")
     steps = getattr(sample, "future_steps", None)

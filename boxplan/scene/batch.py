@@ -12,6 +12,16 @@ EGO_FEATURES = 6
 MAP_FEATURES = 4
 # Logged agent futures for the collision loss: x, y, yaw, length, width.
 AGENT_FUTURE_FEATURES = 5
+# The route path (Batch.route_path): points from the ego along the route's centre line, this far apart.
+ROUTE_PATH_POINTS = 64
+ROUTE_PATH_SPACING = 1.0
+
+
+def straight_path(batch_size: int, points: int = ROUTE_PATH_POINTS, spacing: float = ROUTE_PATH_SPACING) -> torch.Tensor:
+    """[B, R, 2] float32: straight ahead from the origin along +x (no route to follow)."""
+    path = torch.zeros(batch_size, points, 2)
+    path[..., 0] = torch.arange(points, dtype=torch.float32) * spacing
+    return path
 
 
 @dataclass
@@ -50,9 +60,15 @@ class Batch:
     """[B, T, 3] float32: the expert's future x, y, yaw."""
     target_mask: torch.Tensor
     """[B, T] bool."""
+    route_path: torch.Tensor | None = None
+    """[B, R, 2] float32: the path ahead along the route's lanes (boxplan.scene.features.route_path),
+    from the ego at the origin, points ROUTE_PATH_SPACING apart by arc length; None: straight ahead
+    along +x (`straight_path`), which is also what a sample with no route lane near the ego gets."""
 
     def __post_init__(self) -> None:
         b, h = self.ego_history.shape[:2]
+        if self.route_path is None:
+            self.route_path = straight_path(b).to(self.ego_history.device)
         n, t = self.agents_future.shape[1], self.target.shape[1]
         m, p = self.map_points.shape[1:3]
         fa = self.agents.shape[-1]
@@ -71,11 +87,15 @@ class Batch:
             "map_type": (b, m),
             "target": (b, t, 3),
             "target_mask": (b, t),
+            "route_path": (b, self.route_path.shape[1], 2),
         }
         for name, shape in expected.items():
             got = tuple(getattr(self, name).shape)
             if got != shape:
                 raise ValueError(f"Batch field '{name}' must have shape {list(shape)}, got {list(got)}")
+        if self.route_path.shape[1] < 2:
+            raise ValueError(f"Batch field 'route_path' needs at least 2 points ([B, R >= 2, 2]), got "
+                             f"{list(self.route_path.shape)}")
 
     def __len__(self) -> int:
         return int(self.ego_history.shape[0])

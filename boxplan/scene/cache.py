@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 import boxplan
-from boxplan.scene.batch import Batch
+from boxplan.scene.batch import ROUTE_PATH_POINTS, Batch
 from boxplan.scene.features import (
     AGENT_FIELDS,
     MAP_FIELDS,
@@ -50,7 +50,7 @@ from boxplan.scene.scenario import Scenario
 
 MANIFEST = "manifest.json"
 FORMAT = "boxplan-feature-cache"
-FORMAT_VERSION = 3
+FORMAT_VERSION = 4
 SHARD_NAME = re.compile(r"^shard_\d{5}$")
 
 
@@ -453,6 +453,11 @@ def _read_manifest(path: Path) -> dict[str, Any]:
             f"{path}: a cache of format 2 (image boxes without the detector model and tracker, whose knobs "
             "its feature config lacks); rebuild it with `boxplan data cache`"
         )
+    if manifest.get("format_version") == 3:
+        raise CacheError(
+            f"{path}: a cache of format 3 (no route path, Batch.route_path, for the route prior); rebuild it "
+            "with `boxplan data cache`"
+        )
     if manifest.get("format_version") != FORMAT_VERSION:
         raise CacheError(f"{path}: format_version {manifest.get('format_version')!r}, expected {FORMAT_VERSION}")
     if manifest.get("complete") is not True:
@@ -542,11 +547,12 @@ def _expected_layout(config: FeatureConfig, s: int, n: int, m: int) -> dict[str,
         "agents_future": ((s, n, t, 5), "f"), "agents_future_mask": ((s, n, t), "b"),
         "map_points": ((s, m, p, config.map_features), "f"), "map_mask": ((s, m, p), "b"), "map_type": ((s, m), "i"),
         "target": ((s, t, 3), "f"), "target_mask": ((s, t), "b"),
+        "route_path": ((s, ROUTE_PATH_POINTS, 2), "f"),
         "scenario_index": ((s,), "i"), "t0_index": ((s,), "i"),
     }
 
 
-_BATCH_FIELDS = ("ego_history", "ego_history_mask", "ego_state", "target", "target_mask") + AGENT_FIELDS + MAP_FIELDS
+_BATCH_FIELDS = ("ego_history", "ego_history_mask", "ego_state", "target", "target_mask", "route_path") + AGENT_FIELDS + MAP_FIELDS
 _ALL_FIELDS = _BATCH_FIELDS + ("scenario_index", "t0_index")
 
 

@@ -23,9 +23,9 @@ from boxplan.kinematics.derivatives import curvature_of, step_along
 from boxplan.perception.detection_model import DetectionModelConfig
 from boxplan.perception.noise import NoiseConfig
 from boxplan.perception.tracker import TrackerConfig
-from boxplan.scene.batch import MAP_FEATURES, Batch
-from boxplan.scene.samples import PlanningSample, SampleConfig
-from boxplan.scene.scenario import NUM_AGENT_TYPES
+from boxplan.scene.batch import MAP_FEATURES, ROUTE_PATH_POINTS, ROUTE_PATH_SPACING, Batch
+from boxplan.scene.samples import PlanningSample, SampleConfig, densify
+from boxplan.scene.scenario import NUM_AGENT_TYPES, MapType
 
 AGENT_REPRS = ("bev", "image_boxes")
 BEV_FEATURES = 8 + NUM_AGENT_TYPES
@@ -52,7 +52,9 @@ class FeatureConfig:
     ego_fit_window: float = EGO_FIT_WINDOW
     """Seconds of valid ego history behind the ego state's speed, acceleration and yaw rate (`ego_state`)."""
     route: bool = False
-    """Add an "on the route" channel to every map point: 1 on the lanes of Scenario.route, else 0."""
+    """Add an "on the route" channel to every map point: 1 on the lanes of Scenario.route, else 0; and
+    follow the route's lanes ahead of the ego in Batch.route_path (`route_path`; else straight ahead),
+    the path of ModelConfig.prior = "route"."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.sample, SampleConfig):
@@ -221,6 +223,123 @@ def map_features(sample: PlanningSample, route: bool = False) -> np.ndarray:
     return np.where(sample.map_valid[..., None], np.concatenate(parts, axis=-1), 0.0)
 
 
+ROUTE_START_RADIUS = 4.0
+"""m: the ego is on the route where a route lane's centre line passes this close (a lane and a bit)."""
+ROUTE_JOIN_RADIUS = 4.0
+"""m: the next route lane is one that passes this close to where the current one ends (its successor
+starts there; after a lane change the lane beside it)."""
+ROUTE_PATH_MAX_ANGLE = np.pi / 4
+"""A route lane is followed only where it runs within this angle of the way the path goes."""
+ROUTE_BLEND_M = 10.0
+"""m of path over which the ego's own offset from the centre line fades to zero (the path starts at the
+ego and joins the centre line)."""
+
+
+def route_path(
+    sample: PlanningSample, points: int = ROUTE_PATH_POINTS, spacing: float = ROUTE_PATH_SPACING
+) -> np.ndarray:
+    """[R, 2] the path ahead along the sample's route lanes (LANE elements with map_on_route), in the ego
+    frame at t0, from the origin, points `spacing` apart by arc length.
+
+    The walk starts on the route lane nearest the ego (within ROUTE_START_RADIUS, running the ego's way),
+    follows it to its end, then the nearest unvisited route lane near that end (ROUTE_JOIN_RADIUS)
+    running on the same way, and so on; the ego's offset from the first centre line fades out over
+    ROUTE_BLEND_M. Where the lanes end (the map crop) the path goes on straight along its last
+    direction; with no route lane near the ego it is straight ahead along +x. Only the map and the
+    route's lane ids are read, never the logged future.
+    """
+    lanes = []
+    if sample.map_on_route is not None:
+        for line, valid, kind, on in zip(sample.map_polylines, sample.map_valid, sample.map_types, sample.map_on_route):
+            if on and kind == MapType.LANE and valid.sum() >= 2:
+                lanes.append(_dedup(line[valid]))
+    centre = _route_centreline([lane for lane in lanes if len(lane) >= 2], points * spacing)
+    if centre is None:
+        return straight_ahead(points, spacing)
+    centre = densify(centre, 0.5 * spacing)
+    arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(centre, axis=0).T))])
+    fade = np.clip(1.0 - arc / ROUTE_BLEND_M, 0.0, 1.0)
+    return _resample_ahead(centre - centre[0] * fade[:, None], points, spacing)
+
+
+def straight_ahead(points: int = ROUTE_PATH_POINTS, spacing: float = ROUTE_PATH_SPACING) -> np.ndarray:
+    """[R, 2] the path along +x from the origin (no route to follow)."""
+    return np.stack([np.arange(points) * spacing, np.zeros(points)], axis=-1)
+
+
+def _dedup(line: np.ndarray) -> np.ndarray:
+    """`line` [P, 2] without points that repeat the one before."""
+    keep = np.concatenate([[True], np.hypot(*np.diff(line, axis=0).T) > 1e-6])
+    return line[keep]
+
+
+def _project(line: np.ndarray, point: np.ndarray) -> tuple[int, np.ndarray, float, np.ndarray]:
+    """The nearest point of polyline `line` [P, 2] to `point` [2]: (its segment index, the point [2], its
+    distance, the segment's unit direction [2])."""
+    a, d = line[:-1], np.diff(line, axis=0)
+    length2 = np.maximum((d * d).sum(axis=1), 1e-12)
+    u = np.clip(((point - a) * d).sum(axis=1) / length2, 0.0, 1.0)
+    near = a + u[:, None] * d
+    dist = np.hypot(*(near - point).T)
+    j = int(np.argmin(dist))
+    return j, near[j], float(dist[j]), d[j] / np.sqrt(length2[j])
+
+
+def _route_centreline(lanes: list[np.ndarray], length: float) -> np.ndarray | None:
+    """The chained centre line [K, 2] from the ego's projection onto the nearest route lane, up to about
+    `length` m where the lanes reach that far; None when no lane is near the ego (see route_path).
+
+    Where several route lanes go on from one place (a junction the log passes twice, or a connector
+    that shares a lane's first metres), the one the route goes on furthest through is taken, then the
+    nearest."""
+    pieces = _chain(lanes, np.zeros(2), np.array([1.0, 0.0]), ROUTE_START_RADIUS, length, frozenset())[1]
+    return _dedup(np.vstack(pieces)) if pieces else None
+
+
+def _chain(
+    lanes: list[np.ndarray], here: np.ndarray, heading: np.ndarray, radius: float, length: float,
+    visited: frozenset[int],
+) -> tuple[float, list[np.ndarray]]:
+    """(length, pieces [K_i, 2]) of the longest walk along unvisited `lanes` from `here` (within
+    `radius`, running within ROUTE_PATH_MAX_ANGLE of unit `heading`), stopping once `length` is reached."""
+    min_cos = np.cos(ROUTE_PATH_MAX_ANGLE)
+    options = []
+    for i, lane in enumerate(lanes):
+        if i in visited:
+            continue
+        j, point, dist, direction = _project(lane, here)
+        if dist <= radius and direction @ heading >= min_cos and np.hypot(*(lane[-1] - point)) > 0.5:
+            options.append((dist, i, j, point))
+    best: tuple[float, list[np.ndarray]] = (0.0, [])
+    for dist, i, j, point in sorted(options, key=lambda o: o[0]):
+        piece = np.vstack([point, lanes[i][j + 1 :]])
+        run = float(np.hypot(*np.diff(piece, axis=0).T).sum())
+        step = piece[-1] - piece[-2]
+        rest = (0.0, [])
+        if run < length:
+            rest = _chain(lanes, piece[-1], step / max(np.hypot(*step), 1e-9), ROUTE_JOIN_RADIUS, length - run,
+                          visited | {i})
+        total = min(run + rest[0], length)
+        if total > best[0] + 1e-6:  # sorted by distance: a tie keeps the nearer
+            best = (total, [piece] + rest[1])
+    return best
+
+
+def _resample_ahead(line: np.ndarray, points: int, spacing: float) -> np.ndarray:
+    """`line` [K >= 2, 2] at arc lengths 0, spacing, ... ([points, 2]), straight on along its last
+    segment past its end."""
+    line = _dedup(line)
+    if len(line) < 2:
+        return np.stack([line[0, 0] + np.arange(points) * spacing, np.full(points, line[0, 1])], axis=-1)
+    arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(line, axis=0).T))])
+    s = np.arange(points) * spacing
+    out = np.stack([np.interp(s, arc, line[:, 0]), np.interp(s, arc, line[:, 1])], axis=-1)
+    beyond = s > arc[-1]
+    last = (line[-1] - line[-2]) / np.hypot(*(line[-1] - line[-2]))
+    out[beyond] = line[-1] + (s[beyond] - arc[-1])[:, None] * last
+    return out
+
+
 AgentRows = tuple[np.ndarray, np.ndarray, np.ndarray]
 """An agent representation's rows: features [K, H, Fa], visible [K, H] bool, type [K] int64."""
 
@@ -259,6 +378,7 @@ def sample_arrays(
         "map_type": sample.map_types,
         "target": sample.expert_future,
         "target_mask": sample.expert_future_valid,
+        "route_path": route_path(sample) if config.route else straight_ahead(),
     }
 
 

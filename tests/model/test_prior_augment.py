@@ -87,12 +87,14 @@ def test_perturbed_start_moves_the_world_and_recovers_onto_the_logged_path() -> 
     offset, yaw = torch.full((6,), 1.0), torch.full((6,), 0.1)
     out = perturb_start(batch, offset, yaw, recovery_s=1.0, dt=0.1)
     _same(replace(out, agents=batch.agents, agents_future=batch.agents_future, map_points=batch.map_points,
-                  target=batch.target), batch)  # the ego's own inputs are untouched
+                  target=batch.target, route_path=batch.route_path), batch)  # the ego's own inputs are untouched
     # A map point at (x, y) in the old frame is at R(-yaw) (x, y - 1) in the displaced ego's frame.
     x, y = batch.map_points[0, 0, 0, :2]
     c, s = np.cos(0.1), np.sin(0.1)
     want = torch.tensor([c * x + s * (y - 1.0), -s * x + c * (y - 1.0)])
     torch.testing.assert_close(out.map_points[0, 0, 0, :2], want)
+    rx, ry = batch.route_path[0, 7]  # the route path moves with the map
+    torch.testing.assert_close(out.route_path[0, 7], torch.tensor([c * rx + s * (ry - 1.0), -s * rx + c * (ry - 1.0)]))
     # After the recovery (1 s) the target is the logged future, rigidly moved into the new frame.
     fx, fy = batch.target[0, 15, :2]
     torch.testing.assert_close(out.target[0, 15, :2], torch.tensor([c * fx + s * (fy - 1.0), -s * fx + c * (fy - 1.0)]))
