@@ -122,11 +122,13 @@ def train_command(args: argparse.Namespace) -> int:
 
 @command("simulate")
 def simulate_command(args: argparse.Namespace) -> int:
+    from boxplan.eval.pool import workqueue_numba
     from boxplan.eval.runner import PolicySpec, run_simulations
     from boxplan.eval.simulate import SimConfig
     from boxplan.model.perf import keep_freed_memory
 
     keep_freed_memory()  # a process of thousands of network calls: reuse freed blocks (model/perf.py)
+    workqueue_numba()  # no spinning OpenMP thread beside torch's (boxplan.eval.pool)
     spec = PolicySpec(args.planner, refine=not args.no_refine)
     if spec.is_planner and not Path(args.planner).exists():
         raise FileNotFoundError(f"--planner {args.planner}: no such checkpoint (or use expert, constant-velocity, idm)")
@@ -134,6 +136,7 @@ def simulate_command(args: argparse.Namespace) -> int:
     rows, summary = run_simulations(
         spec, args.scenarios, args.out, config, progress=not args.quiet, run_config=run_config_from(args),
         workers=args.workers, resume=args.resume, lockstep=args.lockstep, network_batch=0 if args.batch_network else 1,
+        ray=args.ray is not None, ray_address=args.ray or None,
     )
     print(f"simulate: {summary['policy']} on {args.scenarios}: {summary['ok']} ok, {summary['failed']} failed")
     for key, value in summary.items():
@@ -171,7 +174,10 @@ def evaluate_command(args: argparse.Namespace) -> int:
 def ablate_cmd(args: argparse.Namespace) -> int:
     from boxplan.eval.ablation import ablate_command
 
-    return ablate_command(args.grid, args.data, args.seeds, args.out, args.jobs, progress=not args.quiet)
+    return ablate_command(
+        args.grid, args.data, args.seeds, args.out, args.jobs, progress=not args.quiet,
+        ray=args.ray is not None, ray_address=args.ray or None,
+    )  # fmt: skip
 
 
 @command("report")
@@ -268,6 +274,10 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--resume", action="store_true", help="keep the finished rows of this same run in --out, run the rest")
     sim.add_argument("--lockstep", type=positive_int, default=1, help="log replays stepped together, planned in one batch (with --workers 1)")
     sim.add_argument("--batch-network", action="store_true", help="with --lockstep: one network call a step (faster; plans move by ~1e-5 m)")
+    sim.add_argument(
+        "--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+        help="scenarios as Ray tasks on the cluster at ADDRESS ('auto': this machine's), or on a local one of --workers CPUs",
+    )  # fmt: skip
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
 
     ev = sub.add_parser("evaluate", help="open loop: plans from the logged past against the logged expert future")
@@ -283,6 +293,10 @@ def build_parser() -> argparse.ArgumentParser:
     ab.add_argument("--seeds", type=positive_int, default=3, help="training seeds per variant")
     ab.add_argument("--out", required=True, type=Path, help="runs, tables and the HTML page")
     ab.add_argument("--jobs", type=positive_int, default=1, help="runs in parallel processes")
+    ab.add_argument(
+        "--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+        help="runs as Ray tasks on the cluster at ADDRESS ('auto': this machine's), or on a local one of --jobs CPUs",
+    )  # fmt: skip
     ab.add_argument("--quiet", action="store_true", help="no progress bar")
 
     rep = sub.add_parser("report", help="the comfort and feasibility report of simulate runs")

@@ -16,6 +16,7 @@ EXTRAS: dict[str, tuple[str, ...]] = {
     "av2": ("pandas", "pyarrow"),
     "reference": ("cvxpy", "qpsolvers", "clarabel"),
     "report": ("matplotlib",),
+    "ray": ("ray",),
 }
 """Each extra and the import names of the packages it installs (see pyproject.toml)."""
 
@@ -24,6 +25,7 @@ PURPOSE = {
     "av2": "reading Argoverse 2 logs",
     "reference": "the cvxpy reference and the qpsolvers comparisons",
     "report": "plots in reports",
+    "ray": "simulations and ablations on a Ray cluster (--ray)",
 }
 
 

@@ -69,6 +69,7 @@ except ModuleNotFoundError as e:
         ("pandas", "import boxplan.scene.readers.av2 as m; m.read_av2_motion_forecasting('scenario_x.parquet')", "av2"),
         ("matplotlib", "import boxplan.eval.report.plots", "report"),
         ("cvxpy", "import boxplan.refine.reference", "reference"),
+        ("ray", "import boxplan.eval.ray_pool as m; m.connected(None, 1).__enter__()", "ray"),
     ],
 )
 def test_a_missing_extra_names_its_pip_line(module: str, code: str, extra: str) -> None:
@@ -81,4 +82,4 @@ def test_require_names_what_is_missing(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(sys.modules, "pyarrow", None)
     with pytest.raises(MissingExtra, match=r"needs pyarrow, which is not installed: pip install 'boxplan\[av2\]'"):
         require("av2")
-    assert set(EXTRAS) == {"sim", "av2", "reference", "report"}
+    assert set(EXTRAS) == {"sim", "av2", "reference", "report", "ray"}

@@ -3,7 +3,8 @@
 Each worker lists the scenarios itself (the listing is deterministic, so index i is the same scenario
 everywhere) and runs `run_one` on the indices it is handed, writing its own rollout file; the rows come
 back to the parent, which writes the row files in index order, so the outputs are those of a serial run.
-A worker runs torch on one thread: N workers share N cores.
+A worker runs torch on one thread and numba on its work-queue layer (`one_core_process`): N workers
+share N cores.
 
 At most N scenarios are in flight, so when a worker dies (a segfault, os._exit) and the pool breaks,
 the one that killed it is among those N. Each of them is then run again alone, in a pool of its own: the
@@ -32,14 +33,43 @@ _WORKER: dict[str, Any] = {}
 """Per worker process: its scenario listing and its planner cache (one planner per process)."""
 
 
-def init_worker(scenarios: str) -> None:
+def workqueue_numba() -> None:
+    """numba's work-queue threading layer for the network's compiled GNN tail in this process.
+    numba's default, OpenMP, keeps a thread of its own spinning after every parallel call, and the
+    torch ops beside it then run many times slower (a [21, 128] sin took 15 ms instead of 5 us on 2
+    cores). The layer is chosen at numba's first parallel call, so this must run before the first
+    plan (later it changes nothing). It sets the process's environment (numba re-reads its config
+    when the environment changes): call it only from a command or a worker process, never on import."""
+    import os
+
+    import numba
+
+    os.environ["NUMBA_THREADING_LAYER"] = "workqueue"
+    numba.config.THREADING_LAYER = "workqueue"
+
+
+def one_core_process() -> None:
+    """A worker process planning on one core: one torch thread (more only contend for the same
+    cores) and numba's work-queue layer (`workqueue_numba`)."""
     import torch
 
+    torch.set_num_threads(1)
+    workqueue_numba()
+
+
+def init_worker(scenarios: str) -> None:
     from boxplan.eval.runner import scenario_sources
 
-    torch.set_num_threads(1)  # one core per worker; more threads only contend for the same cores
+    one_core_process()
+    _WORKER["scenarios"] = scenarios
     _WORKER["sources"] = scenario_sources(scenarios)
     _WORKER["cache"] = {}
+
+
+def ensure_worker(scenarios: str) -> None:
+    """`init_worker` once per process and scenarios source (a Ray worker process runs many tasks)."""
+    if _WORKER.get("scenarios") != scenarios:
+        init_worker(scenarios)
 
 
 def run_index(index: int, spec: Any, out: Path, config: SimConfig, run_config: RunConfig) -> dict[str, Any]:

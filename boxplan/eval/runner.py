@@ -530,7 +530,7 @@ def finished_rows(out: Path, record: dict[str, Any], sources: list[ScenarioSourc
 def run_simulations(
     spec: PolicySpec, scenarios: str, out: str | Path, config: SimConfig = SimConfig(), progress: bool = True,
     run_config: RunConfig = RunConfig(), workers: int = 1, resume: bool = False, task: Callable | None = None,
-    lockstep: int = 1, network_batch: int = 1,
+    lockstep: int = 1, network_batch: int = 1, ray: bool = False, ray_address: str | None = None,
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Run `spec` on every scenario of `scenarios`; write results to `out` as they come.
 
@@ -543,7 +543,10 @@ def run_simulations(
     scenario (`pool.run_index`; a module-level function, swapped by tests). lockstep K > 1 (in this
     process, with workers 1): K log replays at a time stepped together, their plans made in one
     `Planner.plan_batch` call a step (`run_lockstep`; network_batch 1 keeps the rows bit for bit those
-    of a serial run, 0 puts each step's batch through the network in one call).
+    of a serial run, 0 puts each step's batch through the network in one call). ray: each scenario a
+    Ray task (`boxplan.eval.ray_pool`) on the cluster at `ray_address`, or on a local cluster of
+    `workers` CPUs (all of them with workers 1) when there is none; the rows and files again those of a
+    serial run. Needs the [ray] extra (MissingExtra names its pip line).
 
     `out` is missing, empty, or an earlier run of the same policy, refine flag and source, which is
     replaced (see the module doc); anything else raises RunFolderError before a scenario runs. run.json
@@ -551,8 +554,12 @@ def run_simulations(
     """
     from tqdm import tqdm
 
-    if workers > 1 and lockstep > 1:
-        raise ValueError("--lockstep runs in this process: pass it with --workers 1")
+    if lockstep > 1 and (workers > 1 or ray):
+        raise ValueError("--lockstep runs in this process: pass it with --workers 1 and without --ray")
+    if ray:
+        from boxplan.extras import require
+
+        require("ray")  # before the out folder is touched
     out = Path(out)
     sources = scenario_sources(scenarios)
     identity = run_identity(spec, scenarios)
@@ -575,7 +582,14 @@ def run_simulations(
         bar.set_postfix(failed=summary["failed"], score=f"{summary.get('score', float('nan')):.3f}")
 
     todo = [i for i in range(len(sources)) if i not in done]
-    if workers > 1 and len(todo) > 1:
+    if ray and todo:
+        from boxplan.eval import pool, ray_pool
+
+        ray_pool.run_ray(
+            todo, scenarios, task or pool.run_index, (spec, out, config, run_config), [s.where for s in sources],
+            policy_label(spec), on_row, address=ray_address, cpus=workers if workers > 1 else None,
+        )
+    elif workers > 1 and len(todo) > 1:
         from boxplan.eval import pool
 
         pool.run_parallel(

@@ -115,11 +115,41 @@ def _error_text(e: BaseException) -> str:
     return f"{type(e).__name__}: {e}"
 
 
-def execute(
-    tasks: list[RunTask], jobs: int, progress: bool, on_done: Callable[[RunTask, dict | None, str | None], None]
+def execute_ray(
+    tasks: list[RunTask], address: str | None, cpus: int | None, on_done: Callable[[RunTask, dict | None, str | None], None]
 ) -> None:
-    """Run `tasks` (in this process with jobs 1, else in up to `jobs` spawned processes), calling
-    on_done(task, record, error) as each ends; a failing run never stops the others."""
+    """Run `tasks` as Ray tasks (one CPU each, never retried) on the cluster at `address`, or on a local
+    one of `cpus` CPUs; on_done as each ends (`ray.wait`), a run whose task raised or whose worker died
+    with its error. Each run writes its own folder, so the out folder (and the caches) must be at the
+    same path on every node: one machine, or a shared file system."""
+    from boxplan.eval.ray_pool import connected
+
+    with connected(address, cpus) as ray:
+        remote = ray.remote(num_cpus=1, max_retries=0)(run_task)
+        # one torch thread and no progress bar in a worker, as with --jobs
+        pending = {remote.remote(replace(task, threads=1, progress=False)): task for task in tasks}
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            for ref in done:
+                task = pending.pop(ref)
+                try:
+                    record, error = ray.get(ref), None
+                except ray.exceptions.RayError as e:  # the run's exception (RayTaskError), or a lost worker
+                    cause = getattr(e, "cause", None)
+                    record, error = None, _error_text(cause if isinstance(cause, BaseException) else e)
+                on_done(task, record, error)
+
+
+def execute(
+    tasks: list[RunTask], jobs: int, progress: bool, on_done: Callable[[RunTask, dict | None, str | None], None],
+    ray: bool = False, ray_address: str | None = None,
+) -> None:
+    """Run `tasks` (in this process with jobs 1, else in up to `jobs` spawned processes; with `ray` as
+    Ray tasks, `execute_ray`), calling on_done(task, record, error) as each ends; a failing run never
+    stops the others."""
+    if ray and tasks:
+        execute_ray(tasks, ray_address, jobs if jobs > 1 else None, on_done)
+        return
     if jobs == 1 or len(tasks) <= 1:
         for task in tasks:
             try:
@@ -141,11 +171,18 @@ def execute(
 
 
 def ablate(
-    grid: str | Path, data: str | Path, seeds: int, out: str | Path, jobs: int = 1, progress: bool = True
+    grid: str | Path, data: str | Path, seeds: int, out: str | Path, jobs: int = 1, progress: bool = True,
+    ray: bool = False, ray_address: str | None = None,
 ) -> AblationResult:
     """Train and evaluate every variant of `grid` with seeds 0..seeds-1 on the cache `data`, write the
-    table under `out`; finished runs (metrics.json with the same config hash) are not run again."""
+    table under `out`; finished runs (metrics.json with the same config hash) are not run again.
+    ray: every (variant, seed) a Ray task (`execute_ray`) on the cluster at `ray_address`, or on a local
+    one of `jobs` CPUs (all of them with jobs 1); needs the [ray] extra."""
     seeds, jobs = _positive_int(seeds, "seeds"), _positive_int(jobs, "jobs")
+    if ray:
+        from boxplan.extras import require
+
+        require("ray")  # before any cache is built
     spec = load_grid(grid)
     cache = FeatureCache(data)
     out = Path(out)
@@ -177,7 +214,7 @@ def ablate(
         bar.set_postfix(failed=len(failed), refresh=False)
 
     try:
-        execute(todo, jobs, progress, on_done)
+        execute(todo, jobs, progress, on_done, ray, ray_address)
     finally:
         bar.close()
     failures = [{"variant": v, "seed": s, "error": e} for (v, s), e in sorted(failed.items())]
@@ -185,10 +222,13 @@ def ablate(
     return AblationResult(table, write_table(table, out), trained, reused, failed)
 
 
-def ablate_command(grid: Path, data: Path, seeds: int, out: Path, jobs: int, progress: bool = True) -> int:
-    """`boxplan ablate --grid <toml> --data <cache dir> --seeds N --out <dir> [--jobs N]`: 0 when every
-    run finished, 1 when some failed (the table holds the others)."""
-    result = ablate(grid, data, seeds, out, jobs, progress)
+def ablate_command(
+    grid: Path, data: Path, seeds: int, out: Path, jobs: int, progress: bool = True, ray: bool = False,
+    ray_address: str | None = None,
+) -> int:
+    """`boxplan ablate --grid <toml> --data <cache dir> --seeds N --out <dir> [--jobs N] [--ray [ADDRESS]]`:
+    0 when every run finished, 1 when some failed (the table holds the others)."""
+    result = ablate(grid, data, seeds, out, jobs, progress, ray, ray_address)
     table = result.table
     print(
         f"ablate: {len(table.variants)} variants × {seeds} seed(s): {len(result.trained)} run now, "
@@ -208,4 +248,4 @@ def ablate_command(grid: Path, data: Path, seeds: int, out: Path, jobs: int, pro
     return 1 if result.failed else 0
 
 
-__all__ = ["AblationResult", "ablate", "ablate_command", "execute", "plan_runs"]
+__all__ = ["AblationResult", "ablate", "ablate_command", "execute", "execute_ray", "plan_runs"]
