@@ -36,6 +36,7 @@ EGO_SCALES = (POSITION_SCALE, POSITION_SCALE, 1.0, 1.0, SPEED_SCALE, SPEED_SCALE
 MAP_SCALES = (POSITION_SCALE, POSITION_SCALE, 1.0, 1.0)
 
 READOUTS = ("sum", "max", "mean")
+GNNS = ("pool", "learned_edges")
 PRIORS = ("none", "constant_velocity", "constant_acceleration", "route")
 
 
@@ -45,8 +46,12 @@ class ModelConfig:
 
     hidden:         width of the per-point features and of each element's descriptor (the paper: 256).
     gnn_layers:     local GNN layers over each element's points (the paper: 3).
-    readout:        how each layer aggregates an element's valid points, and the element readout:
-                    `sum` (the paper), `max` (Urban Driver, VectorNet) or `mean`.
+    readout:        the element readout over its valid points: `sum` (the paper), `max` (Urban Driver,
+                    VectorNet) or `mean`; with `gnn = "pool"` also each layer's aggregate.
+    gnn:            the local GNN over an element's points: `pool` (VectorNet's subgraph: each layer's
+                    message is the readout-pooled element) or `learned_edges` (a complete graph whose
+                    edge weights are learned attention over the element's points, the paper's "no
+                    pre-defined graph"; boxplan.model.gnn).
     heads:          attention heads; must divide `context`.
     context:        width of the attention output, the context vector (the paper: 128).
     horizon:        T, planned steps (80 = 8 s at 0.1 s).
@@ -68,6 +73,7 @@ class ModelConfig:
     hidden: int = 256
     gnn_layers: int = 3
     readout: str = "sum"
+    gnn: str = "pool"
     heads: int = 8
     context: int = 128
     horizon: int = 80
@@ -86,6 +92,7 @@ class ModelConfig:
         if self.hidden % 2:
             raise ValueError(f"ModelConfig.hidden must be even (node and aggregate halves), got {self.hidden}")
         choice_field(self, "readout", READOUTS)
+        choice_field(self, "gnn", GNNS)
         choice_field(self, "agent_repr", AGENT_REPRS)
         float_field(self, "dropout", low=0.0, below=1.0)
         choice_field(self, "prior", PRIORS)

@@ -24,6 +24,8 @@ map element (P points). Data flow, with E = 1 + N + M elements and L = max(H, P)
    record, each layer's tail (add, LayerNorm, ReLU, pool) is one compiled pass (fused.py), and the
    layers' matmuls may run from bfloat16-rounded inputs (`set_inference_precision`). The last layer's
    aggregate is the element readout, lifted to a D-d descriptor by a linear map: [B, E, D].
+   With ModelConfig.gnn = "learned_edges" the layers are instead attention over each element's points,
+   whose edge weights are learned (boxplan.model.gnn), and `readout` is only the final readout.
 5. attention: the ego descriptor is the query; all valid element descriptors are values, and keys
    after adding a type embedding (ego / agent type / map type); multi-head; context = LayerNorm(query
    projection + attention output), [B, C].
@@ -54,6 +56,7 @@ from boxplan.model.config import (
     ModelConfig,
 )
 from boxplan.model.fused import fused_available, norm_relu_pool
+from boxplan.model.gnn import LearnedEdgeLayer, learned_edge_nodes
 from boxplan.model.prior import apply_prior
 from boxplan.scene.batch import EGO_FEATURES, Batch
 from boxplan.scene.scenario import NUM_AGENT_TYPES, NUM_MAP_TYPES
@@ -238,9 +241,12 @@ class PlannerNet(nn.Module):
                 config.agent_features, d, (1.0,) + (PIXEL_SCALE,) * 4, one_hot_classes=config.box_classes
             )
         self.map_encoder = PointEncoder(config.map_features, d, MAP_SCALES)  # the route flag as it is
-        self.gnn = nn.ModuleList(
-            [GNNLayer(d if i == 0 else half, half, takes_aggregate=i > 0) for i in range(config.gnn_layers)]
-        )
+        if config.gnn == "learned_edges":
+            self.gnn = nn.ModuleList([LearnedEdgeLayer(d if i == 0 else half, half) for i in range(config.gnn_layers)])
+        else:
+            self.gnn = nn.ModuleList(
+                [GNNLayer(d if i == 0 else half, half, takes_aggregate=i > 0) for i in range(config.gnn_layers)]
+            )
         self.descriptor = nn.Linear(half, d)
         self.type_embedding = nn.Embedding(NUM_ELEMENT_TYPES, d)
         self.query = nn.Linear(d, c)
@@ -328,20 +334,17 @@ class PlannerNet(nn.Module):
         encoders = (self.ego_encoder, self.agent_encoder, self.map_encoder)
         x = block_inputs([enc.features(p) for enc, p in zip(encoders, (ego, agents, map_pts))], length)
         weight = torch.cat([enc.weight_with_bias() for enc in encoders], dim=1)
-        first = self.gnn[0]
         encoded = F.relu(F.linear(x, weight), inplace=True)
         mask = torch.cat(
             [_pad_points(ego_mask, length), _pad_points(agents_mask, length), _pad_points(map_mask, length)],
             dim=1,
         )
-        # The positional embedding (and the bias) goes through the first layer's linear map once per
-        # point index: node(x + pe) = W x + (W pe + b).
         pe = sinusoidal_embedding(length, self.config.hidden, x.device, x.dtype)
-        pe = F.linear(pe, first.node.weight, first.node.bias)
         with self.gnn_matmul_precision():
-            h, agg = first.finish(F.linear(encoded, first.node.weight), mask, self.config.readout, point_term=pe)
-            for layer in self.gnn[1:]:
-                h, agg = layer(h, agg, mask, self.config.readout)
+            if self.config.gnn == "learned_edges":
+                agg = pool_points(learned_edge_nodes(self.gnn, encoded + pe, mask), mask, self.config.readout)
+            else:
+                agg = self.pooling_gnn(encoded, pe, mask)
         valid = mask.any(dim=-1)
         valid[:, 0] = True  # the ego is the query: always a valid key, so no row is fully masked
         zero = torch.zeros((), dtype=x.dtype, device=x.device)
@@ -350,6 +353,18 @@ class PlannerNet(nn.Module):
         types = torch.cat([ego_type, agents_type + AGENT_TYPE_OFFSET, map_type + MAP_TYPE_OFFSET], dim=1)
         types = torch.where(valid, types, torch.zeros((), dtype=types.dtype, device=types.device))
         return desc, types, valid
+
+    def pooling_gnn(self, encoded: Tensor, pe: Tensor, mask: Tensor) -> Tensor:
+        """The VectorNet-style GNN (`gnn = "pool"`): encoded [B, E, L, D], pe [L, D], mask [B, E, L] ->
+        the last layer's aggregate [B, E, D/2]."""
+        first = self.gnn[0]
+        # The positional embedding (and the bias) goes through the first layer's linear map once per
+        # point index: node(x + pe) = W x + (W pe + b).
+        pe = F.linear(pe, first.node.weight, first.node.bias)
+        h, agg = first.finish(F.linear(encoded, first.node.weight), mask, self.config.readout, point_term=pe)
+        for layer in self.gnn[1:]:
+            h, agg = layer(h, agg, mask, self.config.readout)
+        return agg
 
     def attend(self, desc: Tensor, types: Tensor, valid: Tensor) -> Tensor:
         """Ego-query multi-head attention over elements: desc [B, E, D] -> context [B, C]."""
