@@ -1,21 +1,28 @@
-"""Benchmark of the QP refiner: the interior-point hot path, the OSQP and piqp back ends, cvxpy (DPP and rebuilt), qpsolvers.
+"""Benchmark of the QP refiner: the deployed refiner (the planner's, default SQP passes), one QP on the interior-point hot path, the OSQP and piqp back ends, cvxpy (DPP and rebuilt), qpsolvers.
 
 Pinned to one core (os.sched_setaffinity to one CPU, and torch / BLAS threads = 1) so that the
 numbers are single-core. Plans come from `boxplan.refine.samples.random_plans(harsh=True)`, a set
-where many limits are active (active rows per plan at T = 80 are counted on the reference solution and
-printed; the regime that matters is >= 30). Every solver sees the same QPs (the first-pass
-linearisation of each plan). "max err" is the largest position difference against a tight-tolerance (1e-10)
-Clarabel solve of the same QP written independently (cvxpy: p, v, a with integration rows, the
-tracking errors along and across each knot's path frame).
+where many limits are active (active rows per plan at T = 80 are counted on the reference solution of
+the first pass and printed; the regime that matters is >= 30).
+
+Two comparisons:
+- Deployed: `QPRefiner(horizon=T)` as `Planner` runs it (every SQP pass it takes), against cvxpy DPP
+  solving the same QPs, every pass's, each plan's time the sum over its passes
+  (`refine(..., trace=...)` records them). "max err" is the largest position difference, over all
+  those QPs, of our solution from a tight-tolerance (1e-10) Clarabel solve of the same QP.
+- One QP (sqp_passes=1): every solver on the first-pass QP of each plan, the table's rows.
+The cvxpy reference states the QP independently (p, v, a with integration rows, the tracking errors
+along and across each knot's path frame). cvxpy's Clarabel runs at the interior point's own
+tolerances (rows 1e-5, gap 1e-6: `SAME_TOLERANCE`), its error printed beside ours.
 "refine()" rows time the whole call (validation, values, solve, outputs; the measured violations are
 computed when first read and are not included). The machine may be shared: compare rows of one run.
 
 Usage: .venv/bin/python bench/refine.py [--plans N] [--slow-plans N] [--batch 64]
-Last line: refine T=80: <ms> ms median, <X>x faster than cvxpy-DPP, max err <m> m   (the hot path:
-the default back end, the banded interior point; OSQP's own line comes before it). Its times come
-from refine() and the cvxpy DPP re-solve of the same first-pass QPs timed in turns, by blocks of 10
-plans each after one untimed call, so that both see the same machine speed and both run warm; the
-table's rows are timed one solver after another.
+Last line: refine T=80: <ms> ms median, <X>x faster than cvxpy-DPP, max err <m> m   (the deployed
+refiner; the one-QP figures and the OSQP and piqp back ends' lines come before it). Its times come
+from refine() and the cvxpy DPP re-solves of the same QPs timed in turns, by blocks of 10 plans each
+after one untimed call, so that both see the same machine speed and both run warm; the table's rows
+are timed one solver after another.
 """
 
 from __future__ import annotations
@@ -35,11 +42,15 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from boxplan.refine.backends import available_backends, solve_backend  # noqa: E402
-from boxplan.refine.qp import QPRefiner, initial_state  # noqa: E402
+from boxplan.refine.qp import INTERIOR_TOLERANCES, PassQP, QPRefiner, initial_state  # noqa: E402
 from boxplan.refine.reference import CvxpyRefineQP, one_plan, solve_rebuilt  # noqa: E402
 from boxplan.refine.samples import random_plans  # noqa: E402
 
 TIGHT = dict(tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10, tol_ktratio=1e-8)
+SAME_TOLERANCE = dict(
+    tol_feas=INTERIOR_TOLERANCES["tol_p"], tol_gap_abs=INTERIOR_TOLERANCES["tol_gap"], tol_gap_rel=INTERIOR_TOLERANCES["tol_gap"]
+)
+"""Clarabel at the interior point's own stopping tolerances (rows, gap), for the timed comparisons."""
 ACTIVE_TOL = 1e-5
 """A row within this (compliance-scaled units) of its bound at the reference solution is active."""
 
@@ -73,7 +84,7 @@ def active_rows(refiner: QPRefiner, sol, x0: np.ndarray, theta: np.ndarray, vref
     return int(np.sum(at_hi | at_lo))
 
 
-def time_refine(refiner: QPRefiner, raw: np.ndarray, ego: np.ndarray, tight: list, n: int) -> tuple[list[float], list[float], list]:
+def time_refine(refiner: QPRefiner, raw: np.ndarray, ego: np.ndarray, tight: list | None, n: int) -> tuple[list[float], list[float], list]:
     """refine() one plan per call: wall times, position errors against the reference, outputs."""
     refiner.refine(raw[0], ego[0])  # warm the process
     times, errs, outs = [], [], []
@@ -81,46 +92,83 @@ def time_refine(refiner: QPRefiner, raw: np.ndarray, ego: np.ndarray, tight: lis
         t0 = time.perf_counter()
         out = refiner.refine(raw[b], ego[b])
         times.append(time.perf_counter() - t0)
-        errs.append(float(np.abs(out.positions[0] - tight[b].positions).max()))
+        errs.append(float(np.abs(out.positions[0] - tight[b].positions).max()) if tight is not None else float("nan"))
         outs.append(out)
     return times, errs, outs
 
 
-def head_to_head(refiner: QPRefiner, ref_qp: CvxpyRefineQP, raw, ego, x0, tracking, theta, vref, coupling, rounds: int = 2, block: int = 10) -> tuple[float, float]:  # noqa: ANN001
-    """Median ms of refine() and of the cvxpy DPP re-solve of the same QPs, timed in turns by blocks of
-    `block` plans (ours on a block, then cvxpy on the same block), each block after one untimed call.
+def head_to_head(ours_on, theirs_on, n: int, rounds: int = 2, block: int = 10) -> tuple[float, float]:  # noqa: ANN001
+    """Median ms of ours_on(b) and theirs_on(b) over plans b < n, timed in turns by blocks of `block`
+    plans (ours on a block, then theirs on the same block), each block after one untimed call.
     This machine's speed drifts by up to 2x within minutes: in turns both see the same drift. Warm:
-    after the other's block, a first call finds its code and data evicted from the caches (plan by
-    plan in turns, refine() measured 1.44 ms against 0.98 ms in its own loop), as in the table."""
-    ours, dpp = [], []
-
-    def ours_on(b: int) -> None:
-        refiner.refine(raw[b], ego[b])
-
-    def dpp_on(b: int) -> None:
-        ref_qp.solve(x0[b], one_plan(tracking, b), theta[b], vref[b], coupling[b])
-
+    after the other's block, a first call finds its code and data evicted from the caches, as in the
+    table."""
+    ours, theirs = [], []
     for _ in range(rounds):
-        for start in range(0, len(raw), block):
-            plans = range(start, min(start + block, len(raw)))
-            for solve, times in ((ours_on, ours), (dpp_on, dpp)):
+        for start in range(0, n, block):
+            plans = range(start, min(start + block, n))
+            for solve, times in ((ours_on, ours), (theirs_on, theirs)):
                 solve(plans[0])  # untimed: reload the caches
                 for b in plans:
                     t0 = time.perf_counter()
                     solve(b)
                     times.append(time.perf_counter() - t0)
-    return stats(ours)[0], stats(dpp)[0]
+    return stats(ours)[0], stats(theirs)[0]
+
+
+def deployed_qps(refiner: QPRefiner, raw: np.ndarray, ego: np.ndarray) -> list[list[tuple]]:
+    """Per plan, the QPs the deployed refiner solves (every pass it takes, `refine(..., trace=...)`)
+    as (x0 [6], tracking, theta, vref, coupling, positions of our solution [T, 2] or None)."""
+    pb = refiner.problem
+    out = []
+    for b in range(len(raw)):
+        trace: list[PassQP] = []
+        refiner.refine(raw[b], ego[b], trace=trace)
+        x0 = initial_state(ego[b : b + 1])[0]
+        qps = []
+        for p in trace:
+            pos = pb.knot_signals(pb.control_points(p.x, p.points))["positions"][0] if p.ok[0] else None
+            qps.append((x0, one_plan(p.tracking, 0), p.theta[0], p.vref[0], p.coupling[0], pos))
+        out.append(qps)
+    return out
+
+
+def deployed(T: int, raw: np.ndarray, ego: np.ndarray, ref_qp: CvxpyRefineQP, headline: bool) -> dict:
+    """The deployed refiner against cvxpy DPP on the same QPs (every pass's): times, errors, passes."""
+    refiner = QPRefiner(horizon=T)
+    qps = deployed_qps(refiner, raw, ego)
+    errs, cvx_errs = [], []
+    for plan in qps:
+        for x0, tracking, theta, vref, coupling, pos in plan:
+            tight = ref_qp.solve(x0, tracking, theta, vref, coupling, solver="CLARABEL", **TIGHT).positions
+            same = ref_qp.solve(x0, tracking, theta, vref, coupling, solver="CLARABEL", **SAME_TOLERANCE).positions
+            errs.append(float(np.abs(pos - tight).max()) if pos is not None else float("inf"))
+            cvx_errs.append(float(np.abs(same - tight).max()) if same is not None else float("inf"))
+
+    def ours_on(b: int) -> None:
+        refiner.refine(raw[b], ego[b])
+
+    def dpp_on(b: int) -> None:
+        for x0, tracking, theta, vref, coupling, _ in qps[b]:
+            ref_qp.solve(x0, tracking, theta, vref, coupling, solver="CLARABEL", **SAME_TOLERANCE)
+
+    times, _, outs = time_refine(refiner, raw, ego, None, len(raw))
+    info = dict(
+        table=(*stats(times), max(errs)), err=max(errs), cvx_err=max(cvx_errs),
+        passes=Counter(len(p) for p in qps), statuses=Counter(o.status[0].value for o in outs),
+    )
+    info["in_turns"] = head_to_head(ours_on, dpp_on, len(raw)) if headline else None
+    return info
 
 
 def bench_horizon(T: int, n_plans: int, n_slow: int, batch: int, seed: int, headline: bool = False) -> dict:
     rng = np.random.default_rng(seed)
     raw, ego = random_plans(rng, n_plans, T, 0.1, harsh=True)
-    # Like for like: one QP (sqp_passes=1), the problem cvxpy and qpsolvers solve too; the default
-    # refiner (3 passes, measured-feasible) is timed on its own row.
+    # One QP (sqp_passes=1) for every solver, the problem cvxpy and qpsolvers solve too; the deployed
+    # refiner (default passes) against cvxpy on all of its QPs in `deployed`.
     refiner = QPRefiner(horizon=T, sqp_passes=1)  # the hot path: backend="interior"
     osqp_refiner = QPRefiner(horizon=T, backend="osqp", sqp_passes=1)
     piqp_refiner = QPRefiner(horizon=T, backend="piqp", sqp_passes=1)
-    default_refiner = QPRefiner(horizon=T)
     pb = refiner.problem
     x0 = initial_state(ego)
     tracking, theta, vref, coupling = refiner.reference(raw, ego)
@@ -145,9 +193,6 @@ def bench_horizon(T: int, n_plans: int, n_slow: int, batch: int, seed: int, head
     info["osqp_only"] = stats(osqp_only) if osqp_only else (float("nan"), float("nan"))
     times, errs, pouts = time_refine(piqp_refiner, raw, ego, tight, n_plans)
     rows["piqp back end (ours, refine())"] = (*stats(times), max(errs))
-    times, _, douts = time_refine(default_refiner, raw, ego, tight, n_plans)
-    rows["interior point, default 3 SQP passes (error: n/a)"] = (*stats(times), float("nan"))
-    info["default_statuses"] = Counter(o.status[0].value for o in douts)
     info["piqp_iters"] = np.asarray([o.iterations[0] for o in pouts if o.solver[0] == "piqp"])
 
     def reference_rows(name: str, solve, n: int) -> None:  # noqa: ANN001
@@ -159,8 +204,21 @@ def bench_horizon(T: int, n_plans: int, n_slow: int, batch: int, seed: int, head
             errs.append(float(np.abs(sol.positions - tight[b].positions).max()) if sol.positions is not None else float("inf"))
         rows[name] = (*stats(times), max(errs))
 
-    reference_rows("cvxpy DPP re-solve (clarabel)", lambda b: ref_qp.solve(x0[b], one_plan(tracking, b), theta[b], vref[b], coupling[b]), n_slow)
-    in_turns = head_to_head(refiner, ref_qp, raw, ego, x0, tracking, theta, vref, coupling) if headline else None  # the last line's
+    reference_rows(
+        "cvxpy DPP re-solve (clarabel, same tol.)",
+        lambda b: ref_qp.solve(x0[b], one_plan(tracking, b), theta[b], vref[b], coupling[b], **SAME_TOLERANCE),
+        n_slow,
+    )
+    dep = deployed(T, raw, ego, ref_qp, headline)
+    rows["deployed refiner (interior, all passes)"] = dep["table"]
+
+    def ours_on(b: int) -> None:
+        refiner.refine(raw[b], ego[b])
+
+    def dpp_on(b: int) -> None:
+        ref_qp.solve(x0[b], one_plan(tracking, b), theta[b], vref[b], coupling[b], **SAME_TOLERANCE)
+
+    one_qp = head_to_head(ours_on, dpp_on, n_plans) if headline else None
     reference_rows(
         "cvxpy rebuilt per call (clarabel)",
         lambda b: solve_rebuilt(pb, x0[b], one_plan(tracking, b), theta[b], vref[b], coupling[b]),
@@ -182,7 +240,7 @@ def bench_horizon(T: int, n_plans: int, n_slow: int, batch: int, seed: int, head
         t0 = time.perf_counter()
         bout = r.refine(braw, bego)
         batch_ms[name] = ((time.perf_counter() - t0) * 1e3, Counter(s.value for s in bout.status), Counter(bout.solver))
-    return dict(rows=rows, active=active, batch=batch_ms, headline=in_turns, **info)
+    return dict(rows=rows, active=active, batch=batch_ms, one_qp=one_qp, deployed=dep, **info)
 
 
 def main() -> None:
@@ -217,17 +275,22 @@ def main() -> None:
             print(f"{name:46s} {med:10.2f} {p90:10.2f} {e:12.2e}")
         for name, (ms, st, sv) in r["batch"].items():
             print(f"batch of {args.batch} in one refine() ({name}): {ms:.1f} ms ({ms / args.batch:.2f} ms per plan); {dict(st)}; {dict(sv)}")
-    r = results[80]  # the headline: one QP, the same problem as the cvxpy reference
-    med, _, _ = r["rows"]["interior point, default 3 SQP passes (error: n/a)"]
-    print(f"default refiner (3 SQP passes) T=80: {med:.2f} ms median; statuses {dict(r['default_statuses'])}")
-    ours, dpp = r["headline"]
-    dpp_table = r["rows"]["cvxpy DPP re-solve (clarabel)"][0]
+    r = results[80]
+    dep = r["deployed"]
+    dpp_table = r["rows"]["cvxpy DPP re-solve (clarabel, same tol.)"][0]
+    print(
+        f"deployed refiner T=80: passes per plan {dict(sorted(dep['passes'].items()))}; statuses {dict(dep['statuses'])}; "
+        f"cvxpy at the same tolerance: max err {dep['cvx_err']:.2e} m"
+    )
     for label, key in (("piqp back end", "piqp back end (ours, refine())"), ("OSQP back end", "osqp (ours, refine())")):
         med, _, e = r["rows"][key]
-        print(f"refine T=80 ({label}): {med:.2f} ms median, {dpp_table / med:.1f}x faster than cvxpy-DPP (table rows), max err {e:.2e} m")
+        print(f"refine T=80, one QP ({label}): {med:.2f} ms median, {dpp_table / med:.1f}x faster than cvxpy-DPP (table rows), max err {e:.2e} m")
+    ours, dpp = r["one_qp"]
     e = r["rows"]["interior point (ours, refine())"][2]
-    print(f"in turns, by blocks of 10 of the {args.plans} plans: refine() {ours:.2f} ms median, cvxpy DPP re-solve {dpp:.2f} ms median")
-    print(f"refine T=80: {ours:.2f} ms median, {dpp / ours:.1f}x faster than cvxpy-DPP, max err {e:.2e} m")
+    print(f"refine T=80, one QP (interior point), in turns: {ours:.2f} ms median, {dpp / ours:.1f}x faster than cvxpy-DPP, max err {e:.2e} m")
+    ours, dpp = dep["in_turns"]
+    print(f"in turns, by blocks of 10 of the {args.plans} plans: deployed refine() {ours:.2f} ms median, cvxpy DPP re-solves of its QPs {dpp:.2f} ms median")
+    print(f"refine T=80: {ours:.2f} ms median, {dpp / ours:.1f}x faster than cvxpy-DPP, max err {dep['err']:.2e} m")
 
 
 if __name__ == "__main__":

@@ -292,13 +292,14 @@ def _match(vertices, vs, vh, count, positions, out) -> None:  # noqa: ANN001
     B, T, _ = positions.shape
     for p in range(B):
         n = count[p]
+        vp, sp, hp = vertices[p], vs[p], vh[p]  # once per plan: a slice per segment cost more than the segment
         j0 = -1
         for k in range(T):
             x, y = positions[p, k, 0], positions[p, k, 1]
             best, best_s, best_j = np.inf, 0.0, j0
             j, stop = j0, min(j0 + LOOKAHEAD, n - 1)
             while j <= stop:
-                d2, s = _nearest_on_segment(vertices[p], vs[p], vh[p], n, j, x, y)
+                d2, s = _nearest_on_segment(vp, sp, hp, n, j, x, y)
                 if d2 < best:
                     best, best_s, best_j = d2, s, j
                 if j == stop and best_j == stop and stop < n - 1:

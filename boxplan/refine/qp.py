@@ -280,6 +280,23 @@ class _Pass:
     bounds: Bounds
 
 
+@dataclass
+class PassQP:
+    """One SQP pass's QPs, as `QPRefiner.refine(..., trace=[])` records them: the plans solved in it
+    `plans` [P] (indices into the batch) and, for the whole batch, the QP data beyond (raw, x0):
+    tracking, theta [B, T+1], vref [B, T], coupling [B, COUPLING_ROWS, T+1], the warm-start control
+    points [B, T+3, 2] the solutions are offsets from, the solutions x [B, n] and which exist ok [B]."""
+
+    plans: np.ndarray
+    tracking: Tracking
+    theta: np.ndarray
+    vref: np.ndarray
+    coupling: np.ndarray
+    points: np.ndarray
+    x: np.ndarray
+    ok: np.ndarray
+
+
 def _take(passes: list[_Pass], chosen: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[str], np.ndarray, np.ndarray, Bounds]:
     """Each plan's arrays from its `chosen` [B] pass: (x, status, solver, theta, coupling, bounds)."""
     if np.all(chosen == len(passes) - 1):  # one pass, or every plan's best is the last
@@ -578,11 +595,13 @@ class QPRefiner:
         _, _, tracking, theta, vref, coupling = self.first_pass(raw, ego)
         return tracking, theta, vref, coupling
 
-    def refine(self, raw: np.ndarray, ego_state: np.ndarray) -> RefinedTrajectory:
+    def refine(self, raw: np.ndarray, ego_state: np.ndarray, trace: list[PassQP] | None = None) -> RefinedTrajectory:
         """Refine raw plans.
 
         raw: [T, 3] or [B, T, 3] (x, y, yaw) at dt..T*dt, ego frame, geometric centre.
         ego_state: [5] or [B, 5] (x, y, yaw, speed, lon_accel) at t0 (a [5] is shared by all plans).
+        trace: if a list, each SQP pass's QP and solutions are appended to it (`PassQP`: what a
+        reference solver must solve to do the same work; bench/refine.py).
         Returns a RefinedTrajectory with batch dimension B (B = 1 for a [T, 3] input).
         """
         raw, ego = _check_input(raw, ego_state, self.horizon)
@@ -601,12 +620,13 @@ class QPRefiner:
         best, chosen = np.full(B, np.inf), np.full(B, -1)
         done = np.zeros(B, dtype=bool)  # settled (holds its own limits) or stalled (a pass did not help)
         last, last_ok = np.zeros((B, pb.n)), np.zeros(B, dtype=bool)
-        relinearised = (theta, vref, coupling, progress)  # set by each pass's merit before the next reads it
+        relinearised = (theta, vref, coupling)  # set by each pass's merit before the next reads it
+        matched = progress
         for sqp_pass in range(self.sqp_passes):
             if sqp_pass > 0:
                 if done.all():
                     break
-                theta, vref, coupling, matched = relinearised  # around `last`, from the merit of the pass before
+                theta, vref, coupling = relinearised  # around `last`, from the merit of the pass before
                 if not np.array_equal(matched, progress):
                     progress, tracking = matched, path.at(matched)
             # The warm-start points depend on (raw, x0) only: every pass shares them, so the solutions
@@ -625,16 +645,21 @@ class QPRefiner:
                     first_status[b] = r.status
             last, last_ok = x, x_ok
             # One pass is one QP, taken as it is; with more, each plan keeps its best pass.
-            merit = np.zeros(B)
+            merit, positions = np.zeros(B), None
             if self.sqp_passes > 1:
-                merit, relinearised = self._self_violation(x, vals, x0, theta, vref, x_ok, path, progress)
+                merit, relinearised, positions = self._self_violation(x, vals, x0, theta, vref, x_ok)
             merit = np.where(x_ok, merit, np.inf)
             take = x_ok & (merit <= best)
             if sqp_pass > 0:  # re-linearising again will not help a plan whose last pass gained little
                 done |= ~take | (merit > STALL * best)
             best[take], chosen[take] = merit[take], sqp_pass
             passes.append(_Pass(x, status, solver, theta, coupling, vals.bounds))
+            if trace is not None:
+                trace.append(PassQP(todo, tracking, theta, vref, coupling, vals.points, x, x_ok))
             done |= best <= 1.0
+            if positions is not None and sqp_pass + 1 < self.sqp_passes and not done.all():
+                # The next pass's tracking frames, matched to these solutions (only when there is one).
+                matched = np.where(x_ok[:, None], path.match(positions), progress)
         ok = chosen >= 0
         xs, status, solver, theta_out, coupling_out, bounds_out = _take(passes, np.where(ok, chosen, 0))
         status = np.where(ok, status, first_status)
@@ -658,19 +683,16 @@ class QPRefiner:
 
     def _self_violation(
         self, x: np.ndarray, vals: PlanValues, x0: np.ndarray, theta: np.ndarray, vref: np.ndarray, ok: np.ndarray,
-        path: RawPath, progress: np.ndarray,
-    ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray], np.ndarray]:
         """[B] largest limit excess of solutions x [B, n], linearised at their own heading and speed,
         as a multiple of SELF_TOLERANCE (<= 1: within it), LOCK_FIRST added where the curvature is
-        beyond it; and that linearisation (headings, speeds,
-        coupling: `RefineProblem.relinearise`) with the solutions' matched progress along their paths
-        (kept where not ok), which the next SQP pass uses."""
+        beyond it; that linearisation (headings, speeds, coupling: `RefineProblem.relinearise`),
+        which the next SQP pass uses; and the solutions' knot positions [B, T, 2]."""
         pb = self.problem
         sig = pb.knot_signals(pb.control_points(x, vals.points))
         excess, *relinearised = pb.relinearise(sig["velocity"], sig["accel"], x0, theta, vref, ok, SELF_TOLERANCE)
-        matched = np.where(ok[:, None], path.match(sig["positions"]), progress)
         lock = excess[:, CURVATURE]
-        return np.where(lock > 1.0, LOCK_FIRST + lock, excess.max(axis=1)), (*relinearised, matched)
+        return np.where(lock > 1.0, LOCK_FIRST + lock, excess.max(axis=1)), tuple(relinearised), sig["positions"]
 
     def _assemble(
         self,
