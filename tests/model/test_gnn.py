@@ -80,17 +80,19 @@ def test_garbage_and_extra_padding_at_invalid_points_change_nothing(garbage):
 
 
 def test_with_equal_scores_a_layer_adds_the_mean_message():
-    # W_q = 0: every edge of an element weighs 1 / (its valid points), so the message is the mean of
-    # W_v h_j over the valid points: h_i' = ReLU(LayerNorm(W_n h_i + b + mean_j W_v h_j)).
+    # q = 0: every edge of an element weighs 1 / (its valid points), so the message is the mean of
+    # v_j over the valid points: h_i' = ReLU(LayerNorm(W_n h_i + b + mean_j v_j)).
     torch.manual_seed(0)
     layer = LearnedEdgeLayer(4, W)
     with torch.no_grad():
-        layer.qkv.weight[:W] = 0.0
+        layer.linear.weight[W : 2 * W] = 0.0
+        layer.linear.bias[W : 2 * W] = 0.0
     x = torch.randn(1, 1, 5, 4)
     mask = torch.tensor([[[True, False, True, True, False]]])
-    v = x @ layer.qkv.weight[2 * W :].T
+    weight, bias = layer.linear.weight, layer.linear.bias
+    v = x @ weight[3 * W :].T + bias[3 * W :]
     mean_v = v[0, 0, mask[0, 0]].mean(dim=0)
-    expected = torch.relu(layer.norm(x @ layer.node.weight.T + layer.node.bias + mean_v))
+    expected = torch.relu(layer.norm(x @ weight[:W].T + bias[:W] + mean_v))
     with torch.no_grad():
         out = layer(x, mask)
     torch.testing.assert_close(out[mask], expected[mask])
@@ -102,9 +104,9 @@ def test_edge_weights_are_learned():
     layers = _layers()
     x, mask = _inputs()
     pool_points(learned_edge_nodes(layers, x, mask), mask, "sum").square().sum().backward()
-    grad = layers[0].qkv.weight.grad
+    grad = layers[0].linear.weight.grad
     assert torch.isfinite(grad).all()
-    assert grad[:W].abs().sum() > 0 and grad[W : 2 * W].abs().sum() > 0  # query and key rows
+    assert grad[W : 2 * W].abs().sum() > 0 and grad[2 * W : 3 * W].abs().sum() > 0  # query and key rows
 
 
 # The network on learned edges: the same guarantees as on the pooling GNN (tests/model/test_network.py).
