@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from boxplan.checks import choice_field, float_field
+from boxplan.perception.classes import CLASS_TO_AGENT_TYPE
 from boxplan.perception.detection_model import DetectionModelConfig, detect, rows_of_tracks
 from boxplan.perception.detector import Detections, YoloV8Detector
 from boxplan.perception.mosaic import Mosaic, default_mosaic
@@ -56,6 +57,12 @@ class TrackedRows:
     features: np.ndarray
     visible: np.ndarray
     classes: np.ndarray
+
+    def agent_rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(features [K, F, 5], visible [K, F], agent type [K] int64): the rows as `Planner.plan(...,
+        agents=...)` takes them, each track's detector class mapped to its agent type."""
+        types = CLASS_TO_AGENT_TYPE[self.classes] if self.classes.size else np.zeros(0, dtype=np.int64)
+        return self.features, self.visible, types
 
 
 @dataclass(frozen=True)

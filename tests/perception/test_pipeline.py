@@ -216,6 +216,7 @@ def test_projected_boxes_with_a_perfect_detector_are_the_projection_tracked():
         rows = pipe.step(boxes_at(t))
     assert rows.visible.all() and rows.features.shape == (2, 4, 5)
     assert rows.classes.tolist() == [DetClass.CAR, DetClass.PEDESTRIAN]
+    assert rows.agent_rows()[2].tolist() == [1, 6]  # AgentType CAR and PEDESTRIAN, as the planner takes them
     expected, visible = project_boxes(np.stack([boxes_at(t) for t in range(1, 5)], axis=1), np.ones((2, 4), bool))
     assert visible.all()
     np.testing.assert_allclose(rows.features, expected, atol=1e-4)
