@@ -51,6 +51,7 @@ def require(extra: str, *modules: str) -> None:
     absent = missing(extra, modules or None)
     if absent:
         raise MissingExtra(
-            f"{PURPOSE[extra]} needs {', '.join(absent)}, which is not installed: {install_line(extra)}",
+            f"{PURPOSE[extra]} needs {', '.join(absent)}, which {'is' if len(absent) == 1 else 'are'} not "
+            f"installed: {install_line(extra)}",
             name=absent[0],
         )

@@ -13,43 +13,87 @@ from boxplan.extras import EXTRAS, MissingExtra, install_line, require
 
 HEAVY = (
     "highway_env", "gymnasium", "pygame", "cvxpy", "qpsolvers", "clarabel", "matplotlib", "pandas", "pyarrow", "cv2",
+    "ray",
 )  # fmt: skip
 API = ("boxplan.planner", "boxplan.refine", "boxplan.kinematics", "boxplan.model")
 
+# `setup` runs first (what may change the process before boxplan is imported); from then on every
+# write to os.environ is recorded, even one that sets a variable to the value it already had (the
+# parent's environment may hold it), and the core libraries' process-wide settings are compared.
 PROBE = """
 import json, os, sys
-before = dict(os.environ)
+import numba, numpy, torch
+{setup}
+def settings():
+    matmul = torch.backends.mkldnn.matmul
+    return {{
+        "torch threads": torch.get_num_threads(),
+        "torch interop threads": torch.get_num_interop_threads(),
+        "torch default dtype": str(torch.get_default_dtype()),
+        "torch deterministic": torch.are_deterministic_algorithms_enabled(),
+        "oneDNN fp32 precision": getattr(matmul, "fp32_precision", None),
+        "numba threads": numba.get_num_threads(),
+        "numba threading layer": numba.config.THREADING_LAYER,
+        "numpy errors": numpy.geterr(),
+        "numpy print": numpy.get_printoptions()["precision"],
+    }}
+writes = []
+environ = type(os.environ)
+set_item, del_item = environ.__setitem__, environ.__delitem__
+def recorded_set(self, key, value):
+    writes.append(key)
+    set_item(self, key, value)
+def recorded_del(self, key):
+    writes.append(key)
+    del_item(self, key)
+environ.__setitem__, environ.__delitem__ = recorded_set, recorded_del
+before, settings_before = dict(os.environ), settings()
 for name in {modules!r}:
     __import__(name)
-after = dict(os.environ)
+after, settings_after = dict(os.environ), settings()
 changed = sorted(k for k in before.keys() | after.keys() if before.get(k) != after.get(k))
-print(json.dumps({{"loaded": sorted(m for m in {heavy!r} if m in sys.modules), "changed": changed}}))
+print(json.dumps({{
+    "loaded": sorted(m for m in {heavy!r} if m in sys.modules),
+    "environ": sorted(set(writes) | set(changed)),
+    "settings": sorted(k for k in settings_before if settings_before[k] != settings_after[k]),
+    {extra}
+}}))
 """
 
 
-def fresh_import(*modules: str) -> dict:
-    """Import `modules` in a new interpreter; which heavy modules it loaded and which variables changed."""
-    code = PROBE.format(modules=list(modules), heavy=list(HEAVY))
+def fresh_import(*modules: str, setup: str = "", extra: str = "") -> dict:
+    """Import `modules` in a new interpreter (after `setup`): which heavy modules it loaded, which
+    environment variables it wrote, which core-library settings it changed (and `extra`'s entries)."""
+    code = PROBE.format(modules=list(modules), heavy=list(HEAVY), setup=setup, extra=extra)
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
-def test_the_planner_api_loads_nothing_heavy_and_leaves_the_environment_alone() -> None:
+def test_the_planner_api_loads_nothing_heavy_and_leaves_the_process_alone() -> None:
     result = fresh_import(*API)
-    assert result == {"loaded": [], "changed": []}
+    assert result == {"loaded": [], "environ": [], "settings": []}
 
 
-def test_log_replay_and_open_loop_load_no_simulator_or_solver_of_reference() -> None:
-    result = fresh_import("boxplan.eval.runner", "boxplan.eval.evaluate", "boxplan.scene.readers")
-    assert not set(result["loaded"]) & {"highway_env", "gymnasium", "pygame", "cvxpy", "qpsolvers", "matplotlib"}
-    assert result["changed"] == []
+def test_log_replay_open_loop_and_the_cli_load_no_simulator_or_solver_of_reference() -> None:
+    result = fresh_import("boxplan.eval.runner", "boxplan.eval.evaluate", "boxplan.scene.readers", "boxplan.cli")
+    assert not set(result["loaded"]) & {"highway_env", "gymnasium", "pygame", "cvxpy", "qpsolvers", "matplotlib", "ray"}
+    assert result["environ"] == [] and result["settings"] == []
 
 
-def test_the_simulator_changes_no_environment_variable_when_imported() -> None:
+IDM_SETUP = """
+import highway_env  # it sets PYGAME_HIDE_SUPPORT_PROMPT itself when imported, before anything here
+from highway_env.vehicle.behavior import IDMVehicle
+idm_before = {k: v for k, v in vars(IDMVehicle).items() if k.isupper()}
+"""
+
+
+def test_the_simulator_adapter_changes_neither_the_environment_nor_highway_envs_classes() -> None:
     pytest.importorskip("highway_env", reason=install_line("sim"))
-    result = fresh_import("boxplan.scene.highway_env_world")
-    assert "highway_env" in result["loaded"] and result["changed"] == []
+    idm_changed = '"idm": sorted(k for k, v in vars(IDMVehicle).items() if k.isupper() and idm_before.get(k) != v)'
+    result = fresh_import("boxplan.scene.highway_env_world", setup=IDM_SETUP, extra=idm_changed)
+    assert "highway_env" in result["loaded"]
+    assert result["environ"] == [] and result["settings"] == [] and result["idm"] == []
 
 
 BLOCKED = """
@@ -81,5 +125,8 @@ def test_a_missing_extra_names_its_pip_line(module: str, code: str, extra: str) 
 def test_require_names_what_is_missing(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(sys.modules, "pyarrow", None)
     with pytest.raises(MissingExtra, match=r"needs pyarrow, which is not installed: pip install 'boxplan\[av2\]'"):
+        require("av2", "pyarrow")
+    monkeypatch.setitem(sys.modules, "pandas", None)
+    with pytest.raises(MissingExtra, match=r"needs pandas, pyarrow, which are not installed: pip install 'boxplan\[av2\]'"):
         require("av2")
     assert set(EXTRAS) == {"sim", "av2", "reference", "report", "ray"}
