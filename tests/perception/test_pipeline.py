@@ -262,3 +262,14 @@ def test_three_d_box_frames_are_what_the_closed_loop_tracker_reads():
 
 def test_every_camera_of_the_default_rig_has_a_cell():
     assert sorted(c.camera for c in MOSAIC.config.cells) == sorted(CAMERA_NAMES)
+
+
+def test_bad_frames_name_what_is_wrong():
+    pipe = PerceptionPipeline(frames=2)
+    with pytest.raises(ValueError, match=r"boxes must be \[N, 8\].*got \[3, 7\]"):
+        pipe.step(np.zeros((3, 7)))
+    with pytest.raises(ValueError, match=r"valid must be \[2\] bool, got \[3\]"):
+        pipe.step(boxes_at(0), valid=np.ones(3, bool))
+    with pytest.raises(ValueError, match="ImageDetectorConfig.on"):
+        ImageDetectorConfig(on="panorama")
+    assert pipe.step(np.zeros((0, 8))).features.shape == (0, 2, 5)  # nobody around: no rows
