@@ -537,3 +537,51 @@ def solve_banded(band: np.ndarray, rhs: np.ndarray) -> np.ndarray:
             continue
         _cho_solve(M, inv_diag, out[p])
     return out
+
+
+NOT_CALLED = 0
+"""Status of a plan whose unconstrained optimum held every row (`solve_plans`: no iteration)."""
+
+
+@njit(cache=True)
+def solve_plans(band, q, H, cols, b, w, rho, gradient_scale, start, warm, max_iter, tol_p, tol_d, tol_gap, margin, x_out, status, iters):  # noqa: ANN001
+    """The refiner's solve of a batch of plans in one call, the fast exit included.
+
+    band [P, n, KD+1], q [P, m] (solver-scaled: the offsets' gradient is q[:, :n] / gradient_scale),
+    H [P, T, 2F, 8], cols [T, 8], b [P, T, 2F]; start [P, n] and warm [P]: where warm, the solve
+    starts from start (a previous pass's solution), else from the unconstrained optimum.
+    Per plan: the unconstrained optimum of the cost (one banded solve); if it holds every row it is
+    the solution (status NOT_CALLED, no iteration); else `solve_one`. Out: x_out [P, n + F T]
+    (offsets, then slacks family-major: n + f T + k), status [P] and iters [P].
+    """
+    P, n = band.shape[0], band.shape[1]
+    T, R = b.shape[1], b.shape[2]
+    F = R // 2
+    M, inv_diag = np.empty(band.shape[1:]), np.empty(n)
+    gx, s, x, qp = np.empty((T, R)), np.zeros((T, F)), np.empty(n), np.empty(n)
+    for p in range(P):
+        for i in range(n):
+            x[i] = q[p, i] * (-1.0 / gradient_scale)  # as RefineProblem.unconstrained
+            qp[i] = q[p, i] / gradient_scale
+        M[:, :] = band[p]
+        if _cholesky(M, inv_diag):
+            _cho_solve(M, inv_diag, x)
+        else:
+            x[:] = np.nan
+        _rows(H[p], cols, _kinds(H[p]), x, gx)
+        holds = True
+        for k in range(T):
+            for r in range(R):
+                if not gx[k, r] <= b[p, k, r]:  # NaN never holds
+                    holds = False
+        s[:, :] = 0.0
+        if holds:
+            status[p], iters[p] = NOT_CALLED, 0
+        else:
+            if warm[p]:
+                x[:] = start[p]
+            status[p], iters[p] = solve_one(band[p], qp, H[p], cols, b[p], w, rho, x, s, max_iter, tol_p, tol_d, tol_gap, margin)
+        x_out[p, :n] = x
+        for f in range(F):
+            for k in range(T):
+                x_out[p, n + f * T + k] = s[k, f]

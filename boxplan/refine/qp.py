@@ -413,8 +413,7 @@ class QPRefiner:
     def _warm_up(self, vals: PlanValues) -> None:
         """Load (or, in a fresh checkout, compile: about 10 s) the interior point's machine code now, so
         that the first plan of a control loop does not wait for it: the set-up plan through the batch call."""
-        rows = self._knot_rows(vals, np.zeros(1, dtype=np.int64))
-        self._interior_batch(*rows, np.ones(1, dtype=bool), np.zeros((1, self.problem.n_x)))
+        self._solve_many(vals, np.zeros(1, dtype=np.int64), np.zeros((1, self.problem.n)), np.zeros(1, dtype=bool))
         self.refine(np.stack((np.arange(1, self.horizon + 1) * self.dt * 5.0, np.zeros(self.horizon), np.zeros(self.horizon)), -1),
                     np.array([0.0, 0.0, 0.0, 5.0, 0.0]))  # the set-up's other compiled passes
 
@@ -477,9 +476,9 @@ class QPRefiner:
         t0 = time.perf_counter()
         pb, P = self.problem, len(todo)
         q, band, Hk, bk = self._knot_rows(vals, todo)
-        x_free = pb.unconstrained(q, band)
-        holds = interior.rows_hold(Hk, self._cols, bk, x_free)
         if self.backend != "interior":
+            x_free = pb.unconstrained(q, band)
+            holds = interior.rows_hold(Hk, self._cols, bk, x_free)
             free = np.zeros((P, pb.n))
             free[:, : pb.n_x] = x_free
             checked = (time.perf_counter() - t0) / P
@@ -488,14 +487,20 @@ class QPRefiner:
                 else self._solve_one(vals, plan, last[plan] if warm[plan] else None)
                 for i, plan in enumerate(todo)
             ]  # fmt: skip
-        from_last = warm[todo] & ~holds
-        start = np.where(from_last[:, None], last[todo, : pb.n_x], x_free) if from_last.any() else x_free
-        x, status, count = self._interior_batch(q, band, Hk, bk, ~holds, start)
+        n_x = pb.n_x
+        x = np.empty((P, pb.n))
+        status, count = np.empty(P, dtype=np.int64), np.empty(P, dtype=np.int64)
+        interior.solve_plans(
+            band, q, Hk, self._cols, bk, pb.weights.slack, pb.weights.slack_quadratic, pb.cost_scale,
+            last[todo, :n_x] if len(todo) != len(last) else last[:, :n_x], warm[todo],
+            self.interior_max_iter, INTERIOR_TOLERANCES["tol_p"], INTERIOR_TOLERANCES["tol_d"], INTERIOR_TOLERANCES["tol_gap"],
+            INTERIOR_SCREEN_MARGIN, x, status, count,
+        )
         elapsed = time.perf_counter() - t0
         share = [elapsed] if P == 1 else elapsed * (count + 1) / (count + 1).sum()
         out = []
         for i, plan in enumerate(todo):
-            if holds[i]:
+            if status[i] == interior.NOT_CALLED:
                 out.append(_Solve(x[i], 0, NOT_CALLED, float(share[i]), "none"))
             elif status[i] == interior.SOLVED and np.isfinite(x[i]).all():
                 out.append(_Solve(x[i], int(count[i]), int(status[i]), float(share[i]), "interior"))
@@ -512,27 +517,6 @@ class QPRefiner:
         if len(todo) == len(vals.q):  # the whole batch (the first pass): no copies
             return vals.q, vals.band, vals.Hk, vals.bk
         return vals.q[todo], vals.band[todo], vals.Hk[todo], vals.bk[todo]
-
-    def _interior_batch(
-        self, q: np.ndarray, band: np.ndarray, Hk: np.ndarray, bk: np.ndarray, active: np.ndarray, start: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The interior point on the `active` plans [P] in one compiled call, from offsets `start` [P, 2T]
-        (it sets its own slacks; the others keep their start and zero slacks) -> solutions [P, n]
-        (offsets, then slacks in the problem's order), status [P], iterations [P]."""
-        pb, F, T, P = self.problem, len(FAMILIES), self.horizon, len(q)
-        x = np.array(start, dtype=np.float64, order="C")  # a copy: solved in place
-        s = np.zeros((P, T, F))  # knot-major
-        status, count = np.zeros(P, dtype=np.int64), np.zeros(P, dtype=np.int64)
-        interior.solve_batch(
-            band, q[:, : pb.n_x] / pb.cost_scale, Hk, self._cols, bk,
-            pb.weights.slack, pb.weights.slack_quadratic, x, s, self.interior_max_iter,
-            INTERIOR_TOLERANCES["tol_p"], INTERIOR_TOLERANCES["tol_d"], INTERIOR_TOLERANCES["tol_gap"], INTERIOR_SCREEN_MARGIN,
-            active, status, count,
-        )
-        out = np.empty((P, pb.n))
-        out[:, : pb.n_x] = x
-        out[:, pb.n_x :] = s.transpose(0, 2, 1).reshape(P, -1)
-        return out, status, count
 
     def _solve_one(self, vals: PlanValues, b: int, x_start: np.ndarray | None = None) -> _Solve:
         """Plan b with OSQP or piqp (the one that is not `backend` as the restart)."""
