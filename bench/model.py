@@ -13,7 +13,12 @@
    `--checkpoint`): an untrained one plans impossible stops, which no working planner does. Timed on
    a second pass over the log's times, after a first (printed too) in which oneDNN compiles its bf16
    kernels for each new element count.
-Last line: `plan cycle: <ms> ms median (network <ms>, refine <ms>)`.
+5. batch-1 float32 inference on each local-GNN reading (ModelConfig.gnn: pool, learned_edges), timed in
+   turns;
+6. the closed loop's cycle with perception: each step the perception pipeline on that step's projected
+   boxes (detector model, one ByteTrack update, the tracks), then Planner.plan on those tracks, in
+   float32 and in the Planner's default precision.
+Last line: `plan cycle: <ms> ms median (network <ms>, refine <ms>); with perception, fp32: <ms> ms median`.
 """
 
 from __future__ import annotations
@@ -55,8 +60,8 @@ def ms(values: list[float]) -> tuple[float, float]:
     return statistics.median(v) * 1e3, v[min(len(v) - 1, int(0.9 * len(v)))] * 1e3
 
 
-def full_batch(batch_size: int) -> torch.Tensor:
-    b = random_batch(batch_size=batch_size, agents=64, map_elements=128, seed=1)
+def full_batch(batch_size: int, agent_repr: str = "image_boxes") -> torch.Tensor:
+    b = random_batch(batch_size=batch_size, agents=64, map_elements=128, agent_repr=agent_repr, seed=1)
     b.agents_mask[:] = True
     b.map_mask[:] = True
     b.ego_history_mask[:] = True
@@ -66,7 +71,7 @@ def full_batch(batch_size: int) -> torch.Tensor:
 def bench_inference(model: PlannerNet, repeats: int) -> tuple[dict[str, tuple[float, float]], float]:
     """(median, p90) ms per inference precision, the two timed in turns; and the largest difference
     of the bf16 plan from the fp32 one, in m."""
-    batch = full_batch(1)
+    batch = full_batch(1, model.config.agent_repr)
     times: dict[str, list[float]] = {"fp32": [], "bf16": []}
     plans = {}
     with torch.inference_mode():
@@ -82,8 +87,23 @@ def bench_inference(model: PlannerNet, repeats: int) -> tuple[dict[str, tuple[fl
     return {precision: ms(v) for precision, v in times.items()}, diff
 
 
+def bench_gnn_readings(repeats: int) -> dict[str, tuple[float, float]]:
+    """(median, p90) ms of batch-1 float32 inference of the default-size network on each
+    ModelConfig.gnn reading (untrained weights: the time does not depend on them), timed in turns."""
+    batch = full_batch(1)
+    nets = {g: PlannerNet(ModelConfig(gnn=g)).eval() for g in ("pool", "learned_edges")}
+    times: dict[str, list[float]] = {g: [] for g in nets}
+    with torch.inference_mode():
+        for net in nets.values():
+            timed(lambda net=net: net(batch), 0, warmup=3)
+        for _ in range(repeats):
+            for g, net in nets.items():
+                times[g].extend(timed(lambda net=net: net(batch), 1, warmup=0))
+    return {g: ms(v) for g, v in times.items()}
+
+
 def bench_training(model: PlannerNet, repeats: int) -> float:
-    batch = full_batch(64)
+    batch = full_batch(64, model.config.agent_repr)
     loss_fn = PlanningLoss(LossWeights(imitation=1.0, jerk=1e-5, curvature=1e-3, collision=1.0))
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
 
@@ -143,6 +163,41 @@ def bench_plan_cycle(planner, logs: list, repeats: int) -> tuple[dict[str, float
     return passes[1], passes[0], f"{where}; refiner status {statuses}"
 
 
+def bench_perception_cycle(planner, logs: list, repeats: int) -> tuple[dict[str, float], str]:  # noqa: ANN001
+    """Median stage times of the closed loop's cycle: each 0.1 s step, the perception pipeline
+    (`boxplan.perception.PerceptionPipeline`: that step's projected boxes, the detector model, one
+    ByteTrack update, the window's tracks) and then Planner.plan on its tracks, over consecutive steps
+    of a real log (a first pass untimed, as in `bench_plan_cycle`)."""
+    from boxplan.perception import PerceptionPipeline
+    from boxplan.perception.classes import CLASS_TO_AGENT_TYPE
+    from boxplan.scene.image_boxes import boxes_in_step_frames, keep_tracks
+    from boxplan.scene.readers import read_scenarios
+
+    scenario = read_scenarios(SHARED / "nuscenes_0")[0] if SHARED.exists() else logs[0]
+    f = planner.features
+    start = scenario.timestamps[0] + 2.0
+    steps = max(1, min(repeats, int((scenario.timestamps[-1] - scenario.timestamps[0] - 10.0) / 0.1)))
+    times = [float(start + 0.1 * k) for k in range(steps)]
+    stages: dict[str, list[float]] = {}
+    for timed_pass in (False, True):
+        pipe = PerceptionPipeline(frames=f.sample.history_steps + 1, model=f.detector, tracker=f.tracker, seed=f.noise_seed)
+        for t in times:
+            sample = planner.sample((scenario, t))  # the step's 3D boxes (a car's would come from its cameras)
+            boxes = boxes_in_step_frames(sample)[:, -1]
+            valid = sample.agents_history_valid[:, -1] & sample.ego_history_valid[-1]
+            t0 = time.perf_counter()
+            rows = pipe.step(boxes, valid)
+            feats, vis, cls = keep_tracks(rows.features, rows.visible, rows.classes, f.sample.max_agents)
+            perception = time.perf_counter() - t0
+            plan = planner.plan((scenario, t), agents=(feats, vis, CLASS_TO_AGENT_TYPE[cls]))
+            if timed_pass:
+                for key, value in {"perception": perception, **plan.timings}.items():
+                    stages.setdefault(key, []).append(value)
+                stages.setdefault("cycle", []).append(perception + plan.timings["total"])
+    medians = {k: statistics.median(v) * 1e3 for k, v in stages.items()}
+    return medians, f"{scenario.scenario_id}, {steps} consecutive steps"
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=50)
@@ -162,6 +217,10 @@ def main() -> int:
     bf16 = "bf16 GNN matmuls" + (" (AMX)" if fast_bf16_matmul() else " (no AMX here: emulated)")
     print(f"{'batch-1 inference, ' + bf16:<44}{inf['bf16'][0]:8.2f} ms median, p90 {inf['bf16'][1]:.2f} ms   "
           f"(target <= 5 ms; plan within {diff * 100:.1f} cm of fp32)")
+    readings = bench_gnn_readings(args.repeats)
+    print(f"{'batch-1 inference fp32, gnn = pool':<44}{readings['pool'][0]:8.2f} ms median (untrained weights)")
+    print(f"{'batch-1 inference fp32, gnn = learned_edges':<44}{readings['learned_edges'][0]:8.2f} ms median   "
+          f"({readings['learned_edges'][0] / readings['pool'][0]:.2f}x pool)")
     throughput = bench_training(PlannerNet(ModelConfig()).train(), args.repeats)
     print(f"{'training, batch 64, all losses':<44}{throughput:8.0f} samples/s")
     col = bench_collision(args.repeats)
@@ -174,7 +233,17 @@ def main() -> int:
     for key in ("features", "network", "refine", "control"):
         print(f"  {key:<42}{cycle[key]:8.2f} ms median")
     print(f"{'  total':<44}{cycle['total']:8.2f} ms median   ({1000.0 / cycle['total']:.0f}x inside nuPlan's 1 s step)")
-    print(f"plan cycle: {cycle['total']:.2f} ms median (network {cycle['network']:.2f}, refine {cycle['refine']:.2f})")
+    loop = {}
+    for precision in ("fp32", "auto"):
+        planner.model.set_inference_precision(precision)
+        loop[precision], where = bench_perception_cycle(planner, logs, args.repeats)
+    print(f"closed-loop cycle with perception (pipeline on projected boxes -> tracks -> plan) on {where}")
+    for precision, c in loop.items():
+        name = "fp32" if precision == "fp32" else planner.model.inference_precision + " GNN matmuls"
+        print(f"  {name:<42}{c['cycle']:8.2f} ms median (perception {c['perception']:.2f}, features {c['features']:.2f}, "
+              f"network {c['network']:.2f}, refine {c['refine']:.2f}, control {c['control']:.2f})")
+    print(f"plan cycle: {cycle['total']:.2f} ms median (network {cycle['network']:.2f}, refine {cycle['refine']:.2f}); "
+          f"with perception, fp32: {loop['fp32']['cycle']:.2f} ms median (target <= 10 ms)")
     return 0
 
 
