@@ -41,8 +41,9 @@ from collections import Counter  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from boxplan.refine.backends import available_backends, solve_backend  # noqa: E402
-from boxplan.refine.qp import INTERIOR_TOLERANCES, PassQP, QPRefiner, initial_state  # noqa: E402
+from boxplan.refine.comparisons import available_backends, solve_backend  # noqa: E402
+from boxplan.refine.passes import PassQP  # noqa: E402
+from boxplan.refine.qp import INTERIOR_TOLERANCES, QPRefiner, initial_state  # noqa: E402
 from boxplan.refine.reference import CvxpyRefineQP, one_plan, solve_rebuilt  # noqa: E402
 from boxplan.refine.samples import random_plans  # noqa: E402
 

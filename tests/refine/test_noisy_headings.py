@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from boxplan.refine.qp import QPRefiner, RefineStatus
+from boxplan.refine.qp import QPRefiner
+from boxplan.refine.result import RefineStatus
 
 from .conftest import DT
 

@@ -7,15 +7,10 @@ import osqp
 import pytest
 import scipy.sparse as sp
 
-from boxplan.refine.backends import solve_backend
-from boxplan.refine.qp import (
-    OSQP_PRIMAL_INFEASIBLE,
-    PatternMismatch,
-    QPRefiner,
-    RefineStatus,
-    initial_state,
-    osqp_succeeded,
-)
+from boxplan.refine.backends import OSQP_PRIMAL_INFEASIBLE, PatternMismatch, osqp_succeeded
+from boxplan.refine.comparisons import solve_backend
+from boxplan.refine.qp import QPRefiner, initial_state
+from boxplan.refine.result import RefineStatus
 from boxplan.refine.samples import random_plans
 
 from .conftest import DT, line
@@ -36,7 +31,7 @@ def test_a_primal_infeasible_solve_reports_3_and_falls_back_without_raising() ->
     ego = ego.copy()
     ego[4] = -9.0  # brakes harder than min_lon_accel allows: the hard problem is infeasible
     out = hard.refine(raw, ego)
-    assert out.osqp_status[0] == OSQP_PRIMAL_INFEASIBLE
+    assert out.solver_status[0] == OSQP_PRIMAL_INFEASIBLE
     assert out.status == [RefineStatus.FALLBACK_CLAMP] and out.solver == ["clamp"]
     assert np.all(np.isfinite(out.positions))
     # The soft problem stays feasible with the same initial state.
@@ -115,7 +110,7 @@ def test_a_solve_out_of_time_goes_straight_to_the_clamp() -> None:
     refiner = QPRefiner(horizon=30, dt=DT, time_limit=1e-7, backend="osqp")
     raw, ego = random_plans(np.random.default_rng(0), 1, 30, DT, harsh=True)  # limits active: needs a solver
     out = refiner.refine(raw, ego)
-    assert out.osqp_status[0] == 8 and out.solver == ["clamp"] and out.status == [RefineStatus.FALLBACK_CLAMP]
+    assert out.solver_status[0] == 8 and out.solver == ["clamp"] and out.status == [RefineStatus.FALLBACK_CLAMP]
     assert np.all(np.isfinite(out.poses())) and np.isnan(out.model_violations["speed"][0])
     straight = refiner.refine(*line(30, 5.0))
     assert straight.solver == ["none"] and straight.status == [RefineStatus.SOLVED]

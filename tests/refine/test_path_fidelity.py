@@ -15,7 +15,8 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from boxplan.kinematics import Limits, VehicleParams
-from boxplan.refine.qp import QPRefiner, RefineStatus
+from boxplan.refine.qp import QPRefiner
+from boxplan.refine.result import RefineStatus
 
 from .conftest import DT
 

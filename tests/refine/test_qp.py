@@ -8,7 +8,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from boxplan.kinematics import Limits, VehicleParams, rear_axle_from_center, trajectory_derivatives
-from boxplan.refine.qp import NOT_CALLED, QPRefiner, RefineStatus, initial_state
+from boxplan.refine.qp import QPRefiner, initial_state
+from boxplan.refine.result import NOT_CALLED, RefineStatus
 from boxplan.refine.samples import random_plans
 
 from .conftest import DT, line
@@ -20,7 +21,7 @@ def test_straight_line_at_constant_speed_comes_back_unchanged(refiner80: QPRefin
     raw, ego = line(80, 10.0, yaw=0.4)
     out = refiner80.refine(raw, ego)
     assert out.status == [RefineStatus.SOLVED]
-    assert out.solver == ["none"] and out.osqp_status[0] == NOT_CALLED  # no limit active: no solver call
+    assert out.solver == ["none"] and out.solver_status[0] == NOT_CALLED  # no limit active: no solver call
     assert np.abs(out.positions[0] - raw[:, :2]).max() < 1e-3
     assert np.abs(out.yaw[0] - 0.4).max() < 1e-4
     assert np.abs(out.speed[0] - 10.0).max() < 1e-3
@@ -313,16 +314,16 @@ def test_a_raw_plan_that_backs_up_is_refined_to_a_stop_not_a_reversal(refiner80:
 
 
 def test_each_plan_takes_the_arrays_of_its_chosen_pass() -> None:
-    """`_take` gathers every per-plan array from the pass each plan chose (here plan 0: the first)."""
+    """`passes.take` gathers every per-plan array from the pass each plan chose (here plan 0: the first)."""
+    from boxplan.refine.passes import PassResult, take
     from boxplan.refine.problem import Bounds
-    from boxplan.refine.qp import _Pass, _take
 
-    def one_pass(value: float, solver: str) -> _Pass:
+    def one_pass(value: float, solver: str) -> PassResult:
         full = np.full((2, 3, 4), value)
-        return _Pass(np.full((2, 5), value), np.full(2, int(value)), [solver] * 2, np.full((2, 4), value),
+        return PassResult(np.full((2, 5), value), np.full(2, int(value)), [solver] * 2, np.full((2, 4), value),
                      np.full((2, 2, 4), value), Bounds(full, full + 1, full + 2))
 
-    x, status, solver, theta, coupling, bounds = _take([one_pass(1.0, "a"), one_pass(2.0, "b")], np.array([0, 1]))
+    x, status, solver, theta, coupling, bounds = take([one_pass(1.0, "a"), one_pass(2.0, "b")], np.array([0, 1]))
     for a in (x, theta, coupling, bounds.lo, bounds.hi - 1, bounds.beta - 2):
         assert np.all(a[0] == 1.0) and np.all(a[1] == 2.0)
     assert status.tolist() == [1, 2] and solver == ["a", "b"]

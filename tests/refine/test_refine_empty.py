@@ -22,7 +22,7 @@ def test_an_empty_batch_refines_to_an_empty_result(ego_shape: tuple[int, ...]) -
     assert out.ego_state.shape == (0, 5)
     assert all(v.shape == (0,) for v in out.violations.values())
     assert all(v.shape == (0,) for v in out.model_violations.values())
-    assert out.solve_time_s.shape == out.iterations.shape == out.osqp_status.shape == (0,)
+    assert out.solve_time_s.shape == out.iterations.shape == out.solver_status.shape == (0,)
     with pytest.raises(IndexError):
         out.item(0)
     assert raw.shape == (0, T, 3) and not ego.any()  # the inputs are left as they were
