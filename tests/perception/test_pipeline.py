@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from boxplan.model import ModelConfig, PlannerNet
 from boxplan.perception.classes import NO_CLASS, NUM_CLASSES, DetClass
 from boxplan.perception.detection_model import DetectionModelConfig
 from boxplan.perception.detector import COCO_CLASS_MAP, DetectorConfig, YoloV8Detector
@@ -19,6 +20,8 @@ from boxplan.perception.pipeline import (
 )
 from boxplan.perception.projection import project_boxes
 from boxplan.perception.rig import CAMERA_NAMES
+from boxplan.planner import Planner
+from boxplan.scene.features import FeatureConfig
 from boxplan.scene.image_boxes import ClosedLoopTracks, boxes_in_step_frames, sample_rng, window_detections
 from boxplan.scene.samples import build_sample
 from tests.conftest import straight_scenario
@@ -273,3 +276,25 @@ def test_bad_frames_name_what_is_wrong():
     with pytest.raises(ValueError, match="ImageDetectorConfig.on"):
         ImageDetectorConfig(on="panorama")
     assert pipe.step(np.zeros((0, 8))).features.shape == (0, 2, 5)  # nobody around: no rows
+
+
+def test_image_tracks_drive_the_planner(onnx_path):
+    # Camera images -> the pipeline's tracks -> Planner.plan: the network reads exactly the tracks.
+    torch.manual_seed(0)
+    model = PlannerNet(ModelConfig(hidden=16, context=16, heads=2, horizon=80))
+    seen = []
+    model.register_forward_pre_hook(lambda _m, args: seen.append(args[0]))
+    planner = Planner(model, FeatureConfig(), precision="fp32")
+    pipe = PerceptionPipeline(frames=planner.features.sample.history_steps + 1, image_detector=YoloV8Detector(onnx_path))
+    images = blank_images()
+    for x0, y0, cls in SQUARES[:3]:
+        paint_mosaic_square(images, x0, y0, cls)
+    for _ in range(3):
+        rows = pipe.step(images)
+    plan = planner.plan((straight_scenario(steps=80, agents=2), 4.0), agents=rows.agent_rows())
+    assert np.isfinite(plan.trajectory).all()
+    batch = seen[-1]
+    k = len(rows.classes)
+    assert k == 3 and batch.agents_mask[0, :k].sum() == 9 and not batch.agents_mask[0, k:].any()
+    np.testing.assert_allclose(batch.agents[0, :k].numpy(), rows.features, atol=1e-4)
+    assert sorted(batch.agents_type[0, :k].tolist()) == [1, 2, 6]  # car, truck, pedestrian agent types
