@@ -9,9 +9,13 @@ network fitted to them (`_common.fitted_checkpoint`, `--epochs`; or `--checkpoin
 whole `run_simulations` call, start-up and row files included: 1 worker (in this process, one torch
 thread), `--workers` worker processes (one torch thread each: their start-up is timed, the numba
 cache on disk spares them the compiling), and lockstep batches of 1, 8 and 32 in
-this process with one network call a step (`--batch-network`), and 32 with the network observation by
-observation (rows bit for bit the serial run's). A one-log run first compiles what compiles on first
-use. The cores are shared with other work on this machine: figures vary from run to run. Last line: the `--workers` rate against one worker.
+this process with one network call a step (`--batch-network`), 32 with the network observation by
+observation (rows bit for bit the serial run's), and `--workers` processes each stepping lockstep
+groups of 16 (one network call a step). A one-log run first compiles what compiles on first use. Every
+process plans on numba's work-queue threading layer (`pool.one_core_process`). The cores are shared
+with other work on this machine: the load average is printed before and after, and figures vary from
+run to run. Then: lockstep 32 against lockstep 1, and the time 1,000 scenarios of 15 s would take at
+the fastest rate. Last line: the `--workers` rate against one worker.
 """
 
 from __future__ import annotations
@@ -26,11 +30,10 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-import torch  # noqa: E402
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import FIT_EPOCHS, SHARED, bench_logs, fitted_checkpoint  # noqa: E402
 
+from boxplan.eval.pool import one_core_process  # noqa: E402
 from boxplan.eval.runner import PolicySpec, run_simulations  # noqa: E402
 from boxplan.eval.simulate import SimConfig  # noqa: E402
 
@@ -67,12 +70,13 @@ def main() -> int:
     if not SHARED.exists():
         print(f"scale: needs the shared logs at {SHARED}")
         return 1
-    torch.set_num_threads(1)
+    one_core_process()  # as a worker: one torch thread, numba's work-queue layer (boxplan.eval.pool)
     logs, name = bench_logs()
     suffix = "" if args.epochs == FIT_EPOCHS else f"-{args.epochs}ep"
     checkpoint = Path(args.checkpoint) if args.checkpoint else fitted_checkpoint(logs, f"scenarionet{suffix}", args.epochs)
     config = SimConfig(duration_s=args.duration)
     print(f"log replay of {name}, {args.duration:g} s each, planner {checkpoint} with its refiner; {os.cpu_count()} CPUs")
+    print(f"load average before: {os.getloadavg()[0]:.1f}")
     with tempfile.TemporaryDirectory() as folder:
         every = copied_logs(args.copies, Path(folder) / "logs")
         warm = Path(folder) / "warm-up"
@@ -82,9 +86,19 @@ def main() -> int:
         rate("warm-up (not a figure)", warm, checkpoint, config)
         one = rate("1 worker (serial)", every, checkpoint, config)
         many = rate(f"{args.workers} workers", every, checkpoint, config, workers=args.workers)
-        for k in (1, 8, 32):
-            rate(f"lockstep {k}, one network call a step", every, checkpoint, config, lockstep=k, network_batch=0)
+        lockstep = {
+            k: rate(f"lockstep {k}, one network call a step", every, checkpoint, config, lockstep=k, network_batch=0)
+            for k in (1, 8, 32)
+        }
         rate("lockstep 32, network per observation", every, checkpoint, config, lockstep=32, network_batch=1)
+        both = rate(
+            f"{args.workers} workers x lockstep 16, one network call", every, checkpoint, config, workers=args.workers,
+            lockstep=16, network_batch=0,
+        )  # fmt: skip
+    best = max(one, many, both, *lockstep.values())
+    print(f"load average after: {os.getloadavg()[0]:.1f}")
+    print(f"lockstep 32: {lockstep[32] / lockstep[1]:.2f}x lockstep 1")
+    print(f"1,000 scenarios of 15 s (150,000 steps) at {best:.1f} steps/s: {150_000 / best / 60:.0f} min")
     print(f"scale: {many:.1f} scenario-steps/s on {args.workers} workers, {many / one:.2f}x one worker")
     return 0
 

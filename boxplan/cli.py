@@ -272,7 +272,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--config", type=Path, help=RUN_CONFIG_HELP)
     sim.add_argument("--workers", type=positive_int, default=1, help="scenarios in this many processes (one torch thread each)")
     sim.add_argument("--resume", action="store_true", help="keep the finished rows of this same run in --out, run the rest")
-    sim.add_argument("--lockstep", type=positive_int, default=1, help="log replays stepped together, planned in one batch (with --workers 1)")
+    sim.add_argument("--lockstep", type=positive_int, default=1, help="log replays stepped together, planned in one batch (in each of the --workers)")
     sim.add_argument("--batch-network", action="store_true", help="with --lockstep: one network call a step (faster; plans move by ~1e-5 m)")
     sim.add_argument(
         "--ray", nargs="?", const="", default=None, metavar="ADDRESS",

@@ -9,7 +9,8 @@ share N cores.
 At most N scenarios are in flight, so when a worker dies (a segfault, os._exit) and the pool breaks,
 the one that killed it is among those N. Each of them is then run again alone, in a pool of its own: the
 one that dies again gets a failed row, the others their real rows, and the rest of the run goes on in a
-fresh pool.
+fresh pool. With `--lockstep K` a task is a group of K scenarios stepped together in its worker
+(`run_group`): at most N groups are in flight, and after a death each scenario of them runs again alone.
 """
 
 from __future__ import annotations
@@ -98,44 +99,69 @@ def died_row(index: int, policy: str, where: str, wall: float) -> dict[str, Any]
     }  # fmt: skip
 
 
+def run_group(
+    indices: list[int], spec: Any, out: Path, config: SimConfig, run_config: RunConfig, network_batch: int
+) -> list[dict[str, Any]]:
+    """The rows of `indices`, their log replays stepped together in this worker (`runner.run_lockstep`)."""
+    from boxplan.eval.runner import run_lockstep
+
+    sources, cache = _WORKER["sources"], _WORKER["cache"]
+    return run_lockstep(indices, spec, sources, out, config, cache, run_config, network_batch)
+
+
+Unit = tuple[int, ...]
+"""What one pool task runs: one scenario index, or a lockstep group of them."""
+
+
 def _run_pool(
-    indices: Iterator[int], workers: int, scenarios: str, task: Task, args: tuple, on_row: Callable[[dict], None]
+    units: Iterator[Unit], workers: int, scenarios: str, submit: Callable[[ProcessPoolExecutor, Unit], Future],
+    on_row: Callable[[dict], None],
 ) -> list[int]:
-    """Run `indices` on a pool of `workers`, at most `workers` in flight, handing each row to `on_row`.
+    """Run `units` on a pool of `workers`, at most `workers` in flight, handing each row to `on_row`.
     Returns the indices that were in flight when the pool broke (empty when it never did)."""
-    in_flight: dict[Future, int] = {}
+    in_flight: dict[Future, Unit] = {}
     suspects: list[int] = []
     with _pool(workers, scenarios) as pool:
         try:
             while True:
-                while len(in_flight) < workers and (index := next(indices, None)) is not None:
-                    in_flight[pool.submit(task, index, *args)] = index
+                while len(in_flight) < workers and (unit := next(units, None)) is not None:
+                    in_flight[submit(pool, unit)] = unit
                 if not in_flight:
                     return []
                 done, _ = wait(in_flight, return_when=FIRST_COMPLETED)
                 for future in done:
-                    index = in_flight.pop(future)
+                    unit = in_flight.pop(future)
                     try:
-                        on_row(future.result())
+                        result = future.result()
                     except BrokenProcessPool:
-                        suspects.append(index)
+                        suspects.extend(unit)
+                        continue
+                    for row in result if isinstance(result, list) else [result]:
+                        on_row(row)
                 if suspects:
-                    return sorted(suspects + list(in_flight.values()))
+                    return sorted(suspects + [i for unit in in_flight.values() for i in unit])
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
 
 
 def run_parallel(
     indices: list[int], workers: int, scenarios: str, task: Task, args: tuple, sources_where: list[str],
-    policy: str, on_row: Callable[[dict], None],
+    policy: str, on_row: Callable[[dict], None], lockstep: int = 1, network_batch: int = 1,
 ) -> None:
-    """Run every index of `indices` in worker processes; a scenario whose worker dies gets a failed row."""
-    remaining = iter(indices)
+    """Run every index of `indices` in worker processes, one at a time or (lockstep K > 1) in groups of
+    K stepped together (`run_group`); a scenario whose worker dies gets a failed row."""
+
+    def submit(pool: ProcessPoolExecutor, unit: Unit) -> Future:
+        if len(unit) == 1:
+            return pool.submit(task, unit[0], *args)
+        return pool.submit(run_group, list(unit), *args, network_batch)
+
+    remaining = iter([tuple(indices[i : i + lockstep]) for i in range(0, len(indices), lockstep)])
     while True:
-        suspects = _run_pool(remaining, workers, scenarios, task, args, on_row)
+        suspects = _run_pool(remaining, workers, scenarios, submit, on_row)
         if not suspects:
             return
         for index in suspects:  # alone, so that a death is this scenario's own
             wall = time.perf_counter()
-            if _run_pool(iter([index]), 1, scenarios, task, args, on_row):
+            if _run_pool(iter([(index,)]), 1, scenarios, submit, on_row):
                 on_row(died_row(index, policy, sources_where[index], wall))

@@ -541,8 +541,8 @@ def run_simulations(
     the rows, row files and rollouts are those of a serial run. resume: keep the finished (ok) rows of
     this same run in `out` (`finished_rows`) and run only the others. task: what a worker runs per
     scenario (`pool.run_index`; a module-level function, swapped by tests). lockstep K > 1 (in this
-    process, with workers 1): K log replays at a time stepped together, their plans made in one
-    `Planner.plan_batch` call a step (`run_lockstep`; network_batch 1 keeps the rows bit for bit those
+    process, or in each of the `workers`): K log replays at a time stepped together, their plans made
+    in one `Planner.plan_batch` call a step (`run_lockstep`; network_batch 1 keeps the rows bit for bit those
     of a serial run, 0 puts each step's batch through the network in one call). ray: each scenario a
     Ray task (`boxplan.eval.ray_pool`) on the cluster at `ray_address`, or on a local cluster of
     `workers` CPUs (all of them with workers 1) when there is none; the rows and files again those of a
@@ -554,8 +554,8 @@ def run_simulations(
     """
     from tqdm import tqdm
 
-    if lockstep > 1 and (workers > 1 or ray):
-        raise ValueError("--lockstep runs in this process: pass it with --workers 1 and without --ray")
+    if lockstep > 1 and ray:
+        raise ValueError("--lockstep runs in this process or in --workers processes: pass it without --ray")
     if ray:
         from boxplan.extras import require
 
@@ -594,7 +594,7 @@ def run_simulations(
 
         pool.run_parallel(
             todo, min(workers, len(todo)), scenarios, task or pool.run_index, (spec, out, config, run_config),
-            [s.where for s in sources], policy_label(spec), on_row,
+            [s.where for s in sources], policy_label(spec), on_row, lockstep, network_batch,
         )
     elif lockstep > 1:
         cache: dict = {}

@@ -8,7 +8,7 @@ from boxplan import cli
 from boxplan.eval.runner import PolicySpec, run_simulations
 from boxplan.eval.simulate import SimConfig
 from tests.conftest import shared_data
-from tests.eval.test_pool import assert_same_outputs, checkpoint, logs, without_timings  # noqa: F401 (fixtures)
+from tests.eval.test_pool import assert_rows_match, assert_same_outputs, checkpoint, logs, without_timings  # noqa: F401 (fixtures)
 
 SIM = SimConfig(duration_s=1.0)
 
@@ -25,6 +25,15 @@ def test_lockstep_rows_are_the_serial_runs_bit_for_bit(tmp_path, logs, checkpoin
     assert [r["status"] for r in together] == ["ok"] * 4 + ["failed"]
     assert rows_of(together) == rows_of(serial)
     assert_same_outputs(tmp_path / "serial", tmp_path / "lockstep")
+
+
+def test_lockstep_groups_in_two_workers_give_the_serial_runs_rows_and_files(tmp_path, logs, checkpoint, one_thread):  # noqa: F811
+    spec = PolicySpec(str(checkpoint))
+    serial, _ = run_simulations(spec, str(logs), tmp_path / "serial", SIM, progress=False)
+    grouped, _ = run_simulations(spec, str(logs), tmp_path / "grouped", SIM, progress=False, workers=2, lockstep=2)
+    assert [r["status"] for r in grouped] == ["ok"] * 4 + ["failed"]
+    assert_rows_match(rows_of(grouped), rows_of(serial))  # another process: numbers to 1e-4 (test_pool)
+    assert_same_outputs(tmp_path / "serial", tmp_path / "grouped")
 
 
 @pytest.mark.slow
@@ -57,8 +66,8 @@ def test_the_cli_runs_lockstep(tmp_path, logs, capsys):  # noqa: F811
     args = ["simulate", "--planner", "idm", "--scenarios", str(logs), "--out", str(out), "--quiet", "--duration", "1"]
     assert cli.main([*args, "--lockstep", "3"]) == 0
     assert "4 ok, 1 failed" in capsys.readouterr().out
-    with pytest.raises(ValueError, match="--workers 1"):
-        run_simulations(PolicySpec("idm"), str(logs), out, SIM, progress=False, workers=2, lockstep=3)
+    with pytest.raises(ValueError, match="without --ray"):
+        run_simulations(PolicySpec("idm"), str(logs), out, SIM, progress=False, ray=True, lockstep=3)
 
 
 def test_the_planner_indexes_each_map_of_a_lockstep_group_once(checkpoint, monkeypatch):  # noqa: F811
