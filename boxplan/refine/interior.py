@@ -37,6 +37,8 @@ DUAL_SCALE_CAP), mean complementarity within tol_gap.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
 
@@ -514,16 +516,6 @@ def rows_hold(H: np.ndarray, cols: np.ndarray, b: np.ndarray, x: np.ndarray) -> 
 
 
 @njit(cache=True)
-def solve_batch(band, q, H, cols, b, w, rho, x, s, max_iter, tol_p, tol_d, tol_gap, margin, active, status, iters):  # noqa: ANN001
-    """`solve_one` for each plan p of a batch with active[p], in one call: band [P, n, KD+1], q [P, n],
-    H [P, T, 2F, 8], b [P, T, 2F], x [P, n] (starts in, solutions out), s [P, T, F] out, status and
-    iters [P] out."""
-    for p in range(q.shape[0]):
-        if active[p]:
-            status[p], iters[p] = solve_one(band[p], q[p], H[p], cols, b[p], w, rho, x[p], s[p], max_iter, tol_p, tol_d, tol_gap, margin)
-
-
-@njit(cache=True)
 def solve_banded(band: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     """x [P, n] with P_p x_p = rhs_p for SPD matrices given by their lower bands [P, n, kd+1] (NaN
     where a matrix is not positive definite)."""
@@ -543,13 +535,27 @@ NOT_CALLED = 0
 """Status of a plan whose unconstrained optimum held every row (`solve_plans`: no iteration)."""
 
 
+class Settings(NamedTuple):
+    """How `solve_plans` solves: the slacks' linear and quadratic weights (w, rho), the iteration cap,
+    the stopping rule (`solve_one`) and the screening margin."""
+
+    w: float
+    rho: float
+    max_iter: int
+    tol_p: float
+    tol_d: float
+    tol_gap: float
+    margin: float
+
+
 @njit(cache=True)
-def solve_plans(band, q, H, cols, b, w, rho, gradient_scale, start, warm, max_iter, tol_p, tol_d, tol_gap, margin, x_out, status, iters):  # noqa: ANN001
+def solve_plans(band, q, H, cols, b, gradient_scale, settings, start, warm, x_out, status, iters):  # noqa: ANN001
     """The refiner's solve of a batch of plans in one call, the fast exit included.
 
     band [P, n, KD+1], q [P, m] (solver-scaled: the offsets' gradient is q[:, :n] / gradient_scale),
-    H [P, T, 2F, 8], cols [T, 8], b [P, T, 2F]; start [P, n] and warm [P]: where warm, the solve
-    starts from start (a previous pass's solution), else from the unconstrained optimum.
+    H [P, T, 2F, 8], cols [T, 8], b [P, T, 2F]; settings (`Settings`); start [P, n] and warm [P]:
+    where warm, the solve starts from start (a previous pass's solution), else from the
+    unconstrained optimum.
     Per plan: the unconstrained optimum of the cost (one banded solve); if it holds every row it is
     the solution (status NOT_CALLED, no iteration); else `solve_one`. Out: x_out [P, n + F T]
     (offsets, then slacks family-major: n + f T + k), status [P] and iters [P].
@@ -580,7 +586,10 @@ def solve_plans(band, q, H, cols, b, w, rho, gradient_scale, start, warm, max_it
         else:
             if warm[p]:
                 x[:] = start[p]
-            status[p], iters[p] = solve_one(band[p], qp, H[p], cols, b[p], w, rho, x, s, max_iter, tol_p, tol_d, tol_gap, margin)
+            status[p], iters[p] = solve_one(
+                band[p], qp, H[p], cols, b[p], settings.w, settings.rho, x, s, settings.max_iter,
+                settings.tol_p, settings.tol_d, settings.tol_gap, settings.margin,
+            )
         x_out[p, :n] = x
         for f in range(F):
             for k in range(T):

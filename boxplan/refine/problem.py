@@ -108,233 +108,31 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
-from numba import njit
 
 from boxplan.kinematics.params import Limits, VehicleParams
 from boxplan.refine import interior
+from boxplan.refine.cost import RefineWeights, _cost
+from boxplan.refine.limits import (  # noqa: F401  (SECANT_MIN, LATERAL, LimitNumbers: part of the problem's names)
+    COUPLING_ROWS,
+    FAMILIES,
+    JERK_SPEED_FLOOR,
+    LATERAL,
+    SECANT_MIN,
+    Bounds,
+    LimitNumbers,
+    LimitValues,
+    _coupling,
+    _excess_rows,
+    _forms,
+    _jerk_terms,
+    _limit_rows,
+    _one_sided_rows,
+    _relinearise,
+    _worst_excess,
+    no_coupling,
+)
 from boxplan.refine.path import Tracking
-
-FAMILIES: tuple[str, ...] = ("speed", "accel_lon", "jerk_lon", "accel_lat", "curvature", "jerk_lat")
-"""Limit families, in the order of their rows and slacks."""
-
-LATERAL = (3, 4, 5)
-"""Families whose bound is a line alpha + beta * (t . v) in the speed (a pair of one-sided rows)."""
-
-COUPLING_ROWS = 6
-"""Per-knot terms of the linearisation beyond heading and speed (`coupling`): 0, 1 how a . u(v) and
-a . n(v) turn with the velocity; 2, 3, 4 the lateral-jerk row's terms c_n n . a + c_t t . a + c_0
-(the braking term of the curvature's rate); 5 the gain g that row is multiplied by (1: none)."""
-
-def no_coupling(batch: int, horizon: int) -> np.ndarray:
-    """[B, COUPLING_ROWS, T+1] the coupling of rows at a fixed heading with no braking term (gain 1)."""
-    out = np.zeros((batch, COUPLING_ROWS, horizon + 1))
-    out[:, 5] = 1.0
-    return out
-
-
-SECANT_MIN = 0.3
-"""m/s. Below speed_floor the curvature and lateral-jerk bounds are secants of kappa v^2 through
-standstill and max(vref, SECANT_MIN): exact at the reference speed, and never below zero."""
-
-JERK_SPEED_FLOOR = 2.0
-"""m/s. The lateral-jerk row's braking term divides by at least this speed: below it 3 a / v grows
-without bound, and the row's coefficients with it."""
-
-
-@dataclass(frozen=True)
-class RefineWeights:
-    """Cost weights of the refiner's QP (SI units; each multiplies a squared residual)."""
-
-    position: float = 1.0
-    """Per m^2 of distance from the raw path (across it) at the first knot."""
-    position_end: float = 4.0
-    """Position weight at the last knot, as a multiple of `position` (linear ramp in between)."""
-    along: float = 0.3
-    """Weight of the errors along the raw path (progress, speed) as a fraction of those across it:
-    small, so that a raw plan the car cannot meet in time is followed later (or earlier) on its path
-    rather than beside it."""
-    progress: float = 0.005
-    """Weight of the progress error along the raw path (being behind or ahead of it) as a fraction of
-    the cross-track weight (`along` weighs the speed along it)."""
-    along_huber: float = 2.0
-    """m. Beyond this lead or lag the progress error weighs as its distance, not its square (Huber; as
-    a square reweighted by along_huber / |lead| at each pass's linearisation): a raw plan far out of
-    reach pulls with a bounded force, which a shorter line inside a curve cannot buy much of."""
-    accel: float = 0.02
-    """Per (m/s^2)^2 of acceleration."""
-    jerk: float = 0.01
-    """Per (m/s^3)^2 of jerk."""
-    heading: float = 1.0
-    """Per (m/s)^2 of velocity across the raw path (along it: times `along`, from the raw plan's speed)."""
-    slack: float = 1e4
-    """Per unit of limit violation, in compliance-scaled row units (L1: exact above the multipliers).
-    1e3 lost to the position cost on hard braking (a plan braking at 6 m/s^2 came back at -6.3 m/s^2
-    although braking within the limit was feasible); 1e4 holds it at the same speed on the benchmark,
-    1e5 too but 2.5x slower."""
-    slack_quadratic: float = 1.0
-    """Per unit^2 of violation (scaled units): keeps the slack columns well conditioned."""
-
-    def __post_init__(self) -> None:
-        for name in ("position", "position_end", "along", "progress", "along_huber", "accel", "jerk", "heading", "slack", "slack_quadratic"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0.0):
-                raise ValueError(f"RefineWeights.{name} must be finite and >= 0, got {value!r}")
-        if self.position <= 0.0:
-            raise ValueError(f"RefineWeights.position must be > 0 (the plan must be tracked), got {self.position}")
-        if not self.along_huber > 0.0:
-            raise ValueError(f"RefineWeights.along_huber must be > 0 m, got {self.along_huber}")
-        if not 0.0 < self.along <= 1.0:
-            raise ValueError(f"RefineWeights.along must be in (0, 1] (a fraction of the cross-track weights), got {self.along}")
-        if self.slack_quadratic <= 0.0:
-            raise ValueError(f"RefineWeights.slack_quadratic must be > 0, got {self.slack_quadratic}")
-
-
-@dataclass
-class Bounds:
-    """Per family and knot: rows r_up - beta t.v <= hi and r_lo + beta t.v >= lo.  Each [B, F, T]."""
-
-    lo: np.ndarray
-    hi: np.ndarray
-    beta: np.ndarray
-
-
-@dataclass(frozen=True)
-class LimitValues:
-    """The limits the QP enforces, as plain numbers (derived once from VehicleParams and Limits)."""
-
-    v_max: float
-    a_min: float
-    a_max: float
-    j_lon: float
-    a_lat: float
-    kappa_max: float
-    yaw_rate_max: float
-    kappa_rate_max: float
-    speed_floor: float = 0.5
-    """m/s. Below this reference speed the curvature and lateral-jerk bounds are their secants through
-    standstill and the reference speed (`bounds`)."""
-    margin: float = 0.0
-    """Fraction every bound is pulled inside its limit, once grown in (`inside`)."""
-    margin_ramp: float = 1.0
-    """s. The margin grows in as (t / margin_ramp)^2 from t0 (module docstring)."""
-
-    @classmethod
-    def from_params(cls, params: VehicleParams, limits: Limits, margin: float = 0.0) -> LimitValues:
-        return cls(
-            margin=margin,
-            v_max=limits.max_speed,
-            a_min=limits.min_lon_accel,
-            a_max=limits.max_lon_accel,
-            j_lon=limits.max_abs_lon_jerk,
-            a_lat=limits.max_abs_lat_accel,
-            kappa_max=params.kappa_max,
-            yaw_rate_max=limits.max_abs_yaw_rate,
-            kappa_rate_max=limits.max_steering_rate / params.wheelbase,
-        )
-
-    @property
-    def v_cross(self) -> float:
-        """Speed below which the curvature bound kappa_max v^2 is tighter than the yaw-rate bound."""
-        return self.yaw_rate_max / self.kappa_max
-
-    def inside(self, horizon: int, dt: float) -> np.ndarray:
-        """[T] the factor each knot's bounds are multiplied by: 1 - margin min(1, (k dt / margin_ramp)^2)."""
-        t = np.arange(1, horizon + 1) * dt
-        return 1.0 - self.margin * np.minimum(1.0, (t / self.margin_ramp) ** 2)
-
-    def bounds(self, vref: np.ndarray, inside: np.ndarray | None = None) -> Bounds:
-        """Bounds per family and knot at the reference speeds.  vref [B, T] -> Bounds of [B, F, T].
-
-        speed [0, v_max]; accel_lon [a_min, a_max]; jerk_lon +-j_lon; accel_lat the tighter of a_lat and
-        the yaw-rate line yaw_rate_max * v (exact, where it is the tighter); curvature the tangent of
-        kappa_max v^2 at vh = clip(vref, 0, v_cross); jerk_lat +-kappa_rate_max vref^2. Below
-        speed_floor the last two are their secants through v = 0 and vs = max(vref, SECANT_MIN),
-        kappa_max vs v and kappa_rate_max vs v: exact at the reference speed and lines through v = 0,
-        so that near standstill a millimetre sideways is not free (a constant bound there allowed
-        curvatures of several 1/m at walking pace, and a car that starts from rest could set off in
-        any direction), and, unlike a tangent at a small vh (which is negative below vh / 2), never
-        infeasible. The cone they make with speed >= 0 has its tip at rest. Every bound
-        of knot k is then multiplied by inside [T] (the margin; default: `inside(T, 0.1)`).
-        Compiled (`_bounds`).
-        """
-        B, T = vref.shape
-        if inside is None:
-            inside = self.inside(T, 0.1)
-        lo, hi, beta = (np.zeros((B, len(FAMILIES), T)) for _ in range(3))
-        _bounds(
-            np.ascontiguousarray(vref, dtype=np.float64), self.v_max, self.a_min, self.a_max, self.j_lon, self.a_lat,
-            self.kappa_max, self.yaw_rate_max, self.kappa_rate_max, self.speed_floor, self.v_cross,
-            np.ascontiguousarray(inside, dtype=np.float64), lo, hi, beta,
-        )
-        return Bounds(lo=lo, hi=hi, beta=beta)
-
-
-@dataclass(frozen=True)
-class Stencils:
-    """Weights over the control points (c_{k-2}, c_{k-1}, c_k, c_{k+1}) of knot k."""
-
-    pos: np.ndarray
-    vel: np.ndarray
-    acc: np.ndarray
-    acc_prev: np.ndarray
-    jerk: np.ndarray
-
-    @classmethod
-    def of(cls, dt: float) -> Stencils:
-        acc = np.array([0.0, 1.0, -2.0, 1.0]) / dt**2
-        acc_prev = np.array([1.0, -2.0, 1.0, 0.0]) / dt**2
-        return cls(
-            pos=np.array([0.0, 1.0, 4.0, 1.0]) / 6.0,
-            vel=np.array([0.0, -1.0, 0.0, 1.0]) / (2.0 * dt),
-            acc=acc,
-            acc_prev=acc_prev,
-            jerk=(acc - acc_prev) / dt,
-        )
-
-
-def knot_matrix(stencil: np.ndarray, knots: np.ndarray, n_points: int) -> np.ndarray:
-    """Rows `stencil` at each knot over all control points (array index j + 1 holds c_j).
-
-    stencil [4] over c_{k-2..k+1}; knots [K] -> [K, n_points]. A knot-0 stencil may not use c_{-2}.
-    """
-    out = np.zeros((len(knots), n_points))
-    for row, k in enumerate(knots):
-        for j, w in enumerate(stencil):
-            if w != 0.0:
-                out[row, k - 1 + j] = w
-    return out
-
-
-def initial_points(x0: np.ndarray, dt: float) -> np.ndarray:
-    """(p_0, v_0, a_0) [B, 6] -> the fixed control points c_{-1}, c_0, c_1 [B, 3, 2]."""
-    x0 = np.ascontiguousarray(x0, dtype=np.float64)
-    out = np.empty((len(x0), 3, 2))
-    for p in range(len(x0)):
-        _fixed_points(x0[p], dt, out[p])
-    return out
-
-
-@njit(cache=True)
-def _fixed_points(x0, dt, out) -> None:  # noqa: ANN001
-    """out [3, 2] <- c_{-1}, c_0, c_1 of one plan's (p_0, v_0, a_0) x0 [6]."""
-    for d in range(2):
-        p0, v0, a0 = x0[d], x0[2 + d], x0[4 + d]
-        c0 = p0 - a0 * (dt * dt / 6.0)
-        out[1, d] = c0
-        out[2, d] = c0 + dt * v0 + a0 * (dt * dt / 2.0)
-        out[0, d] = c0 - dt * v0 + a0 * (dt * dt / 2.0)
-
-
-@njit(cache=True)
-def _base_points(raw_xy, x0, dt, out) -> None:  # noqa: ANN001
-    """out [B, T+3, 2] <- `RefineProblem.base_points` of raw_xy [B, T, 2] and x0 [B, 6]."""
-    B, T, _ = raw_xy.shape
-    for p in range(B):
-        _fixed_points(x0[p], dt, out[p, 0:3])
-        for k in range(1, T):
-            out[p, k + 2, 0], out[p, k + 2, 1] = raw_xy[p, k, 0], raw_xy[p, k, 1]
-        for d in range(2):
-            out[p, T + 2, d] = 2.0 * raw_xy[p, T - 1, d] - raw_xy[p, T - 2, d]
+from boxplan.refine.spline import SparseRows, Stencils, _base_points, initial_points, knot_matrix  # noqa: F401
 
 
 @dataclass
@@ -401,100 +199,6 @@ class PlanValues:
         return self._sparse_form()[2]
 
 
-@dataclass(frozen=True)
-class _Rows:
-    """A fixed sparse matrix [M, N] in compressed rows, applied to batches of 2D points [B, N, 2]."""
-
-    indptr: np.ndarray
-    indices: np.ndarray
-    data: np.ndarray
-
-    @classmethod
-    def of(cls, dense: np.ndarray) -> _Rows:
-        m = sp.csr_matrix(dense)
-        m.sort_indices()
-        return cls(m.indptr.astype(np.int64), m.indices.astype(np.int64), m.data.astype(np.float64))
-
-    def apply(self, X: np.ndarray) -> np.ndarray:
-        """[B, N, 2] -> [B, M, 2]."""
-        out = np.empty((X.shape[0], len(self.indptr) - 1, 2))
-        _sparse_rows(self.indptr, self.indices, self.data, np.ascontiguousarray(X, dtype=np.float64), out)
-        return out
-
-
-@njit(cache=True)
-def _sparse_rows(indptr, indices, data, X, out) -> None:  # noqa: ANN001
-    """out[p, i] = sum_e data[e] X[p, indices[e]] over row i's entries (`_Rows.apply`)."""
-    for p in range(X.shape[0]):
-        for i in range(indptr.shape[0] - 1):
-            ax, ay = 0.0, 0.0
-            for e in range(indptr[i], indptr[i + 1]):
-                j, w = indices[e], data[e]
-                ax += w * X[p, j, 0]
-                ay += w * X[p, j, 1]
-            out[p, i, 0], out[p, i, 1] = ax, ay
-
-
-@njit(cache=True)
-def _cost(points, target, heading, speed, lead, w_pos, progress, along, huber, w_acc, w_jerk, w_head, dt, common, band, q) -> None:  # noqa: ANN001
-    """band [B, 2T, KD+1], q [B, 2T] <- each plan's cost Hessian band and gradient at its warm-start
-    points [B, T+3, 2] (module docstring: the tracking cost in the frames heading [B, T] toward the
-    targets [B, T, 2] and speeds [B, T], the along-track position weight reweighted by the lead
-    [B, T]); common [2T, KD+1] is the acceleration and jerk part of the band.
-
-    Knot k (1..T) reads c_{k-1}, c_k, c_{k+1} (array indices k .. k+2) for position, velocity and
-    acceleration, and c_{k-2} too for jerk; array index i >= 3 is free point i - 3.
-    """
-    B, T, _ = target.shape
-    sp_ = (1.0 / 6.0, 4.0 / 6.0, 1.0 / 6.0)
-    sv = (-0.5 / dt, 0.0, 0.5 / dt)
-    sa = (1.0 / dt**2, -2.0 / dt**2, 1.0 / dt**2)
-    sj = (-1.0 / dt**3, 3.0 / dt**3, -3.0 / dt**3, 1.0 / dt**3)
-    for p in range(B):
-        band[p] = common
-        q[p] = 0.0
-        for i in range(T):
-            c, s = np.cos(heading[p, i]), np.sin(heading[p, i])
-            along_p = progress * min(1.0, huber / max(abs(lead[p, i]), 1e-12))  # Huber, as a reweighted square
-            # the knot's 2x2 weights a t t' + n n' (t = (c, s), n = (-s, c)) for position and velocity
-            pxx, pxy, pyy = along_p * c * c + s * s, (along_p - 1.0) * c * s, along_p * s * s + c * c
-            vxx, vxy, vyy = along * c * c + s * s, (along - 1.0) * c * s, along * s * s + c * c
-            p0 = p1 = v0 = v1 = a0 = a1 = j0 = j1 = 0.0
-            for a in range(3):
-                x, y = points[p, i + 1 + a, 0], points[p, i + 1 + a, 1]
-                p0, p1 = p0 + sp_[a] * x, p1 + sp_[a] * y
-                v0, v1 = v0 + sv[a] * x, v1 + sv[a] * y
-                a0, a1 = a0 + sa[a] * x, a1 + sa[a] * y
-            for a in range(4):
-                j0, j1 = j0 + sj[a] * points[p, i + a, 0], j1 + sj[a] * points[p, i + a, 1]
-            rp0, rp1 = p0 - target[p, i, 0], p1 - target[p, i, 1]
-            rv0, rv1 = v0 - speed[p, i] * c, v1 - speed[p, i] * s
-            wp0, wp1 = w_pos[i] * (pxx * rp0 + pxy * rp1), w_pos[i] * (pxy * rp0 + pyy * rp1)
-            wv0, wv1 = w_head * (vxx * rv0 + vxy * rv1), w_head * (vxy * rv0 + vyy * rv1)
-            for a in range(3):
-                v = i + 1 + a - 3
-                if v < 0:
-                    continue
-                q[p, 2 * v] += 2.0 * (sp_[a] * wp0 + sv[a] * wv0 + w_acc * sa[a] * a0)
-                q[p, 2 * v + 1] += 2.0 * (sp_[a] * wp1 + sv[a] * wv1 + w_acc * sa[a] * a1)
-                for b in range(a + 1):  # the knot's blocks over points (v, u), lower triangle
-                    u = i + 1 + b - 3
-                    if u < 0:
-                        continue
-                    wp, wv = 2.0 * w_pos[i] * sp_[a] * sp_[b], 2.0 * w_head * sv[a] * sv[b]
-                    # band[i, d] = P[i, i - d]: (x_v, x_u), (y_v, y_u), (y_v, x_u), and (x_v, y_u) below the diagonal
-                    band[p, 2 * v, 2 * (v - u)] += wp * pxx + wv * vxx
-                    band[p, 2 * v + 1, 2 * (v - u)] += wp * pyy + wv * vyy
-                    band[p, 2 * v + 1, 2 * (v - u) + 1] += wp * pxy + wv * vxy
-                    if v != u:
-                        band[p, 2 * v, 2 * (v - u) - 1] += wp * pxy + wv * vxy
-            for a in range(4):
-                v = i + a - 3
-                if v >= 0:
-                    q[p, 2 * v] += 2.0 * w_jerk * sj[a] * j0
-                    q[p, 2 * v + 1] += 2.0 * w_jerk * sj[a] * j1
-
-
 class RefineProblem:
     """The refiner's QP for one horizon: pattern and the cost's fixed part built once; values per plan
     (batched).
@@ -524,6 +228,7 @@ class RefineProblem:
         self.horizon, self.dt, self.weights = int(horizon), float(dt), weights
         self.cost_scale = float(cost_scale)
         self.limits = LimitValues.from_params(params, limits, margin)
+        self._limit_numbers = self.limits.numbers()
         self.wheelbase = float(params.wheelbase)
         self.inside = self.limits.inside(self.horizon, self.dt)
         self.stencils = Stencils.of(self.dt)
@@ -560,7 +265,7 @@ class RefineProblem:
         free = slice(3, self.n_points)
         self.common_band = interior.band_of(np.kron(full[free, free], np.eye(2)))
         # Banded (about 5 % non-zero): applied as sparse rows they stream 20x fewer bytes than dense.
-        self._G_all = _Rows.of(np.concatenate((self.G_pos, self.G_vel, self.G_acc, self.G_jerk)))  # [4T, T+3]
+        self._G_all = SparseRows.of(np.concatenate((self.G_pos, self.G_vel, self.G_acc, self.G_jerk)))  # [4T, T+3]
 
     def cost(self, points: np.ndarray, tracking: Tracking) -> tuple[np.ndarray, np.ndarray]:
         """Per plan: the cost's Hessian band [B, 2T, KD+1] and its gradient at the warm-start points
@@ -881,14 +586,11 @@ class RefineProblem:
         B, T = vref.shape
         new_theta, new_vref = np.empty((B, T + 1)), np.empty((B, T))
         coupling, excess = np.empty((B, COUPLING_ROWS, T + 1)), np.empty((B, len(FAMILIES)))
-        lim = self.limits
         _relinearise(
             np.ascontiguousarray(velocity, dtype=np.float64), np.ascontiguousarray(accel, dtype=np.float64),
             np.ascontiguousarray(x0, dtype=np.float64), np.ascontiguousarray(theta, dtype=np.float64),
             np.ascontiguousarray(vref, dtype=np.float64), ok, moving_speed, np.asarray(tolerance, dtype=np.float64),
-            lim.v_max, lim.a_min, lim.a_max, lim.j_lon, lim.a_lat, lim.kappa_max, lim.yaw_rate_max,
-            lim.kappa_rate_max, lim.speed_floor, lim.v_cross, self.inside, JERK_SPEED_FLOOR, self.wheelbase, self.dt,
-            excess, new_theta, new_vref, coupling,
+            self._limit_numbers, self.inside, JERK_SPEED_FLOOR, self.wheelbase, self.dt, excess, new_theta, new_vref, coupling,
         )
         return excess, new_theta, new_vref, coupling
 
@@ -938,264 +640,3 @@ class RefineProblem:
         worst, worst_scaled = np.empty(excess.shape[:2]), np.empty(len(excess))
         _worst_excess(excess, self.scale, worst, worst_scaled)
         return worst, worst_scaled
-
-
-@njit(cache=True)
-def _knot_forms(cos_t, sin_t, beta, coupling, k, vel, acc, accp, velp, dt, out) -> None:  # noqa: ANN001
-    """out [2, F, 4, 2] <- one plan's limit rows at knot k + 1 (cos_t, sin_t [T+1]: its headings' cosines
-    and sines; beta [F, T], coupling [COUPLING_ROWS, T+1]).
-
-    With unit heading t_k, normal n_k and coupling (w_lon, w_lat) at k:
-      speed     vel . t_k
-      accel_lon acc . t_k + w_lon_k vel . n_k                 (a . u(v) to first order in v)
-      jerk_lon  (accel_lon_k - accel_lon_{k-1}) / dt,  accel_lon_{k-1} = accp . t_{k-1} + w_lon_{k-1} velp . n_{k-1}
-      lateral   acc . n_k + w_lat_k vel . n_k  -+ beta vel . t_k  (side 0 / side 1)
-      jerk_lat  (acc - accp) . n_k / dt + c_n acc . n_k + c_t acc . t_k  -+ beta vel . t_k
-    Families other than the lateral lines have the same row on both sides; the constant c_0 of the
-    lateral-jerk row is added where the rows are evaluated (`_one_sided_rows`, `_limit_rows`).
-    """
-    ck, sk = cos_t[k + 1], sin_t[k + 1]
-    cq, sq = cos_t[k], sin_t[k]
-    wl_k, wl_q, wt_k = coupling[0, k + 1], coupling[0, k], coupling[1, k + 1]
-    jn, jt, jg = coupling[2, k + 1], coupling[3, k + 1], coupling[5, k + 1]
-    for d in range(2):
-        t_k = ck if d == 0 else sk
-        n_k = -sk if d == 0 else ck
-        t_q = cq if d == 0 else sq
-        n_q = -sq if d == 0 else cq
-        for j in range(4):
-            along_v = vel[j] * t_k
-            a_lon = acc[j] * t_k + wl_k * (vel[j] * n_k)
-            a_lon_prev = accp[j] * t_q + wl_q * (velp[j] * n_q)
-            across = acc[j] * n_k + wt_k * (vel[j] * n_k)
-            jerk_lat = jg * ((acc[j] * n_k - accp[j] * n_k) / dt + jn * (acc[j] * n_k) + jt * (acc[j] * t_k))
-            for side in range(2):
-                out[side, 0, j, d] = along_v
-                out[side, 1, j, d] = a_lon
-                out[side, 2, j, d] = (a_lon - a_lon_prev) / dt
-            for f in LATERAL:  # a constant tuple: unrolled (iterating an array argument cost 2.5x the function)
-                shift = beta[f, k] * along_v
-                row = jerk_lat if f == 5 else across
-                out[0, f, j, d] = row - shift
-                out[1, f, j, d] = row + shift
-
-
-@njit(cache=True)
-def _forms(theta, beta, coupling, vel, acc, accp, velp, dt, W) -> None:  # noqa: ANN001
-    """W [B, 2, F, T, 4, 2] <- the limit rows of `RefineProblem.forms`, per plan and knot (`_knot_forms`)."""
-    B, T1 = theta.shape
-    out = np.empty((2, W.shape[2], 4, 2))
-    for p in range(B):
-        cos_t, sin_t = np.cos(theta[p]), np.sin(theta[p])
-        for k in range(T1 - 1):
-            _knot_forms(cos_t, sin_t, beta[p], coupling[p], k, vel, acc, accp, velp, dt, out)
-            W[p, :, :, k] = out
-
-
-@njit(cache=True)
-def _one_sided_rows(theta, beta, coupling, vel, acc, accp, velp, dt, scale, free, points, lo, hi, H, b) -> None:  # noqa: ANN001
-    """The rows of `RefineProblem.values` in one pass, knot-major: H [B, T, 2F, 8], b [B, T, 2F].
-
-    Per knot, the rows of `_knot_forms` times their compliance scale [F, T], evaluated at the warm-start
-    points [B, T+3, 2] (r0); h . delta <= b with the fixed points' weights dropped (free [T, 8]) and the
-    lower rows negated: b = hi scale - r0 (upper), -(lo scale - r0) (lower); lo, hi [B, F, T].
-    """
-    B, T1 = theta.shape
-    F = scale.shape[0]
-    out = np.empty((2, F, 4, 2))
-    one_row = np.ones(F, dtype=np.bool_)  # the same row on both sides: all but the lateral lines
-    for f in LATERAL:
-        one_row[f] = False
-    for p in range(B):
-        cos_t, sin_t = np.cos(theta[p]), np.sin(theta[p])
-        for k in range(T1 - 1):
-            _knot_forms(cos_t, sin_t, beta[p], coupling[p], k, vel, acc, accp, velp, dt, out)
-            for f in range(F):
-                sc = scale[f, k]
-                for side in range(2):
-                    if side == 1 and one_row[f]:  # the upper row negated; r0 is the upper row's
-                        for c in range(8):
-                            H[p, k, F + f, c] = -H[p, k, f, c]
-                    else:
-                        sign = 1.0 if side == 0 else -1.0
-                        r0 = coupling[p, 5, k + 1] * coupling[p, 4, k + 1] * sc if f == 5 else 0.0  # the lateral-jerk row's constant
-                        for j in range(4):
-                            for d in range(2):
-                                h = out[side, f, j, d] * sc
-                                r0 += h * points[p, k + j, d]  # knot k + 1 uses c_{k-1 .. k+2}: index k .. k+3
-                                H[p, k, side * F + f, 2 * j + d] = sign * h * free[k, 2 * j + d]
-                    if side == 0:
-                        b[p, k, f] = hi[p, f, k] * sc - r0
-                    else:
-                        b[p, k, F + f] = r0 - lo[p, f, k] * sc
-
-
-@njit(cache=True)
-def _limit_rows(velocity, accel, x0, theta, beta, coupling, dt, r_up, r_lo) -> None:  # noqa: ANN001
-    """r_up, r_lo [B, F, T] <- `RefineProblem.limit_values`: the rows of `_forms` evaluated at a
-    trajectory's knot velocity and acceleration (knot 0: x0's), in physical units.
-
-    With t_k, n_k the heading and normal at knot k and v_across_k = v_k . n_k (0 at knot 0 but for x0's):
-      speed v_k . t_k; accel_lon a_k . t_k + w_lon_k v_across_k; jerk_lon its difference over dt;
-      lateral a_k . n_k + w_lat_k v_across_k -+ beta v_k . t_k; jerk_lat (a_k - a_{k-1}) . n_k / dt
-      + c_n a_k . n_k + c_t a_k . t_k + c_0, times g (coupling rows 2 .. 5).
-    """
-    B, T, _ = velocity.shape
-    for p in range(B):
-        c0, s0 = np.cos(theta[p, 0]), np.sin(theta[p, 0])
-        ax, ay = x0[p, 4], x0[p, 5]
-        across0 = -x0[p, 2] * s0 + x0[p, 3] * c0
-        lon_prev = ax * c0 + ay * s0 + coupling[p, 0, 0] * across0
-        for k in range(T):
-            c, s = np.cos(theta[p, k + 1]), np.sin(theta[p, k + 1])
-            vx, vy, bx, by = velocity[p, k, 0], velocity[p, k, 1], accel[p, k, 0], accel[p, k, 1]
-            v_lon = vx * c + vy * s
-            across = -vx * s + vy * c
-            a_lon = bx * c + by * s + coupling[p, 0, k + 1] * across
-            a_lat = -bx * s + by * c + coupling[p, 1, k + 1] * across
-            jerk_lat = (-(bx - ax) * s + (by - ay) * c) / dt
-            jerk_lat += coupling[p, 2, k + 1] * (-bx * s + by * c) + coupling[p, 3, k + 1] * (bx * c + by * s) + coupling[p, 4, k + 1]
-            jerk_lat *= coupling[p, 5, k + 1]
-            rows = (v_lon, a_lon, (a_lon - lon_prev) / dt, a_lat, a_lat, jerk_lat)
-            for f in range(6):
-                shift = beta[p, f, k] * v_lon
-                r_up[p, f, k] = rows[f] - shift
-                r_lo[p, f, k] = rows[f] + shift
-            lon_prev, ax, ay = a_lon, bx, by
-
-
-@njit(cache=True)
-def _over(r_up: float, r_lo: float, lo: float, hi: float) -> float:
-    """How far a limit's row pair is outside [lo, hi] (0 when held): max(r_up - hi, lo - r_lo, 0)."""
-    return max(r_up - hi, lo - r_lo, 0.0)
-
-
-@njit(cache=True)
-def _excess_rows(r_up, r_lo, lo, hi, out) -> None:  # noqa: ANN001
-    """out [B, F, T] <- `_over` of the rows and bounds [B, F, T]."""
-    B, F, T = r_up.shape
-    for p in range(B):
-        for f in range(F):
-            for k in range(T):
-                out[p, f, k] = _over(r_up[p, f, k], r_lo[p, f, k], lo[p, f, k], hi[p, f, k])
-
-
-@njit(cache=True)
-def _worst_excess(excess, scale, worst, worst_scaled) -> None:  # noqa: ANN001
-    """worst [B, F], worst_scaled [B] <- `RefineProblem.worst_violations` of excess [B, F, T]."""
-    B, F, T = excess.shape
-    for p in range(B):
-        top = 0.0
-        for f in range(F):
-            w = 0.0
-            for k in range(T):
-                w = max(w, excess[p, f, k])
-                top = max(top, excess[p, f, k] * scale[f, k])
-            worst[p, f] = w
-        worst_scaled[p] = top
-
-
-@njit(cache=True)
-def _bounds(vref, v_max, a_min, a_max, j_lon, a_lat, kappa_max, yaw_rate_max, kappa_rate_max, floor, v_cross, inside, lo, hi, beta) -> None:  # noqa: ANN001
-    """lo, hi, beta [B, F, T] <- `LimitValues.bounds` at reference speeds vref [B, T] (zeros in),
-    knot k's scaled by inside[k]."""
-    B, T = vref.shape
-    for p in range(B):
-        for k in range(T):
-            vr = max(vref[p, k], 0.0)
-            slow = vr < floor
-            hi[p, 0, k], hi[p, 1, k], hi[p, 2, k] = v_max, a_max, j_lon
-            lo[p, 1, k], lo[p, 2, k] = a_min, -j_lon
-            if yaw_rate_max * vr < a_lat:  # the yaw-rate line, exact at every speed
-                hi[p, 3, k], beta[p, 3, k] = 0.0, yaw_rate_max
-            else:
-                hi[p, 3, k] = a_lat
-            if slow:  # kappa_max v^2 and kappa_rate_max v^2 by their secants from 0 to vref
-                vs = max(vr, SECANT_MIN)
-                beta[p, 4, k], beta[p, 5, k] = kappa_max * vs, kappa_rate_max * vs
-            else:
-                vh = min(vr, v_cross)
-                hi[p, 4, k], beta[p, 4, k] = -kappa_max * vh * vh, 2.0 * kappa_max * vh
-                hi[p, 5, k] = kappa_rate_max * vr * vr
-            for f in (3, 4, 5):
-                lo[p, f, k] = -hi[p, f, k]
-            f = inside[k]
-            for j in range(lo.shape[1]):
-                lo[p, j, k] *= f
-                hi[p, j, k] *= f
-                beta[p, j, k] *= f
-
-
-@njit(cache=True)
-def _jerk_terms(a_lon, a_lat, speed, floor, wheelbase, kappa_max, out) -> None:  # noqa: ANN001
-    """out [B, COUPLING_ROWS, T+1] rows 2..5 <- the lateral-jerk row's terms and gain (module
-    docstring) at the reference accelerations along and across a_lon, a_lat [B, T] and speeds [B, T]
-    (knot 0: none)."""
-    B, T = speed.shape
-    for p in range(B):
-        out[p, 2:5, 0] = 0.0
-        out[p, 5, 0] = 1.0
-        for k in range(T):
-            v = max(speed[p, k], floor)
-            inv = 3.0 / v
-            out[p, 2, k + 1] = -a_lon[p, k] * inv
-            out[p, 3, k + 1] = -a_lat[p, k] * inv
-            out[p, 4, k + 1] = a_lat[p, k] * a_lon[p, k] * inv
-            kappa = min(abs(a_lat[p, k]) / (v * v), kappa_max)
-            out[p, 5, k + 1] = 1.0 / (1.0 + (wheelbase * kappa) ** 2)
-
-
-@njit(cache=True)
-def _coupling(velocity, accel, moving, out) -> None:  # noqa: ANN001
-    """out [B, COUPLING_ROWS, T+1] rows 0, 1 <- `RefineProblem.coupling` (knot 0 and knots not moving: 0)."""
-    B, T, _ = velocity.shape
-    for p in range(B):
-        out[p, 0:2, 0] = 0.0
-        for k in range(T):
-            vx, vy, ax, ay = velocity[p, k, 0], velocity[p, k, 1], accel[p, k, 0], accel[p, k, 1]
-            if not moving[p, k]:
-                out[p, 0, k + 1], out[p, 1, k + 1] = 0.0, 0.0
-                continue
-            inv = 1.0 / max(np.sqrt(vx * vx + vy * vy), 1e-9)
-            ux, uy = vx * inv, vy * inv  # unit heading; normal (-uy, ux)
-            out[p, 0, k + 1] = (-ax * uy + ay * ux) * inv
-            out[p, 1, k + 1] = -(ax * ux + ay * uy) * inv
-
-
-@njit(cache=True)
-def _relinearise(velocity, accel, x0, theta, vref, ok, moving_speed, tolerance, v_max, a_min, a_max, j_lon, a_lat, kappa_max, yaw_rate_max, kappa_rate_max, floor, v_cross, inside, jerk_floor, wheelbase, dt, excess, new_theta, new_vref, coupling) -> None:  # noqa: ANN001
-    """`RefineProblem.relinearise`: the new linearisation, then the rows of `_limit_rows` at it against
-    the bounds of `_bounds` at its speeds."""
-    B, T, _ = velocity.shape
-    F = tolerance.shape[0]
-    moving = np.empty((B, T), dtype=np.bool_)
-    for p in range(B):
-        new_theta[p, 0] = theta[p, 0]
-        for k in range(T):
-            vx, vy = velocity[p, k, 0], velocity[p, k, 1]
-            speed = np.sqrt(vx * vx + vy * vy)
-            moving[p, k] = ok[p] and speed > moving_speed
-            new_theta[p, k + 1] = np.arctan2(vy, vx) if moving[p, k] else theta[p, k + 1]
-            new_vref[p, k] = speed if ok[p] else vref[p, k]
-    _coupling(velocity, accel, moving, coupling)
-    a_lon, a_lat_ = np.empty((B, T)), np.empty((B, T))
-    for p in range(B):
-        for k in range(T):
-            c, s = np.cos(new_theta[p, k + 1]), np.sin(new_theta[p, k + 1])
-            a_lon[p, k] = accel[p, k, 0] * c + accel[p, k, 1] * s
-            a_lat_[p, k] = -accel[p, k, 0] * s + accel[p, k, 1] * c
-    _jerk_terms(a_lon, a_lat_, new_vref, jerk_floor, wheelbase, kappa_max, coupling)
-    lo, hi, beta = np.zeros((B, F, T)), np.zeros((B, F, T)), np.zeros((B, F, T))
-    _bounds(new_vref, v_max, a_min, a_max, j_lon, a_lat, kappa_max, yaw_rate_max, kappa_rate_max, floor, v_cross, inside, lo, hi, beta)
-    r_up, r_lo = np.empty((B, F, T)), np.empty((B, F, T))
-    own = coupling.copy()  # at its own heading: no turn with the velocity (n . v = 0), the jerk terms kept
-    own[:, 0:2] = 0.0
-    _limit_rows(velocity, accel, x0, new_theta, beta, own, dt, r_up, r_lo)
-    for p in range(B):
-        for f in range(F):
-            inv_tol = 1.0 / tolerance[f]
-            worst = 0.0
-            for k in range(T):
-                over = _over(r_up[p, f, k], r_lo[p, f, k], lo[p, f, k], hi[p, f, k]) * inv_tol
-                worst = max(worst, over)
-            excess[p, f] = worst

@@ -179,6 +179,10 @@ class QPRefiner:
         self.osqp = OsqpBackend(self.problem, vals, settings)
         self.piqp = PiqpBackend(self.problem, vals, soft=soft)  # the primary solver or the restart
         self._cols = np.ascontiguousarray(self.problem.form_cols[: self.horizon], dtype=np.int64)  # per knot
+        w = self.problem.weights
+        self._interior = interior.Settings(
+            w.slack, w.slack_quadratic, self.interior_max_iter, **INTERIOR_TOLERANCES, margin=INTERIOR_SCREEN_MARGIN
+        )
         if backend == "interior":
             self._warm_up(vals)
 
@@ -228,12 +232,8 @@ class QPRefiner:
         n_x = pb.n_x
         x = np.empty((P, pb.n))
         status, count = np.empty(P, dtype=np.int64), np.empty(P, dtype=np.int64)
-        interior.solve_plans(
-            band, q, Hk, self._cols, bk, pb.weights.slack, pb.weights.slack_quadratic, pb.cost_scale,
-            last[todo, :n_x] if len(todo) != len(last) else last[:, :n_x], warm[todo],
-            self.interior_max_iter, INTERIOR_TOLERANCES["tol_p"], INTERIOR_TOLERANCES["tol_d"], INTERIOR_TOLERANCES["tol_gap"],
-            INTERIOR_SCREEN_MARGIN, x, status, count,
-        )
+        start = last[todo, :n_x] if len(todo) != len(last) else last[:, :n_x]
+        interior.solve_plans(band, q, Hk, self._cols, bk, pb.cost_scale, self._interior, start, warm[todo], x, status, count)
         elapsed = time.perf_counter() - t0
         share = [elapsed] if P == 1 else elapsed * (count + 1) / (count + 1).sum()
         out = []
