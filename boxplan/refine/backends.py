@@ -145,9 +145,10 @@ class PiqpBackend:
         self.solver = piqp.SparseSolver()
         self.solver.settings.eps_abs = eps
         self.solver.settings.eps_rel = 0.0
-        # A fresh preconditioner per plan: reusing the last plan's (2.7 vs 4.5 ms at T = 80) made the
-        # restart fail on a plan it solves from scratch (one of 100 harsh plans, measured), and the
-        # restart is where piqp runs now that the interior point is the hot path.
+        # A fresh preconditioner per plan: reusing the last plan's is faster but made the restart fail
+        # on a harsh plan it solves from scratch, and the restart is where piqp runs when the interior
+        # point is the primary back end. As the primary back end no setting was measurably faster
+        # (bench/refine.py's piqp row: preconditioner reuse, fewer preconditioner iterations, eps).
         self.solver.settings.preconditioner_reuse_on_update = False
         # piqp usually needs 15-25 iterations; a plan that stops and backs up took 216 (its default cap is
         # 250), and as the restart it is the last solver before the clamp.

@@ -40,7 +40,7 @@ class RefineWeights:
     """Per unit of limit violation, in compliance-scaled row units (L1: exact above the multipliers).
     1e3 lost to the position cost on hard braking (a plan braking at 6 m/s^2 came back at -6.3 m/s^2
     although braking within the limit was feasible); 1e4 holds it at the same speed on the benchmark,
-    1e5 too but 2.5x slower."""
+    1e5 too but the interior point then needs more iterations."""
     slack_quadratic: float = 1.0
     """Per unit^2 of violation (scaled units): keeps the slack columns well conditioned."""
 

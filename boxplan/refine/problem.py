@@ -450,7 +450,7 @@ class RefineProblem:
         theta [B, T+1] headings at knots 0..T; beta [B, F, T] speed coefficients of the lateral lines;
         coupling [B, COUPLING_ROWS, T+1] (see `coupling`) or None (the rows of a fixed heading).
         Side 0 holds r_up (r - beta t.v), side 1 r_lo (r + beta t.v). Compiled (`_forms`): numpy took
-        about 50 us a plan in small broadcasts.
+        several times longer in small broadcasts.
         """
         st = self.stencils
         B = theta.shape[0]
