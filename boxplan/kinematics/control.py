@@ -37,7 +37,7 @@ from numba import njit
 from scipy.linalg.lapack import dpbsv
 
 from boxplan.kinematics.bicycle import ACCEL, ACCEL_TIME_CONSTANT, SPEED, STEER, YAW, X, Y, step
-from boxplan.kinematics.derivatives import time_derivative, trajectory_derivatives
+from boxplan.kinematics.derivatives import steering_of, time_derivative, trajectory_derivatives
 from boxplan.kinematics.geometry import wrap_angle
 from boxplan.kinematics.params import VehicleParams
 
@@ -466,7 +466,7 @@ class LQRTracker(_TrackerBase):
         self, state: np.ndarray, lateral: float, heading: float, v: float, ref: ReferenceProfiles
     ) -> float:
         dt, wheelbase = self.dt, self.params.wheelbase
-        steer_ref = np.arctan(wheelbase * ref.curvature)
+        steer_ref = steering_of(ref.curvature, wheelbase)
         # the speeds the ego is predicted to drive at: the reference's changes from its own; never
         # below zero (the tracker stops, it does not reverse) unless the ego already rolls backwards,
         # where the signed speed keeps the error model, and so the gain, right (stable either sign)
@@ -590,7 +590,7 @@ class PurePursuit(_TrackerBase):
             return 0.0
         curvature = 2.0 * left / max(ahead * ahead + left * left, 1e-12)  # 2 sin(alpha) / distance
         max_steer = self.params.max_steering_angle
-        return float(np.clip(math.atan(self.params.wheelbase * curvature), -max_steer, max_steer))
+        return float(np.clip(steering_of(curvature, self.params.wheelbase), -max_steer, max_steer))
 
 
 def track(

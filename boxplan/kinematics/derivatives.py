@@ -66,6 +66,19 @@ def curvature_of(yaw_rate: ArrayT, speed: ArrayT, speed_eps: float = DEFAULT_SPE
     return yaw_rate * speed / (speed * speed + speed_eps * speed_eps)
 
 
+def steering_of(curvature: ArrayT, wheelbase: float) -> ArrayT:
+    """rad, atan(wheelbase * curvature): the kinematic-bicycle steering angle that drives a curvature
+    (numpy or torch; a float gives a numpy float)."""
+    if isinstance(curvature, torch.Tensor):
+        return torch.atan(wheelbase * curvature)
+    return np.arctan(wheelbase * np.asarray(curvature, dtype=np.float64))
+
+
+def steering_from_yaw_rate(yaw_rate: ArrayT, speed: ArrayT, wheelbase: float, speed_eps: float = DEFAULT_SPEED_EPS) -> ArrayT:
+    """rad, the steering angle of a yaw rate at a speed: `steering_of(curvature_of(...))`, 0 at standstill."""
+    return steering_of(curvature_of(yaw_rate, speed, speed_eps), wheelbase)
+
+
 def step_along(poses: ArrayT, yaw: ArrayT) -> ArrayT:
     """Each step's displacement projected on its mid-step heading, metres (numpy or torch).
 
@@ -153,7 +166,7 @@ def _derivatives_torch(
     yaw_rate = time_derivative(yaw, dt)
     yaw_accel = time_derivative(yaw_rate, dt)
     curvature = curvature_of(yaw_rate, speed, speed_eps)
-    steering = torch.atan(wheelbase * curvature)
+    steering = steering_of(curvature, wheelbase)
     steering_rate = time_derivative(steering, dt)
     out = Derivatives(
         speed=speed,

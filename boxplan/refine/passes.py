@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from boxplan.kinematics.compiled import wrap
 from boxplan.refine.path import RawPath, Tracking, predict_progress, stopping_progress
 from boxplan.refine.problem import FAMILIES, Bounds, PlanValues, RefineProblem, no_coupling
 
@@ -241,6 +242,6 @@ def _drivable_headings(ego_yaw, heading, progress, kappa_max, theta) -> None:  #
         for k in range(T):
             step = kappa_max * max(progress[p, k] - s_prev, 0.0)
             turn = heading[p, k] - theta[p, k]
-            turn = np.arctan2(np.sin(turn), np.cos(turn))
+            turn = wrap(turn)
             theta[p, k + 1] = theta[p, k] + min(max(turn, -step), step)
             s_prev = progress[p, k]

@@ -33,6 +33,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from boxplan.kinematics.compiled import wrap
+
 WINDOW = 1.0
 """m of path on either side of a vertex whose weighted least-squares direction is its tangent."""
 WINDOW_MIN = 0.1
@@ -106,9 +108,6 @@ class RawPath:
         return out
 
 
-@njit(cache=True)
-def _wrap(a: float) -> float:
-    return np.arctan2(np.sin(a), np.cos(a))
 
 
 @njit(cache=True)
@@ -181,7 +180,7 @@ def _principal(vertices, vs, first, stop, centre, reach, fallback) -> float:  # 
     ex, ey = vertices[stop - 1, 0] - vertices[first, 0], vertices[stop - 1, 1] - vertices[first, 1]
     if np.cos(angle) * ex + np.sin(angle) * ey < 0.0:
         angle += np.pi
-    return _wrap(angle)
+    return wrap(angle)
 
 
 @njit(cache=True)
@@ -192,7 +191,7 @@ def _heading_line(vs, vh, first, last, anchor, fit) -> tuple[float, float]:  # n
     for j in range(first, last + 1):
         if abs(vs[j] - vs[anchor]) > fit:
             continue
-        x, y = vs[j] - vs[anchor], _wrap(vh[j] - vh[anchor])
+        x, y = vs[j] - vs[anchor], wrap(vh[j] - vh[anchor])
         total, sx, sy, sxx, sxy = total + 1.0, sx + x, sy + y, sxx + x * x, sxy + x * y
     var = sxx - sx * sx / total
     slope = (sxy - sx * sy / total) / var if var > 1e-9 else 0.0
@@ -224,7 +223,7 @@ def _fit_ends(vertices, vs, vh, n, window, window_min, fit) -> None:  # noqa: AN
         offset, slope = _heading_line(vs, vh, first, last, anchor, fit)
         ref = vh[anchor]
         for i in (range(last + 1, n) if end == 1 else range(0, first)):
-            vh[i] = _wrap(ref + offset + slope * (vs[i] - vs[anchor]))
+            vh[i] = wrap(ref + offset + slope * (vs[i] - vs[anchor]))
 
 
 @njit(cache=True)
@@ -250,7 +249,7 @@ def _point_at(vertices, vs, vh, n, s, j) -> tuple[float, float, float, int]:  # 
     frac = (s - vs[j]) / max(vs[j + 1] - vs[j], 1e-12)
     x = vertices[j, 0] + frac * (vertices[j + 1, 0] - vertices[j, 0])
     y = vertices[j, 1] + frac * (vertices[j + 1, 1] - vertices[j, 1])
-    return x, y, vh[j] + frac * _wrap(vh[j + 1] - vh[j]), j
+    return x, y, vh[j] + frac * wrap(vh[j + 1] - vh[j]), j
 
 
 @njit(cache=True)

@@ -29,6 +29,7 @@ import numpy as np
 from numba import njit
 
 from boxplan.kinematics import trajectory_derivatives
+from boxplan.kinematics.compiled import wrap
 from boxplan.kinematics.params import Limits, VehicleParams
 from boxplan.refine import interior
 from boxplan.refine.backends import OSQP_TIME_LIMIT, PIQP_FAILED, PIQP_SOLVED, OsqpBackend, PiqpBackend
@@ -318,7 +319,7 @@ class QPRefiner:
         T = self.horizon
         return RefinedTrajectory(
             positions=np.zeros((0, T, 2)), yaw=np.zeros((0, T)), speed=np.zeros((0, T)), acceleration=np.zeros((0, T)),
-            curvature=np.zeros((0, T)), velocity=np.zeros((0, T, 2)), accel_xy=np.zeros((0, T, 2)), status=[],
+            velocity=np.zeros((0, T, 2)), accel_xy=np.zeros((0, T, 2)), status=[],
             model_violations={f: np.zeros(0) for f in FAMILIES}, solve_time_s=np.zeros(0),
             iterations=np.zeros(0, dtype=np.int64), solver_status=np.zeros(0, dtype=np.int64), solver=[], ego_state=ego,
             dt=self.dt, params=self.params, limits=self.limits,
@@ -330,14 +331,14 @@ class QPRefiner:
         x, ok, theta, bounds, coupling, vals = done.x, done.ok, done.theta, done.bounds, done.coupling, done.vals
         sig = pb.knot_signals(pb.control_points(x, vals.points))
         pos, vel, acc = sig["positions"], sig["velocity"], sig["accel"]
-        yaw, speed, accel_lon, curvature = (np.empty(vel.shape[:2]) for _ in range(4))
-        _driven(vel, acc, ego[:, 2].copy(), SPEED_FOR_HEADING, yaw, speed, accel_lon, curvature)
+        yaw, speed, accel_lon = (np.empty(vel.shape[:2]) for _ in range(3))
+        _driven(vel, acc, ego[:, 2].copy(), SPEED_FOR_HEADING, yaw, speed, accel_lon)
         model, scaled = pb.worst_violations(pb.model_violations(vel, acc, x0, theta, bounds, coupling))  # [B, F], [B]
         relaxed = scaled > RELAXED_TOLERANCE
         statuses = [RefineStatus.SOLVED_RELAXED if relaxed[b] else RefineStatus.SOLVED for b in range(len(ok))]
         bad = np.flatnonzero(~ok)
         if len(bad):
-            self._clamp(raw, ego, bad, pos, yaw, speed, vel, acc, accel_lon, curvature)
+            self._clamp(raw, ego, bad, pos, yaw, speed, vel, acc, accel_lon)
             model[bad] = np.nan  # the clamp is not the QP's solution
             for b in bad:
                 statuses[b] = RefineStatus.FALLBACK_CLAMP
@@ -346,7 +347,6 @@ class QPRefiner:
             yaw=yaw,
             speed=speed,
             acceleration=accel_lon,
-            curvature=curvature,
             velocity=vel,
             accel_xy=acc,
             status=statuses,
@@ -361,7 +361,7 @@ class QPRefiner:
             limits=self.limits,
         )
 
-    def _clamp(self, raw, ego, bad, pos, yaw, speed, vel, acc, accel_lon, curvature) -> None:  # noqa: ANN001
+    def _clamp(self, raw, ego, bad, pos, yaw, speed, vel, acc, accel_lon) -> None:  # noqa: ANN001
         """Overwrite the plans `bad` in place with the kinematic clamp of their raw plans."""
         dt = self.dt
         clamped = kinematic_clamp(raw[bad], ego[bad], dt, self.params, self.limits)
@@ -372,12 +372,12 @@ class QPRefiner:
         normal = np.stack((-heading[..., 1], heading[..., 0]), axis=-1)
         vel[bad] = d.speed[..., None] * heading
         acc[bad] = d.accel_lon[..., None] * heading + d.accel_lat[..., None] * normal
-        accel_lon[bad], curvature[bad] = d.accel_lon, d.curvature
+        accel_lon[bad] = d.accel_lon
 
 
 @njit(cache=True)
-def _driven(velocity, accel, ego_yaw, hold_speed, yaw, speed, accel_lon, curvature) -> None:  # noqa: ANN001
-    """Heading, speed, longitudinal acceleration and curvature [B, T] of knot velocities and
+def _driven(velocity, accel, ego_yaw, hold_speed, yaw, speed, accel_lon) -> None:  # noqa: ANN001
+    """Heading, speed and longitudinal acceleration [B, T] of knot velocities and
     accelerations [B, T, 2] (ego_yaw [B]: the heading before knot 1).
 
     The heading is the velocity's; below hold_speed it is held at the last knot that moved faster (or
@@ -399,9 +399,9 @@ def _driven(velocity, accel, ego_yaw, hold_speed, yaw, speed, accel_lon, curvatu
                 held = own
             else:
                 turn = own - held
-                nudge = np.arctan2(np.sin(turn), np.cos(turn)) * v2 / h2
-                heading = np.arctan2(np.sin(held + nudge), np.cos(held + nudge))
+                nudge = wrap(turn) * v2 / h2
+                heading = wrap(held + nudge)
             yaw[p, k] = heading
             speed[p, k] = np.sqrt(v2)
             accel_lon[p, k] = ax * np.cos(heading) + ay * np.sin(heading)
-            curvature[p, k] = (vx * ay - vy * ax) / (v2 + 0.01) ** 1.5
+

@@ -7,9 +7,10 @@ from enum import Enum
 
 import numpy as np
 
+from boxplan.kinematics import Derivatives
 from boxplan.kinematics.params import Limits, VehicleParams
 from boxplan.refine.interior import NOT_CALLED
-from boxplan.refine.violations import measured_violations
+from boxplan.refine.violations import measured_derivatives, violations_of
 
 __all__ = ["NOT_CALLED", "RefineStatus", "RefinedTrajectory"]
 
@@ -33,10 +34,11 @@ class RefineStatus(str, Enum):
 class RefinedTrajectory:
     """Refined plans, one row per plan (B = 1 for a single [T, 3] input).
 
-    Signals at the T steps dt..T*dt (geometric centre, ego frame). `violations` are measured from
+    Signals at the T steps dt..T*dt (geometric centre, ego frame). `derivatives` are measured from
     (positions, yaw) with boxplan.kinematics.trajectory_derivatives (start = ego state), the way every
-    metric measures a plan: family -> [B] largest excess over the limit (0 when held). They are
-    computed when first read (the measurement costs about as much as a solve).
+    metric measures a plan; `curvature` and `violations` (family -> [B] largest excess over the
+    limit, 0 when held: `boxplan.kinematics.limits`) are read from them. They are computed when first
+    read (the measurement costs about as much as a solve).
     """
 
     positions: np.ndarray
@@ -47,8 +49,6 @@ class RefinedTrajectory:
     """[B, T] m/s (>= 0)"""
     acceleration: np.ndarray
     """[B, T] m/s^2 along the heading"""
-    curvature: np.ndarray
-    """[B, T] 1/m (positive to the left)"""
     velocity: np.ndarray
     """[B, T, 2] m/s, the QP's velocity vectors"""
     accel_xy: np.ndarray
@@ -74,13 +74,26 @@ class RefinedTrajectory:
     dt: float
     params: VehicleParams
     limits: Limits
+    _derivatives: Derivatives | None = field(default=None, repr=False)
     _violations: dict[str, np.ndarray] | None = field(default=None, repr=False)
+
+    @property
+    def derivatives(self) -> Derivatives:
+        """The signals measured from the poses ([B, T] each, numpy); computed on first use."""
+        if self._derivatives is None:
+            self._derivatives = measured_derivatives(self.poses(), self.ego_state, self.dt, self.params)
+        return self._derivatives
+
+    @property
+    def curvature(self) -> np.ndarray:
+        """[B, T] 1/m (positive to the left), as every metric measures it from the poses."""
+        return self.derivatives.curvature
 
     @property
     def violations(self) -> dict[str, np.ndarray]:
         """Measured family -> [B] (see the class docstring); computed on first use."""
         if self._violations is None:
-            self._violations = measured_violations(self.poses(), self.ego_state, self.dt, self.params, self.limits)
+            self._violations = violations_of(self.derivatives, self.params, self.limits)
         return self._violations
 
     def poses(self) -> np.ndarray:
@@ -100,6 +113,8 @@ class RefinedTrajectory:
             value = getattr(self, f.name)
             if f.name in ("dt", "params", "limits"):
                 picked[f.name] = value
+            elif f.name == "_derivatives":
+                picked[f.name] = None if value is None else Derivatives(**{k: v[i : i + 1] for k, v in value.as_dict().items()})
             elif f.name in ("status", "solver"):
                 picked[f.name] = [value[i]]
             elif isinstance(value, dict):

@@ -1,22 +1,26 @@
-"""Limit violations of a plan as every metric measures them: from its poses, with boxplan.kinematics."""
+"""Limit violations of a plan as every metric measures them: from its poses, with boxplan.kinematics
+(the families and their bounds: `boxplan.kinematics.limits`)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from boxplan.kinematics import trajectory_derivatives
+from boxplan.kinematics import Derivatives, trajectory_derivatives
+from boxplan.kinematics.limits import LIMIT_FAMILIES, limit_excess
 from boxplan.kinematics.params import Limits, VehicleParams
 
-MEASURED_FAMILIES: tuple[str, ...] = (
-    "speed",
-    "accel_lon",
-    "jerk_lon",
-    "accel_lat",
-    "curvature",
-    "yaw_rate",
-    "steering_rate",
-)
+MEASURED_FAMILIES: tuple[str, ...] = LIMIT_FAMILIES
 """Families reported in RefinedTrajectory.violations."""
+
+
+def measured_derivatives(poses: np.ndarray, ego_state: np.ndarray, dt: float, params: VehicleParams) -> Derivatives:
+    """The signals every metric reads from poses [B, T, 3] at dt..T*dt, from ego_state [B, 5] at t0."""
+    return trajectory_derivatives(poses, dt, params.wheelbase, start=ego_state)
+
+
+def violations_of(d: Derivatives, params: VehicleParams, limits: Limits) -> dict[str, np.ndarray]:
+    """Family -> [B] the largest excess of the signals d ([B, T] each) over each limit (0 when held)."""
+    return {name: excess.max(axis=-1) for name, excess in limit_excess(d, params, limits).items()}
 
 
 def measured_violations(
@@ -27,17 +31,4 @@ def measured_violations(
     poses: [B, T, 3] (x, y, yaw) at dt..T*dt; ego_state: [B, 5] at t0 (the derivatives' start).
     Returns family -> [B] in the limit's unit (m/s, m/s^2, m/s^3, 1/m, rad/s).
     """
-    d = trajectory_derivatives(poses, dt, params.wheelbase, start=ego_state)
-
-    def excess(value: np.ndarray, low: float, high: float) -> np.ndarray:
-        return np.maximum(np.maximum(value - high, low - value), 0.0).max(axis=-1)
-
-    return {
-        "speed": excess(d.speed, 0.0, limits.max_speed),
-        "accel_lon": excess(d.accel_lon, limits.min_lon_accel, limits.max_lon_accel),
-        "jerk_lon": excess(d.jerk_lon, -limits.max_abs_lon_jerk, limits.max_abs_lon_jerk),
-        "accel_lat": excess(d.accel_lat, -limits.max_abs_lat_accel, limits.max_abs_lat_accel),
-        "curvature": excess(d.curvature, -params.kappa_max, params.kappa_max),
-        "yaw_rate": excess(d.yaw_rate, -limits.max_abs_yaw_rate, limits.max_abs_yaw_rate),
-        "steering_rate": excess(d.steering_rate, -limits.max_steering_rate, limits.max_steering_rate),
-    }
+    return violations_of(measured_derivatives(poses, ego_state, dt, params), params, limits)

@@ -5,7 +5,8 @@ Each violation is the amount by which a signal exceeds its limit at a step (0 wh
 speed |v| - max_speed; longitudinal acceleration above max_lon_accel or below min_lon_accel; |jerk|
 - max_abs_lon_jerk; |speed^2 curvature| - max_abs_lat_accel; |curvature| - kappa_max (the tightest
 turn the steering allows, tan(max_steering_angle) / wheelbase); |steering rate| - max_steering_rate.
-Limits are inclusive: a signal exactly at its limit (within `tol`) is feasible.
+Limits are inclusive: a signal exactly at its limit (within `tol`) is feasible. The families and
+their bounds are declared in `boxplan.kinematics.limits`, which the refiner's measured violations use too.
 """
 
 from __future__ import annotations
@@ -16,8 +17,11 @@ import numpy as np
 
 from boxplan.eval.metrics._inputs import check_dt, poses_batch
 from boxplan.kinematics import Derivatives, Limits, VehicleParams, trajectory_derivatives
+from boxplan.kinematics.limits import limit_excess
 
 SIGNALS = ("speed", "lon_accel", "lon_jerk", "lat_accel", "curvature", "steering_rate")
+FAMILY_OF = dict(zip(SIGNALS, ("speed", "accel_lon", "jerk_lon", "accel_lat", "curvature", "steering_rate")))
+"""Each signal's limit family (`boxplan.kinematics.limits`, which declares the bounds once)."""
 
 
 @dataclass
@@ -53,15 +57,8 @@ def feasibility_from_derivatives(
 ) -> FeasibilityResult:
     """Check already computed derivatives (numpy, fields [B, T])."""
     params, limits = params or VehicleParams(), limits or Limits()
-    over = {
-        "speed": np.abs(d.speed) - limits.max_speed,
-        "lon_accel": np.maximum(d.accel_lon - limits.max_lon_accel, limits.min_lon_accel - d.accel_lon),
-        "lon_jerk": np.abs(d.jerk_lon) - limits.max_abs_lon_jerk,
-        "lat_accel": np.abs(d.accel_lat) - limits.max_abs_lat_accel,
-        "curvature": np.abs(d.curvature) - params.kappa_max,
-        "steering_rate": np.abs(d.steering_rate) - limits.max_steering_rate,
-    }
-    over = {k: np.maximum(v, 0.0) for k, v in over.items()}
+    excess = limit_excess(d.numpy(), params, limits, tuple(FAMILY_OF.values()))
+    over = {signal: excess[family] for signal, family in FAMILY_OF.items()}
     feasible = np.logical_and.reduce([v <= tol for v in over.values()])
     passed = feasible.all(axis=-1)
     return FeasibilityResult(**over, feasible=feasible, passed=passed, score=passed.astype(np.float64), derivatives=d)
