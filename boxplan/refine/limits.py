@@ -12,10 +12,15 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
+from boxplan.kinematics.limits import limit_bounds
 from boxplan.kinematics.params import Limits, VehicleParams
 
 FAMILIES: tuple[str, ...] = ("speed", "accel_lon", "jerk_lon", "accel_lat", "curvature", "jerk_lat")
 """Limit families, in the order of their rows and slacks."""
+
+MEASURED: dict[str, str] = dict(zip(FAMILIES, ("speed", "accel_lon", "jerk_lon", "accel_lat", "curvature", "steering_rate")))
+"""The measured limit family (`boxplan.kinematics.limits`) each QP family's rows hold; the accel_lat rows
+also carry the yaw-rate line (yaw_rate_max v), so they hold the measured yaw_rate family too."""
 
 LATERAL = (3, 4, 5)
 """Families whose bound is a line alpha + beta * (t . v) in the speed (a pair of one-sided rows)."""
@@ -88,16 +93,20 @@ class LimitValues:
 
     @classmethod
     def from_params(cls, params: VehicleParams, limits: Limits, margin: float = 0.0) -> LimitValues:
+        """The QP's limits, read from the one declaration of the measured ones (`boxplan.kinematics.limits`):
+        each QP family bounds the measured family `MEASURED[family]` (the lateral-jerk row stands for
+        the steering rate: kappa_rate_max = steering-rate limit / wheelbase)."""
+        bounds = limit_bounds(params, limits)
         return cls(
             margin=margin,
-            v_max=limits.max_speed,
-            a_min=limits.min_lon_accel,
-            a_max=limits.max_lon_accel,
-            j_lon=limits.max_abs_lon_jerk,
-            a_lat=limits.max_abs_lat_accel,
-            kappa_max=params.kappa_max,
-            yaw_rate_max=limits.max_abs_yaw_rate,
-            kappa_rate_max=limits.max_steering_rate / params.wheelbase,
+            v_max=bounds["speed"][1],
+            a_min=bounds["accel_lon"][0],
+            a_max=bounds["accel_lon"][1],
+            j_lon=bounds["jerk_lon"][1],
+            a_lat=bounds["accel_lat"][1],
+            kappa_max=bounds["curvature"][1],
+            yaw_rate_max=bounds["yaw_rate"][1],
+            kappa_rate_max=bounds["steering_rate"][1] / params.wheelbase,
         )
 
     def numbers(self) -> LimitNumbers:
