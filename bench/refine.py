@@ -98,23 +98,26 @@ def time_refine(refiner: QPRefiner, raw: np.ndarray, ego: np.ndarray, tight: lis
     return times, errs, outs
 
 
-def head_to_head(ours_on, theirs_on, n: int, rounds: int = 2, block: int = 10) -> tuple[float, float]:  # noqa: ANN001
+def head_to_head(ours_on, theirs_on, n: int, rounds: int = 2, block: int = 10) -> tuple[float, float, float, float]:  # noqa: ANN001
     """Median ms of ours_on(b) and theirs_on(b) over plans b < n, timed in turns by blocks of `block`
-    plans (ours on a block, then theirs on the same block), each block after one untimed call.
-    This machine's speed drifts by up to 2x within minutes: in turns both see the same drift. Warm:
-    after the other's block, a first call finds its code and data evicted from the caches, as in the
-    table."""
-    ours, theirs = [], []
+    plans (ours on a block, then theirs on the same block), each block after one untimed call:
+    (ours, theirs) in wall time, then in this process's CPU time (time.process_time: on a shared
+    machine the time it is descheduled is not its own). This machine's speed drifts by up to 2x
+    within minutes: in turns both see the same drift. Warm: after the other's block, a first call
+    finds its code and data evicted from the caches, as in the table."""
+    wall: tuple[list[float], list[float]] = ([], [])
+    cpu: tuple[list[float], list[float]] = ([], [])
     for _ in range(rounds):
         for start in range(0, n, block):
             plans = range(start, min(start + block, n))
-            for solve, times in ((ours_on, ours), (theirs_on, theirs)):
+            for i, solve in enumerate((ours_on, theirs_on)):
                 solve(plans[0])  # untimed: reload the caches
                 for b in plans:
-                    t0 = time.perf_counter()
+                    t0, c0 = time.perf_counter(), time.process_time()
                     solve(b)
-                    times.append(time.perf_counter() - t0)
-    return stats(ours)[0], stats(theirs)[0]
+                    wall[i].append(time.perf_counter() - t0)
+                    cpu[i].append(time.process_time() - c0)
+    return stats(wall[0])[0], stats(wall[1])[0], stats(cpu[0])[0], stats(cpu[1])[0]
 
 
 def deployed_qps(refiner: QPRefiner, raw: np.ndarray, ego: np.ndarray) -> list[list[tuple]]:
@@ -286,11 +289,12 @@ def main() -> None:
     for label, key in (("piqp back end", "piqp back end (ours, refine())"), ("OSQP back end", "osqp (ours, refine())")):
         med, _, e = r["rows"][key]
         print(f"refine T=80, one QP ({label}): {med:.2f} ms median, {dpp_table / med:.1f}x faster than cvxpy-DPP (table rows), max err {e:.2e} m")
-    ours, dpp = r["one_qp"]
+    ours, dpp, _, _ = r["one_qp"]
     e = r["rows"]["interior point (ours, refine())"][2]
     print(f"refine T=80, one QP (interior point), in turns: {ours:.2f} ms median, {dpp / ours:.1f}x faster than cvxpy-DPP, max err {e:.2e} m")
-    ours, dpp = dep["in_turns"]
+    ours, dpp, ours_cpu, dpp_cpu = dep["in_turns"]
     print(f"in turns, by blocks of 10 of the {args.plans} plans: deployed refine() {ours:.2f} ms median, cvxpy DPP re-solves of its QPs {dpp:.2f} ms median")
+    print(f"the same in CPU time (process_time): deployed refine() {ours_cpu:.2f} ms median, cvxpy {dpp_cpu:.2f} ms median, {dpp_cpu / ours_cpu:.1f}x")
     print(f"refine T=80: {ours:.2f} ms median, {dpp / ours:.1f}x faster than cvxpy-DPP, max err {dep['err']:.2e} m")
 
 
