@@ -14,8 +14,8 @@ observation (rows bit for bit the serial run's), and `--workers` processes each 
 groups of 16 (one network call a step). A one-log run first compiles what compiles on first use. Every
 process plans on numba's work-queue threading layer (`pool.one_core_process`). The cores are shared
 with other work on this machine: the load average is printed before and after, and figures vary from
-run to run. Then: lockstep 32 against lockstep 1, and the time 1,000 scenarios of 15 s would take at
-the fastest rate. Last line: the `--workers` rate against one worker.
+run to run. Then: lockstep 32 against lockstep 1, and the time 1,000 scenarios of `--duration` would
+take at the fastest rate. Last line: the `--workers` rate against one worker.
 """
 
 from __future__ import annotations
@@ -51,11 +51,13 @@ def copied_logs(copies: int, into: Path) -> Path:
 def rate(label: str, scenarios: Path, checkpoint: Path, config: SimConfig, **kwargs) -> float:  # noqa: ANN003
     """Scenario-steps per second of one whole run; prints its table row."""
     with tempfile.TemporaryDirectory() as out:
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         rows, summary = run_simulations(PolicySpec(str(checkpoint)), str(scenarios), out, config, progress=False, **kwargs)
-        wall = time.perf_counter() - start
+        wall, cpu = time.perf_counter() - start, time.process_time() - cpu
     steps = sum(r.get("steps", 0) for r in rows if r["status"] == "ok")
-    print(f"{label:<44}{steps / wall:10.1f} steps/s   ({steps} steps, {summary['ok']} ok, {summary['failed']} failed, {wall:.0f} s)")
+    # this process's CPU time a step: what a run costs whatever else shares the cores (not for workers)
+    own = f"{cpu / max(steps, 1) * 1e3:6.1f} CPU ms/step" if kwargs.get("workers", 1) == 1 else " " * 17
+    print(f"{label:<46}{steps / wall:8.1f} steps/s {own}  ({steps} steps, {summary['ok']} ok, {summary['failed']} failed, {wall:.0f} s)")
     return steps / wall
 
 
@@ -98,7 +100,8 @@ def main() -> int:
     best = max(one, many, both, *lockstep.values())
     print(f"load average after: {os.getloadavg()[0]:.1f}")
     print(f"lockstep 32: {lockstep[32] / lockstep[1]:.2f}x lockstep 1")
-    print(f"1,000 scenarios of 15 s (150,000 steps) at {best:.1f} steps/s: {150_000 / best / 60:.0f} min")
+    steps = 1000 * round(args.duration / config.dt)  # a scenario's steps, when its log is long enough
+    print(f"1,000 scenarios of {args.duration:g} s ({steps:,} steps) at {best:.1f} steps/s: {steps / best / 60:.0f} min")
     print(f"scale: {many:.1f} scenario-steps/s on {args.workers} workers, {many / one:.2f}x one worker")
     return 0
 
