@@ -67,6 +67,8 @@ class ModelConfig:
                     the path is built by FeatureConfig.route, else straight ahead). See boxplan.model.prior.
     cruise_speed:   m/s; above 0 the prior's speed rises toward it at prior.CRUISE_ACCEL where the ego
                     is slower (so a plan from standstill starts from a moving prior); 0: the ego's speed.
+    max_lateral_accel: m/s^2; above 0 the `route` prior slows for the path's bends, to at most
+                    sqrt(max_lateral_accel / |curvature|), braking ahead of them (prior.BEND_DECEL); 0: off.
     dt:             the plan's step in seconds (the prior's rollout).
     """
 
@@ -84,6 +86,7 @@ class ModelConfig:
     map_features: int = MAP_FEATURES
     prior: str = "none"
     cruise_speed: float = 0.0
+    max_lateral_accel: float = 0.0
     dt: float = 0.1
 
     def __post_init__(self) -> None:
@@ -97,6 +100,7 @@ class ModelConfig:
         float_field(self, "dropout", low=0.0, below=1.0)
         choice_field(self, "prior", PRIORS)
         float_field(self, "cruise_speed", low=0.0)
+        float_field(self, "max_lateral_accel", low=0.0)
         float_field(self, "dt", above=0.0)
         choice_field(self, "map_features", (MAP_FEATURES, MAP_FEATURES + 1))  # x, y, tangent (, route flag)
         if self.context % self.heads:

@@ -323,7 +323,8 @@ class PlannerNet(nn.Module):
         context = self.attend(desc, types, valid)
         out = self.head(context).view(-1, self.config.horizon, 3) * self.output_scale
         cfg = self.config
-        return apply_prior(out, batch.ego_state, cfg.dt, cfg.prior, batch.route_path, cfg.cruise_speed)
+        return apply_prior(out, batch.ego_state, cfg.dt, cfg.prior, batch.route_path, cfg.cruise_speed,
+                           cfg.max_lateral_accel)
 
     def encode_elements(self, batch: Batch) -> tuple[Tensor, Tensor, Tensor]:
         """Element descriptors [B, E, D], type ids [B, E] and validity [B, E] (the ego always valid)."""

@@ -12,6 +12,10 @@ moves the plan along the path (braking is a negative residual, and the plan stay
 across it, the third turns the heading from the path's; on a straight path this is the x / y / yaw
 residual of the straight priors.
 
+`max_lateral_accel` > 0 makes the `route` prior slow for the path's bends: its speed is at most
+sqrt(max_lateral_accel / |curvature|), reached by braking at BEND_DECEL ahead of the bend (never faster
+than the ego's speed or the cruise speed).
+
 `cruise_speed` > 0 lets the prior's speed ease up toward that speed at CRUISE_ACCEL (never down): from
 standstill the straight constant-velocity rollout never moves, so the network had to learn all of a
 start by itself.
@@ -26,7 +30,12 @@ MAX_PRIOR_ACCEL = 3.0
 """|m/s^2| the constant-acceleration prior uses at most: the history's fitted acceleration is noisy, and
 8 s magnify it (64 m per m/s^2 of error)."""
 CRUISE_ACCEL = 1.0
-"""m/s^2 at which a prior below ModelConfig.cruise_speed speeds up toward it (a gentle start)."""
+"""m/s^2 at which a prior below ModelConfig.cruise_speed speeds up toward it (a gentle start), and
+back up to its speed after a bend it slowed for."""
+BEND_DECEL = 1.5
+"""m/s^2 at which the route prior slows down ahead of a bend (ModelConfig.max_lateral_accel)."""
+CURVATURE_WINDOW = 5
+"""Path points (1 m apart) the route prior's curvature is averaged over: lane joins leave small kinks."""
 
 
 def distance_profile(ego_state: Tensor, horizon: int, dt: float, kind: str, cruise_speed: float = 0.0) -> Tensor:
@@ -51,6 +60,42 @@ def distance_profile(ego_state: Tensor, horizon: int, dt: float, kind: str, crui
     t_up = gap / CRUISE_ACCEL  # [B, 1]
     tu = torch.minimum(t[None, :], t_up)
     return speed * t + 0.5 * CRUISE_ACCEL * tu**2 + gap * (t[None, :] - tu)
+
+
+def bend_limited_distance(
+    ego_state: Tensor, path: Tensor, horizon: int, dt: float, max_lateral_accel: float, cruise_speed: float = 0.0
+) -> Tensor:
+    """Distance s [B, T] along path [B, R, 2] of a rollout that aims at the ego's speed (or cruise_speed
+    where higher: reached at CRUISE_ACCEL) but keeps its lateral acceleration under max_lateral_accel
+    in the path's bends, slowing down for them at BEND_DECEL. Past the path's end there are no bends."""
+    seg = path[:, 1:] - path[:, :-1]  # [B, R-1, 2]
+    length = seg.norm(dim=-1).clamp(min=1e-6)
+    heading = torch.atan2(seg[..., 1], seg[..., 0])
+    turn = torch.remainder(heading[:, 1:] - heading[:, :-1] + torch.pi, 2 * torch.pi) - torch.pi  # [B, R-2]
+    kappa = turn / (0.5 * (length[:, 1:] + length[:, :-1]))  # at the interior points
+    k = min(CURVATURE_WINDOW, kappa.shape[1])
+    kappa = torch.nn.functional.avg_pool1d(kappa.abs().unsqueeze(1), k, stride=1, padding=k // 2,
+                                           count_include_pad=False).squeeze(1)[:, : turn.shape[1]]
+    cap2 = max_lateral_accel / kappa.clamp(min=1e-6)  # v^2 allowed at each interior point
+    # Braking ahead of a bend: allowed v^2 at point i is min over points j >= i of cap_j + 2 b (s_j - s_i).
+    arc = torch.cat([length.new_zeros(length.shape[0], 1), length.cumsum(dim=1)], dim=1)[:, 1:-1]  # [B, R-2]
+    allowed = [cap2[:, -1]]
+    for i in range(cap2.shape[1] - 2, -1, -1):
+        allowed.append(torch.minimum(cap2[:, i], allowed[-1] + 2 * BEND_DECEL * (arc[:, i + 1] - arc[:, i])))
+    allowed2 = torch.stack(allowed[::-1], dim=1)  # [B, R-2]
+    speed = ego_state[:, 0].clamp(min=0.0)
+    target = torch.maximum(speed, torch.full_like(speed, cruise_speed))
+    s, v, out = torch.zeros_like(speed), speed, []
+    for _ in range(horizon):
+        i = torch.searchsorted(arc.contiguous(), s.unsqueeze(1).contiguous()).squeeze(1)  # next point ahead
+        inside = i < arc.shape[1]
+        limit = torch.where(inside, allowed2.gather(1, i.clamp(max=arc.shape[1] - 1).unsqueeze(1)).squeeze(1).sqrt(),
+                            torch.full_like(speed, float("inf")))
+        v_next = torch.minimum(torch.minimum(v + CRUISE_ACCEL * dt, target.maximum(v)), limit)
+        s = s + 0.5 * (v + v_next) * dt
+        v = v_next
+        out.append(s)
+    return torch.stack(out, dim=1)
 
 
 def path_at(path: Tensor, s: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -78,27 +123,36 @@ def along_path(path: Tensor, s: Tensor, residual: Tensor) -> Tensor:
 
 
 def kinematic_prior(
-    ego_state: Tensor, horizon: int, dt: float, kind: str, path: Tensor | None = None, cruise_speed: float = 0.0
+    ego_state: Tensor, horizon: int, dt: float, kind: str, path: Tensor | None = None, cruise_speed: float = 0.0,
+    max_lateral_accel: float = 0.0,
 ) -> Tensor:
     """ego_state [B, >= 2] (speed m/s, acceleration m/s^2, ...) -> rollout [B, T, 3] (x, y, yaw) at
     steps dt..T*dt. kind: "none" (zeros), "constant_velocity" / "constant_acceleration" (straight
     ahead, see `distance_profile`), or "route" (at constant velocity along path [B, R, 2], which it
     needs). The rollout is the plan of a zero residual (`apply_prior`)."""
     zero = ego_state.new_zeros(ego_state.shape[0], horizon, 3)
-    return apply_prior(zero, ego_state, dt, kind, path, cruise_speed)
+    return apply_prior(zero, ego_state, dt, kind, path, cruise_speed, max_lateral_accel)
 
 
 def apply_prior(
-    residual: Tensor, ego_state: Tensor, dt: float, kind: str, path: Tensor | None = None, cruise_speed: float = 0.0
+    residual: Tensor, ego_state: Tensor, dt: float, kind: str, path: Tensor | None = None, cruise_speed: float = 0.0,
+    max_lateral_accel: float = 0.0,
 ) -> Tensor:
     """The plan [B, T, 3] of the network's residual [B, T, 3] to the prior `kind` (see kinematic_prior):
-    added in x / y / yaw to the straight priors, in the path's frame on `route` (`along_path`)."""
+    added in x / y / yaw to the straight priors, in the path's frame on `route` (`along_path`), whose
+    speed slows for bends where max_lateral_accel > 0 (`bend_limited_distance`)."""
     if kind == "none":
         return residual
-    s = distance_profile(ego_state, residual.shape[1], dt, kind, cruise_speed)
     if kind == "route":
         if path is None:
             raise ValueError("the route prior needs the route path [B, R, 2] (Batch.route_path)")
-        return along_path(path.to(residual.dtype), s, residual)
+        path = path.to(residual.dtype)
+        if max_lateral_accel > 0:
+            s = bend_limited_distance(ego_state.to(residual.dtype), path, residual.shape[1], dt, max_lateral_accel,
+                                      cruise_speed)
+        else:
+            s = distance_profile(ego_state, residual.shape[1], dt, kind, cruise_speed)
+        return along_path(path, s, residual)
+    s = distance_profile(ego_state, residual.shape[1], dt, kind, cruise_speed)
     straight = torch.stack([s, torch.zeros_like(s), torch.zeros_like(s)], dim=-1)
     return residual + straight

@@ -110,3 +110,50 @@ def test_a_cruise_speed_gets_the_prior_going_from_standstill() -> None:
     # 8 -> 10 m/s in 2 s (18 m), then 10 m/s: 18 + 60 m at 8 s.
     assert s[2, -1].item() == pytest.approx(18.0 + 60.0)
     assert torch.all(distance_profile(state, T, DT, "constant_velocity")[0] == 0)
+
+
+def _bend_path(radius: float, straight: float) -> torch.Tensor:
+    """[1, 64, 2]: `straight` m along +x, then a left turn of `radius`, 1 m apart."""
+    from boxplan.scene.features import _resample_ahead
+
+    a = np.linspace(0.0, np.pi / 2, 400)
+    arc = np.column_stack([straight + radius * np.sin(a), radius * (1.0 - np.cos(a))])
+    line = np.vstack([np.column_stack([np.linspace(0.0, straight, 50), np.zeros(50)]), arc[1:]])
+    return torch.tensor(_resample_ahead(line, 64, 1.0), dtype=torch.float64)[None]
+
+
+def test_the_bend_limited_prior_slows_to_the_lateral_limit_before_the_bend() -> None:
+    """15 m/s toward a 20 m bend 30 m ahead with 2 m/s^2 allowed: at most sqrt(2 * 20) = 6.32 m/s on
+    the bend, braking at BEND_DECEL before it (v^2 <= 6.32^2 + 2 * 1.5 * distance to the bend)."""
+    from boxplan.model.prior import BEND_DECEL, bend_limited_distance
+
+    s = bend_limited_distance(_state(15.0), _bend_path(20.0, 30.0), T, DT, max_lateral_accel=2.0)[0]
+    v = torch.diff(s, prepend=torch.zeros(1, dtype=s.dtype)) / DT  # mean speed of each step
+    # On the bend, away from the curvature's 5 m averaging window at its ends (the path's chords give
+    # the curvature to 1e-4).
+    on_bend = (s > 33.0) & (s < 56.0)
+    assert on_bend.sum() > 10
+    torch.testing.assert_close(v[on_bend], torch.full_like(v[on_bend], np.sqrt(2.0 * 20.0)), atol=2e-3, rtol=0)
+    # Before it, each step's speed is within the braking envelope of the bend's full curvature (at 32 m,
+    # past the averaging window) to within one step of travel (2 m); the first step drops at once
+    # from 15 m/s onto it.
+    start = s[:-1]
+    before = start < 25.0
+    envelope = 2.0 * 20.0 + 2 * BEND_DECEL * (32.0 + 2.0 - start[before])
+    assert torch.all(v[1:][before] ** 2 <= envelope + 1e-6)
+    assert v[0] < 15.0
+    assert torch.all(torch.diff(v[s < 33.0]) <= 0)  # it only slows down up to the bend
+    assert v[-1] > v[on_bend].max() + 0.1  # and speeds up again where the path straightens past 61 m
+
+
+def test_the_bend_limit_leaves_a_straight_route_at_constant_velocity() -> None:
+    from boxplan.model.prior import bend_limited_distance
+
+    t = torch.arange(1, T + 1, dtype=torch.float64) * DT
+    s = bend_limited_distance(_state(12.0), straight_path(1).double(), T, DT, max_lateral_accel=1.0)
+    torch.testing.assert_close(s[0], 12.0 * t)
+    with_cruise = bend_limited_distance(_state(0.0), straight_path(1).double(), T, DT, 1.0, cruise_speed=10.0)
+    torch.testing.assert_close(with_cruise[0], distance_profile(_state(0.0), T, DT, "route", 10.0)[0])
+    # The network's prior follows ModelConfig.max_lateral_accel.
+    got = kinematic_prior(_state(15.0), T, DT, "route", _bend_path(20.0, 30.0), max_lateral_accel=2.0)
+    assert got[0, -1, 0] < kinematic_prior(_state(15.0), T, DT, "route", _bend_path(20.0, 30.0))[0, -1, 0]
