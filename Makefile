@@ -12,7 +12,9 @@ FLOOR_X       := $(FLOOR)/extras
 FLOOR_STAMP   := $(FLOOR)/.installed
 FLOOR_X_STAMP := $(FLOOR_X)/.installed
 FLOOR_ENV     := NUMBA_CACHE_DIR=$(CURDIR)/$(FLOOR)/numba-cache
-FLOOR_PYTEST  := -m pytest -q -n 2 -p no:cacheprovider
+# one process: two xdist workers would each compile numba's kernels into the fresh cache (measured:
+# twice the CPU time and a longer run on 2 cores)
+FLOOR_PYTEST  := -m pytest -q -p no:cacheprovider
 FLOOR_TESTS   := tests/test_planner.py tests/kinematics tests/losses tests/model tests/scene/test_features.py \
                  tests/refine tests/perception tests/test_imports.py
 # (compares with clarabel through qpsolvers, the [reference] extra: it runs with the extras)
@@ -74,7 +76,7 @@ $(FLOOR_X_STAMP): $(FLOOR_STAMP)
 test-floor: $(FLOOR_STAMP) $(FLOOR_X_STAMP)
 	$(FLOOR_ENV) $(FLOOR)/bin/python $(FLOOR_PYTEST) $(FLOOR_SKIP) $(FLOOR_TESTS)
 	$(FLOOR_ENV) $(FLOOR_X)/bin/python $(FLOOR_PYTEST) $(FLOOR_X_SKIP) $(FLOOR_X_TESTS)
-	$(FLOOR_ENV) $(FLOOR_X)/bin/python -m pytest -q -p no:cacheprovider -m slow $(FLOOR_RAY)
+	$(FLOOR_ENV) $(FLOOR_X)/bin/python $(FLOOR_PYTEST) -m slow $(FLOOR_RAY)
 
 bench: $(STAMP)
 	for b in bench/[!_]*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
