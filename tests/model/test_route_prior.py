@@ -157,3 +157,26 @@ def test_the_bend_limit_leaves_a_straight_route_at_constant_velocity() -> None:
     # The network's prior follows ModelConfig.max_lateral_accel.
     got = kinematic_prior(_state(15.0), T, DT, "route", _bend_path(20.0, 30.0), max_lateral_accel=2.0)
     assert got[0, -1, 0] < kinematic_prior(_state(15.0), T, DT, "route", _bend_path(20.0, 30.0))[0, -1, 0]
+
+
+def test_the_route_prior_refuses_a_cache_without_the_route_and_the_config_checks_its_speeds(tmp_path) -> None:
+    from boxplan.model import BatchDataset, ModelConfig, train
+    from boxplan.scene.features import FeatureConfig
+    from boxplan.scene.samples import SampleConfig
+    from tests.model.helpers import training_case
+
+    config, data = training_case(model=tiny_config(prior="route"))
+
+    class Cache(BatchDataset):
+        def __init__(self, batch, feature_config):
+            super().__init__(batch)
+            self.config = feature_config
+
+    plain = FeatureConfig(SampleConfig(future_steps=20), agent_repr="bev")
+    with pytest.raises(ValueError, match="route = true"):
+        train(config, Cache(data.batch, plain), tmp_path, progress=False)
+    for bad in (dict(cruise_speed=-1.0), dict(max_lateral_accel=float("nan")), dict(prior="route_ahead")):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            ModelConfig(**bad)
+    loaded = ModelConfig.from_dict({"prior": "route", "cruise_speed": 8, "max_lateral_accel": 1})
+    assert (loaded.cruise_speed, loaded.max_lateral_accel) == (8.0, 1.0)
