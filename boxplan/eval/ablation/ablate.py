@@ -115,6 +115,15 @@ def _error_text(e: BaseException) -> str:
     return f"{type(e).__name__}: {e}"
 
 
+def run_in_worker(task: RunTask) -> dict[str, Any]:
+    """`run_task` in a worker process of its own (--jobs, --ray): on numba's work-queue threading
+    layer, as simulate's workers (`boxplan.eval.pool.workqueue_numba`)."""
+    from boxplan.eval.pool import workqueue_numba
+
+    workqueue_numba()
+    return run_task(task)
+
+
 def execute_ray(
     tasks: list[RunTask], address: str | None, cpus: int | None, on_done: Callable[[RunTask, dict | None, str | None], None]
 ) -> None:
@@ -125,7 +134,7 @@ def execute_ray(
     from boxplan.eval.ray_pool import connected
 
     with connected(address, cpus) as ray:
-        remote = ray.remote(num_cpus=1, max_retries=0)(run_task)
+        remote = ray.remote(num_cpus=1, max_retries=0)(run_in_worker)
         # one torch thread and no progress bar in a worker, as with --jobs
         pending = {remote.remote(replace(task, threads=1, progress=False)): task for task in tasks}
         while pending:
@@ -161,7 +170,7 @@ def execute(
         return
     context = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), mp_context=context) as pool:
-        futures = {pool.submit(run_task, task): task for task in tasks}
+        futures = {pool.submit(run_in_worker, task): task for task in tasks}
         for future in as_completed(futures):
             try:
                 record, error = future.result(), None
