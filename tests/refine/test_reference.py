@@ -66,7 +66,9 @@ def test_rebuilt_and_dpp_references_agree() -> None:
 @pytest.mark.slow
 @pytest.mark.parametrize("backend", ["interior", "osqp"])
 def test_solvers_and_cvxpy_agree_within_1cm_over_many_plans(backend: str) -> None:
-    refiner = QPRefiner(horizon=80, dt=DT, sqp_passes=1, backend=backend)  # one QP, as the cvxpy reference
+    # one QP, as the cvxpy reference; accuracy, not the control period's deadline: OSQP's per-solve time
+    # limit (0.1 s by default) cut solves short by metres on a loaded machine
+    refiner = QPRefiner(horizon=80, dt=DT, sqp_passes=1, backend=backend, time_limit=10.0)
     reference = CvxpyRefineQP(refiner.problem)
     rng = np.random.default_rng(22)
     errors = []
