@@ -17,17 +17,12 @@ FLOOR_ENV     := NUMBA_CACHE_DIR=$(CURDIR)/$(FLOOR)/numba-cache
 FLOOR_PYTEST  := -m pytest -q -p no:cacheprovider
 FLOOR_TESTS   := tests/test_planner.py tests/kinematics tests/losses tests/model tests/scene/test_features.py \
                  tests/refine tests/perception tests/test_imports.py
-# (compares with clarabel through qpsolvers, the [reference] extra: it runs with the extras)
-FLOOR_SKIP    := --deselect tests/refine/test_osqp_guards.py::test_p_is_upper_triangular_and_a_lower_only_p_would_be_wrong
 FLOOR_X_TESTS := tests/refine/test_reference.py tests/refine/test_osqp_guards.py tests/scene/test_av2.py \
                  tests/scene/test_reader_bad_input.py tests/eval/report tests/scene/test_highway.py \
                  tests/perception/test_detector.py tests/perception/test_pipeline.py \
                  tests/test_imports.py::test_the_simulator_adapter_changes_neither_the_environment_nor_highway_envs_classes
 # (slow: a local Ray cluster of 2 CPUs gives the serial run's rows)
 FLOOR_RAY     := tests/eval/test_ray.py::test_ray_gives_the_serial_runs_rows_and_files
-# (pandas 2.0 writes no feather file with a filtered frame's index, which this test's own writer does;
-# the reader itself is tested on pandas 2.0 by the rest of test_av2.py)
-FLOOR_X_SKIP  := --deselect tests/scene/test_av2.py::test_sensor_log_bad_input
 
 .PHONY: demo test test-all test-floor test-wheel bench lint clean
 
@@ -74,8 +69,8 @@ $(FLOOR_X_STAMP): $(FLOOR_STAMP)
 # pyproject's floors from the source tree: the core alone on the planner's tests, then the extras on
 # the tests of their parts (simulator, Argoverse 2 reader, cvxpy reference, reports, Ray, detector).
 test-floor: $(FLOOR_STAMP) $(FLOOR_X_STAMP)
-	$(FLOOR_ENV) $(FLOOR)/bin/python $(FLOOR_PYTEST) $(FLOOR_SKIP) $(FLOOR_TESTS)
-	$(FLOOR_ENV) $(FLOOR_X)/bin/python $(FLOOR_PYTEST) $(FLOOR_X_SKIP) $(FLOOR_X_TESTS)
+	$(FLOOR_ENV) $(FLOOR)/bin/python $(FLOOR_PYTEST) $(FLOOR_TESTS)
+	$(FLOOR_ENV) $(FLOOR_X)/bin/python $(FLOOR_PYTEST) $(FLOOR_X_TESTS)
 	$(FLOOR_ENV) $(FLOOR_X)/bin/python $(FLOOR_PYTEST) -m slow $(FLOOR_RAY)
 
 bench: $(STAMP)

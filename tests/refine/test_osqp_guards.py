@@ -83,6 +83,7 @@ def test_osqp_itself_accepts_values_in_the_wrong_order_silently(refiner30: QPRef
 
 
 def test_p_is_upper_triangular_and_a_lower_only_p_would_be_wrong(refiner30: QPRefiner) -> None:
+    pytest.importorskip("qpsolvers", reason="the full-P reference solve is the [reference] extra's")
     pb = refiner30.problem
     vals = _values(refiner30, seed=1)
     P = pb.P_csc(vals.Px[0])

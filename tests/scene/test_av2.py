@@ -356,7 +356,7 @@ def test_sensor_log_bad_input(tmp_path: Path) -> None:
     ann.iloc[:0].to_feather(tmp_path / "log" / "annotations.feather")
     with pytest.raises(ScenarioError, match="no annotations"):
         read_av2(tmp_path / "log")
-    ann[ann.timestamp_ns > ann.timestamp_ns.min()].assign(
+    ann[ann.timestamp_ns > ann.timestamp_ns.min()].reset_index(drop=True).assign(
         timestamp_ns=lambda d: d.timestamp_ns + 10**10
     ).to_feather(tmp_path / "log" / "annotations.feather")
     with pytest.raises(ScenarioError, match="ego poses do not cover the annotated sweeps"):
