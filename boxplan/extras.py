@@ -9,7 +9,10 @@ ModuleNotFoundError. A leaf module: nothing here imports anything heavy.
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
+import os
+from collections.abc import Iterator
 
 EXTRAS: dict[str, tuple[str, ...]] = {
     "sim": ("highway_env", "gymnasium"),
@@ -55,3 +58,19 @@ def require(extra: str, *modules: str) -> None:
             f"installed: {install_line(extra)}",
             name=absent[0],
         )
+
+
+@contextlib.contextmanager
+def environment_kept() -> Iterator[None]:
+    """os.environ as it was before the block, whatever the block wrote: some libraries write to it when
+    imported (highway-env sets PYGAME_HIDE_SUPPORT_PROMPT, OpenCV's loader LD_LIBRARY_PATH), and no
+    boxplan import changes the process's environment."""
+    before = dict(os.environ)
+    try:
+        yield
+    finally:
+        for key in set(os.environ) - set(before):
+            del os.environ[key]
+        for key, value in before.items():
+            if os.environ.get(key) != value:
+                os.environ[key] = value

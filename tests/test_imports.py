@@ -4,6 +4,7 @@ library and changes nothing in the process; a part whose extra is missing says h
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -17,9 +18,10 @@ HEAVY = (
 )  # fmt: skip
 API = ("boxplan.planner", "boxplan.refine", "boxplan.kinematics", "boxplan.model")
 
-# `setup` runs first (what may change the process before boxplan is imported); from then on every
-# write to os.environ is recorded, even one that sets a variable to the value it already had (the
-# parent's environment may hold it), and the core libraries' process-wide settings are compared.
+# `setup` runs first (what may change the process before boxplan is imported); then the environment
+# after the import is compared with the one before, and the core libraries' process-wide settings. The
+# interpreter starts from a bare environment (BARE_ENV), so a variable an import sets cannot hide behind
+# the same value in the parent's; a write the import puts back (a library's own, undone) is no change.
 PROBE = """
 import json, os, sys
 import numba, numpy, torch
@@ -37,16 +39,6 @@ def settings():
         "numpy errors": numpy.geterr(),
         "numpy print": numpy.get_printoptions()["precision"],
     }}
-writes = []
-environ = type(os.environ)
-set_item, del_item = environ.__setitem__, environ.__delitem__
-def recorded_set(self, key, value):
-    writes.append(key)
-    set_item(self, key, value)
-def recorded_del(self, key):
-    writes.append(key)
-    del_item(self, key)
-environ.__setitem__, environ.__delitem__ = recorded_set, recorded_del
 before, settings_before = dict(os.environ), settings()
 for name in {modules!r}:
     __import__(name)
@@ -54,18 +46,24 @@ after, settings_after = dict(os.environ), settings()
 changed = sorted(k for k in before.keys() | after.keys() if before.get(k) != after.get(k))
 print(json.dumps({{
     "loaded": sorted(m for m in {heavy!r} if m in sys.modules),
-    "environ": sorted(set(writes) | set(changed)),
+    "environ": changed,
     "settings": sorted(k for k in settings_before if settings_before[k] != settings_after[k]),
     {extra}
 }}))
 """
 
 
+def bare_env() -> dict[str, str]:
+    """The variables an interpreter needs to find its tools and boxplan's caches, and no others."""
+    keep = ("PATH", "HOME", "TMPDIR", "VIRTUAL_ENV", "PYTHONPATH")
+    return {k: v for k, v in os.environ.items() if k in keep or k.startswith("NUMBA_")}
+
+
 def fresh_import(*modules: str, setup: str = "", extra: str = "") -> dict:
     """Import `modules` in a new interpreter (after `setup`): which heavy modules it loaded, which
     environment variables it wrote, which core-library settings it changed (and `extra`'s entries)."""
     code = PROBE.format(modules=list(modules), heavy=list(HEAVY), setup=setup, extra=extra)
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=bare_env())
     assert done.returncode == 0, done.stderr
     return json.loads(done.stdout.strip().splitlines()[-1])
 
@@ -94,6 +92,8 @@ def test_the_simulator_adapter_changes_neither_the_environment_nor_highway_envs_
     result = fresh_import("boxplan.scene.highway_env_world", setup=IDM_SETUP, extra=idm_changed)
     assert "highway_env" in result["loaded"]
     assert result["environ"] == [] and result["settings"] == [] and result["idm"] == []
+    # and from a process that never imported highway-env, whose own import writes the environment
+    assert fresh_import("boxplan.scene.highway_env_world")["environ"] == []
 
 
 BLOCKED = """

@@ -8,21 +8,16 @@ no boxplan import changes the environment.
 
 from __future__ import annotations
 
-import os
 import sys
 from types import ModuleType
+
+from boxplan.extras import environment_kept
 
 
 def opencv() -> ModuleType:
     """The cv2 module (imported on the first call, os.environ kept as it was)."""
     if "cv2" in sys.modules:
         return sys.modules["cv2"]
-    before = os.environ.get("LD_LIBRARY_PATH")
-    try:
+    with environment_kept():
         import cv2
-    finally:
-        if before is None:
-            os.environ.pop("LD_LIBRARY_PATH", None)
-        else:
-            os.environ["LD_LIBRARY_PATH"] = before
     return cv2

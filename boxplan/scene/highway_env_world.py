@@ -40,12 +40,13 @@ from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from boxplan.extras import require
+from boxplan.extras import environment_kept, require
 
 require("sim")  # before the imports below: a missing package is named with its pip line
 
-import gymnasium  # noqa: E402
-import highway_env  # noqa: E402,F401  (registers the envs)
+with environment_kept():  # highway-env sets PYGAME_HIDE_SUPPORT_PROMPT when imported
+    import gymnasium
+    import highway_env  # noqa: F401  (registers the envs)
 import numpy as np  # noqa: E402
 from highway_env import utils as he_utils  # noqa: E402
 from highway_env.envs import IntersectionEnv, RoundaboutEnv  # noqa: E402
