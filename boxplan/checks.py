@@ -9,14 +9,10 @@ from __future__ import annotations
 
 import math
 import numbers
-import sys
 from pathlib import Path
 from typing import Any
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+import tomllib
 
 
 def _name(obj: Any, name: str) -> str:
