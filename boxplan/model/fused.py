@@ -4,7 +4,7 @@ In eager torch, the tail of each GNN layer on [B, E, L, W] (a bias term, LayerNo
 matmul) is four passes over a tensor of a few MB, and at batch 1 those passes, not the matmuls, were
 most of the network's time (LayerNorm alone about 0.4 ms a layer on 2 cores). This kernel does the
 same arithmetic row by row while each point's W values sit in L1 cache, elements split over as many
-threads as torch is set to use. It also skips invalid points (their nodes are set to 0): they never
+threads as torch is set to use (on one, a serial copy that never starts numba's threading layer). It also skips invalid points (their nodes are set to 0): they never
 reach a valid output, since pooling masks them and every later layer is per point until the next
 pooling.
 
@@ -53,8 +53,13 @@ def norm_relu_pool(
     point = _rows_or_zeros(point_term, (length, width))
     agg = np.empty((b * e, width), dtype=np.float32)
     gamma, beta = norm.weight.detach().numpy(), norm.bias.detach().numpy()
-    with numba_threads(torch.get_num_threads()):  # torch's knob, for this call only
-        _norm_relu_pool(rows, valid, elem, point, gamma, beta, np.float32(norm.eps), READOUT_CODES[readout], agg)
+    args = (rows, valid, elem, point, gamma, beta, np.float32(norm.eps), READOUT_CODES[readout], agg)
+    threads = torch.get_num_threads()  # torch's knob, for this call only
+    if threads == 1:
+        _norm_relu_pool_serial(*args)
+    else:
+        with numba_threads(threads):
+            _norm_relu_pool(*args)
     return z, torch.from_numpy(agg).view(b, e, width)
 
 
@@ -76,45 +81,58 @@ def _rows_or_zeros(term: Tensor | None, shape: tuple[int, int]) -> np.ndarray:
     return np.ascontiguousarray(term.reshape(shape).numpy())
 
 
+@njit(cache=True, fastmath=True)
+def _norm_relu_pool_row(x, valid, e, point, gamma, beta, eps, readout, out):
+    """One element in place: x [L, W] (its points), valid [L], e [W] added to every point, point [L, W];
+    out [W] its pool. fastmath lets the row sums vectorise (in another order, within float32 rounding:
+    the tests compare with the torch path)."""
+    length, width = x.shape
+    inv_width = np.float32(1.0 / width)
+    zero = np.float32(0.0)
+    out[:] = zero
+    count = 0
+    for i in range(length):
+        row = x[i]
+        if not valid[i]:
+            row[:] = zero
+            continue
+        count += 1
+        p = point[i]
+        total = zero
+        for w in range(width):
+            v = row[w] + e[w] + p[w]
+            row[w] = v
+            total += v
+        mean = total * inv_width
+        spread = zero
+        for w in range(width):
+            d = row[w] - mean
+            spread += d * d
+        rstd = np.float32(1.0) / np.sqrt(spread * inv_width + eps)
+        for w in range(width):
+            row[w] = max((row[w] - mean) * rstd * gamma[w] + beta[w], zero)
+        if readout == 1:
+            for w in range(width):
+                out[w] = max(out[w], row[w])
+        else:
+            for w in range(width):
+                out[w] += row[w]
+    if readout == 2 and count > 0:
+        for w in range(width):
+            out[w] /= count
+
+
 @njit(cache=True, fastmath=True, parallel=True)
 def _norm_relu_pool(z, valid, elem, point, gamma, beta, eps, readout, agg):
     """In place on z [R, L, W]; elem [R, W] and point [L, W] added (zeros where the caller has none);
-    agg [R, W] out. fastmath lets the row sums vectorise (in another order, within float32 rounding:
-    the tests compare with the torch path)."""
-    n_rows, length, width = z.shape
-    inv_width = np.float32(1.0 / width)
-    zero = np.float32(0.0)
-    for r in prange(n_rows):
-        out = agg[r]
-        out[:] = zero
-        e = elem[r]
-        count = 0
-        for i in range(length):
-            x = z[r, i]
-            if not valid[r, i]:
-                x[:] = zero
-                continue
-            count += 1
-            p = point[i]
-            total = zero
-            for w in range(width):
-                v = x[w] + e[w] + p[w]
-                x[w] = v
-                total += v
-            mean = total * inv_width
-            spread = zero
-            for w in range(width):
-                d = x[w] - mean
-                spread += d * d
-            rstd = np.float32(1.0) / np.sqrt(spread * inv_width + eps)
-            for w in range(width):
-                x[w] = max((x[w] - mean) * rstd * gamma[w] + beta[w], zero)
-            if readout == 1:
-                for w in range(width):
-                    out[w] = max(out[w], x[w])
-            else:
-                for w in range(width):
-                    out[w] += x[w]
-        if readout == 2 and count > 0:
-            for w in range(width):
-                out[w] /= count
+    agg [R, W] out. Elements split over numba's threads."""
+    for r in prange(z.shape[0]):
+        _norm_relu_pool_row(z[r], valid[r], elem[r], point, gamma, beta, eps, readout, agg[r])
+
+
+@njit(cache=True, fastmath=True)
+def _norm_relu_pool_serial(z, valid, elem, point, gamma, beta, eps, readout, agg):
+    """`_norm_relu_pool` on the calling thread: it never starts numba's threading layer, whose OpenMP
+    workers keep spinning after a parallel call and slow the torch work beside them."""
+    for r in range(z.shape[0]):
+        _norm_relu_pool_row(z[r], valid[r], elem[r], point, gamma, beta, eps, readout, agg[r])

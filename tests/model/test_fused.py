@@ -92,6 +92,52 @@ def test_inference_precision_names():
         net.set_inference_precision("fp16")
 
 
+@pytest.mark.parametrize("threads", [1, 2])
+def test_the_fused_tail_is_the_same_on_one_thread_and_on_two(threads):
+    """One torch thread runs the serial kernel, more the parallel one: the same arithmetic per element."""
+    gen = torch.Generator().manual_seed(7)
+    z, mask = torch.randn(2, 5, 7, 16, generator=gen), torch.rand(2, 5, 7, generator=gen) < 0.6
+    norm = torch.nn.LayerNorm(16)
+    before = torch.get_num_threads()
+    try:
+        with torch.no_grad():
+            torch.set_num_threads(1)
+            one = norm_relu_pool(z.clone(), mask, norm, "sum")
+            torch.set_num_threads(threads)
+            other = norm_relu_pool(z.clone(), mask, norm, "sum")
+    finally:
+        torch.set_num_threads(before)
+    assert torch.equal(one[0], other[0]) and torch.equal(one[1], other[1])
+
+
+ONE_THREAD_PLAN = """
+import numba, torch
+torch.set_num_threads(1)
+from boxplan.model import PlannerNet, random_batch
+from tests.model.helpers import tiny_config
+net = PlannerNet(tiny_config()).eval()
+with torch.no_grad():
+    net(random_batch(batch_size=2, agents=5, map_elements=6, history=9, points=7, horizon=20))
+try:
+    print(numba.threading_layer())
+except ValueError:
+    print("no threading layer")
+"""
+
+
+def test_a_network_on_one_torch_thread_never_starts_numbas_threading_layer():
+    """Its OpenMP workers spin after a parallel call, and a worker process planning on one core beside
+    them ran its torch operations many times slower."""
+    import subprocess
+    import sys
+
+    from tests.conftest import REPO
+
+    done = subprocess.run([sys.executable, "-c", ONE_THREAD_PLAN], capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip().splitlines()[-1] == "no threading layer"
+
+
 def test_the_fused_tail_leaves_numbas_thread_count_as_it_was():
     import numba
 
