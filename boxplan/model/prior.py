@@ -87,9 +87,9 @@ def bend_limited_distance(
     target = torch.maximum(speed, torch.full_like(speed, cruise_speed))
     s, v, out = torch.zeros_like(speed), speed, []
     for _ in range(horizon):
-        i = torch.searchsorted(arc.contiguous(), s.unsqueeze(1).contiguous()).squeeze(1)  # next point ahead
-        inside = i < arc.shape[1]
-        limit = torch.where(inside, allowed2.gather(1, i.clamp(max=arc.shape[1] - 1).unsqueeze(1)).squeeze(1).sqrt(),
+        ahead = torch.searchsorted(arc.contiguous(), s.unsqueeze(1).contiguous()).squeeze(1)  # next point
+        inside = ahead < arc.shape[1]
+        limit = torch.where(inside, allowed2.gather(1, ahead.clamp(max=arc.shape[1] - 1).unsqueeze(1)).squeeze(1).sqrt(),
                             torch.full_like(speed, float("inf")))
         v_next = torch.minimum(torch.minimum(v + CRUISE_ACCEL * dt, target.maximum(v)), limit)
         s = s + 0.5 * (v + v_next) * dt

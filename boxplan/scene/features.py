@@ -311,7 +311,7 @@ def _chain(
         if dist <= radius and direction @ heading >= min_cos and np.hypot(*(lane[-1] - point)) > 0.5:
             options.append((dist, i, j, point))
     best: tuple[float, list[np.ndarray]] = (0.0, [])
-    for dist, i, j, point in sorted(options, key=lambda o: o[0]):
+    for _, i, j, point in sorted(options, key=lambda o: o[0]):
         piece = np.vstack([point, lanes[i][j + 1 :]])
         run = float(np.hypot(*np.diff(piece, axis=0).T).sum())
         step = piece[-1] - piece[-2]
