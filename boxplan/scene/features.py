@@ -228,6 +228,9 @@ ROUTE_START_RADIUS = 4.0
 ROUTE_JOIN_RADIUS = 4.0
 """m: the next route lane is one that passes this close to where the current one ends (its successor
 starts there; after a lane change the lane beside it)."""
+ROUTE_GAP_RADIUS = 8.0
+"""m: where no route lane goes on within ROUTE_JOIN_RADIUS, one that starts within this of the end (a
+highway-env roundabout's entry lane ends 5.6 m from the ring lane it joins)."""
 ROUTE_PATH_MAX_ANGLE = np.pi / 4
 """A route lane is followed only where it runs within this angle of the way the path goes."""
 ROUTE_BLEND_M = 10.0
@@ -242,8 +245,8 @@ def route_path(
     frame at t0, from the origin, points `spacing` apart by arc length.
 
     The walk starts on the route lane nearest the ego (within ROUTE_START_RADIUS, running the ego's way),
-    follows it to its end, then the nearest unvisited route lane near that end (ROUTE_JOIN_RADIUS)
-    running on the same way, and so on; the ego's offset from the first centre line fades out over
+    follows it to its end, then the nearest unvisited route lane near that end (ROUTE_JOIN_RADIUS, or
+    ROUTE_GAP_RADIUS where none is that near) running on the same way, and so on; the ego's offset from the first centre line fades out over
     ROUTE_BLEND_M. Where the lanes end (the map crop) the path goes on straight along its last
     direction; with no route lane near the ego it is straight ahead along +x. Only the map and the
     route's lane ids are read, never the logged future.
@@ -310,6 +313,8 @@ def _chain(
         j, point, dist, direction = _project(lane, here)
         if dist <= radius and direction @ heading >= min_cos and np.hypot(*(lane[-1] - point)) > 0.5:
             options.append((dist, i, j, point))
+    if not options and visited and radius == ROUTE_JOIN_RADIUS:  # a join, not the start
+        return _chain(lanes, here, heading, ROUTE_GAP_RADIUS, length, visited)
     best: tuple[float, list[np.ndarray]] = (0.0, [])
     for _, i, j, point in sorted(options, key=lambda o: o[0]):
         piece = np.vstack([point, lanes[i][j + 1 :]])

@@ -116,3 +116,14 @@ def test_batch_checks_the_route_path() -> None:
         Batch(**{**fields, "route_path": torch.zeros(1, 1, 2)})
     del fields["route_path"]
     torch.testing.assert_close(Batch(**fields).route_path[0], torch.tensor(straight_ahead(), dtype=torch.float32))
+
+
+def test_a_gap_between_route_lanes_is_bridged_where_nothing_joins_nearer() -> None:
+    """The route's next lane starts 6 m past the end of the current one (a roundabout's entry and its
+    ring in highway-env): the path goes on along it instead of straight on."""
+    ring = np.array([[14.0, 4.5], [24.0, 7.0], [32.0, 14.0], [36.0, 24.0]])
+    lanes = {"entry": _line(-30.0, 0.0, 10.0, 0.0), "ring": ring}
+    path = _path(lanes, ("entry", "ring"))
+    assert path[-1, 1] > 20.0  # along the ring lane, heading up and left
+    alone = _path({"entry": lanes["entry"]}, ("entry",))
+    np.testing.assert_allclose(alone, straight_ahead(), atol=1e-9)
