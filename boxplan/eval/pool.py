@@ -90,13 +90,19 @@ def _pool(workers: int, scenarios: str) -> ProcessPoolExecutor:
     return ProcessPoolExecutor(workers, mp_context=_context(), initializer=init_worker, initargs=(scenarios,))
 
 
-def died_row(index: int, policy: str, where: str, wall: float) -> dict[str, Any]:
-    """The failed row of a scenario whose worker process died while running it."""
+def failed_row(index: int, policy: str, where: str, error: str, wall: float) -> dict[str, Any]:
+    """The failed row of a scenario that ended without a row of its own; `error` says why, `wall` is
+    the perf_counter when it started."""
     return {
         "index": index, "scenario_id": "", "source": where, "policy": policy, "status": "failed",
-        "error": f"BrokenProcessPool: the worker process running {where or f'scenario {index}'} died (run alone, it died again)",
-        "wall_s": time.perf_counter() - wall,
+        "error": error, "wall_s": time.perf_counter() - wall,
     }  # fmt: skip
+
+
+def died_row(index: int, policy: str, where: str, wall: float) -> dict[str, Any]:
+    """The failed row of a scenario whose worker process died while running it."""
+    running = where or f"scenario {index}"
+    return failed_row(index, policy, where, f"BrokenProcessPool: the worker process running {running} died (run alone, it died again)", wall)
 
 
 def run_group(

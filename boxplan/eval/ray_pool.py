@@ -65,13 +65,10 @@ def scenario_task(task: pool.Task, index: int, scenarios: str, args: tuple) -> t
 def lost_row(index: int, policy: str, where: str, error: BaseException, wall: float) -> dict[str, Any]:
     """The failed row of a scenario whose Ray task ended without a row (its worker died, its node was
     lost, or the task could not run)."""
-    kind = type(error).__name__
     first = str(error).strip().splitlines()[0] if str(error).strip() else ""
-    return {
-        "index": index, "scenario_id": "", "source": where, "policy": policy, "status": "failed",
-        "error": f"{kind}: the Ray task running {where or f'scenario {index}'} ended without a row ({first})",
-        "wall_s": time.perf_counter() - wall,
-    }  # fmt: skip
+    running = where or f"scenario {index}"
+    text = f"{type(error).__name__}: the Ray task running {running} ended without a row ({first})"
+    return pool.failed_row(index, policy, where, text, wall)
 
 
 def run_ray(
