@@ -50,7 +50,7 @@ FULL = DemoPlan(
     epochs=25,
     log_scenarios=12,
     duration_s=15.0,
-    model=ModelConfig(hidden=96, context=64, heads=4),
+    model=ModelConfig(hidden=96, context=64, heads=4, prior="route"),
     window_stride=2,
 )
 QUICK = DemoPlan(
@@ -59,7 +59,7 @@ QUICK = DemoPlan(
     epochs=2,
     log_scenarios=1,
     duration_s=6.0,
-    model=ModelConfig(hidden=32, context=32, heads=2),
+    model=ModelConfig(hidden=32, context=32, heads=2, prior="route"),
     window_stride=4,
 )
 LOSSES = LossWeights(imitation=1.0, jerk=1e-5, curvature=1e-3, collision=0.5)
@@ -83,7 +83,9 @@ def run_demo(
 
     say(f"1/5 recording highway-env expert driving: {', '.join(plan.train_sources)}")
     scenarios = [s for source in plan.train_sources for s in load_scenarios(source, progress=progress)]
-    features = FeatureConfig(sample=replace(FeatureConfig().sample, window_stride=plan.window_stride))
+    # the recipe's levers (configs/train.toml): the route's lanes flagged and followed by the prior,
+    # mirroring and history dropout
+    features = FeatureConfig(route=True, sample=replace(FeatureConfig().sample, window_stride=plan.window_stride))
     cache_dir = out / "cache"
     cached = build_cache(scenarios, cache_dir, features, progress=progress)
     say(f"    {cached.samples} samples from {cached.scenarios} episodes -> {cache_dir}")
@@ -92,7 +94,8 @@ def run_demo(
     say(f"2/5 training a {plan.model.hidden}-wide planner for {plan.epochs} epochs (L1 + jerk + curvature + collision)")
     model_config = replace(plan.model, agent_features=features.agent_features, agent_repr=features.agent_repr,
                            map_features=features.map_features)
-    config = TrainConfig(epochs=plan.epochs, batch_size=32, lr=2e-3, model=model_config, loss=LOSSES, device="cpu")
+    config = TrainConfig(epochs=plan.epochs, batch_size=32, lr=2e-3, model=model_config, loss=LOSSES, device="cpu",
+                         mirror=0.5, history_dropout=0.3)
     result = train(config, cache, out / "train", progress=progress, features=features.to_dict())
     checkpoint = result.checkpoint
     summary["train"] = {k: v for k, v in result.history[-1].items() if isinstance(v, float)}
