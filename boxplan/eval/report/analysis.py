@@ -25,6 +25,7 @@ from boxplan.eval.metrics import comfort_from_signals, feasibility_from_derivati
 from boxplan.eval.metrics.comfort import MIN_STEPS
 from boxplan.eval.metrics.measured import measured_track
 from boxplan.kinematics import Derivatives, Limits, VehicleParams, trajectory_derivatives
+from boxplan.kinematics.limits import limit_bounds
 
 from .data import PLAN_DT, Rollout
 
@@ -71,6 +72,13 @@ OVERALL = ("comfortable", "feasible")
 """The two conjunctions: all six comfort bounds; all six feasibility limits."""
 
 
+FEASIBILITY_FAMILY = {
+    "speed": "speed", "lon_accel": "accel_lon", "lon_jerk": "jerk_lon", "lat_accel": "accel_lat",
+    "curvature": "curvature", "steering_rate": "steering_rate",
+}  # fmt: skip
+"""Each feasibility check's limit family (boxplan.kinematics.limits, where the bounds are declared once)."""
+
+
 def bounds(check: Check, params: VehicleParams, limits: Limits) -> tuple[float, float]:
     """(lower, upper) of a check's signal; lower < 0 < upper."""
     comfort = {
@@ -81,15 +89,10 @@ def bounds(check: Check, params: VehicleParams, limits: Limits) -> tuple[float, 
         "yaw_rate": (-limits.max_abs_yaw_rate, limits.max_abs_yaw_rate),
         "yaw_accel": (-limits.max_abs_yaw_accel, limits.max_abs_yaw_accel),
     }
-    feasibility = {
-        "speed": (-limits.max_speed, limits.max_speed),
-        "lon_accel": (limits.min_lon_accel, limits.max_lon_accel),
-        "lon_jerk": (-limits.max_abs_lon_jerk, limits.max_abs_lon_jerk),
-        "lat_accel": (-limits.max_abs_lat_accel, limits.max_abs_lat_accel),
-        "curvature": (-params.kappa_max, params.kappa_max),
-        "steering_rate": (-limits.max_steering_rate, limits.max_steering_rate),
-    }
-    return (comfort if check.group == "comfort" else feasibility)[check.name]
+    if check.group == "comfort":
+        return comfort[check.name]
+    low, high = limit_bounds(params, limits)[FEASIBILITY_FAMILY[check.name]]
+    return (-high, high) if check.name == "speed" else (low, high)  # speed's bound is on |v|
 
 
 @dataclass(frozen=True)
