@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from boxplan.checks import float_field
-from boxplan.kinematics import Limits, LQRTracker, VehicleParams, rear_axle_from_center
+from boxplan.kinematics import Limits, LQRTracker, VehicleParams, rear_axle_from_center, steering_of
 from boxplan.model import PlannerNet, load_checkpoint
 from boxplan.refine import QPRefiner, RefinedTrajectory
 from boxplan.refine.fallback import kinematic_clamp
@@ -309,7 +309,7 @@ class Planner:
     def estimated_state(self, features_state: np.ndarray) -> EgoState:
         """The EgoState of the features' estimate [4] (speed, accel, yaw rate, curvature): the steering
         that drives its curvature on this vehicle's wheelbase."""
-        steering = math.atan(self.params.wheelbase * float(features_state[3]))
+        steering = float(steering_of(float(features_state[3]), self.params.wheelbase))
         return EgoState(float(features_state[0]), float(features_state[1]), steering)
 
     def controls(self, trajectory: np.ndarray, start: EgoState) -> np.ndarray:

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from boxplan.eval.policies import IDMParams, Policy, PolicyOutput, idm_accel
-from boxplan.kinematics import VehicleParams, center_from_rear_axle, rear_axle_from_center
+from boxplan.kinematics import VehicleParams, center_from_rear_axle, rear_axle_from_center, steering_from_yaw_rate
 from boxplan.kinematics.bicycle import ACCEL, SPEED, STEER
 from boxplan.kinematics.bicycle import step as bicycle_step
 from boxplan.kinematics.control import LQRTracker
@@ -187,7 +187,7 @@ def _initial_state(log: Scenario, k: int, params: VehicleParams) -> np.ndarray:
     if len(rear) == 3:
         dyaw = math.remainder(rear[2, 2] - rear[0, 2], 2 * math.pi)
         yaw_rate = dyaw / (2 * log.dt)
-    steering = math.atan(params.wheelbase * yaw_rate / speed) if speed > 0.5 else 0.0
+    steering = float(steering_from_yaw_rate(yaw_rate, speed, params.wheelbase, speed_eps=0.0)) if speed > 0.5 else 0.0
     current = rear_axle_from_center(log.ego[k : k + 1, :3], params)[0]
     return np.array([current[0], current[1], current[2], speed, steering, 0.0])
 

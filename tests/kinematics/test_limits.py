@@ -77,3 +77,5 @@ def test_steering_of_a_curvature_and_of_a_yaw_rate() -> None:
     # a yaw rate of 0.5 rad/s at 10 m/s is a curvature of about 0.05 1/m
     assert steering_from_yaw_rate(0.5, 10.0, 3.0) == pytest.approx(math.atan(3.0 * curvature_of(0.5, 10.0)))
     assert steering_from_yaw_rate(0.5, 0.0, 3.0) == 0.0  # at standstill a yaw rate steers nothing
+    # without the standstill softening it is the bicycle's exact atan(L * yaw rate / speed)
+    assert steering_from_yaw_rate(0.2, 2.0, 2.5, speed_eps=0.0) == pytest.approx(math.atan(2.5 * 0.1), rel=1e-12)
