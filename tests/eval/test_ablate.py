@@ -19,9 +19,15 @@ from boxplan.eval.ablation.ablate import plan_runs
 from boxplan.eval.ablation.data import ClosedLoopPlan, closed_loop_plan, source_specs
 from boxplan.eval.ablation.grid import DataConfig, EvalConfig
 from boxplan.eval.ablation.page import to_html
-from boxplan.eval.ablation.runs import RunTask, closed_loop_eval, held_out_logs
+from boxplan.eval.ablation.runs import (
+    RunTask,
+    at_fault_share,
+    closed_loop_eval,
+    closed_loop_metrics,
+    held_out_logs,
+)
 from boxplan.eval.ablation.stats import paired_difference, t_interval
-from boxplan.eval.ablation.table import to_csv, to_markdown
+from boxplan.eval.ablation.table import better_direction, metric_label, to_csv, to_markdown
 from boxplan.eval.open_loop import open_loop_summary
 from boxplan.model.train import TrainConfig, split_indices
 from boxplan.scene.cache import CacheError, FeatureCache, build_cache
@@ -101,6 +107,39 @@ def test_table_marks_a_difference_whose_interval_excludes_zero():
     md = to_markdown(table)
     assert "**+3 ± 2.5** \\*" in md  # the difference table
     assert "| ADE @8 s (m) | 2 ± 2.5 |" in md
+
+
+def test_closed_loop_metrics_of_both_drives_are_keyed_by_mode_and_tabulated_side_by_side():
+    raw = {"scenarios": 4, "ok": 3, "failed": 1, "crashed": 0.5, "at_fault": 1 / 3, "plan_ms_mean": 9.0}
+    refined = {"scenarios": 4, "ok": 4, "failed": 0, "crashed": 0.25, "at_fault": 0.0}
+    metrics = closed_loop_metrics({"raw": raw, "refined": refined}, ("raw", "refined"))
+    # counts and timings are not scores; the failed runs of both drives are counted together
+    assert metrics == {"cl_crashed@raw": 0.5, "cl_at_fault@raw": 1 / 3, "cl_crashed@refined": 0.25,
+                       "cl_at_fault@refined": 0.0, "cl_failed": 1.0}  # fmt: skip
+    assert closed_loop_metrics(refined, ("refined",)) == {"cl_crashed": 0.25, "cl_at_fault": 0.0, "cl_failed": 0.0}
+    records = {}
+    for s, (b, v) in enumerate([(0.6, 0.2), (0.4, 0.2), (0.8, 0.4)]):
+        records[("l1", s)] = _record("l1", s, ol_ade_8s=1.0, **{"cl_at_fault@refined": b, "cl_at_fault@raw": b})
+        records[("col", s)] = _record("col", s, ol_ade_8s=1.0, **{"cl_at_fault@refined": v, "cl_at_fault@raw": b})
+    table = build_table(["l1", "col"], "l1", [0, 1, 2], records)
+    # raw beside refined, after the open loop; labels name the drive, lower is better for both
+    assert table.metrics == ["ol_ade_8s", "cl_at_fault@raw", "cl_at_fault@refined"]
+    assert metric_label("cl_at_fault@raw") == "at-fault collision rate, raw"
+    assert better_direction("cl_at_fault@refined") == better_direction("cl_crashed") == -1
+    # refined differences -0.4, -0.2, -0.4: mean -1/3, sd 0.1155, half 4.303 * 0.1155 / sqrt 3 = 0.287
+    diff = table.cell("col", "cl_at_fault@refined").diff
+    assert diff.mean == pytest.approx(-1 / 3) and diff.half_width == pytest.approx(0.2868, abs=1e-4)
+    assert [(v, m) for v, m, _ in table.marked()] == [("col", "cl_at_fault@refined")]
+    assert "| at-fault collision rate, raw | 0.6 ± 0.5 |" in to_markdown(table)
+
+
+def test_at_fault_share_counts_finished_rows_with_an_at_fault_collision():
+    logs = [{"status": "ok", "collisions_at_fault": 2}, {"status": "ok", "collisions_at_fault": 0},
+            {"status": "failed", "collisions_at_fault": None}, {"status": "ok", "collisions_at_fault": 0}]  # fmt: skip
+    assert at_fault_share(logs) == pytest.approx(1 / 3)  # 1 of the 3 finished; 2 collisions count once
+    # highway-env names no fault: every ego crash counts
+    highway = [{"status": "ok", "crashed": 1}, {"status": "ok", "crashed": 0}]
+    assert at_fault_share(highway) == 0.5 and at_fault_share([{"status": "failed"}]) is None
 
 
 def test_with_one_seed_nothing_is_marked_and_the_page_says_so():
@@ -190,16 +229,33 @@ def test_grid_resolution_and_default_baseline():
     assert g2.baseline.name == "max" and g2.variant("max").train.model.readout == "max"
 
 
-def test_example_grid_covers_the_issue_variants():
-    g = load_grid(REPO / "configs" / "ablation.toml")
+@pytest.mark.parametrize("name", ["ablation.toml", "ablation-quick.toml"])
+def test_example_grids_ablate_the_training_recipe(name):
+    g = load_grid(REPO / "configs" / name)
+    recipe = TrainConfig.from_toml(REPO / "configs" / "train.toml")
     v = {x.name: x for x in g.variants}
     assert g.baseline.name == "l1"
-    assert set(v) == {"l1", "l1+jerk", "l1+curvature", "l1+collision", "all", "readout-max", "agents-image-boxes"}
-    loss = v["all"].train.loss
-    assert loss.jerk > 0 and loss.curvature > 0 and loss.collision > 0 and loss.imitation == 1.0
-    assert v["l1+jerk"].train.loss.jerk <= 1e-4  # squared jerk is ~1e5 on an untrained net
-    assert v["l1"].train.model.readout == "sum" and v["readout-max"].train.model.readout == "max"
-    assert v["agents-image-boxes"].features["agent_repr"] == "image_boxes" and v["l1"].features["agent_repr"] == "bev"
+    assert {"l1", "l1+jerk", "l1+curvature", "l1+collision", "all"} <= set(v)
+    assert g.eval.modes == ("raw", "refined")  # every run driven both ways
+    base = v["l1"].train
+    assert base.loss.jerk == base.loss.curvature == base.loss.collision == 0.0 and base.loss.imitation == 1.0
+    # the base is the recipe's network and levers, its auxiliary losses off; "all" is the recipe's losses
+    assert base.model == replace(recipe.model, agent_repr=base.model.agent_repr, agent_features=base.model.agent_features,
+                                 map_features=base.model.map_features)  # fmt: skip
+    assert (base.mirror, base.history_dropout) == (recipe.mirror, recipe.history_dropout)
+    assert v["all"].train.loss == recipe.loss
+    for term in ("jerk", "curvature", "collision"):
+        assert getattr(v[f"l1+{term}"].train.loss, term) == getattr(recipe.loss, term) > 0
+    assert v["l1"].features == {"agent_repr": "image_boxes", "route": True}
+    if "all-bev" in v:
+        assert v["all-bev"].features["agent_repr"] == "bev" and v["all-bev"].train.loss == recipe.loss
+
+
+def test_refine_both_drives_each_run_raw_and_refined():
+    assert grid_from_dict(_grid({"name": "a"}, eval={"refine": "both"})).eval.modes == ("raw", "refined")
+    assert EvalConfig(refine=True).modes == ("refined",) and EvalConfig(refine=False).modes == ("raw",)
+    with pytest.raises(GridError, match=r'\[eval\] refine must be true, false or "both"'):
+        grid_from_dict(_grid({"name": "a"}, eval={"refine": "yes"}), where="g.toml")
 
 
 # --- sources and held-out scenarios ----------------------------------------------------------------
@@ -274,9 +330,10 @@ loss = {{ jerk = 1e-5 }}
 """
 
 
-def _write_grid(path: Path, refine: bool = False, extra: str = "", duration: float = 2.0) -> Path:
+def _write_grid(path: Path, refine: bool | str = False, extra: str = "", duration: float = 2.0) -> Path:
     """The tiny grid; the raw plan drives by default (the QP refiner is slow on an untrained net's plans)."""
-    path.write_text(TINY.format(refine=str(refine).lower(), extra=extra, duration=duration))
+    literal = str(refine).lower() if isinstance(refine, bool) else f'"{refine}"'
+    path.write_text(TINY.format(refine=literal, extra=extra, duration=duration))
     return path
 
 
@@ -377,6 +434,26 @@ def test_closed_loop_drives_the_refined_plan(tmp_path, highway_cache):
         rows = json.loads((run / "closed_loop" / "results.json").read_text())
         assert [r["policy"] for r in rows] == ["planner"] and rows[0]["status"] == "ok", rows
         assert json.loads((run / "metrics.json").read_text())["metrics"]["cl_failed"] == 0.0
+
+
+@pytest.mark.slow
+def test_refine_both_drives_the_same_scenarios_raw_and_refined(tmp_path, highway_cache):
+    grid = _write_grid(tmp_path / "grid.toml", refine="both", duration=0.5)
+    result = ablate(grid, highway_cache, 1, tmp_path / "out", 1, progress=False)
+    assert not result.failed
+    run = tmp_path / "out" / "runs" / "l1" / "seed0"
+    record = json.loads((run / "metrics.json").read_text())
+    rows = {m: json.loads((run / "closed_loop" / m / "results.json").read_text()) for m in ("raw", "refined")}
+    assert [r["policy"] for r in rows["raw"]] == ["planner-raw"] and [r["policy"] for r in rows["refined"]] == ["planner"]
+    assert [r["scenario_id"] for r in rows["raw"]] == [r["scenario_id"] for r in rows["refined"]]
+    assert set(record["closed_loop"]) == {"raw", "refined"}
+    for mode in ("raw", "refined"):
+        assert record["metrics"][f"cl_at_fault@{mode}"] == at_fault_share(rows[mode])
+        assert record["metrics"][f"cl_progress_m@{mode}"] == pytest.approx(rows[mode][0]["progress_m"])
+    assert record["metrics"]["cl_failed"] == 0.0 and "cl_crashed" not in record["metrics"]
+    md = (tmp_path / "out" / "ablation.md").read_text()
+    assert "| crash rate, raw |" in md and "| crash rate, refined |" in md
+    assert result.table.runs[0]["closed_loop_ok"] == 2  # one scenario, driven twice
 
 
 def test_feature_variant_gets_a_rebuilt_cache_once(tmp_path, highway_cache):

@@ -33,6 +33,8 @@ from boxplan.scene.features import FeatureConfig
 TOP_LEVEL = ("base", "eval", "data", "variant")
 BASE_TABLES = ("model", "train", "loss", "features")
 VARIANT_KEYS = ("name", "baseline") + BASE_TABLES
+RAW, REFINED, BOTH = "raw", "refined", "both"
+DRIVE_MODES = (RAW, REFINED)
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]{0,63}$")
 REFUSED = {
     ("train", "seed"): "seeds come from --seeds",
@@ -52,7 +54,9 @@ class EvalConfig:
     closed_loop_scenarios: scenarios per closed-loop source (highway-env: fresh episodes per env;
                            logs: the first of the validation split's scenarios).
     duration_s:            simulated seconds per closed-loop scenario.
-    refine:                drive the QP-refined plan (False: the raw network plan).
+    refine:                drive the QP-refined plan (true, as deployed), the raw network plan
+                           (false), or "both": every run driven both ways on the same scenarios, its
+                           closed-loop metrics keyed cl_<metric>@raw and cl_<metric>@refined.
     reactive:              log replay with IDM agents along their logged paths.
     batch_size:            samples per network call in the open-loop evaluation.
     seed_offset:           held-out highway-env episodes are recorded with seed + seed_offset.
@@ -60,7 +64,7 @@ class EvalConfig:
 
     closed_loop_scenarios: int = 3
     duration_s: float = 15.0
-    refine: bool = True
+    refine: bool | str = True
     reactive: bool = False
     batch_size: int = 64
     seed_offset: int = 1000
@@ -74,9 +78,17 @@ class EvalConfig:
         d = self.duration_s
         if isinstance(d, bool) or not isinstance(d, (int, float)) or not 0 < d < math.inf:
             raise GridError(f"[eval] duration_s must be a finite number > 0 (seconds), got {d!r}")
-        for name in ("refine", "reactive"):
-            if not isinstance(getattr(self, name), bool):
-                raise GridError(f"[eval] {name} must be true or false, got {getattr(self, name)!r}")
+        if not isinstance(self.reactive, bool):
+            raise GridError(f"[eval] reactive must be true or false, got {self.reactive!r}")
+        if not isinstance(self.refine, bool) and self.refine != BOTH:
+            raise GridError(f'[eval] refine must be true, false or "{BOTH}", got {self.refine!r}')
+
+    @property
+    def modes(self) -> tuple[str, ...]:
+        """The closed-loop drives of every run, in order: ("raw",), ("refined",) or both."""
+        if self.refine == BOTH:
+            return DRIVE_MODES
+        return (REFINED,) if self.refine else (RAW,)
 
 
 @dataclass(frozen=True)
@@ -248,6 +260,8 @@ def load_grid(path: str | Path) -> AblationGrid:
 
 
 __all__ = [
+    "BOTH",
+    "DRIVE_MODES",
     "AblationGrid",
     "DataConfig",
     "EvalConfig",

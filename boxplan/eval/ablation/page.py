@@ -18,6 +18,7 @@ from boxplan.eval.ablation.table import (
     headline_metrics,
     interval_text,
     metric_label,
+    split_mode,
 )
 
 STYLE = """
@@ -86,6 +87,7 @@ def _png(fig) -> str:
 
 def _is_share(metric: str) -> bool:
     """Scores, rates and shares in [0, 1] (drawn on a fixed 0..1 axis)."""
+    metric, _ = split_mode(metric)
     return metric == "ol_ols" or metric.startswith("ol_miss_rate") or (
         metric.startswith("cl_") and metric not in ("cl_progress_m", "cl_failed")
     )

@@ -6,7 +6,9 @@ Run folder ``<out>/runs/<variant>/seed<k>/``::
     run.json                            the train hash the checkpoints belong to
     closed_loop/                        results.csv / results.json / summary.json / rollouts; held-out
                                         logs are listed, then read one at a time, and a log that
-                                        cannot be read fails only its own row
+                                        cannot be read fails only its own row. With [eval] refine =
+                                        "both": closed_loop/raw/ and closed_loop/refined/, the same
+                                        scenarios driven with raw and with refined plans
     metrics.json                        written last (atomically): the run is finished when it exists
                                         and its config hash is the run's
 
@@ -28,7 +30,7 @@ import numpy as np
 import torch
 
 from boxplan.eval.ablation.data import HIGHWAY_ID, ClosedLoopPlan
-from boxplan.eval.ablation.grid import EvalConfig
+from boxplan.eval.ablation.grid import REFINED, EvalConfig
 from boxplan.eval.open_loop import open_loop_eval
 from boxplan.model.train import LAST, TrainConfig, split_indices, train
 from boxplan.scene.cache import FeatureCache, write_json_atomic
@@ -157,25 +159,43 @@ def held_out_logs(log_sources: tuple[str, ...], wanted: list[str]) -> list[tuple
     return out
 
 
-def closed_loop_eval(task: RunTask, cache: FeatureCache, val_idx: np.ndarray, checkpoint: Path) -> dict[str, Any]:
-    """Drive the checkpoint (with the refiner unless eval.refine is off) on the task's held-out
-    highway-env episodes and on its validation split's logs; write results under closed_loop/.
-
-    The logs replayed are the first `closed_loop.scenarios` of the validation split's scenarios that
-    are not highway-env recordings, one row each (failed where its log could not be read)."""
-    from boxplan.eval.runner import PolicySpec, aggregate, run_one, scenario_sources, write_rows
-    from boxplan.eval.simulate import SimConfig
+def _closed_loop_runs(task: RunTask, cache: FeatureCache, val_idx: np.ndarray) -> list[tuple[str, str, Any]]:
+    """(kind, scenario id, source) of every closed-loop scenario: the held-out highway-env episodes,
+    then the first `closed_loop.scenarios` of the validation split's scenarios that are not highway-env
+    recordings (a log that cannot be read fails only its own row)."""
+    from boxplan.eval.runner import scenario_sources
 
     plan = task.closed_loop
     runs = [("highway", "", load) for spec in plan.highway for load in scenario_sources(spec)]
     if plan.log_sources:
         wanted = [i for i in _val_scenario_ids(cache, val_idx) if not _is_recording(i)][: plan.scenarios]
         runs += [("log", scenario_id, load) for scenario_id, load in held_out_logs(plan.log_sources, wanted)]
-    out = task.run_dir / CLOSED_LOOP
+    return runs
+
+
+def is_at_fault(row: dict[str, Any]) -> bool:
+    """An at-fault collision in a finished row: nuPlan's on logs (collisions_at_fault > 0); highway-env
+    attributes no fault, so there every ego crash counts as at fault (as bench/refiner_loop.py counts)."""
+    if row.get("collisions_at_fault") is not None:
+        return row["collisions_at_fault"] > 0
+    return bool(row.get("crashed"))
+
+
+def at_fault_share(rows: list[dict[str, Any]]) -> float | None:
+    """Share of the finished rows with an at-fault collision (is_at_fault); None when none finished."""
+    ok = [r for r in rows if r.get("status") == "ok"]
+    return float(np.mean([is_at_fault(r) for r in ok])) if ok else None
+
+
+def _drive(task: RunTask, runs: list[tuple[str, str, Any]], checkpoint: Path, refine: bool, out: Path) -> dict[str, Any]:
+    """Drive every scenario of `runs` with the checkpoint's plans (refined or raw); rows under `out`."""
+    from boxplan.eval.runner import PolicySpec, aggregate, run_one, write_rows
+    from boxplan.eval.simulate import SimConfig
+
     if out.exists():
         shutil.rmtree(out)
     (out / "rollouts").mkdir(parents=True)
-    spec = PolicySpec(str(checkpoint), refine=task.eval.refine)
+    spec = PolicySpec(str(checkpoint), refine=refine)
     config = SimConfig(duration_s=float(task.eval.duration_s), reactive=task.eval.reactive)
     planners: dict[str, dict] = {"highway": {}, "log": {}}  # vehicle parameters differ per kind
     rows = []
@@ -184,8 +204,43 @@ def closed_loop_eval(task: RunTask, cache: FeatureCache, val_idx: np.ndarray, ch
         row["scenario_id"] = row["scenario_id"] or scenario_id  # a log not read: the id it stood for
         rows.append(row)
     summary = aggregate(rows)
+    share = at_fault_share(rows)
+    if share is not None:
+        summary["at_fault"] = share
     write_rows(out, rows, summary)
     return summary
+
+
+def closed_loop_eval(task: RunTask, cache: FeatureCache, val_idx: np.ndarray, checkpoint: Path) -> dict[str, Any]:
+    """Drive the checkpoint on the task's held-out highway-env episodes and validation logs, once per
+    drive mode of eval.modes (refined, raw or both), on the same scenarios each time.
+
+    One mode: its summary, rows under closed_loop/. Both: {"raw": summary, "refined": summary}, rows
+    under closed_loop/raw/ and closed_loop/refined/."""
+    runs = _closed_loop_runs(task, cache, val_idx)
+    modes = task.eval.modes
+    root = task.run_dir / CLOSED_LOOP
+    if len(modes) == 1:
+        return _drive(task, runs, checkpoint, modes[0] == REFINED, root)
+    if root.exists():
+        shutil.rmtree(root)
+    return {mode: _drive(task, runs, checkpoint, mode == REFINED, root / mode) for mode in modes}
+
+
+def closed_loop_metrics(summary: dict[str, Any], modes: tuple[str, ...]) -> dict[str, float]:
+    """The metrics record's closed-loop entries: cl_<key> (one mode) or cl_<key>@<mode> (both), with
+    cl_failed counting failed scenario runs (over both modes)."""
+    per_mode = {modes[0]: summary} if len(modes) == 1 else {m: summary.get(m, {}) for m in modes}
+    out: dict[str, float] = {}
+    failed = 0.0
+    for mode, part in per_mode.items():
+        suffix = "" if len(modes) == 1 else f"@{mode}"
+        for key, value in part.items():
+            if isinstance(value, (int, float)) and not isinstance(value, bool) and key not in _NOT_SCORES:
+                out[f"cl_{key}{suffix}"] = float(value)
+        failed += float(part.get("failed", 0))
+    out["cl_failed"] = failed
+    return out
 
 
 def _train(task: RunTask, cache: FeatureCache):
@@ -218,11 +273,8 @@ def run_task(task: RunTask) -> dict[str, Any]:
     drives = task.closed_loop.highway or task.closed_loop.log_sources
     cl = closed_loop_eval(task, cache, val_idx, result.checkpoint) if drives else {}
     metrics = {k: v for k, v in ol.items() if k not in ("ol_frames", "ol_scenarios")}
-    for key, value in cl.items():
-        if isinstance(value, (int, float)) and not isinstance(value, bool) and key not in _NOT_SCORES:
-            metrics[f"cl_{key}"] = float(value)
     if cl:
-        metrics["cl_failed"] = float(cl.get("failed", 0))
+        metrics.update(closed_loop_metrics(cl, task.eval.modes))
     last = result.history[-1] if result.history else {}
     record = {
         "variant": task.variant,
@@ -248,4 +300,4 @@ def run_task(task: RunTask) -> dict[str, Any]:
     return record
 
 
-__all__ = ["METRICS", "RunTask", "closed_loop_eval", "finished_record", "held_out_logs", "run_task"]
+__all__ = ["METRICS", "RunTask", "at_fault_share", "closed_loop_eval", "is_at_fault", "closed_loop_metrics", "finished_record", "held_out_logs", "run_task"]

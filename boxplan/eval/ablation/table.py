@@ -20,13 +20,14 @@ _OL_KINDS = ("ade", "fde", "ahe", "fhe", "miss_rate")
 _OL_LABELS = {"ade": ("ADE", "m"), "fde": ("FDE", "m"), "ahe": ("AHE", "rad"), "fhe": ("FHE", "rad"),
               "miss_rate": ("miss rate", "")}  # fmt: skip
 _CL_ORDER = (
-    "score", "no_ego_at_fault_collisions", "drivable_area_compliance", "ego_is_making_progress",
+    "score", "at_fault", "no_ego_at_fault_collisions", "drivable_area_compliance", "ego_is_making_progress",
     "driving_direction_compliance", "ego_progress_along_expert_route", "time_to_collision_within_bound",
     "speed_limit_compliance", "crashed", "off_road", "progress_m", "ego_is_comfortable", "kinematic_feasibility",
     "failed",
 )  # fmt: skip
 _CL_LABELS = {
     "score": "closed-loop score (CLS)",
+    "at_fault": "at-fault collision rate",
     "crashed": "crash rate",
     "off_road": "off-road rate",
     "progress_m": "progress (m)",
@@ -34,12 +35,23 @@ _CL_LABELS = {
     "kinematic_feasibility": "kinematically feasible (share)",
     "failed": "failed scenarios",
 }
-_LOWER_IS_BETTER_CL = frozenset({"crashed", "off_road", "failed"})
+_LOWER_IS_BETTER_CL = frozenset({"at_fault", "crashed", "off_road", "failed"})
+_MODE_ORDER = ("raw", "refined")
 _OL_KEY = re.compile(r"^ol_(?P<kind>ade|fde|ahe|fhe|miss_rate)_(?P<h>[0-9.]+)s$")
 
 
+def split_mode(key: str) -> tuple[str, str]:
+    """A metric key and its closed-loop drive mode: 'cl_crashed@raw' -> ('cl_crashed', 'raw');
+    ('ol_ade_8s', '') for a key of no mode."""
+    base, _, mode = key.partition("@")
+    return base, mode
+
+
 def metric_label(key: str) -> str:
-    """A reader's name for a metric key (ol_ade_3s -> 'ADE @3 s (m)', cl_crashed -> 'crash rate')."""
+    """A reader's name for a metric key (ol_ade_3s -> 'ADE @3 s (m)', cl_crashed -> 'crash rate',
+    cl_crashed@raw -> 'crash rate, raw')."""
+    key, mode = split_mode(key)
+    suffix = f", {mode}" if mode else ""
     m = _OL_KEY.match(key)
     if m:
         name, unit = _OL_LABELS[m["kind"]]
@@ -48,12 +60,13 @@ def metric_label(key: str) -> str:
         return "open-loop score (OLS)"
     if key.startswith("cl_"):
         k = key[3:]
-        return _CL_LABELS.get(k, k.replace("_", " "))
-    return key
+        return _CL_LABELS.get(k, k.replace("_", " ")) + suffix
+    return key + suffix
 
 
 def better_direction(key: str) -> int:
     """+1 when higher is better, -1 when lower is better, 0 when unknown."""
+    key, _ = split_mode(key)
     if _OL_KEY.match(key):
         return -1
     if key == "ol_ols":
@@ -64,13 +77,16 @@ def better_direction(key: str) -> int:
 
 
 def _order(key: str) -> tuple[int, int, float, str]:
-    m = _OL_KEY.match(key)
+    """Open loop by kind and horizon, then closed loop by metric with raw before refined."""
+    base, mode = split_mode(key)
+    m = _OL_KEY.match(base)
     if m:
         return (0, _OL_KINDS.index(m["kind"]), float(m["h"]), key)
-    if key == "ol_ols":
+    if base == "ol_ols":
         return (1, 0, 0.0, key)
-    if key.startswith("cl_") and key[3:] in _CL_ORDER:
-        return (2, _CL_ORDER.index(key[3:]), 0.0, key)
+    if base.startswith("cl_") and base[3:] in _CL_ORDER:
+        rank = _MODE_ORDER.index(mode) if mode in _MODE_ORDER else -1
+        return (2, _CL_ORDER.index(base[3:]), float(rank), key)
     return (3, 0, 0.0, key)
 
 
@@ -79,8 +95,8 @@ def headline_metrics(metrics: Iterable[str]) -> list[str]:
     present = list(metrics)
     longest = [h for h in sorted(HORIZONS, reverse=True) if f"ol_ade_{h:g}s" in present][:1]
     wanted = [f"ol_{k}_{h:g}s" for h in longest for k in ("ade", "fde", "miss_rate")] + ["ol_ols"]
-    wanted += [f"cl_{k}" for k in ("score", "crashed", "off_road", "progress_m", "ego_is_comfortable",
-                                   "kinematic_feasibility")]  # fmt: skip
+    closed = ("score", "at_fault", "crashed", "off_road", "progress_m", "ego_is_comfortable", "kinematic_feasibility")
+    wanted += [f"cl_{k}{mode}" for k in closed for mode in ("", "@raw", "@refined")]
     return [k for k in wanted if k in present]
 
 
@@ -140,14 +156,22 @@ def build_table(
     return table
 
 
+def _closed_loop_count(cl: dict[str, Any], key: str) -> int | None:
+    """cl's count `key` (ok / failed): one mode's summary, or the sum over {"raw": ..., "refined": ...}."""
+    if key in cl or not cl:
+        return cl.get(key)
+    parts = [v.get(key) for v in cl.values() if isinstance(v, dict) and v.get(key) is not None]
+    return sum(parts) if parts else None
+
+
 def _run_row(r: dict[str, Any]) -> dict[str, Any]:
     cl = r.get("closed_loop") or {}
     last = (r.get("train") or {}).get("last_epoch") or {}
     return {
         "variant": r["variant"], "seed": r["seed"], "config_hash": r.get("config_hash"),
         "epochs": (r.get("train") or {}).get("epochs"), "val_ade": last.get("val_ade"),
-        "train_s": (r.get("seconds") or {}).get("train"), "closed_loop_ok": cl.get("ok"),
-        "closed_loop_failed": cl.get("failed"), "open_loop_frames": (r.get("open_loop") or {}).get("frames"),
+        "train_s": (r.get("seconds") or {}).get("train"), "closed_loop_ok": _closed_loop_count(cl, "ok"),
+        "closed_loop_failed": _closed_loop_count(cl, "failed"), "open_loop_frames": (r.get("open_loop") or {}).get("frames"),
     }  # fmt: skip
 
 
@@ -312,6 +336,7 @@ __all__ = [
     "headline_metrics",
     "interval_text",
     "metric_label",
+    "split_mode",
     "to_csv",
     "to_json",
     "to_markdown",
