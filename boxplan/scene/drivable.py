@@ -80,8 +80,9 @@ def lane_surfaces(features: tuple[MapFeature, ...] | list[MapFeature]) -> list[n
     in the order of the lanes among `features`."""
     lanes = [f for f in features if f.type == MapType.LANE and f.polyline.shape[0] >= 1]
     own = {f.id: _polygon_half_width(f) for f in lanes if f.polygon is not None}
-    boundaries = _boundary_lines(features)
-    measured = {f.id: _boundary_half_widths(f.polyline, boundaries) for f in lanes if f.polygon is None}
+    bare = [f for f in lanes if f.polygon is None]
+    widths = _boundary_half_widths([f.polyline for f in bare], _boundary_segments(features))
+    measured = {f.id: w for f, w in zip(bare, widths)}
     known = list(own.values()) + [w for pair in measured.values() for w in pair if w is not None]
     fallback = float(np.median(known)) if known else DEFAULT_HALF_WIDTH
     out: list[np.ndarray | None] = []
@@ -188,38 +189,108 @@ def _polygon_half_width(lane: MapFeature) -> float:
     return float(np.clip(area / length / 2.0, *HALF_WIDTH_RANGE))
 
 
-def _boundary_lines(features) -> shapely.STRtree | None:
+def _boundary_segments(features) -> np.ndarray:
+    """[S, 2, 2] every segment (start, end) of the map's boundary lines (road edges, road lines, lane
+    boundaries), repeated points dropped."""
     kinds = (MapType.ROAD_EDGE, MapType.ROAD_LINE, MapType.LANE_BOUNDARY)
     lines = [dedup_points(f.polyline[:, :2]) for f in features if f.type in kinds and f.polyline.shape[0] >= 2]
-    lines = [ln for ln in lines if ln.shape[0] >= 2]
-    if not lines:
-        return None
-    return shapely.STRtree([shapely.LineString(ln) for ln in lines])
+    segments = [np.stack([ln[:-1], ln[1:]], axis=1) for ln in lines if ln.shape[0] >= 2]
+    return np.concatenate(segments) if segments else np.zeros((0, 2, 2))
 
 
-def _boundary_half_widths(line: np.ndarray, tree: shapely.STRtree | None) -> tuple[float | None, float | None]:
-    """The median distance from the centre line [P, 2] to the nearest boundary line on its left and
-    on its right, within BOUNDARY_REACH (None for a side with no boundary in reach), clipped."""
-    pts = dedup_points(line[:, :2])
-    if tree is None or pts.shape[0] < 2:
-        return None, None
-    normal = _normals(pts)
-    out: list[float | None] = []
-    for side in (1.0, -1.0):
-        ends = pts + side * BOUNDARY_REACH * normal
-        rays = shapely.linestrings(np.stack([pts, ends], axis=1))
-        hit_rows, hit_lines = tree.query(rays, predicate="intersects")
-        if hit_rows.size == 0:
-            out.append(None)
-            continue
-        crossings = shapely.intersection(rays[hit_rows], tree.geometries[hit_lines])
-        d = shapely.distance(shapely.points(pts[hit_rows]), crossings)
-        nearest = np.full(pts.shape[0], np.inf)
-        np.minimum.at(nearest, hit_rows, d)
-        found = nearest[np.isfinite(nearest) & (nearest > 0.1)]
-        # A side counts as bounded where most of the lane has a line beside it.
-        out.append(float(np.clip(np.median(found), *HALF_WIDTH_RANGE)) if found.size >= 0.5 * pts.shape[0] else None)
-    return out[0], out[1]
+RAY_TOLERANCE = 1e-9
+"""Share of a segment or ray: a crossing this close beyond an end still counts (where a ray passes
+through the vertex two segments share, rounding must not let it slip between them)."""
+
+
+def _ray_hits(origins: np.ndarray, ends: np.ndarray, segments: np.ndarray) -> np.ndarray:
+    """[R] distance from each ray's origin to its nearest crossing with any segment (inf: none).
+
+    origins, ends: [R, 2] the rays' ends; segments: [S, 2, 2]. Candidate pairs come from an R-tree of
+    grid cells both boxes cover (`_box_pairs`); each pair is then solved exactly as two line segments
+    (a ray lying along a segment meets it at the overlap's nearest point)."""
+    nearest = np.full(origins.shape[0], np.inf)
+    if origins.shape[0] == 0 or segments.shape[0] == 0:
+        return nearest
+    ray, seg = _box_pairs(
+        np.minimum(origins, ends), np.maximum(origins, ends), segments.min(axis=1), segments.max(axis=1), BOUNDARY_REACH
+    )
+    if ray.size == 0:
+        return nearest
+    p, r = origins[ray], ends[ray] - origins[ray]
+    a, s = segments[seg, 0], segments[seg, 1] - segments[seg, 0]
+    q = a - p
+    denom = r[:, 0] * s[:, 1] - r[:, 1] * s[:, 0]
+    across = q[:, 0] * r[:, 1] - q[:, 1] * r[:, 0]  # q x r: 0 where a lies on the ray's line
+    scale = np.hypot(r[:, 0], r[:, 1]) * np.hypot(s[:, 0], s[:, 1])
+    parallel = np.abs(denom) <= 1e-12 * scale
+    safe = np.where(parallel, 1.0, denom)
+    t = (q[:, 0] * s[:, 1] - q[:, 1] * s[:, 0]) / safe  # along the ray, 0 .. 1
+    u = across / safe  # along the segment, 0 .. 1
+    lo, hi = -RAY_TOLERANCE, 1.0 + RAY_TOLERANCE
+    hit = ~parallel & (t >= lo) & (t <= hi) & (u >= lo) & (u <= hi)
+    # collinear: the segment's ends projected onto the ray, overlap clipped to the ray
+    length2 = np.maximum((r * r).sum(1), 1e-300)
+    ta, tb = (q * r).sum(1) / length2, ((q + s) * r).sum(1) / length2
+    first, last = np.maximum(np.minimum(ta, tb), 0.0), np.minimum(np.maximum(ta, tb), 1.0)
+    on_line = parallel & (np.abs(across) <= 1e-12 * scale) & (first <= last + RAY_TOLERANCE)
+    t = np.where(on_line, first, np.clip(t, 0.0, 1.0))
+    keep = hit | on_line
+    crossing = t[keep, None] * r[keep]
+    np.minimum.at(nearest, ray[keep], np.hypot(crossing[:, 0], crossing[:, 1]))
+    return nearest
+
+
+def _box_cells(lo: np.ndarray, hi: np.ndarray, cell: float, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(box index, cell key) [C] for every grid cell of side `cell` that each box [lo, hi] ([M, 2]) touches."""
+    first = np.floor((lo - origin) / cell).astype(np.int64)
+    span = np.floor((hi - origin) / cell).astype(np.int64) - first + 1  # [M, 2] cells along x and y
+    count = span[:, 0] * span[:, 1]
+    box = np.repeat(np.arange(lo.shape[0]), count)
+    k = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)  # the cell's rank in its box
+    cx, cy = first[box, 0] + k % span[box, 0], first[box, 1] + k // span[box, 0]
+    return box, cx * (1 << 31) + cy
+
+
+def _box_pairs(lo_a: np.ndarray, hi_a: np.ndarray, lo_b: np.ndarray, hi_b: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (a, b) of boxes [lo, hi] ([A, 2] and [B, 2]) that share a grid cell and overlap
+    (every overlapping pair is among them)."""
+    origin = np.minimum(lo_a.min(axis=0), lo_b.min(axis=0))
+    a, key_a = _box_cells(lo_a, hi_a, cell, origin)
+    b, key_b = _box_cells(lo_b, hi_b, cell, origin)
+    order = np.argsort(key_b, kind="stable")
+    key_b, b = key_b[order], b[order]
+    left, right = np.searchsorted(key_b, key_a, "left"), np.searchsorted(key_b, key_a, "right")
+    n = right - left
+    pa = np.repeat(a, n)
+    pb = b[np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n) + np.repeat(left, n)]
+    overlap = np.all((lo_a[pa] <= hi_b[pb]) & (lo_b[pb] <= hi_a[pa]), axis=1)
+    return pa[overlap], pb[overlap]
+
+
+def _boundary_half_widths(lines: list[np.ndarray], segments: np.ndarray) -> list[tuple[float | None, float | None]]:
+    """Per centre line [P, 2]: the median distance to the nearest boundary segment on its left and on
+    its right, within BOUNDARY_REACH (None for a side with no boundary in reach), clipped. All lines'
+    rays are cast in one pass (`_ray_hits`)."""
+    points = [dedup_points(line[:, :2]) for line in lines]
+    usable = [k for k, pts in enumerate(points) if pts.shape[0] >= 2]
+    out: list[tuple[float | None, float | None]] = [(None, None)] * len(lines)
+    if not usable or segments.shape[0] == 0:
+        return out
+    pts = np.concatenate([points[k] for k in usable])
+    normal = np.concatenate([_normals(points[k]) for k in usable])
+    bounds = np.cumsum([0] + [points[k].shape[0] for k in usable])
+    sides = [_ray_hits(pts, pts + side * BOUNDARY_REACH * normal, segments) for side in (1.0, -1.0)]
+    for j, k in enumerate(usable):
+        out[k] = tuple(_side_width(nearest[bounds[j] : bounds[j + 1]]) for nearest in sides)  # type: ignore[assignment]
+    return out
+
+
+def _side_width(nearest: np.ndarray) -> float | None:
+    """The clipped median of one side's crossing distances [P] (inf: none), or None where fewer than
+    half of the line's points see a boundary (a side counts as bounded where most of the lane has one)."""
+    found = nearest[np.isfinite(nearest) & (nearest > 0.1)]
+    return float(np.clip(np.median(found), *HALF_WIDTH_RANGE)) if found.size >= 0.5 * nearest.shape[0] else None
 
 
 def _offset_surface(line: np.ndarray, left: float, right: float) -> np.ndarray | None:

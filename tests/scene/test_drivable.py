@@ -7,12 +7,25 @@ import math
 
 import numpy as np
 import pytest
+import shapely
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from boxplan.eval.metrics import MetricMap
 from boxplan.eval.metrics.direction import driving_direction_compliance
 from boxplan.eval.metrics.drivable import drivable_area_compliance
 from boxplan.kinematics import VehicleParams
-from boxplan.scene.drivable import DEFAULT_HALF_WIDTH, drivable_area
+from boxplan.scene.drivable import (
+    BOUNDARY_REACH,
+    DEFAULT_HALF_WIDTH,
+    HALF_WIDTH_RANGE,
+    _boundary_half_widths,
+    _boundary_segments,
+    _normals,
+    _ray_hits,
+    dedup_points,
+    drivable_area,
+)
 from boxplan.scene.scenario import MapFeature, MapType
 from tests.conftest import shared_data, straight_scenario
 
@@ -155,3 +168,77 @@ def test_the_expert_driven_backwards_along_its_path_is_wrong_way() -> None:
         road = MetricMap.from_scenario(log)
         assert driving_direction_compliance(poses, log.dt, road).score[0] == 1.0, log.scenario_id
         assert driving_direction_compliance(reverse, log.dt, road).score[0] < 1.0, log.scenario_id
+
+
+def _shapely_hits(origins: np.ndarray, ends: np.ndarray, segments: np.ndarray) -> np.ndarray:
+    """The reference for `_ray_hits`: GEOS's intersection of each ray with each segment, and the
+    distance from the ray's origin to it."""
+    rays = shapely.linestrings(np.stack([origins, ends], axis=1))
+    lines = shapely.linestrings(segments)
+    crossings = shapely.intersection(rays[:, None], lines[None, :])
+    d = shapely.distance(shapely.points(origins)[:, None], crossings)
+    return np.where(np.isnan(d), np.inf, d).min(axis=1)
+
+
+def test_rays_meet_crossing_touching_and_collinear_segments() -> None:
+    origins, ends = np.array([[0.0, 0.0]]), np.array([[0.0, 4.0]])
+    cases = {
+        ((-1.0, 2.0), (1.0, 2.0)): 2.0,  # crossing
+        ((0.0, 1.0), (0.0, 3.0)): 1.0,  # along the ray: its nearest point
+        ((0.0, -1.0), (0.0, 0.5)): 0.0,  # along it, over the origin
+        ((-1.0, 4.0), (1.0, 4.0)): 4.0,  # touching the ray's end
+        ((0.5, 0.0), (0.5, 4.0)): math.inf,  # parallel beside it
+        ((1.0, 1.0), (2.0, 1.0)): math.inf,  # short of it
+        ((-1.0, 1.0), (0.0, 1.5)): 1.5,  # ending on it
+        ((-1.0, -1.0), (1.0, 1.0)): 0.0,  # through its origin
+    }
+    for (a, b), expected in cases.items():
+        got = _ray_hits(origins, ends, np.array([[a, b]]))
+        assert got[0] == pytest.approx(expected, abs=1e-12), (a, b)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_ray_hits_are_geos_intersections(seed: int) -> None:
+    # (a segment exactly along a ray, or through a ray's end, is left to the hand-worked cases:
+    # rounding decides there whether GEOS sees a crossing, where `_ray_hits` has a tolerance)
+    rng = np.random.default_rng(seed)
+    origins = rng.uniform(-10, 10, (30, 2))
+    ends = origins + rng.normal(size=(30, 2)) * 3.0
+    segments = rng.uniform(-10, 10, (25, 2, 2))
+    segments[:5, 1] = segments[:5, 0] + rng.normal(size=(5, 2)) * 0.3  # short ones
+    across = rng.normal(size=(3, 2))
+    inside = origins[:3] + 0.25 * (ends[:3] - origins[:3])
+    segments[5:8] = np.stack([inside - across, inside + across], 1)  # crossing a ray a quarter along
+    segments[8:10, 0] = ends[3:5]  # starting on a ray's end
+    np.testing.assert_allclose(_ray_hits(origins, ends, segments), _shapely_hits(origins, ends, segments), atol=1e-9)
+
+
+def _shapely_half_widths(line: np.ndarray, features) -> tuple[float | None, float | None]:
+    """The reference for `_boundary_half_widths`: GEOS ray casting against the whole boundary lines."""
+    kinds = (MapType.ROAD_EDGE, MapType.ROAD_LINE, MapType.LANE_BOUNDARY)
+    lines = [dedup_points(f.polyline[:, :2]) for f in features if f.type in kinds and f.polyline.shape[0] >= 2]
+    tree = shapely.STRtree([shapely.LineString(ln) for ln in lines if ln.shape[0] >= 2])
+    pts = dedup_points(line[:, :2])
+    normal = _normals(pts)
+    out: list[float | None] = []
+    for side in (1.0, -1.0):
+        rays = shapely.linestrings(np.stack([pts, pts + side * BOUNDARY_REACH * normal], axis=1))
+        rows, hit = tree.query(rays, predicate="intersects")
+        d = shapely.distance(shapely.points(pts[rows]), shapely.intersection(rays[rows], tree.geometries[hit]))
+        nearest = np.full(pts.shape[0], np.inf)
+        np.minimum.at(nearest, rows, d)
+        found = nearest[np.isfinite(nearest) & (nearest > 0.1)]
+        out.append(float(np.clip(np.median(found), *HALF_WIDTH_RANGE)) if found.size >= 0.5 * pts.shape[0] else None)
+    return out[0], out[1]
+
+
+@pytest.mark.slow
+def test_measured_widths_on_the_logs_are_geos_ray_casting() -> None:
+    for log in _logs():
+        bare = [f for f in log.map_features if f.type == MapType.LANE and f.polygon is None and len(f.polyline) >= 2]
+        got = _boundary_half_widths([f.polyline for f in bare], _boundary_segments(log.map_features))
+        for lane, widths in zip(bare, got):
+            expected = _shapely_half_widths(lane.polyline, log.map_features)
+            assert [w is None for w in widths] == [w is None for w in expected], (log.scenario_id, lane.id)
+            np.testing.assert_allclose([w for w in widths if w is not None], [w for w in expected if w is not None], atol=1e-9)
