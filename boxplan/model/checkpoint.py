@@ -16,6 +16,10 @@ code; a file that holds anything else is refused. Reading also checks the archiv
 does not, so a changed byte would load as other weights), each field's kind, that the weights are
 finite, and, before any network is built, the model config against the stored shapes on a weightless
 (meta) copy: a damaged or crafted file is a CheckpointError naming the file and field.
+
+Older configs are read as the network they were trained as: a model config without `aggregate`
+(written before that field, when a pooling GNN layer's aggregate was its `readout`) is read with
+aggregate = readout, where ModelConfig's default would be another network with the same weights.
 """
 
 from __future__ import annotations
@@ -163,6 +167,7 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     if state["format_version"] != FORMAT_VERSION:
         raise CheckpointError(f"{path}: checkpoint format_version {state['format_version']!r}, expected {FORMAT_VERSION}")
     _check_fields(state, path)
+    state["config"]["model"] = upgrade_model_config(state["config"]["model"])
     if state["version"] != boxplan.__version__:
         warnings.warn(
             f"{path}: written by boxplan {state['version']}, loading with {boxplan.__version__}", stacklevel=2
@@ -235,6 +240,14 @@ def check_weight_shapes(model: torch.nn.Module, weights: dict[str, torch.Tensor]
     if missing or extra or wrong:
         parts = ([f"missing {missing[:5]}"] if missing else []) + ([f"unexpected {extra[:5]}"] if extra else [])
         raise CheckpointError(f"{path}: weights do not fit the model config: " + "; ".join(parts + wrong[:5]))
+
+
+def upgrade_model_config(model: dict[str, Any]) -> dict[str, Any]:
+    """A checkpoint's model config as today's fields read it: without `aggregate` (checkpoints from
+    before the field) each pooling layer pooled with `readout`, so aggregate = readout."""
+    if "aggregate" in model:
+        return model
+    return {**model, "aggregate": model.get("readout", ModelConfig().readout)}
 
 
 def model_config(config: dict[str, Any], path: Path) -> ModelConfig:

@@ -46,10 +46,14 @@ class ModelConfig:
 
     hidden:         width of the per-point features and of each element's descriptor (the paper: 256).
     gnn_layers:     local GNN layers over each element's points (the paper: 3).
-    readout:        the element readout over its valid points: `sum` (the paper), `max` (Urban Driver,
-                    VectorNet) or `mean`; with `gnn = "pool"` also each layer's aggregate.
+    readout:        the element's final readout over its last GNN layer's valid points: `sum` (the
+                    paper), `max` (Urban Driver, VectorNet) or `mean`.
+    aggregate:      with `gnn = "pool"`, each layer's aggregate (the message to the next layer) over the
+                    element's valid points, before the last layer: `max` (VectorNet's subgraph), `sum`
+                    or `mean`. Checkpoints written before this field pooled with `readout` there, and
+                    load so (boxplan.model.checkpoint).
     gnn:            the local GNN over an element's points: `pool` (VectorNet's subgraph: each layer's
-                    message is the readout-pooled element) or `learned_edges` (a complete graph whose
+                    message is the element pooled with `aggregate`) or `learned_edges` (a complete graph whose
                     edge weights are learned attention over the element's points, the paper's "no
                     pre-defined graph"; boxplan.model.gnn).
     heads:          attention heads; must divide `context`.
@@ -75,6 +79,7 @@ class ModelConfig:
     hidden: int = 256
     gnn_layers: int = 3
     readout: str = "sum"
+    aggregate: str = "max"
     gnn: str = "pool"
     heads: int = 8
     context: int = 128
@@ -95,6 +100,7 @@ class ModelConfig:
         if self.hidden % 2:
             raise ValueError(f"ModelConfig.hidden must be even (node and aggregate halves), got {self.hidden}")
         choice_field(self, "readout", READOUTS)
+        choice_field(self, "aggregate", READOUTS)
         choice_field(self, "gnn", GNNS)
         choice_field(self, "agent_repr", AGENT_REPRS)
         float_field(self, "dropout", low=0.0, below=1.0)

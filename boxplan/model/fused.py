@@ -1,12 +1,12 @@
 """One compiled pass for the tail of a local GNN layer at inference: add, LayerNorm, ReLU, pool.
 
-In eager torch, the tail of each GNN layer on [B, E, L, W] (a bias term, LayerNorm, ReLU, the pooling
-matmul) is four passes over a tensor of a few MB, and at batch 1 those passes, not the matmuls, were
-most of the network's time (LayerNorm alone about 0.4 ms a layer on 2 cores). This kernel does the
-same arithmetic row by row while each point's W values sit in L1 cache, elements split over as many
-threads as torch is set to use (on one, a serial copy that never starts numba's threading layer). It also skips invalid points (their nodes are set to 0): they never
-reach a valid output, since pooling masks them and every later layer is per point until the next
-pooling.
+The pooling GNN works on packed points (boxplan.model.network.PackedPoints): the valid points of every
+element as rows of one [P, W] tensor, each element's rows contiguous and in point order. In eager
+torch the tail of a layer (the element and point terms, LayerNorm, ReLU, the segment pool) is several
+passes over that tensor, and at batch 1 those passes, not the matmuls, were much of the network's time.
+This kernel does the same arithmetic row by row while each point's W values sit in L1 cache, elements
+split over as many threads as torch is set to use (on one, a serial copy that never starts numba's
+threading layer).
 
 It runs only where no gradient is recorded (numba has no autograd); training uses the torch path,
 and the tests hold the two to float32 rounding.
@@ -33,34 +33,39 @@ def fused_available(z: Tensor) -> bool:
 
 def norm_relu_pool(
     z: Tensor,
-    mask: Tensor,
+    starts: Tensor,
+    position: Tensor,
     norm: torch.nn.LayerNorm,
     readout: str,
     element_term: Tensor | None = None,
     point_term: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
-    """h = ReLU(LayerNorm(z + element_term + point_term)) at valid points (0 elsewhere), and its pool.
+    """h = ReLU(LayerNorm(z + element_term[element] + point_term[position])) and its pool per element.
 
-    z [B, E, L, W] float32 (overwritten with h), mask [B, E, L], element_term [B, E, W] or None,
-    point_term [L, W] or None -> h [B, E, L, W], aggregate [B, E, W] (sum, max or mean over each
-    element's valid points; 0 for an element without any).
+    z [P, W] float32 packed points (overwritten with h), starts [R + 1] int64 (element r's rows are
+    starts[r]:starts[r + 1]), position [P] int64 each row's point index, element_term [R, W] or None,
+    point_term [L, W] or None (L > max position) -> h [P, W], aggregate [R, W] (sum, max or mean over
+    each element's rows; 0 for an element without any).
     """
-    b, e, length, width = z.shape
+    width = z.shape[-1]
+    elements = starts.shape[0] - 1
     z = z.contiguous()
-    rows = z.view(b * e, length, width).numpy()
-    valid = mask.reshape(b * e, length).contiguous().numpy()
-    elem = _rows_or_zeros(element_term, (b * e, width))
-    point = _rows_or_zeros(point_term, (length, width))
-    agg = np.empty((b * e, width), dtype=np.float32)
+    rows = z.numpy()
+    elem = _rows_or_zeros(element_term, (elements, width))
+    point = _rows_or_zeros(point_term, (1, width))
+    if point_term is None:
+        position = torch.zeros_like(position)  # every row reads the one zero row
+    agg = np.empty((elements, width), dtype=np.float32)
     gamma, beta = norm.weight.detach().numpy(), norm.bias.detach().numpy()
-    args = (rows, valid, elem, point, gamma, beta, np.float32(norm.eps), READOUT_CODES[readout], agg)
+    args = (rows, starts.contiguous().numpy(), position.contiguous().numpy(), elem, point, gamma, beta,
+            np.float32(norm.eps), READOUT_CODES[readout], agg)
     threads = torch.get_num_threads()  # torch's knob, for this call only
     if threads == 1:
         _norm_relu_pool_serial(*args)
     else:
         with numba_threads(threads):
             _norm_relu_pool(*args)
-    return z, torch.from_numpy(agg).view(b, e, width)
+    return z, torch.from_numpy(agg)
 
 
 @contextlib.contextmanager
@@ -76,28 +81,24 @@ def numba_threads(count: int) -> Iterator[None]:
 
 
 def _rows_or_zeros(term: Tensor | None, shape: tuple[int, int]) -> np.ndarray:
+    """`term` as a C-contiguous float32 array, or zeros of `shape` where there is none."""
     if term is None:
         return np.zeros(shape, dtype=np.float32)
-    return np.ascontiguousarray(term.reshape(shape).numpy())
+    return np.ascontiguousarray(term.numpy())
 
 
 @njit(cache=True, fastmath=True)
-def _norm_relu_pool_row(x, valid, e, point, gamma, beta, eps, readout, out):
-    """One element in place: x [L, W] (its points), valid [L], e [W] added to every point, point [L, W];
-    out [W] its pool. fastmath lets the row sums vectorise (in another order, within float32 rounding:
-    the tests compare with the torch path)."""
-    length, width = x.shape
+def _norm_relu_pool_element(x, position, e, point, gamma, beta, eps, readout, out):
+    """One element in place: x [n, W] (its valid points), position [n] their indices into point [L, W],
+    e [W] added to every point; out [W] its pool. fastmath lets the row sums vectorise (in another
+    order, within float32 rounding: the tests compare with the torch path)."""
+    count, width = x.shape
     inv_width = np.float32(1.0 / width)
     zero = np.float32(0.0)
     out[:] = zero
-    count = 0
-    for i in range(length):
+    for i in range(count):
         row = x[i]
-        if not valid[i]:
-            row[:] = zero
-            continue
-        count += 1
-        p = point[i]
+        p = point[position[i]]
         total = zero
         for w in range(width):
             v = row[w] + e[w] + p[w]
@@ -123,16 +124,18 @@ def _norm_relu_pool_row(x, valid, e, point, gamma, beta, eps, readout, out):
 
 
 @njit(cache=True, fastmath=True, parallel=True)
-def _norm_relu_pool(z, valid, elem, point, gamma, beta, eps, readout, agg):
-    """In place on z [R, L, W]; elem [R, W] and point [L, W] added (zeros where the caller has none);
+def _norm_relu_pool(z, starts, position, elem, point, gamma, beta, eps, readout, agg):
+    """In place on z [P, W]; elem [R, W] and point [L, W] added (zeros where the caller has none);
     agg [R, W] out. Elements split over numba's threads."""
-    for r in prange(z.shape[0]):
-        _norm_relu_pool_row(z[r], valid[r], elem[r], point, gamma, beta, eps, readout, agg[r])
+    for r in prange(agg.shape[0]):
+        a, b = starts[r], starts[r + 1]
+        _norm_relu_pool_element(z[a:b], position[a:b], elem[r], point, gamma, beta, eps, readout, agg[r])
 
 
 @njit(cache=True, fastmath=True)
-def _norm_relu_pool_serial(z, valid, elem, point, gamma, beta, eps, readout, agg):
+def _norm_relu_pool_serial(z, starts, position, elem, point, gamma, beta, eps, readout, agg):
     """`_norm_relu_pool` on the calling thread: it never starts numba's threading layer, whose OpenMP
     workers keep spinning after a parallel call and slow the torch work beside them."""
-    for r in range(z.shape[0]):
-        _norm_relu_pool_row(z[r], valid[r], elem[r], point, gamma, beta, eps, readout, agg[r])
+    for r in range(agg.shape[0]):
+        a, b = starts[r], starts[r + 1]
+        _norm_relu_pool_element(z[a:b], position[a:b], elem[r], point, gamma, beta, eps, readout, agg[r])

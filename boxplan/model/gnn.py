@@ -11,8 +11,8 @@ learned from its two ends: per layer, with node features h [B, E, L, Fin],
 so the point i attends over its element's points as the ego attends over the elements. The first layer
 sees each point's encoding plus the sinusoidal embedding of its index, so the weights may depend on the
 points' order. The element's descriptor is the `readout` (sum, max or mean) over the last layer's valid
-nodes: `readout` is the final readout only. (In the VectorNet-style pooling GNN, `gnn = "pool"`, the
-readout is also each layer's aggregate: there the pooled aggregate is the message.)
+nodes: `readout` is the final readout only, as in the VectorNet-style pooling GNN (`gnn = "pool"`),
+whose layers pass the element pooled with ModelConfig.aggregate as their message.
 
 Without the positional embedding a layer is permutation-equivariant over an element's points and the
 readout permutation-invariant. Padding: a point outside `mask` is no edge's end (its key is masked out),

@@ -3,29 +3,33 @@
 Elements: the ego (its H history steps are one element of H points), every agent (H points) and every
 map element (P points). Data flow, with E = 1 + N + M elements and L = max(H, P) points per element:
 
-1. drop padding (`_compact`): valid elements of each kind are moved to the front in their original
-   order and the batch is cut to the largest valid count; trailing all-invalid points are cut. Every
-   later tensor then has the same shape and content whatever padding the Batch carried, so adding
-   padded points or elements leaves the output bit-for-bit unchanged (same shapes, same reduction
-   order), and invalid entries are replaced with `where` (never multiplied by zero), so NaN or huge
-   garbage there cannot leak.
+1. pack the valid points (`pack_elements`): only valid entries of the Batch are read, as rows of one
+   [P, F] tensor per kind, each element's rows contiguous and in point order (PackedPoints); an
+   element's slot is its place among its sample's valid elements of its kind, E = 1 + K_agents +
+   K_map with K the largest valid count in the batch. Every later tensor then has the same shape and
+   content whatever padding the Batch carried, so adding padded points or elements leaves the output
+   bit-for-bit unchanged (same shapes, same reduction order), garbage (NaN, huge values) there is
+   never read, and no work is spent on padding: the shared logs' samples fill about half of the
+   agent and map slots.
 2. per-kind point encoder: fixed input scales (see config.py), Linear -> ReLU to `hidden`. The kinds
-   have different feature sizes; `block_inputs` puts each kind's inputs in its own columns of one
-   [B, E, L, sum F] tensor (zeros elsewhere), so all three encoders are one matmul with their weights
-   side by side, and every later tensor is joined already: [B, E, L, D].
+   have different feature sizes; `block_inputs` puts each kind's rows in its own columns of one
+   [P, sum F] tensor (zeros elsewhere), so all three encoders are one matmul with their weights side
+   by side: [P, D].
 3. a sinusoidal embedding of each point's index, added to the first layer's input.
 4. local GNN, `gnn_layers` layers over each element's points (VectorNet's polyline subgraph; Urban
    Driver's local subgraph is the same with a max readout). Each layer: node MLP (Linear -> LayerNorm
-   -> ReLU) to D/2; aggregate over the element's valid points with the readout; the next layer's input
-   is the node feature concatenated with its element's aggregate (D/2 + D/2 = D), projected by the
-   next node MLP. That projection is computed as W_node h_i + (W_agg a + b), the same linear map on the
-   concatenation, so the aggregate half costs one matmul per element, not per point; likewise the
-   positional embedding passes through the first layer once per point index. Without a gradient to
-   record, each layer's tail (add, LayerNorm, ReLU, pool) is one compiled pass (fused.py), and the
-   layers' matmuls may run from bfloat16-rounded inputs (`set_inference_precision`). The last layer's
-   aggregate is the element readout, lifted to a D-d descriptor by a linear map: [B, E, D].
+   -> ReLU) to D/2; pool over the element's valid points (`aggregate`, VectorNet's max by default);
+   the next layer's input is the node feature concatenated with its element's aggregate (D/2 + D/2 =
+   D), projected by the next node MLP. That projection is computed as W_node h_i + (W_agg a + b), the
+   same linear map on the concatenation, so the aggregate half costs one matmul per element, not per
+   point; likewise the positional embedding passes through the first layer once per point index. The
+   pools are segment reductions over each element's rows. Without a gradient to record, each layer's
+   tail (add, LayerNorm, ReLU, pool) is one compiled pass (fused.py), and the layers' matmuls may run
+   from bfloat16-rounded inputs (`set_inference_precision`). The last layer pools with `readout` (the
+   paper: sum), the element readout, lifted to a D-d descriptor by a linear map: [B, E, D].
    With ModelConfig.gnn = "learned_edges" the layers are instead attention over each element's points,
-   whose edge weights are learned (boxplan.model.gnn), and `readout` is only the final readout.
+   whose edge weights are learned (boxplan.model.gnn; the packed rows are laid out [B * E, L, D] for
+   it), and `readout` is again the final readout.
 5. attention: the ego descriptor is the query; all valid element descriptors are values, and keys
    after adding a type embedding (ego / agent type / map type); multi-head; context = LayerNorm(query
    projection + attention output), [B, C].
@@ -40,8 +44,10 @@ map element (P points). Data flow, with E = 1 + N + M elements and L = max(H, P)
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 from collections.abc import Iterator
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -102,31 +108,136 @@ class PointEncoder(nn.Module):
         return F.relu(F.linear(torch.cat([x, ones], dim=-1), self.weight_with_bias()), inplace=True)
 
 
-def block_inputs(parts: list[Tensor], length: int) -> Tensor:
+def block_inputs(parts: list[Tensor]) -> Tensor:
     """All element kinds' encoder inputs as one tensor, each kind in its own columns.
 
-    parts: per kind [B, K, Lk, Fk] -> [B, E, L, sum(Fk + 1)] with E = sum K: kind k's rows hold its
-    features and a constant 1 (for its bias) in its own column block, exact zeros elsewhere and at
-    points past Lk. One linear map with the kinds' weights side by side is then each kind's own
-    encoder (the zeros add exactly nothing), in one matmul and without joining D-wide tensors.
+    parts: per kind [Pk, Fk] packed points -> [sum Pk, sum(Fk + 1)]: kind k's rows hold its features
+    and a constant 1 (for its bias) in its own column block, exact zeros elsewhere. One linear map with
+    the kinds' weights side by side is then each kind's own encoder (the zeros add exactly nothing), in
+    one matmul and without joining D-wide tensors.
     """
-    rows = sum(p.shape[1] for p in parts)
+    rows = sum(p.shape[0] for p in parts)
     width = sum(p.shape[-1] + 1 for p in parts)
-    x = parts[0].new_zeros(parts[0].shape[0], rows, length, width)
+    x = parts[0].new_zeros(rows, width)
     row = col = 0
     for p in parts:
-        k, points, f = p.shape[1:]
-        x[:, row : row + k, :points, col : col + f] = p
-        x[:, row : row + k, :points, col + f] = 1.0
+        k, f = p.shape
+        x[row : row + k, col : col + f] = p
+        x[row : row + k, col + f] = 1.0
         row, col = row + k, col + f + 1
     return x
 
 
+@dataclass(frozen=True)
+class PackedPoints:
+    """Which element and point index each packed row is: the GNN's valid points as rows of [P, ...].
+
+    element:  [P] int64, the row's element in the flat [B * E] element order; rows are sorted by it
+              (each element's rows contiguous, in point order).
+    position: [P] int64, the row's point index (its history step or polyline point).
+    counts:   [B * E] int64, rows per element (0 for an element without valid points).
+    starts:   [B * E + 1] int64, element r's rows are starts[r]:starts[r + 1].
+    length:   L, one past the largest point index.
+    order:    [P] int64, the rows' order from the kinds' rows joined (ego, agents, map), or None where
+              that is already element order (one sample).
+    """
+
+    element: Tensor
+    position: Tensor
+    counts: Tensor
+    starts: Tensor
+    length: int
+    order: Tensor | None
+
+    @property
+    def elements(self) -> int:
+        return self.counts.shape[0]
+
+    def to_dense(self, rows: Tensor) -> tuple[Tensor, Tensor]:
+        """rows [P, F] -> [B * E, L, F] with zeros at invalid points, and the mask [B * E, L]."""
+        dense = rows.new_zeros(self.elements, self.length, rows.shape[-1])
+        dense = dense.index_put((self.element, self.position), rows)
+        mask = torch.zeros(self.elements, self.length, dtype=torch.bool, device=rows.device)
+        mask[self.element, self.position] = True
+        return dense, mask
+
+
+@dataclass(frozen=True)
+class _Kind:
+    """One element kind's valid points: rows [P, F], sample [P], slot [P] (the element's place among
+    its sample's valid elements of the kind), position [P]; slot_types [B, K] and slot_valid [B, K]."""
+
+    rows: Tensor
+    sample: Tensor
+    slot: Tensor
+    position: Tensor
+    slot_types: Tensor
+    slot_valid: Tensor
+
+
+def _pack_kind(points: Tensor, mask: Tensor, types: Tensor | None) -> _Kind:
+    """Valid points of one element kind, points [B, N, L, F], mask [B, N, L], types [B, N] (or None).
+
+    Valid elements keep their order and take slots 0..K-1, K the largest valid count in the batch (an
+    element is valid if any of its points is); types at empty slots are 0. Only valid entries are read,
+    so garbage (NaN, huge values) in the padding never reaches the network.
+    """
+    b, n, _ = mask.shape
+    valid = mask.any(dim=-1)
+    k = int(valid.sum(dim=-1).max()) if valid.numel() else 0
+    slot_of = valid.cumsum(dim=1) - 1  # [B, N] an element's slot (where it is valid)
+    sample, element, position = mask.nonzero(as_tuple=True)
+    rows = points[sample, element, position]
+    slot = slot_of[sample, element]
+    slot_valid = torch.arange(k, device=mask.device) < valid.sum(dim=-1, keepdim=True)
+    slot_types = torch.zeros(b, k, dtype=torch.long, device=mask.device)
+    if types is not None and k:
+        vs, ve = valid.nonzero(as_tuple=True)
+        slot_types[vs, slot_of[vs, ve]] = types[vs, ve]
+    return _Kind(rows, sample, slot, position, slot_types, slot_valid)
+
+
+def pack_elements(batch: Batch) -> tuple[list[Tensor], PackedPoints, Tensor, Tensor]:
+    """The batch's valid points, packed: per kind (ego, agents, map) its rows [Pk, F] (joined, then
+    taken in PackedPoints.order, they are the packed rows), the PackedPoints of all rows, and the elements' type ids
+    [B, E] (0 the ego, then AGENT_TYPE_OFFSET + agent type, MAP_TYPE_OFFSET + map type; 0 at empty
+    slots) and validity [B, E] (the ego always valid), with E = 1 + K_agents + K_map.
+
+    The rows' element order is the sample, then the ego, the agents and the map elements in their
+    order in the Batch: the same whatever padding the Batch carries, so padding never changes a plan.
+    """
+    b = batch.ego_history.shape[0]
+    kinds = [
+        _pack_kind(batch.ego_history.unsqueeze(1), batch.ego_history_mask.unsqueeze(1), None),
+        _pack_kind(batch.agents, batch.agents_mask, batch.agents_type),
+        _pack_kind(batch.map_points, batch.map_mask, batch.map_type),
+    ]
+    sizes = [1, kinds[1].slot_types.shape[1], kinds[2].slot_types.shape[1]]
+    e = sum(sizes)
+    offsets = (0, 1, 1 + sizes[1])
+    element = torch.cat([k.sample * e + off + k.slot for k, off in zip(kinds, offsets)])
+    position = torch.cat([k.position for k in kinds])
+    rows = [k.rows for k in kinds]
+    order = None
+    if b > 1:  # kind-major rows are in element order only for one sample
+        order = torch.argsort(element, stable=True)
+        element, position = element[order], position[order]
+    counts = torch.bincount(element, minlength=b * e)
+    starts = F.pad(counts.cumsum(0), (1, 0))
+    length = int(position.max()) + 1 if position.numel() else 0
+    ones = torch.ones(b, 1, dtype=torch.bool, device=element.device)
+    valid = torch.cat([ones, kinds[1].slot_valid, kinds[2].slot_valid], dim=1)
+    types = torch.cat([torch.zeros(b, 1, dtype=torch.long, device=element.device),
+                       torch.where(kinds[1].slot_valid, kinds[1].slot_types + AGENT_TYPE_OFFSET, 0),
+                       torch.where(kinds[2].slot_valid, kinds[2].slot_types + MAP_TYPE_OFFSET, 0)], dim=1)
+    return rows, PackedPoints(element, position, counts, starts, length, order), types, valid
+
+
 class GNNLayer(nn.Module):
-    """One local GNN layer: node MLP on [node, aggregate], then aggregate over valid points.
+    """One local GNN layer: node MLP on [node, aggregate], then aggregate over the element's points.
 
     The node MLP's linear map on the concatenation [h_i, a] is W_node h_i + W_agg a + b; the second and
-    third terms are the same for every point of an element and are added as one [B, E, W] term.
+    third terms are the same for every point of an element and are added as one [R, W] term.
     """
 
     def __init__(self, in_features: int, width: int, takes_aggregate: bool):
@@ -135,37 +246,52 @@ class GNNLayer(nn.Module):
         self.aggregate = nn.Linear(width, width, bias=False) if takes_aggregate else None
         self.norm = nn.LayerNorm(width)
 
-    def forward(self, x: Tensor, agg: Tensor | None, mask: Tensor, readout: str) -> tuple[Tensor, Tensor]:
-        """x [B, E, L, Fin], agg [B, E, W] or None, mask [B, E, L] -> nodes [B, E, L, W], agg [B, E, W]."""
+    def forward(self, x: Tensor, agg: Tensor | None, points: PackedPoints, pool: str) -> tuple[Tensor, Tensor]:
+        """x [P, Fin] packed nodes, agg [R, W] or None -> nodes [P, W], their `pool` per element [R, W]."""
         z = F.linear(x, self.node.weight)  # no bias: it rides on the per-element term
         if self.aggregate is not None and agg is not None:
-            return self.finish(z, mask, readout, element_term=F.linear(agg, self.aggregate.weight, self.node.bias))
-        return self.finish(z, mask, readout, element_term=self.node.bias.expand(z.shape[0], z.shape[1], -1))
+            return self.finish(z, points, pool, element_term=F.linear(agg, self.aggregate.weight, self.node.bias))
+        return self.finish(z, points, pool, element_term=self.node.bias.expand(points.elements, -1))
 
     def finish(
-        self, z: Tensor, mask: Tensor, readout: str, element_term: Tensor | None = None, point_term: Tensor | None = None
+        self, z: Tensor, points: PackedPoints, pool: str, element_term: Tensor | None = None,
+        point_term: Tensor | None = None,
     ) -> tuple[Tensor, Tensor]:
-        """The layer after its linear map: z [B, E, L, W] plus element_term [B, E, W] and point_term
-        [L, W] (the bias rides on one of them), then LayerNorm, ReLU, pool. Without a gradient to record
-        this is one compiled pass (boxplan.model.fused); nodes at invalid points are then 0 instead of
-        ReLU(beta), which no valid output sees."""
+        """The layer after its linear map: z [P, W] plus element_term [R, W] (by each row's element) and
+        point_term [L, W] (by each row's position; the bias rides on one of them), then LayerNorm, ReLU,
+        and the pool over each element's rows. Without a gradient to record this is one compiled pass
+        (boxplan.model.fused)."""
         if fused_available(z):
-            return norm_relu_pool(z, mask, self.norm, readout, element_term, point_term)
+            return norm_relu_pool(z, points.starts, points.position, self.norm, pool, element_term, point_term)
         if element_term is not None:
-            z = z.add_(element_term.unsqueeze(-2))
+            z = z.add_(element_term[points.element])
         if point_term is not None:
-            z = z.add_(point_term)
+            z = z.add_(point_term[points.position])
         h = F.relu(self.norm(z), inplace=True)
-        return h, pool_points(h, mask, readout)
+        return h, segment_pool(h, points, pool)
+
+
+def segment_pool(h: Tensor, points: PackedPoints, pool: str) -> Tensor:
+    """Pool packed rows h [P, W] over each element's rows -> [R, W] (0 for an element without rows).
+
+    `max` starts from 0, exact because h comes out of a ReLU (h >= 0)."""
+    width = h.shape[-1]
+    out = h.new_zeros(points.elements, width)
+    if pool == "max":
+        return out.scatter_reduce(0, points.element.unsqueeze(1).expand(-1, width), h, "amax")
+    total = out.index_add(0, points.element, h)
+    if pool == "mean":
+        return total / points.counts.clamp(min=1).unsqueeze(1).to(h.dtype)
+    return total
 
 
 def pool_points(h: Tensor, mask: Tensor, readout: str) -> Tensor:
     """Aggregate [B, E, L, W] over each element's valid points (mask [B, E, L]) -> [B, E, W].
 
-    `h` is the network's own finite output (garbage in the Batch was replaced with `where` before the
-    encoders), so weighting by the 0/1 mask in a batched matmul is exact (x * 0 == 0 for finite x) and
-    several times faster than a where + sum. `max` uses where; it is exact because h comes out of a
-    ReLU (h >= 0). An element without valid points gets 0 in every mode.
+    `h` is the network's own finite output (garbage in the Batch never reaches the encoders), so
+    weighting by the 0/1 mask in a batched matmul is exact (x * 0 == 0 for finite x) and several times
+    faster than a where + sum. `max` uses where; it is exact because h comes out of a ReLU (h >= 0).
+    An element without valid points gets 0 in every mode.
     """
     if readout == "max":
         return torch.where(mask.unsqueeze(-1), h, torch.zeros((), dtype=h.dtype, device=h.device)).amax(dim=-2)
@@ -176,51 +302,21 @@ def pool_points(h: Tensor, mask: Tensor, readout: str) -> Tensor:
     return total
 
 
+@functools.lru_cache(maxsize=16)
+def _embedding_table(length: int, dim: int, device: torch.device, dtype: torch.dtype) -> Tensor:
+    with torch.inference_mode(False):  # a plain tensor, usable where gradients are recorded too
+        pos = torch.arange(length, device=device, dtype=torch.float32).unsqueeze(1)
+        freq = torch.exp(torch.arange(0, dim, 2, device=device, dtype=torch.float32) * (-math.log(10000.0) / dim))
+        pe = torch.zeros(length, dim, device=device, dtype=torch.float32)
+        pe[:, 0::2] = torch.sin(pos * freq)
+        pe[:, 1::2] = torch.cos(pos * freq)
+        return pe.to(dtype)
+
+
 def sinusoidal_embedding(length: int, dim: int, device: torch.device, dtype: torch.dtype) -> Tensor:
-    """[length, dim] sin / cos of the point index at geometric frequencies (Transformer style)."""
-    pos = torch.arange(length, device=device, dtype=torch.float32).unsqueeze(1)
-    freq = torch.exp(torch.arange(0, dim, 2, device=device, dtype=torch.float32) * (-math.log(10000.0) / dim))
-    pe = torch.zeros(length, dim, device=device, dtype=torch.float32)
-    pe[:, 0::2] = torch.sin(pos * freq)
-    pe[:, 1::2] = torch.cos(pos * freq)
-    return pe.to(dtype)
-
-
-def _compact(points: Tensor, mask: Tensor, types: Tensor | None) -> tuple[Tensor, Tensor, Tensor | None]:
-    """Drop padding of one element kind.
-
-    points [B, N, L, F], mask [B, N, L], types [B, N] -> the same with N cut to K (the largest number of
-    valid elements in the batch, valid ones first in their original order) and L cut to one past the
-    last valid point index in the batch. Invalid points are set to 0 and invalid elements' types to 0.
-    An element is valid if any of its points is.
-    """
-    b, n, length = mask.shape
-    valid = mask.any(dim=-1)
-    if n and length and not bool(valid.all()):
-        k = int(valid.sum(dim=-1).max())
-        order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)[:, :k]
-        rows = torch.arange(b, device=mask.device).unsqueeze(1)
-        points, mask, valid = points[rows, order], mask[rows, order], valid[rows, order]
-        types = types[rows, order] if types is not None else None
-    last = 0
-    if mask.numel():
-        used = mask.any(dim=0).any(dim=0)
-        last = int((used * torch.arange(1, length + 1, device=mask.device)).max())
-    if last < length:
-        points, mask = points[:, :, :last], mask[:, :, :last]
-    points = torch.where(mask.unsqueeze(-1), points, torch.zeros((), dtype=points.dtype, device=points.device))
-    if types is not None:
-        types = torch.where(valid, types, torch.zeros((), dtype=types.dtype, device=types.device))
-    return points, mask, types
-
-
-def _pad_points(x: Tensor, length: int) -> Tensor:
-    """Zero-pad axis 2 (points) of [B, K, L, ...] to `length`."""
-    extra = length - x.shape[2]
-    if extra == 0:
-        return x
-    pad = [0, 0] * (x.dim() - 3) + [0, extra]
-    return F.pad(x, pad)
+    """[length, dim] sin / cos of the point index at geometric frequencies (Transformer style); the
+    same (read-only) tensor for the same arguments."""
+    return _embedding_table(int(length), int(dim), torch.device(device), dtype)
 
 
 class PlannerNet(nn.Module):
@@ -328,43 +424,36 @@ class PlannerNet(nn.Module):
 
     def encode_elements(self, batch: Batch) -> tuple[Tensor, Tensor, Tensor]:
         """Element descriptors [B, E, D], type ids [B, E] and validity [B, E] (the ego always valid)."""
-        ego, ego_mask, _ = _compact(batch.ego_history.unsqueeze(1), batch.ego_history_mask.unsqueeze(1), None)
-        agents, agents_mask, agents_type = _compact(batch.agents, batch.agents_mask, batch.agents_type)
-        map_pts, map_mask, map_type = _compact(batch.map_points, batch.map_mask, batch.map_type)
-        length = max(ego.shape[2], agents.shape[2], map_pts.shape[2])
+        rows, points, types, valid = pack_elements(batch)
         encoders = (self.ego_encoder, self.agent_encoder, self.map_encoder)
-        x = block_inputs([enc.features(p) for enc, p in zip(encoders, (ego, agents, map_pts))], length)
+        x = block_inputs([enc.features(r) for enc, r in zip(encoders, rows)])
+        if points.order is not None:
+            x = x[points.order]
         weight = torch.cat([enc.weight_with_bias() for enc in encoders], dim=1)
-        encoded = F.relu(F.linear(x, weight), inplace=True)
-        mask = torch.cat(
-            [_pad_points(ego_mask, length), _pad_points(agents_mask, length), _pad_points(map_mask, length)],
-            dim=1,
-        )
-        pe = sinusoidal_embedding(length, self.config.hidden, x.device, x.dtype)
+        encoded = F.relu(F.linear(x, weight), inplace=True)  # [P, D]
+        pe = sinusoidal_embedding(points.length, self.config.hidden, x.device, x.dtype)
         with self.gnn_matmul_precision():
             if self.config.gnn == "learned_edges":
-                agg = pool_points(learned_edge_nodes(self.gnn, encoded + pe, mask), mask, self.config.readout)
+                dense, mask = points.to_dense(encoded)
+                agg = pool_points(learned_edge_nodes(self.gnn, dense + pe, mask), mask, self.config.readout)
             else:
-                agg = self.pooling_gnn(encoded, pe, mask)
-        valid = mask.any(dim=-1)
-        valid[:, 0] = True  # the ego is the query: always a valid key, so no row is fully masked
-        zero = torch.zeros((), dtype=x.dtype, device=x.device)
-        desc = torch.where(valid.unsqueeze(-1), self.descriptor(agg), zero)
-        ego_type = torch.zeros(x.shape[0], 1, dtype=torch.long, device=x.device)
-        types = torch.cat([ego_type, agents_type + AGENT_TYPE_OFFSET, map_type + MAP_TYPE_OFFSET], dim=1)
-        types = torch.where(valid, types, torch.zeros((), dtype=types.dtype, device=types.device))
+                agg = self.pooling_gnn(encoded, pe, points)
+        b, e = valid.shape
+        agg = agg.view(b, e, -1)
+        desc = torch.where(valid.unsqueeze(-1), self.descriptor(agg), torch.zeros((), dtype=x.dtype, device=x.device))
         return desc, types, valid
 
-    def pooling_gnn(self, encoded: Tensor, pe: Tensor, mask: Tensor) -> Tensor:
-        """The VectorNet-style GNN (`gnn = "pool"`): encoded [B, E, L, D], pe [L, D], mask [B, E, L] ->
-        the last layer's aggregate [B, E, D/2]."""
+    def pooling_gnn(self, encoded: Tensor, pe: Tensor, points: PackedPoints) -> Tensor:
+        """The VectorNet-style GNN (`gnn = "pool"`): encoded [P, D] packed points, pe [L, D] -> the last
+        layer's readout per element [R, D/2]. Layers before the last pool with `aggregate`."""
         first = self.gnn[0]
+        pools = [self.config.aggregate] * (len(self.gnn) - 1) + [self.config.readout]
         # The positional embedding (and the bias) goes through the first layer's linear map once per
         # point index: node(x + pe) = W x + (W pe + b).
         pe = F.linear(pe, first.node.weight, first.node.bias)
-        h, agg = first.finish(F.linear(encoded, first.node.weight), mask, self.config.readout, point_term=pe)
-        for layer in self.gnn[1:]:
-            h, agg = layer(h, agg, mask, self.config.readout)
+        h, agg = first.finish(F.linear(encoded, first.node.weight), points, pools[0], point_term=pe)
+        for layer, pool in zip(self.gnn[1:], pools[1:]):
+            h, agg = layer(h, agg, points, pool)
         return agg
 
     def attend(self, desc: Tensor, types: Tensor, valid: Tensor) -> Tensor:

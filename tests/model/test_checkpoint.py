@@ -129,3 +129,43 @@ def test_other_version_warns(tmp_path):
     torch.save(state, path)
     with pytest.warns(UserWarning, match="0.0.1"):
         load_checkpoint(path)
+
+
+DATA = Path(__file__).parent / "data"
+
+
+def test_a_checkpoint_from_before_aggregate_rebuilds_the_network_it_was_trained_as():
+    """tests/model/data/before_aggregate.pt was written by boxplan before ModelConfig.aggregate, when
+    each pooling layer pooled with `readout` (sum); its plan on a fixed batch was stored beside it."""
+    net, config = load_checkpoint(DATA / "before_aggregate.pt")
+    assert "aggregate" not in torch.load(DATA / "before_aggregate.pt", weights_only=True)["config"]["model"]
+    assert net.config.readout == net.config.aggregate == "sum" and config["model"]["aggregate"] == "sum"
+    batch = random_batch(2, agents=3, map_elements=4, history=5, points=4, horizon=10, seed=11)
+    want = torch.load(DATA / "before_aggregate_plan.pt", weights_only=True)["plan"]
+    with torch.no_grad():
+        torch.testing.assert_close(net(batch), want, rtol=1e-5, atol=1e-4)
+        default = PlannerNet(ckpt_module.ModelConfig.from_dict({**config["model"], "aggregate": "max"}))
+        default.load_state_dict(net.state_dict())
+        assert (default.eval()(batch) - want).abs().max() > 1e-2  # today's default is another network
+
+
+@pytest.mark.parametrize("readout", ["sum", "max", "mean"])
+def test_a_stored_config_without_aggregate_pools_with_its_readout(tmp_path, readout):
+    net = _trained_net(readout=readout, aggregate=readout)
+    path = save_checkpoint(tmp_path / "net.pt", net)
+    state = torch.load(path, weights_only=True)
+    del state["config"]["model"]["aggregate"]
+    torch.save(state, path)
+    loaded, _ = load_checkpoint(path)
+    assert loaded.config == net.config
+    new = {k: v for k, v in tiny_config(readout=readout).to_dict().items() if k != "aggregate"}
+    assert ckpt_module.ModelConfig.from_dict(new).aggregate == "max"  # a config file: today's default
+    batch = random_batch(3, agents=4, map_elements=5, history=6, points=5, horizon=20, seed=3)
+    with torch.no_grad():
+        assert torch.equal(net(batch), loaded(batch))
+
+
+def test_a_new_checkpoint_keeps_its_aggregate(tmp_path):
+    net = _trained_net(readout="sum", aggregate="mean")
+    loaded, config = load_checkpoint(save_checkpoint(tmp_path / "net.pt", net))
+    assert loaded.config.aggregate == config["model"]["aggregate"] == "mean"

@@ -15,43 +15,49 @@ from tests.model.helpers import tiny_config
 
 
 def _torch_tail(z, mask, norm, readout, elem, point):
+    """The padded torch reference: z [R, L, W] dense, mask [R, L]."""
     x = z + elem.unsqueeze(-2) + point
     h = torch.relu(norm(x))
     return h, pool_points(h, mask, readout)
 
 
+def _packed(mask):
+    """starts [R + 1] and position [P] of the valid points of mask [R, L], row-major."""
+    element, position = mask.nonzero(as_tuple=True)
+    counts = torch.bincount(element, minlength=mask.shape[0])
+    return torch.nn.functional.pad(counts.cumsum(0), (1, 0)), position
+
+
 @settings(max_examples=40, deadline=None)
 @given(
-    b=st.integers(1, 3),
-    e=st.integers(1, 6),
+    r=st.integers(1, 12),
     length=st.integers(1, 9),
     width=st.sampled_from([4, 16, 33]),
     readout=st.sampled_from(["sum", "max", "mean"]),
     seed=st.integers(0, 2**16),
 )
-def test_fused_tail_matches_torch_at_valid_points(b, e, length, width, readout, seed):
+def test_fused_tail_on_packed_points_matches_the_padded_torch_tail(r, length, width, readout, seed):
     gen = torch.Generator().manual_seed(seed)
-    z = torch.randn(b, e, length, width, generator=gen) * 3
-    mask = torch.rand(b, e, length, generator=gen) < 0.7
-    mask[0, 0] = False  # an element without valid points pools to 0
-    elem = torch.randn(b, e, width, generator=gen)
+    z = torch.randn(r, length, width, generator=gen) * 3
+    mask = torch.rand(r, length, generator=gen) < 0.7
+    mask[0] = False  # an element without valid points pools to 0
+    elem = torch.randn(r, width, generator=gen)
     point = torch.randn(length, width, generator=gen)
     norm = torch.nn.LayerNorm(width)
+    starts, position = _packed(mask)
     with torch.no_grad():
         norm.weight.copy_(torch.rand(width, generator=gen) + 0.5)
         norm.bias.copy_(torch.randn(width, generator=gen) * 0.3)
         want_h, want_agg = _torch_tail(z, mask, norm, readout, elem, point)
         assert fused_available(z)
-        h, agg = norm_relu_pool(z.clone(), mask, norm, readout, elem, point)
-    valid = mask.unsqueeze(-1).expand_as(h)
-    torch.testing.assert_close(h[valid], want_h[valid], rtol=1e-5, atol=1e-5)
-    assert torch.equal(h[~valid], torch.zeros_like(h[~valid]))
+        h, agg = norm_relu_pool(z[mask].clone(), starts, position, norm, readout, elem, point)
+    torch.testing.assert_close(h, want_h[mask], rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(agg, want_agg, rtol=1e-5, atol=1e-4)
-    assert torch.equal(agg[0, 0], torch.zeros(width))
+    assert torch.equal(agg[0], torch.zeros(width))
 
 
 def test_fused_tail_needs_no_grad_float32_cpu():
-    z = torch.zeros(1, 1, 1, 4)
+    z = torch.zeros(1, 4)
     assert not fused_available(z)  # grad mode on: the torch path, which autograd can follow
     with torch.no_grad():
         assert fused_available(z)
@@ -96,15 +102,17 @@ def test_inference_precision_names():
 def test_the_fused_tail_is_the_same_on_one_thread_and_on_two(threads):
     """One torch thread runs the serial kernel, more the parallel one: the same arithmetic per element."""
     gen = torch.Generator().manual_seed(7)
-    z, mask = torch.randn(2, 5, 7, 16, generator=gen), torch.rand(2, 5, 7, generator=gen) < 0.6
+    mask = torch.rand(10, 7, generator=gen) < 0.6
+    z = torch.randn(int(mask.sum()), 16, generator=gen)
+    starts, position = _packed(mask)
     norm = torch.nn.LayerNorm(16)
     before = torch.get_num_threads()
     try:
         with torch.no_grad():
             torch.set_num_threads(1)
-            one = norm_relu_pool(z.clone(), mask, norm, "sum")
+            one = norm_relu_pool(z.clone(), starts, position, norm, "sum")
             torch.set_num_threads(threads)
-            other = norm_relu_pool(z.clone(), mask, norm, "sum")
+            other = norm_relu_pool(z.clone(), starts, position, norm, "sum")
     finally:
         torch.set_num_threads(before)
     assert torch.equal(one[0], other[0]) and torch.equal(one[1], other[1])
@@ -148,9 +156,9 @@ def test_the_fused_tail_leaves_numbas_thread_count_as_it_was():
     threads = torch.get_num_threads()
     try:
         torch.set_num_threads(2)
-        z, mask = torch.randn(1, 2, 3, 4), torch.ones(1, 2, 3, dtype=torch.bool)
+        z, starts, position = torch.randn(6, 4), torch.tensor([0, 3, 6]), torch.tensor([0, 1, 2, 0, 1, 2])
         with torch.no_grad():
-            norm_relu_pool(z, mask, torch.nn.LayerNorm(4), "max")
+            norm_relu_pool(z, starts, position, torch.nn.LayerNorm(4), "max")
         assert numba.get_num_threads() == 1
     finally:
         torch.set_num_threads(threads)

@@ -292,11 +292,11 @@ def test_block_inputs_make_one_matmul_equal_each_kinds_encoder():
     """The encoders run as one matmul over `block_inputs`: each kind's rows equal its own PointEncoder."""
     torch.manual_seed(0)
     encoders = [PointEncoder(6, 8, (50.0,)), PointEncoder(5, 8, (1.0,) + (PIXEL_SCALE,) * 4, one_hot_classes=3)]
-    inputs = [torch.randn(2, 3, 4, 6), torch.cat([torch.randint(0, 3, (2, 2, 6, 1)).float(), torch.rand(2, 2, 6, 4) * 600], -1)]
-    x = block_inputs([enc.features(p) for enc, p in zip(encoders, inputs)], length=6)
+    inputs = [torch.randn(7, 6), torch.cat([torch.randint(0, 3, (4, 1)).float(), torch.rand(4, 4) * 600], -1)]
+    x = block_inputs([enc.features(p) for enc, p in zip(encoders, inputs)])
     weight = torch.cat([enc.weight_with_bias() for enc in encoders], dim=1)
     with torch.no_grad():
         joined = torch.relu(torch.nn.functional.linear(x, weight))
-        torch.testing.assert_close(joined[:, :3, :4], encoders[0](inputs[0]))
-        torch.testing.assert_close(joined[:, 3:], encoders[1](inputs[1]))
-    assert torch.equal(joined[:, :3, 4:], torch.zeros(2, 3, 2, 8))  # past a kind's last point: nothing
+        torch.testing.assert_close(joined[:7], encoders[0](inputs[0]))
+        torch.testing.assert_close(joined[7:], encoders[1](inputs[1]))
+    assert x.shape == (11, 7 + 8) and torch.equal(x[:7, 7:], torch.zeros(7, 8))  # other kinds' columns: 0
