@@ -100,10 +100,10 @@ def train_command(args: argparse.Namespace) -> int:
 
     from boxplan.model import TrainConfig, describe, train
     from boxplan.model.network import PlannerNet
-    from boxplan.scene.cache import FeatureCache
+    from boxplan.scene.cache import open_caches
 
     config = TrainConfig.from_toml(args.config) if args.config else TrainConfig()
-    cache = FeatureCache(args.data)
+    cache = open_caches(args.data)
     features = cache.config
     model = replace(config.model, agent_features=features.agent_features, agent_repr=features.agent_repr,
                     map_features=features.map_features)
@@ -111,7 +111,7 @@ def train_command(args: argparse.Namespace) -> int:
     if args.epochs is not None:
         config = replace(config, epochs=args.epochs)
     print(describe(PlannerNet(config.model)))
-    print(f"data: {args.data} ({len(cache)} samples, agents as {features.agent_repr})")
+    print(f"data: {', '.join(map(str, args.data))} ({len(cache)} samples, agents as {features.agent_repr})")
     result = train(config, cache, args.out, resume=args.resume, progress=not args.quiet, features=features.to_dict())
     last = result.history[-1] if result.history else {}
     print(f"checkpoint: {result.checkpoint}")
@@ -256,7 +256,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     tr = sub.add_parser("train", help="train the planner network on a feature cache")
     tr.add_argument("--config", type=Path, help="TOML with [model], [train] and [loss] tables")
-    tr.add_argument("--data", required=True, type=Path, help="a feature cache (boxplan data cache)")
+    tr.add_argument("--data", required=True, type=Path, action="append",
+                    help="a feature cache (boxplan data cache); repeat to train on several as one")
     tr.add_argument("--out", required=True, type=Path, help="the run folder (checkpoints, history)")
     tr.add_argument("--resume", action="store_true", help="continue from the run folder's last checkpoint")
     tr.add_argument("--epochs", type=positive_int, help="override [train] epochs")

@@ -87,6 +87,11 @@ class TrainConfig:
                          within `recovery_s` seconds (ChauffeurNet).
     history_dropout:     share of training samples whose ego past is hidden, only t0 kept (PlanTF).
     The three draw from a generator seeded by (seed, epoch, rank); validation sees the data as it is.
+    stationary_keep:     share of the training split's stationary samples kept (the ego within
+                         STATIONARY_RADIUS of where it stands at t0 over its whole past and future;
+                         drawn once per seed). What holds a car still in a log (a red light, a parked
+                         wait) is mostly not in the planner's input, so a log that stands for 20 s
+                         teaches only "stay where you stand", the copycat shortcut (1 = keep all).
     """
 
     epochs: int = 10
@@ -105,6 +110,7 @@ class TrainConfig:
     perturb_yaw: float = 0.1
     recovery_s: float = 3.0
     history_dropout: float = 0.0
+    stationary_keep: float = 1.0
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossWeights = field(default_factory=LossWeights)
 
@@ -116,7 +122,7 @@ class TrainConfig:
         for name in ("weight_decay", "grad_clip"):
             float_field(self, name, low=0.0)
         float_field(self, "val_fraction", low=0.0, below=1.0)
-        for name in ("mirror", "perturb", "history_dropout"):
+        for name in ("mirror", "perturb", "history_dropout", "stationary_keep"):
             float_field(self, name, low=0.0, high=1.0)
         for name in ("perturb_offset", "perturb_yaw"):
             float_field(self, name, low=0.0)
@@ -197,6 +203,31 @@ def split_indices(dataset: Dataset, val_fraction: float, seed: int) -> tuple[np.
     val_groups = rng.permutation(unique)[:n_val_groups]
     is_val = np.isin(groups, val_groups)
     return np.flatnonzero(~is_val), np.flatnonzero(is_val)
+
+
+STATIONARY_RADIUS = 0.5
+"""m: a sample whose ego stays this close to its t0 position, past and future, stands still."""
+
+
+def stationary(dataset: Dataset, indices: np.ndarray, chunk: int = 256) -> np.ndarray:
+    """[K] bool: whether each sample's ego stays within STATIONARY_RADIUS of its t0 position over its
+    valid past and future (the ego frame's origin)."""
+    out = []
+    for start in range(0, len(indices), chunk):
+        batch = dataset.get_batch(indices[start : start + chunk])
+        past = batch.ego_history[..., :2].norm(dim=-1).masked_fill(~batch.ego_history_mask, 0.0)
+        future = batch.target[..., :2].norm(dim=-1).masked_fill(~batch.target_mask, 0.0)
+        out.append(((past.amax(dim=1) < STATIONARY_RADIUS) & (future.amax(dim=1) < STATIONARY_RADIUS)).numpy())
+    return np.concatenate(out) if out else np.zeros(0, dtype=bool)
+
+
+def thin_stationary(dataset: Dataset, train_idx: np.ndarray, keep: float, seed: int) -> np.ndarray:
+    """train_idx with its stationary samples (`stationary`) kept at share `keep`, drawn once per seed."""
+    if keep >= 1.0 or len(train_idx) == 0:
+        return train_idx
+    still = stationary(dataset, train_idx)
+    drawn = np.random.default_rng([seed, 0x57A7]).random(len(train_idx)) < keep
+    return train_idx[~still | drawn]
 
 
 def epoch_batches(train_idx: np.ndarray, batch_size: int, seed: int, epoch: int) -> list[np.ndarray]:
@@ -364,6 +395,7 @@ def _train(
             f"({ctx.world_size}): each takes an equal share of every global batch"
         )
     train_idx, val_idx = split_indices(dataset, config.val_fraction, config.seed)
+    train_idx = thin_stationary(dataset, train_idx, config.stationary_keep, config.seed)
     steps_per_epoch = len(train_idx) // config.batch_size
     if steps_per_epoch == 0:
         raise ValueError(

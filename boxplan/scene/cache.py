@@ -421,17 +421,79 @@ class FeatureCache:
 
     def get_batch(self, indices: np.ndarray | list[int]) -> Batch:
         """The samples at `indices` (any order, any shards) as one Batch, padded to their largest counts."""
-        idx = np.asarray(indices, dtype=np.int64)
-        if idx.ndim != 1 or len(idx) == 0 or idx.min() < 0 or idx.max() >= len(self):
-            raise IndexError(f"indices must be a non-empty 1-D array within [0, {len(self)})")
-        shard_of = np.searchsorted(self._offsets, idx, side="right") - 1
-        parts = []
-        for s in np.unique(shard_of):
-            rows = idx[shard_of == s] - self._offsets[s]
-            parts.append({k: np.asarray(self._array(int(s), k)[rows]) for k in _BATCH_FIELDS})
-        arrays = _merge(parts)
-        order = np.argsort(np.argsort(shard_of, kind="stable"), kind="stable")
-        return batch_from_arrays({k: v[order] for k, v in arrays.items()})
+        return batch_from_arrays(self.arrays(indices))
+
+    def arrays(self, indices: np.ndarray | list[int]) -> dict[str, np.ndarray]:
+        """The Batch fields of the samples at `indices` as numpy arrays, in that order, padded alike."""
+        idx = _checked_indices(indices, len(self))
+        return _gather(self._offsets, idx, lambda s, rows: {k: np.asarray(self._array(s, k)[rows])
+                                                            for k in _BATCH_FIELDS})
+
+
+class CacheSet:
+    """Several feature caches read as one data set (logs and simulator recordings trained together).
+
+    Sample i of the set is sample i - offset of the cache it falls in, caches in the order given; scenario
+    indices (`sample_keys`) are offset likewise, so whole-scenario splits keep every scenario on one side.
+    The caches must share one feature config (the network's inputs), else CacheError names the difference."""
+
+    def __init__(self, caches: list[FeatureCache]):
+        if not caches:
+            raise ValueError("CacheSet needs at least one feature cache")
+        first = caches[0]
+        for cache in caches[1:]:
+            diff = config_differences(first.manifest["feature_config"], cache.manifest["feature_config"])
+            if diff:
+                raise CacheError(f"{cache.path} was built with another feature config than {first.path}: "
+                                 + "; ".join(diff))
+        self.caches = caches
+        self.config = first.config
+        self._offsets = np.concatenate([[0], np.cumsum([len(c) for c in caches])]).astype(np.int64)
+
+    def __len__(self) -> int:
+        return int(self._offsets[-1])
+
+    @property
+    def scenario_ids(self) -> list[str]:
+        return [sid for cache in self.caches for sid in cache.scenario_ids]
+
+    def sample_keys(self) -> np.ndarray:
+        """[S, 2] int64 (scenario index within the set, t0 index) of every sample, in set order."""
+        keys, base = [], 0
+        for cache in self.caches:
+            k = cache.sample_keys().copy()
+            k[:, 0] += base
+            keys.append(k)
+            base += len(cache.scenario_ids)
+        return np.concatenate(keys) if keys else np.zeros((0, 2), dtype=np.int64)
+
+    def get_batch(self, indices: np.ndarray | list[int]) -> Batch:
+        """The samples at `indices` (any order, any caches) as one Batch, padded to their largest counts."""
+        idx = _checked_indices(indices, len(self))
+        return batch_from_arrays(_gather(self._offsets, idx, lambda c, rows: self.caches[c].arrays(rows)))
+
+
+def open_caches(paths: list[str | Path]) -> FeatureCache | CacheSet:
+    """One feature cache, or several read as one CacheSet."""
+    caches = [FeatureCache(p) for p in paths]
+    return caches[0] if len(caches) == 1 else CacheSet(caches)
+
+
+def _checked_indices(indices: np.ndarray | list[int], n: int) -> np.ndarray:
+    idx = np.asarray(indices, dtype=np.int64)
+    if idx.ndim != 1 or len(idx) == 0 or idx.min() < 0 or idx.max() >= n:
+        raise IndexError(f"indices must be a non-empty 1-D array within [0, {n})")
+    return idx
+
+
+def _gather(offsets: np.ndarray, idx: np.ndarray, read: Any) -> dict[str, np.ndarray]:
+    """Read idx [K] from consecutive parts starting at `offsets` (read(part, rows) -> arrays), merged
+    with padding and put back in the order of idx."""
+    part_of = np.searchsorted(offsets, idx, side="right") - 1
+    parts = [read(int(p), idx[part_of == p] - offsets[p]) for p in np.unique(part_of)]
+    arrays = _merge(parts)
+    order = np.argsort(np.argsort(part_of, kind="stable"), kind="stable")
+    return {k: v[order] for k, v in arrays.items()}
 
 
 def _read_manifest(path: Path) -> dict[str, Any]:

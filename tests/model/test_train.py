@@ -16,7 +16,7 @@ import torch
 
 from boxplan.losses import LossWeights
 from boxplan.model import BatchDataset, CheckpointError, TrainConfig, load_checkpoint, random_batch, train
-from boxplan.model.train import displacement_errors, epoch_batches, split_indices
+from boxplan.model.train import displacement_errors, epoch_batches, split_indices, stationary, thin_stationary
 from tests.model.helpers import tiny_config, training_case
 
 REPO = Path(__file__).resolve().parents[2]
@@ -278,3 +278,34 @@ def test_mean_of_share_gradients_is_the_global_batch_gradient():
     halves = [grads(np.arange(4)), grads(np.arange(4, 8))]
     for g, a, b in zip(whole, *halves, strict=True):
         torch.testing.assert_close(g, (a + b) / 2, atol=1e-6, rtol=1e-4)
+
+
+def _standing(batch, rows):
+    """The samples at `rows` made to stand: the ego at its t0 position over its past and future."""
+    history, target = batch.ego_history.clone(), batch.target.clone()
+    history[rows, :, :2] = 0.0
+    history[rows, :, 4:6] = 0.0
+    target[rows, :, :2] = 0.0
+    return replace(batch, ego_history=history, target=target)
+
+
+def test_stationary_finds_the_samples_whose_ego_never_moves():
+    batch = random_batch(batch_size=6, horizon=20, seed=3)
+    batch = _standing(batch, [1, 4])
+    # Sample 2 creeps 0.4 m over its future: still standing by the 0.5 m radius. Sample 5 moves 0.6 m.
+    batch = _standing(batch, [2, 5])
+    batch.target[2, -1, 0] = 0.4
+    batch.target[5, -1, 0] = 0.6
+    got = stationary(BatchDataset(batch), np.arange(6), chunk=4)
+    assert got.tolist() == [False, True, True, False, True, False]
+
+
+def test_thinning_keeps_every_moving_sample_and_the_share_of_standing_ones():
+    batch = _standing(random_batch(batch_size=200, agents=2, map_elements=2, horizon=10, seed=1), list(range(100)))
+    data, idx = BatchDataset(batch), np.arange(200)
+    assert thin_stationary(data, idx, 1.0, seed=0) is idx
+    kept = thin_stationary(data, idx, 0.25, seed=0)
+    assert set(range(100, 200)) <= set(kept.tolist())
+    assert 10 <= int((kept < 100).sum()) <= 45  # about 25 of the 100 standing ones
+    assert np.array_equal(kept, thin_stationary(data, idx, 0.25, seed=0))  # one draw per seed
+    assert int((thin_stationary(data, idx, 0.0, seed=0) < 100).sum()) == 0

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from boxplan.scene.cache import CacheError, FeatureCache, build_cache
+from boxplan.scene.cache import CacheError, CacheSet, FeatureCache, build_cache, open_caches
 from boxplan.scene.features import FeatureConfig, collate
 from boxplan.scene.samples import SampleConfig, iter_samples
 from tests.conftest import straight_scenario
@@ -78,3 +78,33 @@ def test_cache_cli_prints_summary(tmp_path, capsys, monkeypatch):
     assert cli.main(["data", "cache", "--source", "fake", "--out", str(tmp_path / "c"), "--quiet"]) == 0
     out = capsys.readouterr().out
     assert "scenarios: 3" in out and "samples: 25" in out and "agents per sample:" in out
+
+
+def test_a_cache_set_reads_several_caches_as_one(tmp_path):
+    a, b, _ = scenarios()
+    build_cache([a], tmp_path / "a", shard_size=4, progress=False)
+    build_cache([b], tmp_path / "b", shard_size=6, progress=False)
+    one, two = FeatureCache(tmp_path / "a"), FeatureCache(tmp_path / "b")
+    both = open_caches([tmp_path / "a", tmp_path / "b"])
+    assert isinstance(both, CacheSet) and len(both) == len(one) + len(two) == 25
+    assert both.scenario_ids == [a.scenario_id, b.scenario_id]
+    # Scenario indices are the set's: the second cache's one scenario is scenario 1, not 0 again.
+    assert both.sample_keys()[:, 0].tolist() == [0] * 10 + [1] * 15
+    assert both.sample_keys()[10:].tolist() == [[1, t] for _, t in two.sample_keys()]
+    idx = np.array([24, 3, 10, 0, 17])
+    got = both.get_batch(idx)
+    for row, i in enumerate(idx):
+        alone = one.get_batch([i]) if i < 10 else two.get_batch([i - 10])
+        n = alone.agents.shape[1]
+        torch.testing.assert_close(got.agents[row, :n], alone.agents[0])
+        torch.testing.assert_close(got.target[row], alone.target[0])
+        assert not got.agents_mask[row, n:].any()
+    assert open_caches([tmp_path / "a"]).__class__ is FeatureCache
+
+
+def test_a_cache_set_refuses_caches_of_other_features(tmp_path):
+    a, b, _ = scenarios()
+    build_cache([a], tmp_path / "a", progress=False)
+    build_cache([b], tmp_path / "b", FeatureConfig(sample=SampleConfig(map_points=10)), progress=False)
+    with pytest.raises(CacheError, match="sample.map_points"):
+        open_caches([tmp_path / "a", tmp_path / "b"])
