@@ -571,3 +571,35 @@ def test_a_corrupt_log_fails_only_its_own_closed_loop_row(tmp_path):
     [(scenario_id, source)] = held_out_logs((str(logs),), ["scene-b"])
     with pytest.raises(ScenarioError, match=rf"'scene-b' is in none of the log sources {logs}"):
         source()
+
+
+# --- the collision probe ---------------------------------------------------------------------------
+
+
+def _crash_rollout(path: Path, agent_xy: tuple[float, float]) -> Path:
+    """A 2 s rollout heading +x at 5 m/s, one 4 x 2 m car standing at agent_xy, the plans driving on."""
+    steps = 21
+    x = np.arange(steps) * 0.5
+    ego = np.stack([x, np.zeros(steps), np.zeros(steps), np.full(steps, 5.0), np.zeros(steps)], -1)
+    t = np.arange(1, 81) * 0.1
+    plans = np.stack([np.stack([x[s] + 5.0 * t, np.zeros(80), np.zeros(80)], -1) for s in range(steps - 1)])
+    agents = np.broadcast_to(np.array([*agent_xy, 0.0, 0.0, 0.0]), (1, steps, 5)).copy()
+    np.savez(path, ego=ego, plans=plans, agents=agents, agents_valid=np.ones((1, steps), bool),
+             agents_size=np.array([[4.0, 2.0]]))  # fmt: skip
+    return path
+
+
+def test_crash_rows_say_where_the_other_car_was_and_whether_the_plan_saw_it(tmp_path):
+    from boxplan.eval.ablation.probe import _crash_row
+
+    # ego ends at x = 10; a car 6 m ahead of it, its rear at 14: the plan 1 s before (from x = 5, 5 m/s)
+    # ends at x = 10, the ego's front circle reaching past 12.6, within the 1 m margin of it
+    ahead = _crash_row(_crash_rollout(tmp_path / "a.npz", (16.0, 0.0)), {"scenario_id": "a"}, margin=1.0)
+    assert ahead["other"] == "ahead" and ahead["other_xy"] == pytest.approx([6.0, 0.0])
+    assert ahead["speed"] == pytest.approx(5.0) and ahead["plan_saw_it"] and 0 < ahead["plan_clearance_before"] < 1
+    # a car 16 m behind, never in the way of the plan driven from x = 5
+    behind = _crash_row(_crash_rollout(tmp_path / "b.npz", (-6.0, 0.0)), {"scenario_id": "b"}, margin=1.0)
+    assert behind["other"] == "behind" and not behind["plan_saw_it"]
+    # beside, 10 m to the left: clearance 10 - 1 (half width) - the ego circles' radius, well over the margin
+    beside = _crash_row(_crash_rollout(tmp_path / "c.npz", (10.0, 10.0)), {"scenario_id": "c"}, margin=1.0)
+    assert beside["other"] == "beside" and 7.0 < beside["plan_clearance_before"] < 9.0
