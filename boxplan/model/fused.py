@@ -10,6 +10,10 @@ threading layer).
 
 It runs only where no gradient is recorded (numba has no autograd); training uses the torch path,
 and the tests hold the two to float32 rounding.
+
+`pack_indices` is the packing's index work (which rows, which element, which point index) in one pass
+over the masks, for training and inference alike: in torch it was a few dozen small operations a
+forward.
 """
 
 from __future__ import annotations
@@ -139,3 +143,90 @@ def _norm_relu_pool_serial(z, starts, position, elem, point, gamma, beta, eps, r
     for r in range(agg.shape[0]):
         a, b = starts[r], starts[r + 1]
         _norm_relu_pool_element(z[a:b], position[a:b], elem[r], point, gamma, beta, eps, readout, agg[r])
+
+
+@njit(cache=True)
+def pack_indices(ego_mask, agents_mask, map_mask, agents_type, map_type, agent_offset, map_offset):
+    """Where every valid point goes when packed (boxplan.model.network.pack_elements), in one pass.
+
+    ego_mask [B, H], agents_mask [B, N, Ha], map_mask [B, M, Pm] bool; agents_type [B, N], map_type
+    [B, M] int64. Element order: per sample the ego, then its valid agents, then its valid map elements,
+    each kind in its Batch order; E = 1 + Ka + Km with K a kind's largest valid count in the batch.
+    Returns (sources, order, element [P], position [P], counts [B * E], types [B, E], valid [B, E]):
+    sources a tuple of three int64 arrays, each kind's flat point indices (into its mask's B*N*L
+    entries) in packed order, and order [P] the packed rows' indices into the kinds' rows joined.
+    """
+    b_count, n_count, a_len = agents_mask.shape
+    m_count, m_len = map_mask.shape[1], map_mask.shape[2]
+    h_len = ego_mask.shape[1]
+    agent_valid = np.zeros((b_count, n_count), dtype=np.bool_)
+    map_valid = np.zeros((b_count, m_count), dtype=np.bool_)
+    ka = km = 0
+    sizes = np.zeros(3, dtype=np.int64)
+    for b in range(b_count):
+        for h in range(h_len):
+            sizes[0] += ego_mask[b, h]
+        count = 0
+        for n in range(n_count):
+            for h in range(a_len):
+                if agents_mask[b, n, h]:
+                    agent_valid[b, n] = True
+                    sizes[1] += 1
+            count += agent_valid[b, n]
+        ka = max(ka, count)
+        count = 0
+        for m in range(m_count):
+            for p in range(m_len):
+                if map_mask[b, m, p]:
+                    map_valid[b, m] = True
+                    sizes[2] += 1
+            count += map_valid[b, m]
+        km = max(km, count)
+    e_count = 1 + ka + km
+    total = sizes[0] + sizes[1] + sizes[2]
+    element = np.empty(total, dtype=np.int64)
+    position = np.empty(total, dtype=np.int64)
+    order = np.empty(total, dtype=np.int64)
+    ego_src = np.empty(sizes[0], dtype=np.int64)
+    agent_src = np.empty(sizes[1], dtype=np.int64)
+    map_src = np.empty(sizes[2], dtype=np.int64)
+    counts = np.zeros(b_count * e_count, dtype=np.int64)
+    types = np.zeros((b_count, e_count), dtype=np.int64)
+    valid = np.zeros((b_count, e_count), dtype=np.bool_)
+    row = ie = ia = im = 0
+    for b in range(b_count):
+        base = b * e_count
+        valid[b, 0] = True
+        for h in range(h_len):
+            if ego_mask[b, h]:
+                element[row], position[row], order[row] = base, h, ie
+                ego_src[ie] = b * h_len + h
+                ie += 1
+                row += 1
+        slot = 1
+        for n in range(n_count):
+            if not agent_valid[b, n]:
+                continue
+            for h in range(a_len):
+                if agents_mask[b, n, h]:
+                    element[row], position[row], order[row] = base + slot, h, sizes[0] + ia
+                    agent_src[ia] = (b * n_count + n) * a_len + h
+                    ia += 1
+                    row += 1
+            types[b, slot], valid[b, slot] = agents_type[b, n] + agent_offset, True
+            slot += 1
+        slot = 1 + ka
+        for m in range(m_count):
+            if not map_valid[b, m]:
+                continue
+            for p in range(m_len):
+                if map_mask[b, m, p]:
+                    element[row], position[row], order[row] = base + slot, p, sizes[0] + sizes[1] + im
+                    map_src[im] = (b * m_count + m) * m_len + p
+                    im += 1
+                    row += 1
+            types[b, slot], valid[b, slot] = map_type[b, m] + map_offset, True
+            slot += 1
+    for r in range(total):
+        counts[element[r]] += 1
+    return (ego_src, agent_src, map_src), order, element, position, counts, types, valid

@@ -49,6 +49,7 @@ import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -61,7 +62,7 @@ from boxplan.model.config import (
     PIXEL_SCALE,
     ModelConfig,
 )
-from boxplan.model.fused import fused_available, norm_relu_pool
+from boxplan.model.fused import fused_available, norm_relu_pool, pack_indices
 from boxplan.model.gnn import LearnedEdgeLayer, learned_edge_nodes
 from boxplan.model.prior import apply_prior
 from boxplan.scene.batch import EGO_FEATURES, Batch
@@ -162,75 +163,37 @@ class PackedPoints:
         return dense, mask
 
 
-@dataclass(frozen=True)
-class _Kind:
-    """One element kind's valid points: rows [P, F], sample [P], slot [P] (the element's place among
-    its sample's valid elements of the kind), position [P]; slot_types [B, K] and slot_valid [B, K]."""
-
-    rows: Tensor
-    sample: Tensor
-    slot: Tensor
-    position: Tensor
-    slot_types: Tensor
-    slot_valid: Tensor
-
-
-def _pack_kind(points: Tensor, mask: Tensor, types: Tensor | None) -> _Kind:
-    """Valid points of one element kind, points [B, N, L, F], mask [B, N, L], types [B, N] (or None).
-
-    Valid elements keep their order and take slots 0..K-1, K the largest valid count in the batch (an
-    element is valid if any of its points is); types at empty slots are 0. Only valid entries are read,
-    so garbage (NaN, huge values) in the padding never reaches the network.
-    """
-    b, n, _ = mask.shape
-    valid = mask.any(dim=-1)
-    k = int(valid.sum(dim=-1).max()) if valid.numel() else 0
-    slot_of = valid.cumsum(dim=1) - 1  # [B, N] an element's slot (where it is valid)
-    sample, element, position = mask.nonzero(as_tuple=True)
-    rows = points[sample, element, position]
-    slot = slot_of[sample, element]
-    slot_valid = torch.arange(k, device=mask.device) < valid.sum(dim=-1, keepdim=True)
-    slot_types = torch.zeros(b, k, dtype=torch.long, device=mask.device)
-    if types is not None and k:
-        vs, ve = valid.nonzero(as_tuple=True)
-        slot_types[vs, slot_of[vs, ve]] = types[vs, ve]
-    return _Kind(rows, sample, slot, position, slot_types, slot_valid)
-
-
 def pack_elements(batch: Batch) -> tuple[list[Tensor], PackedPoints, Tensor, Tensor]:
     """The batch's valid points, packed: per kind (ego, agents, map) its rows [Pk, F] (joined, then
-    taken in PackedPoints.order, they are the packed rows), the PackedPoints of all rows, and the elements' type ids
-    [B, E] (0 the ego, then AGENT_TYPE_OFFSET + agent type, MAP_TYPE_OFFSET + map type; 0 at empty
-    slots) and validity [B, E] (the ego always valid), with E = 1 + K_agents + K_map.
+    taken in PackedPoints.order, they are the packed rows), the PackedPoints of all rows, and the
+    elements' type ids [B, E] (0 the ego, then AGENT_TYPE_OFFSET + agent type, MAP_TYPE_OFFSET + map
+    type; 0 at empty slots) and validity [B, E] (the ego always valid), with E = 1 + K_agents + K_map,
+    K a kind's largest number of valid elements in the batch (an element is valid if any point is).
 
     The rows' element order is the sample, then the ego, the agents and the map elements in their
-    order in the Batch: the same whatever padding the Batch carries, so padding never changes a plan.
+    order in the Batch, each valid element in the next slot of its kind: the same whatever padding the
+    Batch carries, so padding never changes a plan. Only valid entries are read, so garbage (NaN, huge
+    values) in the padding never reaches the network. The indices come from one compiled pass over
+    the masks (boxplan.model.fused.pack_indices), on the CPU.
     """
-    b = batch.ego_history.shape[0]
-    kinds = [
-        _pack_kind(batch.ego_history.unsqueeze(1), batch.ego_history_mask.unsqueeze(1), None),
-        _pack_kind(batch.agents, batch.agents_mask, batch.agents_type),
-        _pack_kind(batch.map_points, batch.map_mask, batch.map_type),
-    ]
-    sizes = [1, kinds[1].slot_types.shape[1], kinds[2].slot_types.shape[1]]
-    e = sum(sizes)
-    offsets = (0, 1, 1 + sizes[1])
-    element = torch.cat([k.sample * e + off + k.slot for k, off in zip(kinds, offsets)])
-    position = torch.cat([k.position for k in kinds])
-    rows = [k.rows for k in kinds]
-    order = None
-    if b > 1:  # kind-major rows are in element order only for one sample
-        order = torch.argsort(element, stable=True)
-        element, position = element[order], position[order]
-    counts = torch.bincount(element, minlength=b * e)
-    starts = F.pad(counts.cumsum(0), (1, 0))
-    length = int(position.max()) + 1 if position.numel() else 0
-    ones = torch.ones(b, 1, dtype=torch.bool, device=element.device)
-    valid = torch.cat([ones, kinds[1].slot_valid, kinds[2].slot_valid], dim=1)
-    types = torch.cat([torch.zeros(b, 1, dtype=torch.long, device=element.device),
-                       torch.where(kinds[1].slot_valid, kinds[1].slot_types + AGENT_TYPE_OFFSET, 0),
-                       torch.where(kinds[2].slot_valid, kinds[2].slot_types + MAP_TYPE_OFFSET, 0)], dim=1)
-    return rows, PackedPoints(element, position, counts, starts, length, order), types, valid
+    masks = [np.ascontiguousarray(m.detach().cpu().numpy())
+             for m in (batch.ego_history_mask, batch.agents_mask, batch.map_mask)]
+    types_in = [np.ascontiguousarray(t.detach().cpu().numpy()) for t in (batch.agents_type, batch.map_type)]
+    sources, order, element, position, counts, types, valid = pack_indices(
+        *masks, *types_in, AGENT_TYPE_OFFSET, MAP_TYPE_OFFSET)
+    device = batch.agents.device
+
+    def tensor(a: np.ndarray) -> Tensor:
+        return torch.from_numpy(a).to(device)
+
+    data = (batch.ego_history, batch.agents, batch.map_points)
+    rows = [d.reshape(-1, d.shape[-1]).index_select(0, tensor(s)) for d, s in zip(data, sources)]
+    element_t, position_t, counts_t = tensor(element), tensor(position), tensor(counts)
+    starts = F.pad(counts_t.cumsum(0), (1, 0))
+    length = int(position.max()) + 1 if position.size else 0
+    single = batch.agents.shape[0] == 1  # kind-major rows are in element order for one sample
+    points = PackedPoints(element_t, position_t, counts_t, starts, length, None if single else tensor(order))
+    return rows, points, tensor(types), tensor(valid)
 
 
 class GNNLayer(nn.Module):
