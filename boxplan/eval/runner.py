@@ -96,8 +96,10 @@ def run_vehicle(run_config: RunConfig, highway: bool) -> VehicleParams:
     return run_config.vehicle_for(highway, _highway().HIGHWAY_VEHICLE if highway else VehicleParams())
 
 
-def _metric_map(scenario: Scenario) -> MetricMap:
-    return MetricMap.from_scenario(scenario)
+def _metric_map(scenario: Scenario, near: np.ndarray) -> MetricMap:
+    """The scenario's map for the metrics, its drivable area built around `near` [S, 2] (the run's
+    ego track) only: exact for every question the metrics ask, at a fraction of the whole map's cost."""
+    return MetricMap.from_scenario(scenario, near=near)
 
 
 def log_replay_row(log: Scenario, rollout: Rollout, params: VehicleParams) -> dict[str, Any]:
@@ -111,7 +113,7 @@ def log_replay_row(log: Scenario, rollout: Rollout, params: VehicleParams) -> di
         scene.agents_valid[:, span],
         scene.agents_size,
         scene.agents_type,
-        _metric_map(log),
+        _metric_map(log, rollout.ego[:, :2]),
         log.ego[span][log.ego_valid[span], :3],
         ego_speed=np.hypot(rollout.ego[:, 3], rollout.ego[:, 4]),
         params=params,

@@ -60,57 +60,157 @@ class DrivableArea:
     holes: tuple[np.ndarray, ...]
 
 
-def drivable_area(scenario: Scenario) -> DrivableArea:
-    """The drivable area of `scenario`'s map (see the module doc)."""
+Box = tuple[np.ndarray, np.ndarray]
+"""A box (lo [2], hi [2]) in the world frame, m."""
+
+
+def drivable_area(scenario: Scenario, within: Box | None = None) -> DrivableArea:
+    """The drivable area of `scenario`'s map (see the module doc).
+
+    within: a box; only the outlines that reach into it are built and returned, so that inside the
+    box the area is exactly the whole map's (outside it, it is not). A metric that asks about a
+    run's surroundings pays for those, not for the whole map."""
     features = scenario.map_features
+    near = _Near(within)
     lanes = [f for f in features if f.type == MapType.LANE and f.polyline.shape[0] >= 1]
-    outline = [r for f in features if f.type == MapType.ROAD_LINE for r in [_ring(f.polyline)] if r is not None]
-    kerbs = [r for f in features if f.type == MapType.ROAD_EDGE for r in [_ring(f.polyline)] if r is not None]
-    polygons = list(scenario.drivable_areas) + _even_odd(outline)
-    polygons += [f.polygon for f in lanes if f.polygon is not None]
-    polygons += [f.polygon for f in features if f.type in AREA_TYPES and f.polygon is not None]
-    surfaces = lane_surfaces(features)
-    polygons += [s for s in surfaces if s is not None]
-    polygons += junction_areas(lanes, surfaces)
+    outline = [r for f in features if f.type == MapType.ROAD_LINE for r in [_ring(f.polyline)] if r is not None and near(r)]
+    kerbs = [r for f in features if f.type == MapType.ROAD_EDGE for r in [_ring(f.polyline)] if r is not None and near(r)]
+    polygons = [p for p in scenario.drivable_areas if near(p)] + _even_odd(outline)
+    polygons += [f.polygon for f in lanes if f.polygon is not None and near(f.polygon)]
+    polygons += [f.polygon for f in features if f.type in AREA_TYPES and f.polygon is not None and near(f.polygon)]
+    surfaces = _LaneSurfaces(features)
+    wanted = [i for i in surfaces.bare if near(lanes[i].polyline, MAX_HALF_WIDTH)]
+    polygons += [s for s in surfaces.many(wanted) if s is not None and near(s)]
+    polygons += junction_areas(lanes, surfaces, near)
     return DrivableArea(tuple(polygons), tuple(_islands(kerbs, lanes)))
+
+
+MAX_HALF_WIDTH = max(HALF_WIDTH_RANGE[1], DEFAULT_HALF_WIDTH)
+"""m: the widest a centre-line-only lane's surface reaches beside its centre line."""
+
+
+class _Near:
+    """Whether an outline [P, 2], widened by `margin` m, can reach into the box (always, without one)."""
+
+    def __init__(self, box: Box | None) -> None:
+        self.box = box
+
+    def __call__(self, points: np.ndarray, margin: float = 0.0) -> bool:
+        if self.box is None:
+            return True
+        lo, hi = self.box
+        xy = points[:, :2]
+        return bool(np.all(xy.min(axis=0) - margin <= hi) and np.all(xy.max(axis=0) + margin >= lo))
 
 
 def lane_surfaces(features: tuple[MapFeature, ...] | list[MapFeature]) -> list[np.ndarray | None]:
     """One surface outline [Q, 2] per LANE feature without a polygon (None for lanes with one),
     in the order of the lanes among `features`."""
-    lanes = [f for f in features if f.type == MapType.LANE and f.polyline.shape[0] >= 1]
-    own = {f.id: _polygon_half_width(f) for f in lanes if f.polygon is not None}
-    bare = [f for f in lanes if f.polygon is None]
-    widths = _boundary_half_widths([f.polyline for f in bare], _boundary_segments(features))
-    measured = {f.id: w for f, w in zip(bare, widths)}
-    known = list(own.values()) + [w for pair in measured.values() for w in pair if w is not None]
-    fallback = float(np.median(known)) if known else DEFAULT_HALF_WIDTH
-    out: list[np.ndarray | None] = []
-    for f in lanes:
-        if f.polygon is not None:
-            out.append(None)
-            continue
-        joined = [own[i] for i in (*f.entry_lanes, *f.exit_lanes) if i in own]
-        if joined:
-            left = right = float(np.mean(joined))
-        else:
-            left, right = (fallback if w is None else w for w in measured[f.id])
-        out.append(_offset_surface(f.polyline, left, right))
-    return out
+    surfaces = _LaneSurfaces(features)
+    built = dict(zip(surfaces.bare, surfaces.many(surfaces.bare)))
+    return [built.get(i) for i in range(len(surfaces.lanes))]
 
 
-def junction_areas(lanes: list[MapFeature], surfaces: list[np.ndarray | None]) -> list[np.ndarray]:
-    """Convex hulls [Q, 2] of the groups of centre-line-only lanes that cross each other."""
-    short = [
-        i for i, (f, s) in enumerate(zip(lanes, surfaces))
-        if s is not None and f.polyline.shape[0] >= 2 and _length(f.polyline) <= JUNCTION_MAX_LANE_LENGTH
+class _LaneSurfaces:
+    """The surfaces of a map's centre-line-only lanes, each built when first asked for: a lane takes
+    the mean half-width of the lane polygons it joins, else the widths measured to the boundary lines
+    beside it, else (a side with none in reach) the median of every width the map has."""
+
+    def __init__(self, features: tuple[MapFeature, ...] | list[MapFeature]) -> None:
+        self.features = features
+        self.lanes = [f for f in features if f.type == MapType.LANE and f.polyline.shape[0] >= 1]
+        self.own = {f.id: _polygon_half_width(f) for f in self.lanes if f.polygon is not None}
+        self.bare = [i for i, f in enumerate(self.lanes) if f.polygon is None]
+        self._segments: np.ndarray | None = None
+        self._measured: dict[int, tuple[float | None, float | None]] = {}
+        self._fallback: float | None = None
+        self._built: dict[int, np.ndarray | None] = {}
+
+    def _joined(self, i: int) -> list[float]:
+        f = self.lanes[i]
+        return [self.own[j] for j in (*f.entry_lanes, *f.exit_lanes) if j in self.own]
+
+    def _measure(self, indices: list[int]) -> None:
+        todo = [i for i in indices if i not in self._measured]
+        if not todo:
+            return
+        if self._segments is None:
+            self._segments = _boundary_segments(self.features)
+        widths = _boundary_half_widths([self.lanes[i].polyline for i in todo], self._segments)
+        self._measured.update(zip(todo, widths))
+
+    def fallback(self) -> float:
+        """The median half-width over the lane polygons and every measured side of the whole map."""
+        if self._fallback is None:
+            self._measure(self.bare)
+            known = list(self.own.values()) + [w for i in self.bare for w in self._measured[i] if w is not None]
+            self._fallback = float(np.median(known)) if known else DEFAULT_HALF_WIDTH
+        return self._fallback
+
+    def many(self, indices: list[int]) -> list[np.ndarray | None]:
+        """The surfaces [Q, 2] (None where a lane's outline is degenerate) of lanes `indices`, the
+        widths of those that join no lane polygon measured in one pass."""
+        self._measure([i for i in indices if i not in self._built and not self._joined(i)])
+        return [self.surface(i) for i in indices]
+
+    def surface(self, i: int) -> np.ndarray | None:
+        if i not in self._built:
+            joined = self._joined(i)
+            if joined:
+                left = right = float(np.mean(joined))
+            else:
+                self._measure([i])
+                left, right = (self.fallback() if w is None else w for w in self._measured[i])
+            self._built[i] = _offset_surface(self.lanes[i].polyline, left, right)
+        return self._built[i]
+
+
+def junction_areas(lanes: list[MapFeature], surfaces: _LaneSurfaces, near: _Near = _Near(None)) -> list[np.ndarray]:
+    """Convex hulls [Q, 2] of the groups of centre-line-only lanes that cross each other; with a box
+    in `near`, those that can reach into it (a group's hull lies within its lanes' widened extent)."""
+    candidates = [
+        i for i in surfaces.bare
+        if lanes[i].polyline.shape[0] >= 2 and _length(lanes[i].polyline) <= JUNCTION_MAX_LANE_LENGTH
     ]  # fmt: skip
-    if len(short) < 2:
+    # a lane whose surface is degenerate takes no part; for the whole map that is known up front
+    short = candidates if near.box is not None else [i for i, o in zip(candidates, surfaces.many(candidates)) if o is not None]
+    groups = [
+        members for members in _crossing_groups([lanes[i] for i in short], near)
+        if near(np.concatenate([lanes[short[k]].polyline[:, :2] for k in members]), MAX_HALF_WIDTH)
+    ]  # fmt: skip
+    wanted = sorted({short[k] for g in groups for k in g})
+    built = dict(zip(wanted, surfaces.many(wanted)))
+    if any(o is None for o in built.values()):  # such a lane would have split its group: group the whole map
+        return [h for h in junction_areas(lanes, surfaces) if near(h)]
+    hulls = []
+    for members in groups:
+        hull = shapely.convex_hull(shapely.multipoints(np.concatenate([built[short[k]] for k in members])))
+        if hull.geom_type == "Polygon":
+            hulls.append(np.asarray(hull.exterior.coords)[:, :2])
+    return hulls
+
+
+def _crossing_groups(lanes: list[MapFeature], near: _Near = _Near(None)) -> list[list[int]]:
+    """The groups (indices into `lanes`, ascending) of two or more centre lines joined by crossings
+    at JUNCTION_CROSSING_ANGLE or more; with a box in `near`, the groups that may reach into it
+    (the crossing angles are measured only within the lanes that cross anything near it)."""
+    if len(lanes) < 2:
         return []
-    lines = np.array([shapely.LineString(dedup_points(lanes[i].polyline[:, :2])) for i in short], dtype=object)
-    tree = shapely.STRtree(lines)
-    pairs = tree.query(lines, predicate="crosses")
-    parent = list(range(len(short)))
+    lines = np.array([shapely.LineString(dedup_points(f.polyline[:, :2])) for f in lanes], dtype=object)
+    pairs = shapely.STRtree(lines).query(lines, predicate="crosses")
+    pairs = pairs[:, pairs[0] < pairs[1]]
+    if near.box is not None:  # a group lies within a component of all the crossings, whatever their angle
+        touching = [c for c in _components(len(lanes), pairs) if near(np.concatenate([lanes[k].polyline[:, :2] for k in c]), MAX_HALF_WIDTH)]
+        inside = np.zeros(len(lanes), dtype=bool)
+        inside[[k for c in touching for k in c]] = True
+        pairs = pairs[:, inside[pairs[0]]]
+    steep = [_crossing_angle(lines[a], lines[b]) >= JUNCTION_CROSSING_ANGLE for a, b in pairs.T]
+    return [g for g in _components(len(lanes), pairs[:, np.array(steep, dtype=bool)]) if len(g) >= 2]
+
+
+def _components(count: int, pairs: np.ndarray) -> list[list[int]]:
+    """The connected components (ascending indices) of `count` nodes joined by `pairs` [2, E]."""
+    parent = list(range(count))
 
     def root(k: int) -> int:
         while parent[k] != k:
@@ -119,20 +219,11 @@ def junction_areas(lanes: list[MapFeature], surfaces: list[np.ndarray | None]) -
         return k
 
     for a, b in pairs.T:
-        if a < b and _crossing_angle(lines[a], lines[b]) >= JUNCTION_CROSSING_ANGLE:
-            parent[root(a)] = root(b)
+        parent[root(a)] = root(b)
     groups: dict[int, list[int]] = {}
-    for k in range(len(short)):
+    for k in range(count):
         groups.setdefault(root(k), []).append(k)
-    hulls = []
-    for members in groups.values():
-        if len(members) < 2:
-            continue
-        points = np.concatenate([surfaces[short[k]] for k in members])
-        hull = shapely.convex_hull(shapely.multipoints(points))
-        if hull.geom_type == "Polygon":
-            hulls.append(np.asarray(hull.exterior.coords)[:, :2])
-    return hulls
+    return list(groups.values())
 
 
 # ----------------------------------------------------------------------------- rings

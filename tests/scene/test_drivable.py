@@ -242,3 +242,34 @@ def test_measured_widths_on_the_logs_are_geos_ray_casting() -> None:
             expected = _shapely_half_widths(lane.polyline, log.map_features)
             assert [w is None for w in widths] == [w is None for w in expected], (log.scenario_id, lane.id)
             np.testing.assert_allclose([w for w in widths if w is not None], [w for w in expected if w is not None], atol=1e-9)
+
+
+def test_a_map_built_near_a_track_answers_like_the_whole_map() -> None:
+    # two roads 200 m apart: built near the first, it holds the first only, and a point by the second
+    # is still answered from the whole map
+    scene = _scene(
+        MapFeature("a", MapType.LANE, _line(0.0, 100.0, 0.0)),
+        MapFeature("b", MapType.LANE, _line(0.0, 100.0, 200.0)),
+        MapFeature("kerb", MapType.ROAD_EDGE, _line(-10.0, 110.0, 2.6)),
+    )
+    near = MetricMap.from_scenario(scene, near=_line(10.0, 30.0, 0.0))
+    assert len(near.drivable_polygons) == 1
+    whole = MetricMap.from_scenario(scene)
+    points = np.array([[20.0, 1.0], [20.0, 3.5], [20.0, -9.0], [50.0, 40.0], [50.0, 197.0], [50.0, 205.0], [-300.0, 0.0]])
+    np.testing.assert_array_equal(near.drivable_distance(points), whole.drivable_distance(points))
+
+
+@pytest.mark.slow
+def test_the_drivable_area_near_a_log_track_is_the_whole_maps_there() -> None:
+    rng = np.random.default_rng(0)
+    for log in _logs():
+        track = log.ego[log.ego_valid, :2]
+        whole, near = MetricMap.from_scenario(log), MetricMap.from_scenario(log, near=track)
+        lo, hi = track.min(axis=0) - 10.0, track.max(axis=0) + 10.0
+        box = shapely.box(*lo, *hi)
+        inside = [shapely.intersection(m._drivable, box) for m in (whole, near)]
+        assert shapely.symmetric_difference(*inside).area < 1e-6, log.scenario_id
+        points = np.concatenate([track + rng.normal(scale=3.0, size=track.shape), rng.uniform(lo - 40.0, hi + 40.0, (200, 2))])
+        np.testing.assert_allclose(near.drivable_distance(points), whole.drivable_distance(points), atol=1e-9, err_msg=log.scenario_id)
+        poses = log.ego[log.ego_valid, :3]
+        assert drivable_area_compliance(poses, near).passed[0] == drivable_area_compliance(poses, whole).passed[0]

@@ -168,7 +168,7 @@ def evaluate_scenario(
         scenario.agents_valid[:, span],
         scenario.agents_size,
         scenario.agents_type,
-        scene_map if scene_map is not None else MetricMap.from_scenario(scenario),
+        scene_map if scene_map is not None else MetricMap.from_scenario(scenario, near=poses[..., :2]),
         expert,
         ego_speed=ego_speed,
         params=params,

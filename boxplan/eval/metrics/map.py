@@ -14,7 +14,10 @@ answers vectorised queries for many points at once:
   (nuPlan's "ego within one lane or its connected lanes"); needs lane polygons, and is True
   everywhere when the map has none (a documented simplification: without polygons we cannot tell a
   lane change from lane keeping, so lateral collisions are then never at fault).
-- `drivable_distance(points)`: distance to the union of the drivable polygons (0 inside).
+- `drivable_distance(points)`: distance to the union of the drivable polygons (0 inside). A map built
+  `near` some points (`from_scenario`) holds only the drivable area around them, and answers exactly
+  all the same: a point whose answer could depend on what lies beyond is asked of the whole map's
+  area, built then.
 - `in_intersection(points)`.
 
 The hot loops are over lanes (tens), never over points or time steps: each lane first keeps the
@@ -33,6 +36,8 @@ from boxplan.scene.drivable import dedup_points, drivable_area
 from boxplan.scene.scenario import MapType, Scenario
 
 _POINT_CHUNK = 16384
+DRIVABLE_REACH = 10.0
+"""m: how far around the `near` points of `MetricMap.from_scenario` the drivable area is built."""
 
 
 @dataclass(frozen=True)
@@ -112,8 +117,12 @@ class MetricMap:
     _lane_shapes: tuple = field(init=False, repr=False, compare=False)
     _drivable: object = field(init=False, repr=False, compare=False)
     _intersections: object = field(init=False, repr=False, compare=False)
+    _region: tuple[np.ndarray, np.ndarray] | None = field(init=False, repr=False, compare=False)
+    _whole: list = field(init=False, repr=False, compare=False)  # [scenario, its whole map once built]
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "_region", None)
+        object.__setattr__(self, "_whole", [])
         n = len(self.lane_centerlines)
         lines = tuple(_as_polyline(c, f"lane_centerlines[{i}]", 1) for i, c in enumerate(self.lane_centerlines))
         object.__setattr__(self, "lane_centerlines", lines)
@@ -195,18 +204,31 @@ class MetricMap:
         )
 
     @classmethod
-    def from_scenario(cls, scenario: Scenario, lane_match_distance: float = 2.0) -> MetricMap:
+    def from_scenario(
+        cls, scenario: Scenario, lane_match_distance: float = 2.0, near: np.ndarray | None = None,
+        reach: float = DRIVABLE_REACH,
+    ) -> MetricMap:
         """Lanes (MapType.LANE centre lines, their polygons when every lane has one, speed limits and
         entry/exit links) and the drivable area of a Scenario (`boxplan.scene.drivable`: drivable
         polygons, the outline rings some converters draw, lane polygons, centre-line-only lanes at
-        their measured widths, and junctions)."""
+        their measured widths, and junctions).
+
+        near: points [..., 2] the drivable area will be asked about (a run's ego track): it is then
+        built only within `reach` m of their bounding box, which is most of the cost of a map, and
+        `drivable_distance` still answers every point exactly (see there)."""
         lanes = [f for f in scenario.map_features if f.type == MapType.LANE and f.polyline.shape[0] >= 1]
         index = {f.id: i for i, f in enumerate(lanes)}
         pairs = [(index[e], i) for i, f in enumerate(lanes) for e in f.entry_lanes if e in index]
         pairs += [(i, index[x]) for i, f in enumerate(lanes) for x in f.exit_lanes if x in index]
         polygons = [f.polygon for f in lanes] if lanes and all(f.polygon is not None for f in lanes) else None
-        area = drivable_area(scenario)
-        return cls.build(
+        region = None
+        if near is not None and np.size(near):
+            flat = np.asarray(near, dtype=np.float64).reshape(-1, 2)
+            region = (flat.min(axis=0) - reach, flat.max(axis=0) + reach)
+        area = drivable_area(scenario, within=region)
+        if region is not None and not area.polygons:
+            region, area = None, drivable_area(scenario)  # nothing near: the whole map says how far the road is
+        built = cls.build(
             [f.polyline for f in lanes],
             lane_polygons=polygons,
             lane_speed_limits=[f.speed_limit for f in lanes],
@@ -216,6 +238,10 @@ class MetricMap:
             lane_match_distance=lane_match_distance,
             drivable_includes_lanes=False,
         )
+        if region is not None:
+            object.__setattr__(built, "_region", region)
+            object.__setattr__(built, "_whole", [scenario])
+        return built
 
     # ----------------------------------------------------------------- queries
     @property
@@ -311,16 +337,36 @@ class MetricMap:
         return shapely.contains_xy(self._intersections, points[..., 0], points[..., 1])
 
     def drivable_distance(self, points: np.ndarray) -> np.ndarray:
-        """points [..., 2] -> distance [...] (m) to the drivable area, 0 inside. Needs drivable polygons."""
+        """points [..., 2] -> distance [...] (m) to the drivable area, 0 inside. Needs drivable polygons.
+
+        On a map built `near` some points, the area is the whole map's inside its region; a point
+        whose answer d leaves a square of half-side d around it inside the region is answered there
+        (the nearest road point lies in it), any other from the whole map's area."""
         if self._drivable is None:
             raise ValueError("the map has no drivable_polygons (nor lane polygons): drivable area is undefined")
         points = np.asarray(points, dtype=np.float64)
         flat = points.reshape(-1, 2)
-        out = np.zeros(flat.shape[0])
-        outside = np.flatnonzero(~shapely.contains_xy(self._drivable, flat[:, 0], flat[:, 1]))
-        if outside.size:
-            out[outside] = shapely.distance(self._drivable, shapely.points(flat[outside]))
+        out = self._distance_to(self._drivable, flat)
+        if self._region is not None:
+            lo, hi = self._region
+            beyond = np.flatnonzero(~np.all((flat - out[:, None] >= lo) & (flat + out[:, None] <= hi), axis=1))
+            if beyond.size:
+                out[beyond] = self._whole_map().drivable_distance(flat[beyond])
         return out.reshape(points.shape[:-1])
+
+    @staticmethod
+    def _distance_to(area: shapely.Geometry, flat: np.ndarray) -> np.ndarray:
+        out = np.zeros(flat.shape[0])
+        outside = np.flatnonzero(~shapely.contains_xy(area, flat[:, 0], flat[:, 1]))
+        if outside.size:
+            out[outside] = shapely.distance(area, shapely.points(flat[outside]))
+        return out
+
+    def _whole_map(self) -> MetricMap:
+        """The map of the whole scenario (a map built `near` points), built on first use."""
+        if len(self._whole) == 1:
+            self._whole.append(MetricMap.from_scenario(self._whole[0], self.lane_match_distance))
+        return self._whole[1]
 
     def route_line(self, lanes: np.ndarray) -> np.ndarray | None:
         """The centre lines of `lanes` (indices in visiting order) chained into one polyline [P, 2].
