@@ -13,7 +13,8 @@ Per (variant, seed) it reads the run's history.json and last.pt, and its closed-
   the samples where the term is active, both terms at the grid's weights);
 - crashes: for every closed-loop crash, the ego's speed and where the other car was (ahead, beside,
   behind, in the ego's frame), and whether the plan driven 1 s before it came within the margin of the
-  agents' boxes as they then moved (the reactive traffic the loss never saw in training).
+  agents' boxes as they then moved (the reactive traffic the loss never saw in training); and the share
+  of all closed-loop steps whose plan comes within the margin of the agents as they then moved.
 """
 
 from __future__ import annotations
@@ -85,11 +86,26 @@ def training_probe(run_dir: Path, cache: FeatureCache, config: TrainConfig) -> d
     return out
 
 
+def _plan_clearance(z: Any, step: int) -> float:
+    """Smallest clearance (m) of the plan driven at `step` to the agents' boxes as they then moved
+    (the rollout's agents over the plan's steps that the run reached); inf with none."""
+    agents, valid, size = z["agents"], z["agents_valid"], z["agents_size"]
+    plan = z["plans"][step]  # [T, 3] world frame, rollout steps step + 1 ...
+    steps = min(len(plan), len(z["ego"]) - 1 - step)
+    if steps < 1 or len(agents) == 0:
+        return math.inf
+    window = slice(step + 1, step + 1 + steps)
+    boxes = np.concatenate([agents[:, window, :3], np.broadcast_to(size[:, None], (len(size), steps, 2))], -1)
+    clear = circle_clearance(torch.as_tensor(plan[None, :steps]), torch.as_tensor(boxes[None]),
+                             torch.as_tensor(valid[None, :, window]))  # fmt: skip
+    return float(clear.min())
+
+
 def _crash_row(npz: Path, row: dict[str, Any], margin: float) -> dict[str, Any]:
     """Speed, where the nearest other car was (ego frame) at the last step, and whether the plan driven
     LOOKBACK_S before it came within `margin` of the agents' boxes as they then moved."""
     z = np.load(npz)
-    ego, agents, valid, size = z["ego"], z["agents"], z["agents_valid"], z["agents_size"]
+    ego, agents, valid = z["ego"], z["agents"], z["agents_valid"]
     last = len(ego) - 1
     c, s = math.cos(ego[last, 2]), math.sin(ego[last, 2])
     d = agents[:, last, :2] - ego[last, :2]
@@ -101,20 +117,24 @@ def _crash_row(npz: Path, row: dict[str, Any], margin: float) -> dict[str, Any]:
         x, y = rel[k]
         out["other"] = "ahead" if x > abs(y) else "behind" if -x > abs(y) else "beside"
         out["other_xy"] = [float(x), float(y)]
-    back = max(last - round(LOOKBACK_S / 0.1), 0)
-    plan = z["plans"][min(back, len(z["plans"]) - 1)]  # [T, 3] world frame, steps after `back`
-    steps = min(len(plan), last - back)
-    boxes = np.concatenate([agents[:, back + 1 : back + 1 + steps, :3],
-                            np.broadcast_to(size[:, None], (len(size), steps, 2))], -1)  # fmt: skip
-    clear = circle_clearance(torch.as_tensor(plan[None, :steps]), torch.as_tensor(boxes[None]),
-                             torch.as_tensor(valid[None, :, back + 1 : back + 1 + steps]))  # fmt: skip
-    out["plan_clearance_before"] = float(clear.min()) if clear.numel() else math.inf
+    back = min(max(last - round(LOOKBACK_S / 0.1), 0), len(z["plans"]) - 1)
+    out["plan_clearance_before"] = _plan_clearance(z, back)
     out["plan_saw_it"] = out["plan_clearance_before"] < margin
     return out
 
 
-def crashes(run_dir: Path, margin: float) -> dict[str, list[dict[str, Any]]]:
-    """Per drive mode, a _crash_row for every crashed closed-loop row."""
+def closed_loop_activity(folder: Path, margin: float) -> float | None:
+    """Share of the closed-loop steps (all rollouts under `folder`) whose driven plan comes within
+    `margin` of the agents as they then moved: how often the collision term would act there."""
+    active = []
+    for npz in sorted((folder / "rollouts").glob("*.npz")):
+        z = np.load(npz)
+        active += [_plan_clearance(z, step) < margin for step in range(len(z["plans"]))]
+    return float(np.mean(active)) if active else None
+
+
+def crashes(run_dir: Path, margin: float) -> dict[str, dict[str, Any]]:
+    """Per drive mode, a _crash_row for every crashed closed-loop row, and closed_loop_activity."""
     root = run_dir / "closed_loop"
     modes = [p for p in (root / "raw", root / "refined") if p.is_dir()] or [root]
     out = {}
@@ -125,7 +145,7 @@ def crashes(run_dir: Path, margin: float) -> dict[str, list[dict[str, Any]]]:
             if row.get("status") == "ok" and row.get("crashed"):
                 npz = sorted((folder / "rollouts").glob(f"{row['index']:04d}_*.npz"))
                 found.append(_crash_row(npz[0], row, margin) if npz else {"scenario_id": row["scenario_id"]})
-        out[folder.name] = found
+        out[folder.name] = {"crashes": found, "steps_within_margin": closed_loop_activity(folder, margin)}
     return out
 
 
