@@ -226,8 +226,8 @@ class GNNLayer(nn.Module):
         (boxplan.model.fused)."""
         if fused_available(z):
             return norm_relu_pool(z, points.starts, points.position, self.norm, pool, element_term, point_term)
-        if element_term is not None:
-            z = z.add_(element_term[points.element])
+        if element_term is not None:  # repeat_interleave: rows are in element order; faster than a gather
+            z = z.add_(element_term.repeat_interleave(points.counts, dim=0, output_size=z.shape[0]))
         if point_term is not None:
             z = z.add_(point_term[points.position])
         h = F.relu(self.norm(z), inplace=True)
@@ -237,12 +237,11 @@ class GNNLayer(nn.Module):
 def segment_pool(h: Tensor, points: PackedPoints, pool: str) -> Tensor:
     """Pool packed rows h [P, W] over each element's rows -> [R, W] (0 for an element without rows).
 
-    `max` starts from 0, exact because h comes out of a ReLU (h >= 0)."""
-    width = h.shape[-1]
-    out = h.new_zeros(points.elements, width)
+    `max` starts from 0, exact because h comes out of a ReLU (h >= 0). (Of torch's ways, index_add
+    was the fastest sum and segment_reduce the fastest max, forward and backward.)"""
     if pool == "max":
-        return out.scatter_reduce(0, points.element.unsqueeze(1).expand(-1, width), h, "amax")
-    total = out.index_add(0, points.element, h)
+        return torch.segment_reduce(h, "max", lengths=points.counts, unsafe=True, initial=0.0)
+    total = h.new_zeros(points.elements, h.shape[-1]).index_add(0, points.element, h)
     if pool == "mean":
         return total / points.counts.clamp(min=1).unsqueeze(1).to(h.dtype)
     return total
