@@ -17,13 +17,16 @@
    turns;
 6. the closed loop's cycle with perception: each step the perception pipeline on that step's projected
    boxes (detector model, one ByteTrack update, the tracks), then Planner.plan on those tracks, in
-   float32 and in the Planner's default precision.
-Last line: `plan cycle: <ms> ms median (network <ms>, refine <ms>); with perception, fp32: <ms> ms median`.
+   float32 and in the Planner's default precision; the stages in wall time, the whole step also in
+   CPU time (time.process_time: steadier on a shared machine), and the load average around it.
+Last line: `plan cycle: <ms> ms median (network <ms>, refine <ms>); with perception, fp32: <ms> ms median,
+CPU <ms> ms`.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
@@ -185,15 +188,17 @@ def bench_perception_cycle(planner, logs: list, repeats: int) -> tuple[dict[str,
             sample = planner.sample((scenario, t))  # the step's 3D boxes (a car's would come from its cameras)
             boxes = boxes_in_step_frames(sample)[:, -1]
             valid = sample.agents_history_valid[:, -1] & sample.ego_history_valid[-1]
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             rows = pipe.step(boxes, valid)
             feats, vis, cls = keep_tracks(rows.features, rows.visible, rows.classes, f.sample.max_agents)
             perception = time.perf_counter() - t0
             plan = planner.plan((scenario, t), agents=(feats, vis, CLASS_TO_AGENT_TYPE[cls]))
+            cpu = time.process_time() - c0
             if timed_pass:
                 for key, value in {"perception": perception, **plan.timings}.items():
                     stages.setdefault(key, []).append(value)
                 stages.setdefault("cycle", []).append(perception + plan.timings["total"])
+                stages.setdefault("cycle_cpu", []).append(cpu)
     medians = {k: statistics.median(v) * 1e3 for k, v in stages.items()}
     return medians, f"{scenario.scenario_id}, {steps} consecutive steps"
 
@@ -234,16 +239,18 @@ def main() -> int:
         print(f"  {key:<42}{cycle[key]:8.2f} ms median")
     print(f"{'  total':<44}{cycle['total']:8.2f} ms median   ({1000.0 / cycle['total']:.0f}x inside nuPlan's 1 s step)")
     loop = {}
+    load = os.getloadavg()[0]
     for precision in ("fp32", "auto"):
         planner.model.set_inference_precision(precision)
         loop[precision], where = bench_perception_cycle(planner, logs, args.repeats)
-    print(f"closed-loop cycle with perception (pipeline on projected boxes -> tracks -> plan) on {where}")
+    print(f"closed-loop cycle with perception (pipeline on projected boxes -> tracks -> plan) on {where}; "
+          f"load average {load:.2f} before, {os.getloadavg()[0]:.2f} after")
     for precision, c in loop.items():
         name = "fp32" if precision == "fp32" else planner.model.inference_precision + " GNN matmuls"
-        print(f"  {name:<42}{c['cycle']:8.2f} ms median (perception {c['perception']:.2f}, features {c['features']:.2f}, "
-              f"network {c['network']:.2f}, refine {c['refine']:.2f}, control {c['control']:.2f})")
+        print(f"  {name:<42}{c['cycle']:8.2f} ms median, CPU {c['cycle_cpu']:.2f} ms (perception {c['perception']:.2f}, "
+              f"features {c['features']:.2f}, network {c['network']:.2f}, refine {c['refine']:.2f}, control {c['control']:.2f})")
     print(f"plan cycle: {cycle['total']:.2f} ms median (network {cycle['network']:.2f}, refine {cycle['refine']:.2f}); "
-          f"with perception, fp32: {loop['fp32']['cycle']:.2f} ms median (target <= 10 ms)")
+          f"with perception, fp32: {loop['fp32']['cycle']:.2f} ms median, CPU {loop['fp32']['cycle_cpu']:.2f} ms (target <= 10 ms)")
     return 0
 
 
