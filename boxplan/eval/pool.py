@@ -80,10 +80,20 @@ def run_index(index: int, spec: Any, out: Path, config: SimConfig, run_config: R
     return run_one(index, spec, _WORKER["sources"][index], out, config, _WORKER["cache"], run_config)
 
 
+PRELOAD = ("boxplan.planner", "boxplan.eval.runner", "torch._dynamo")
+"""What the fork server imports once before it forks workers: torch and the planner's stack (and
+torch._dynamo, which torch imports on the network's first build), seconds of CPU that each worker
+would otherwise spend importing them again."""
+
+
 def _context() -> multiprocessing.context.BaseContext:
-    # Never fork: the parent may hold torch's thread pools and open files.
-    methods = multiprocessing.get_all_start_methods()
-    return multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
+    # Never fork this process: it may hold torch's thread pools and open files. The fork server is a
+    # fresh process that has only imported modules (no torch op has run, so no thread pool exists).
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return multiprocessing.get_context("spawn")
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(list(PRELOAD))  # takes effect when the server starts (once a process)
+    return context
 
 
 def _pool(workers: int, scenarios: str) -> ProcessPoolExecutor:

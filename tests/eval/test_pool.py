@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -91,6 +92,12 @@ def die_on_index_1(index: int, *args) -> dict:
     return pool.run_index(index, *args)
 
 
+def with_modules(index: int, *args) -> dict:
+    """A worker task that also says what its process had imported: torch._dynamo comes only from the
+    fork server's preload here (the IDM policy builds no network)."""
+    return {**pool.run_index(index, *args), "dynamo": "torch._dynamo" in sys.modules, "threads": torch.get_num_threads()}
+
+
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory) -> Path:
     """A small network whose features match the default FeatureConfig, its weights nudged off zero
@@ -141,6 +148,12 @@ def test_two_workers_on_shared_logs_give_the_serial_runs_rows(tmp_path, checkpoi
     assert len(serial) >= 2 and all(r["status"] == "ok" for r in serial)
     assert_rows_match(without_timings(parallel), without_timings(serial))
     assert_same_outputs(tmp_path / "serial", tmp_path / "two")
+
+
+def test_workers_fork_from_a_server_that_imported_the_planner_once(tmp_path, logs):
+    rows, _ = run_simulations(PolicySpec("idm"), str(logs), tmp_path / "run", SIM, progress=False, workers=2, task=with_modules)
+    assert all(r["dynamo"] for r in rows)  # imported before the fork, not by each worker
+    assert all(r["threads"] == 1 for r in rows)  # and still one torch thread per worker
 
 
 def test_a_worker_that_dies_fails_its_scenarios_row_and_the_others_run(tmp_path, logs):
