@@ -14,8 +14,12 @@ observation (rows bit for bit the serial run's), and `--workers` processes each 
 groups of 16 (one network call a step). A one-log run first compiles what compiles on first use. Every
 process plans on numba's work-queue threading layer (`pool.one_core_process`). The cores are shared
 with other work on this machine: the load average is printed before and after, and figures vary from
-run to run. Then: lockstep 32 against lockstep 1, and the time 1,000 scenarios of `--duration` would
-take at the fastest rate. Last line: the `--workers` rate against one worker.
+run to run; the CPU time a step (this process's, or the workers' own) is the steadier figure. Where
+the kernel shares CPU between sessions first (Linux's autogroup), this session's workers together get
+one session's share of a busy machine, so the workers' rate is also given as it would be on idle
+cores, from their CPU time a step. Then: lockstep 32 against lockstep 1, and the time 1,000 scenarios
+of `--duration` would take at the fastest rate and from the serial CPU time a step. Last line: the
+`--workers` rate against one worker.
 """
 
 from __future__ import annotations
@@ -33,9 +37,24 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import FIT_EPOCHS, SHARED, bench_logs, fitted_checkpoint  # noqa: E402
 
-from boxplan.eval.pool import one_core_process  # noqa: E402
+from boxplan.eval.pool import one_core_process, run_index  # noqa: E402
 from boxplan.eval.runner import PolicySpec, run_simulations  # noqa: E402
 from boxplan.eval.simulate import SimConfig  # noqa: E402
+
+
+def timed_index(index: int, spec, out, config, run_config) -> dict:  # noqa: ANN001
+    """`pool.run_index` with the worker's CPU seconds for the scenario and its pid (bench rows only)."""
+    cpu = time.process_time()
+    row = run_index(index, spec, out, config, run_config)
+    return {**row, "cpu_s": time.process_time() - cpu, "pid": os.getpid()}
+
+
+def autogroup() -> bool:
+    """Whether the kernel shares CPU between sessions first (a session's processes share one share)."""
+    try:
+        return Path("/proc/sys/kernel/sched_autogroup_enabled").read_text().strip() == "1"
+    except OSError:
+        return False
 
 
 def copied_logs(copies: int, into: Path) -> Path:
@@ -48,17 +67,23 @@ def copied_logs(copies: int, into: Path) -> Path:
     return into
 
 
-def rate(label: str, scenarios: Path, checkpoint: Path, config: SimConfig, **kwargs) -> float:  # noqa: ANN003
-    """Scenario-steps per second of one whole run; prints its table row."""
+def rate(label: str, scenarios: Path, checkpoint: Path, config: SimConfig, **kwargs) -> tuple[float, float]:  # noqa: ANN003
+    """(scenario-steps per second, CPU ms a step) of one whole run; prints its table row. The CPU is this
+    process's, or with workers (`timed_index`) the workers' own over their scenarios."""
     with tempfile.TemporaryDirectory() as out:
         start, cpu = time.perf_counter(), time.process_time()
         rows, summary = run_simulations(PolicySpec(str(checkpoint)), str(scenarios), out, config, progress=False, **kwargs)
         wall, cpu = time.perf_counter() - start, time.process_time() - cpu
     steps = sum(r.get("steps", 0) for r in rows if r["status"] == "ok")
-    # this process's CPU time a step: what a run costs whatever else shares the cores (not for workers)
-    own = f"{cpu / max(steps, 1) * 1e3:6.1f} CPU ms/step" if kwargs.get("workers", 1) == 1 else " " * 17
+    workers = {r["pid"] for r in rows if "pid" in r}
+    if workers:
+        cpu = sum(r["cpu_s"] for r in rows if "cpu_s" in r)
+    # CPU time a step: what a run costs whatever else shares the cores
+    own = f"{cpu / max(steps, 1) * 1e3:6.1f} CPU ms/step" if workers or kwargs.get("workers", 1) == 1 else " " * 17
     print(f"{label:<46}{steps / wall:8.1f} steps/s {own}  ({steps} steps, {summary['ok']} ok, {summary['failed']} failed, {wall:.0f} s)")
-    return steps / wall
+    if workers:
+        print(f"{'':<46}the {len(workers)} workers ran {cpu / wall:.2f} CPUs on average over the run (of {os.cpu_count()})")
+    return steps / wall, cpu / max(steps, 1) * 1e3
 
 
 def main() -> int:
@@ -86,22 +111,34 @@ def main() -> int:
         shutil.copyfile(next(every.iterdir()), warm / "log.pkl")
         # numba and oneDNN compile on first use (numba caches on disk, so workers reuse it): not timed
         rate("warm-up (not a figure)", warm, checkpoint, config)
-        one = rate("1 worker (serial)", every, checkpoint, config)
-        many = rate(f"{args.workers} workers", every, checkpoint, config, workers=args.workers)
+        one, one_cpu = rate("1 worker (serial)", every, checkpoint, config)
+        many, many_cpu = rate(f"{args.workers} workers", every, checkpoint, config, workers=args.workers, task=timed_index)
         lockstep = {
-            k: rate(f"lockstep {k}, one network call a step", every, checkpoint, config, lockstep=k, network_batch=0)
+            k: rate(f"lockstep {k}, one network call a step", every, checkpoint, config, lockstep=k, network_batch=0)[0]
             for k in (1, 8, 32)
         }
         rate("lockstep 32, network per observation", every, checkpoint, config, lockstep=32, network_batch=1)
-        both = rate(
+        both, _ = rate(
             f"{args.workers} workers x lockstep 16, one network call", every, checkpoint, config, workers=args.workers,
             lockstep=16, network_batch=0,
         )  # fmt: skip
     best = max(one, many, both, *lockstep.values())
     print(f"load average after: {os.getloadavg()[0]:.1f}")
     print(f"lockstep 32: {lockstep[32] / lockstep[1]:.2f}x lockstep 1")
+    # On cores nobody else uses, N workers run N CPUs: their rate is N / (their CPU time a step).
+    print(
+        f"{args.workers} workers on idle cores, from the CPU time a step: {args.workers * one_cpu / many_cpu:.2f}x one worker "
+        f"({one_cpu:.1f} CPU ms a step serial, {many_cpu:.1f} in a worker)"
+    )
+    if autogroup():
+        print("(this kernel shares CPU between sessions first: a session's workers together get one session's share)")
     steps = 1000 * round(args.duration / config.dt)  # a scenario's steps, when its log is long enough
     print(f"1,000 scenarios of {args.duration:g} s ({steps:,} steps) at {best:.1f} steps/s: {steps / best / 60:.0f} min")
+    cores = os.cpu_count() or 1
+    print(
+        f"1,000 scenarios of {args.duration:g} s at {one_cpu:.1f} CPU ms a step: {steps * one_cpu / 1e3 / 60:.0f} CPU-min, "
+        f"{steps * one_cpu / 1e3 / 60 / cores:.0f} min on {cores} idle cores"
+    )
     print(f"scale: {many:.1f} scenario-steps/s on {args.workers} workers, {many / one:.2f}x one worker")
     return 0
 
