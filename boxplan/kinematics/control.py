@@ -459,7 +459,12 @@ class LQRTracker(_TrackerBase):
             speeds = v + accel * self.dt * np.arange(self.horizon)
             rate = self._nuplan_lateral(np.array([lateral, heading, state[STEER]]), speeds, ref.curvature[:-1])
             return self._finish(accel, rate, state)
-        accel = ref.accel[0] - float(self._longitudinal_gain @ np.array([station, v - ref.speed[0]]))
+        # speed[0] is the fitted speed over the first step (its mean, what moves the pose); the ego's v
+        # is the speed now, so it is compared with the profile's speed now, half a step's change
+        # earlier: against the mean, an ego exactly on a braking plan saw a speed error of -a dt / 2 and
+        # braked 1.16x harder than the plan (a car braking at the limits then left them)
+        speed_now = ref.speed[0] - 0.5 * self.dt * ref.accel[0]
+        accel = ref.accel[0] - float(self._longitudinal_gain @ np.array([station, v - speed_now]))
         return self._finish(accel, self._riccati_lateral(state, lateral, heading, v, ref), state)
 
     def _riccati_lateral(

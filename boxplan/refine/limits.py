@@ -22,6 +22,10 @@ MEASURED: dict[str, str] = dict(zip(FAMILIES, ("speed", "accel_lon", "jerk_lon",
 """The measured limit family (`boxplan.kinematics.limits`) each QP family's rows hold; the accel_lat rows
 also carry the yaw-rate line (yaw_rate_max v), so they hold the measured yaw_rate family too."""
 
+RAMPED = (0, 1)
+"""Families whose margin grows in from t0 (`LimitValues.inside`): speed and longitudinal acceleration,
+which the initial state fixes."""
+
 LATERAL = (3, 4, 5)
 """Families whose bound is a line alpha + beta * (t . v) in the speed (a pair of one-sided rows)."""
 
@@ -122,9 +126,15 @@ class LimitValues:
         return self.yaw_rate_max / self.kappa_max
 
     def inside(self, horizon: int, dt: float) -> np.ndarray:
-        """[T] the factor each knot's bounds are multiplied by: 1 - margin min(1, (k dt / margin_ramp)^2)."""
+        """[F, T] the factor each family's bounds at each knot are multiplied by: 1 - margin, grown in as
+        min(1, (k dt / margin_ramp)^2) for the families the initial state fixes (`RAMPED`: a car on
+        its speed or acceleration limit must be able to stay there), in full from knot 1 for the others
+        (nothing at t0 fixes a jerk or a lateral signal, and a jerk riding its limit in the first
+        knots came out of the measurement's finite differences a few thousandths over it)."""
         t = np.arange(1, horizon + 1) * dt
-        return 1.0 - self.margin * np.minimum(1.0, (t / self.margin_ramp) ** 2)
+        out = np.full((len(FAMILIES), horizon), 1.0 - self.margin)
+        out[list(RAMPED)] = 1.0 - self.margin * np.minimum(1.0, (t / self.margin_ramp) ** 2)
+        return out
 
     def bounds(self, vref: np.ndarray, inside: np.ndarray | None = None) -> Bounds:
         """Bounds per family and knot at the reference speeds.  vref [B, T] -> Bounds of [B, F, T].
@@ -138,7 +148,7 @@ class LimitValues:
         curvatures of several 1/m at walking pace, and a car that starts from rest could set off in
         any direction), and, unlike a tangent at a small vh (which is negative below vh / 2), never
         infeasible. The cone they make with speed >= 0 has its tip at rest. Every bound
-        of knot k is then multiplied by inside [T] (the margin; default: `inside(T, 0.1)`).
+        of family f at knot k is then multiplied by inside [F, T] (the margin; default: `inside(T, 0.1)`).
         Compiled (`_bounds`).
         """
         B, T = vref.shape
@@ -307,7 +317,7 @@ def _worst_excess(excess, scale, worst, worst_scaled) -> None:  # noqa: ANN001
 @njit(cache=True)
 def _bounds(vref, lim, inside, lo, hi, beta) -> None:  # noqa: ANN001
     """lo, hi, beta [B, F, T] <- `LimitValues.bounds` at reference speeds vref [B, T] (zeros in) for
-    the limits lim (`LimitNumbers`), knot k's scaled by inside[k]."""
+    the limits lim (`LimitNumbers`), family j's at knot k scaled by inside[j, k]."""
     v_max, a_min, a_max, j_lon, a_lat = lim.v_max, lim.a_min, lim.a_max, lim.j_lon, lim.a_lat
     kappa_max, yaw_rate_max, kappa_rate_max = lim.kappa_max, lim.yaw_rate_max, lim.kappa_rate_max
     floor, v_cross = lim.speed_floor, lim.v_cross
@@ -331,8 +341,8 @@ def _bounds(vref, lim, inside, lo, hi, beta) -> None:  # noqa: ANN001
                 hi[p, 5, k] = kappa_rate_max * vr * vr
             for f in (3, 4, 5):
                 lo[p, f, k] = -hi[p, f, k]
-            f = inside[k]
             for j in range(lo.shape[1]):
+                f = inside[j, k]
                 lo[p, j, k] *= f
                 hi[p, j, k] *= f
                 beta[p, j, k] *= f

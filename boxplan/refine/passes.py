@@ -3,8 +3,8 @@ re-linearise around the previous solution, and how each plan's pass is chosen.
 
 The first QP is linearised along the raw path (`path.py`): the car is predicted along it from its
 state under the longitudinal limits, the tracking frames are matched there and the limits linearised
-along the path's tangents at the predicted speed (the raw yaw is not read: a network's raw heading
-can be far from where its positions go). Each further pass re-linearises around the previous
+along the path's tangents at the predicted speed (the raw yaw is read only where the plan stops: a
+network's raw heading can be far from where its positions go). Each further pass re-linearises around the previous
 solution (heading, speed, how the heading turns with the velocity: `RefineProblem.relinearise`) and
 matches the tracking frames to its positions; the solver starts from the previous solution. Each
 plan keeps the pass whose solution breaks its limits least when they are linearised around its own
@@ -138,10 +138,11 @@ def first_pass(
     (`path.predict_progress`); the tracking frames are matched there, and the limits are linearised
     along the path's tangents there at the predicted speed, turned from the ego's yaw (knot 0) no
     faster than kappa_max per metre of predicted travel (a car at rest cannot set off sideways). The raw yaw is
-    not read: a network's raw heading can be far (0.3 rad and more) from where its positions go.
+    read only where the plan stops (`path.STOP_KNOTS`): elsewhere a network's raw heading can be far
+    (0.3 rad and more) from where its positions go.
     """
     lim = problem.limits
-    path = RawPath.of(raw[..., :2], ego, problem.dt)
+    path = RawPath.of(raw, ego, problem.dt)
     path.progress = np.maximum(path.progress, stopping_progress(path, ego, lim.a_min, lim.j_lon, lim.v_max))
     progress, speed, accel = predict_progress(path, ego, lim.a_min, lim.a_max, lim.j_lon, lim.v_max)
     tracking = path.at(progress)

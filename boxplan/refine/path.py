@@ -22,8 +22,10 @@ jitter / WINDOW at every vertex is a curvature of tenths of 1/m, and the stiff c
 follows it). Where the path has not moved WINDOW_MIN from the ego they are the ego's yaw. Within WINDOW of either end the window is one-sided, and biased on a curve: there the headings
 are the least-squares line in arc length through the full-window headings of the END_WINDOW metres
 next to it (exact on a circle; on a straight path it averages the jitter, which matters because a car
-faster than its raw plan drives past the plan's end along its last tangent). Before the ego and past
-the last vertex the path goes on straight along its end tangents.
+faster than its raw plan drives past the plan's end along its last tangent). A plan that stops ends
+in its own yaw at the stop (where positions give no direction, `STOP_KNOTS`), unless that yaw is far
+from where its positions arrive. Before the ego and past the last vertex the path goes on straight
+along its end tangents.
 """
 
 from __future__ import annotations
@@ -45,6 +47,19 @@ SPACING = 0.05
 """m a raw knot must be ahead of the last vertex to be the next one (more than a stop's jitter)."""
 LOOKAHEAD = 16
 """Segments searched past the previous knot's match before the search is extended."""
+STOP_KNOTS = 5
+"""Raw knots within STOP_RADIUS of the path's end (at its stop) from which on the path ends in the raw
+plan's own yaw there: their mean, unless they spread by more than STOP_YAW_SPREAD or it is more than
+STOP_YAW_TOLERANCE from the fitted end tangent."""
+STOP_RADIUS = 0.1
+"""m of progress before the path's end within which a raw knot is at the stop (its jitter can add a last
+vertex a few centimetres on)."""
+STOP_YAW_TOLERANCE = 0.15
+"""rad. A raw heading at the stop further than this from the direction its positions arrive in is not
+trusted (a network's raw heading can be far from where its positions go)."""
+STOP_YAW_SPREAD = 0.05
+"""rad. Raw headings at the stop that spread more than this (circular standard deviation) are noise,
+not a direction: the path's end keeps its fitted tangent."""
 
 
 @dataclass
@@ -64,8 +79,9 @@ class Tracking:
 @dataclass
 class RawPath:
     """Raw plans' paths, padded: vertices [B, T+1, 2], their progress [B, T+1] and tangent headings
-    [B, T+1] (the first `count` [B] are the path; vertex 0 is the ego's position); each raw knot's
-    signed progress `progress` [B, T] and speed along the path `speed` [B, T] (>= 0)."""
+    [B, T+2] (the first `count` [B] are the path; vertex 0 is the ego's position; heading `count` is
+    the direction the path goes on in past its last vertex); each raw knot's signed progress
+    `progress` [B, T] and speed along the path `speed` [B, T] (>= 0)."""
 
     vertices: np.ndarray
     vertex_progress: np.ndarray
@@ -76,13 +92,14 @@ class RawPath:
     dt: float
 
     @staticmethod
-    def of(raw_xy: np.ndarray, ego: np.ndarray, dt: float) -> RawPath:
-        """raw_xy [B, T, 2] positions at dt..T dt; ego [B, 5] (x, y, yaw, speed, lon_accel) at t0."""
-        B, T, _ = raw_xy.shape
-        vertices, vs, vh = np.empty((B, T + 1, 2)), np.empty((B, T + 1)), np.empty((B, T + 1))
+    def of(raw: np.ndarray, ego: np.ndarray, dt: float) -> RawPath:
+        """raw [B, T, 3] (x, y, yaw) at dt..T dt; ego [B, 5] (x, y, yaw, speed, lon_accel) at t0. The
+        raw yaw is read only at a stop (`STOP_KNOTS`)."""
+        B, T, _ = raw.shape
+        vertices, vs, vh = np.empty((B, T + 1, 2)), np.empty((B, T + 1)), np.empty((B, T + 2))
         count, progress, speed = np.empty(B, dtype=np.int64), np.empty((B, T)), np.empty((B, T))
         _paths(
-            np.ascontiguousarray(raw_xy, dtype=np.float64), np.ascontiguousarray(ego, dtype=np.float64), dt,
+            np.ascontiguousarray(raw, dtype=np.float64), np.ascontiguousarray(ego, dtype=np.float64), dt,
             WINDOW, WINDOW_MIN, END_WINDOW, SPACING, vertices, vs, vh, count, progress, speed,
         )
         return RawPath(vertices, vs, vh, count, progress, speed, float(dt))
@@ -112,7 +129,7 @@ class RawPath:
 
 @njit(cache=True)
 def _path(raw, ego, dt, window, window_min, end_window, spacing, vertices, vs, vh, progress, speed) -> int:  # noqa: ANN001
-    """One plan's path (`RawPath.of`): raw [T, 2], ego [5] -> the number of vertices."""
+    """One plan's path (`RawPath.of`): raw [T, 3], ego [5] -> the number of vertices."""
     T = raw.shape[0]
     vertices[0, 0], vertices[0, 1], vs[0] = ego[0], ego[1], 0.0
     # Progress is measured from the last vertex along the direction the path arrived at it (the ego's
@@ -154,8 +171,25 @@ def _path(raw, ego, dt, window, window_min, end_window, spacing, vertices, vs, v
         if vs[hi] - vs[lo] >= window_min:
             held = _principal(vertices, vs, lo, hi + 1, vs[i], reach, held)
         vh[i] = held
-    _fit_ends(vertices, vs, vh, n, window, window_min, end_window)
+    _fit_ends(vertices, vs, vh, n, window, window_min, end_window, _stop_heading(raw, progress, vs[n - 1]))
     return n
+
+
+@njit(cache=True)
+def _stop_heading(raw, progress, end) -> float:  # noqa: ANN001
+    """The mean raw yaw [T, 3] of the knots whose progress [T] is within STOP_RADIUS of the path's end
+    `end`, where at least STOP_KNOTS are (the plan stops there: its positions give no direction, its
+    yaw does) and they agree within STOP_YAW_SPREAD; NaN otherwise."""
+    c, d, count = 0.0, 0.0, 0
+    for k in range(raw.shape[0]):
+        if progress[k] >= end - STOP_RADIUS:
+            c, d, count = c + np.cos(raw[k, 2]), d + np.sin(raw[k, 2]), count + 1
+    if count < STOP_KNOTS:
+        return np.nan
+    resultant = np.sqrt(c * c + d * d) / count  # 1 when they all agree
+    if not resultant >= np.exp(-0.5 * STOP_YAW_SPREAD * STOP_YAW_SPREAD):
+        return np.nan
+    return np.arctan2(d, c)
 
 
 @njit(cache=True)
@@ -199,14 +233,20 @@ def _heading_line(vs, vh, first, last, anchor, fit) -> tuple[float, float]:  # n
 
 
 @njit(cache=True)
-def _fit_ends(vertices, vs, vh, n, window, window_min, fit) -> None:  # noqa: ANN001
+def _fit_ends(vertices, vs, vh, n, window, window_min, fit, stop) -> None:  # noqa: ANN001
     """In place: the headings of the vertices within `window` of either end of the path (their windows are
     one-sided, so a curve biases them) <- the least-squares line h(s) through the symmetric-window
     headings within `fit` metres of the end, evaluated there: exact on a circle, and it averages the
     jitter of a straight path over `fit` metres (past the last vertex the path goes on along it). A path
     too short for any symmetric window is one direction: the principal one of all its vertices (a
     curvature fitted to a metre or two of jittered points is noise, and a car that overshoots the
-    plan's end drives on along it)."""
+    plan's end drives on along it). Where fewer than `fit` metres of symmetric-window headings back the
+    end's line, a path that stops (`stop`: the raw yaw there, NaN where it does not) ends in that yaw
+    when it is within STOP_YAW_TOLERANCE of the fit (the last window's headings bent to it linearly in
+    arc length, so the tangent turns smoothly), so that a car overshooting a short stop by metres
+    drives on in the plan's own direction, not in one fitted to a metre or two of jittered points. A
+    path too short for any symmetric window has the stop's yaw as its one direction where it agrees
+    with it. vh[n] <- the direction past the last vertex, vh[n - 1]."""
     first, last = 0, n - 1
     while first < n and vs[first] - vs[0] < window:
         first += 1
@@ -215,8 +255,11 @@ def _fit_ends(vertices, vs, vh, n, window, window_min, fit) -> None:  # noqa: AN
     if first > last:
         if n >= 3 and vs[n - 1] - vs[0] >= window_min:
             h = _principal(vertices, vs, 0, n, 0.0, np.inf, vh[0])
+            if abs(wrap(stop - h)) <= STOP_YAW_TOLERANCE:  # False for NaN
+                h = stop
             for i in range(n):
                 vh[i] = h
+        vh[n] = vh[n - 1]
         return
     for end in range(2):
         anchor = last if end == 1 else first
@@ -224,6 +267,13 @@ def _fit_ends(vertices, vs, vh, n, window, window_min, fit) -> None:  # noqa: AN
         ref = vh[anchor]
         for i in (range(last + 1, n) if end == 1 else range(0, first)):
             vh[i] = wrap(ref + offset + slope * (vs[i] - vs[anchor]))
+    bend = wrap(stop - vh[n - 1])
+    short = vs[last] - vs[first] < fit  # fewer than `fit` metres of symmetric-window headings behind the fit
+    if short and abs(bend) <= STOP_YAW_TOLERANCE:  # False for NaN
+        span = vs[n - 1] - vs[last]
+        for i in range(last + 1, n):
+            vh[i] = wrap(vh[i] + bend * (vs[i] - vs[last]) / span)
+    vh[n] = vh[n - 1]
 
 
 @njit(cache=True)
@@ -238,9 +288,9 @@ def _point_at(vertices, vs, vh, n, s, j) -> tuple[float, float, float, int]:  # 
     if n == 1 or s <= 0.0:  # before the ego (or a path that never moves): straight along the first tangent
         c, d = np.cos(vh[0]), np.sin(vh[0])
         return vertices[0, 0] + s * c, vertices[0, 1] + s * d, vh[0], 0
-    if s >= vs[n - 1]:  # past the last vertex: straight on
+    if s >= vs[n - 1]:  # past the last vertex: straight on, in the direction vh[n]
         e = s - vs[n - 1]
-        return vertices[n - 1, 0] + e * np.cos(vh[n - 1]), vertices[n - 1, 1] + e * np.sin(vh[n - 1]), vh[n - 1], n - 2
+        return vertices[n - 1, 0] + e * np.cos(vh[n]), vertices[n - 1, 1] + e * np.sin(vh[n]), vh[n], n - 2
     j = min(max(j, 0), n - 2)
     while j > 0 and vs[j] > s:
         j -= 1
@@ -271,7 +321,7 @@ def _nearest_on_segment(vertices, vs, vh, n, j, x, y) -> tuple[float, float]:  #
     the ego, j = n - 1 the ray past the last vertex."""
     if j < 0 or j >= n - 1:
         i = 0 if j < 0 else n - 1
-        c, d = np.cos(vh[i]), np.sin(vh[i])
+        c, d = (np.cos(vh[0]), np.sin(vh[0])) if j < 0 else (np.cos(vh[n]), np.sin(vh[n]))
         t = (x - vertices[i, 0]) * c + (y - vertices[i, 1]) * d
         t = min(t, 0.0) if j < 0 else max(t, 0.0)
         ex, ey = x - vertices[i, 0] - t * c, y - vertices[i, 1] - t * d

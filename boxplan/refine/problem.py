@@ -60,9 +60,11 @@ n.a - beta t.v <= alpha and n.a + beta t.v >= -alpha (jerk_lat: n.j) that share 
 are two-sided rows.
 
 Margin: every bound is pulled inside its limit by `margin` (a fraction), so that a plan that rides a
-bound passes strict comparisons after rounding, but the margin grows in as (t / margin_ramp)^2 from
-t0: a car at exactly the speed limit (or braking at exactly the limit) can reach the inner bound with
-a small jerk, where a margin from the first knot on asked for more jerk than the limit allows.
+bound passes strict comparisons after rounding. On speed and longitudinal acceleration, which the
+initial state fixes, the margin grows in as (t / margin_ramp)^2 from t0: a car at exactly the speed
+limit (or braking at exactly the limit) can reach the inner bound with a small jerk, where a margin
+from the first knot on asked for more jerk than the limit allows. The other families (jerk, lateral)
+have it in full from knot 1.
 
 On a re-linearisation (`values(..., coupling=...)`) the heading is the previous solution's velocity
 direction u, and it turns with the velocity: a . u(v) = u . a + omega n . v and a . n(v) = n . a -

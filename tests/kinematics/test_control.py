@@ -204,14 +204,27 @@ def stop_reference(v0: float = 5.0, decel: float = 1.0) -> tuple[np.ndarray, flo
     return np.stack([s, np.zeros(T), np.zeros(T)], axis=-1), v0**2 / (2 * decel)
 
 
-@pytest.mark.parametrize(("tracker_cls", "bound"), [(LQRTracker, 0.3), (PurePursuit, 1.0)])
+@pytest.mark.parametrize(("tracker_cls", "bound"), [(LQRTracker, 0.4), (PurePursuit, 1.0)])
 @pytest.mark.parametrize("lags", [False, True])
 def test_stops_at_the_end_of_a_braking_reference(tracker_cls: type, bound: float, lags: bool) -> None:
     reference, stop_at = stop_reference()
     states = track(tracker_cls(P), initial_state(reference, 5.0), reference, P, DT, lags=lags)
     assert abs(states[-1, SPEED]) < 0.05
     assert abs(states[-1, 0] - stop_at) < bound  # the P stopping rule creeps on a little
+    # (it takes over below 0.2 m/s at gain 0.5 1/s: at most 0.2 / 0.5 = 0.4 m of creep past the stop)
     assert abs(states[:, 1]).max() < 1e-9  # no steering on a straight stop
+
+
+@pytest.mark.parametrize("accel", [-4.0, -1.0, 1.5])
+def test_an_ego_on_a_constant_acceleration_reference_is_commanded_that_acceleration(accel: float) -> None:
+    """The ego exactly where the reference is now, at its speed now: no error, so the command is the
+    reference's own acceleration (compared with the first step's mean speed, the ego saw a speed error
+    of -a dt / 2 and braked 1.16x harder than its plan)."""
+    t = np.arange(0, 40) * DT
+    s = 20.0 * t + 0.5 * accel * t**2
+    reference = np.stack([s, np.zeros_like(s), np.zeros_like(s)], axis=-1)
+    command = LQRTracker(P).control(np.array([0.0, 0.0, 0.0, 20.0, 0.0, accel]), reference)
+    assert command[0] == pytest.approx(accel, abs=1e-6)
 
 
 @pytest.mark.parametrize("tracker_cls", [LQRTracker, PurePursuit])

@@ -15,6 +15,7 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from boxplan.kinematics import Limits, VehicleParams
+from boxplan.refine.path import RawPath
 from boxplan.refine.qp import QPRefiner
 from boxplan.refine.result import RefineStatus
 
@@ -112,13 +113,41 @@ def refiner() -> QPRefiner:
 @given(plans())
 def test_a_drivable_path_is_kept_whatever_the_speed_gap(refiner: QPRefiner, case) -> None:  # noqa: ANN001
     raw, ego, end = drivable_plan(*case)
-    # a raw path shorter than a metre has no direction of its own (its 1 cm jitter decides it): a car
-    # that cannot stop within it continues along a direction drawn from that jitter (README, known limitations)
+    # a raw path shorter than a metre that creeps without stopping has no direction of its own (its 1 cm
+    # jitter decides it): a car that cannot slow to it continues along that direction (README, known limitations)
     assume(np.hypot(*(raw[-1, :2] - raw[0, :2])) >= 1.0)
     out = refiner.refine(raw, ego)
     assert out.status == [RefineStatus.SOLVED], (case, out.status)
     far = distance_to_path(out.positions[0], raw, end).max()
     assert far < FIDELITY, (case, far)
+
+
+def test_a_curving_stop_overshot_ends_in_the_plans_own_yaw(refiner: QPRefiner) -> None:
+    """A 3 m path that curves to 0.07 rad and stops, from a car 1 m/s faster that overshoots it by metres:
+    past the stop the car goes on in the raw plan's yaw there (hypothesis found 0.32 m off when the end
+    tangent was fitted to the jittered positions alone)."""
+    raw, ego, end = drivable_plan(6.0, 5.0, 4.0, 1.0, 0.0, 2)
+    out = refiner.refine(raw, ego)
+    assert out.status == [RefineStatus.SOLVED]
+    assert np.hypot(*(out.positions[0, -1] - raw[-1, :2])) > 3.0  # it does overshoot
+    assert distance_to_path(out.positions[0], raw, end).max() < 0.1
+
+
+def test_a_stops_raw_yaw_sets_the_paths_end_unless_its_positions_disagree() -> None:
+    """Positions that stop 4 m ahead along +x (too short a path to fit its end tangent well): the path
+    ends, and goes on past its end, in the raw yaw at the stop (0.05 rad), but a raw yaw 0.5 rad off
+    where the positions go is not trusted (the fitted direction, 0)."""
+    raw = np.zeros((T, 3))
+    raw[:, 0] = np.minimum(np.arange(1, T + 1) * DT * 2.0, 4.0)
+    ego = np.array([[0.0, 0.0, 0.0, 5.0, 0.0]])
+    for yaw, end in ((0.05, 0.05), (0.5, 0.0)):
+        raw[:, 2] = np.where(raw[:, 0] >= 4.0, yaw, 0.0)
+        path = RawPath.of(raw[None], ego, DT)
+        n = path.count[0]
+        assert path.vertex_heading[0, n - 1] == path.vertex_heading[0, n] == pytest.approx(end, abs=1e-9)
+        np.testing.assert_allclose(path.vertex_heading[0, : n // 2], 0.0, atol=1e-9)  # bent only near the end
+        past = path.at(np.full((1, T), 14.0))  # matched 10 m past the stop: the frame turns with the plan's yaw
+        np.testing.assert_allclose(past.heading[0], end, atol=1e-9)
 
 
 @settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])

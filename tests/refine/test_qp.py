@@ -123,9 +123,10 @@ def test_model_violations_are_the_linearised_limits_at_the_solution(refiner30: Q
     acc = np.concatenate((initial_state(ego)[:, None, 4:6], out.accel_xy), axis=1)
     a_lon = (acc * t).sum(-1)
     jerk_lon = np.diff(a_lon, axis=1) / DT
-    # The QP aims `margin` inside the limits, grown in as (t / 1 s)^2.
+    # The QP aims `margin` inside the limits: on speed and acceleration (the initial state's) grown in
+    # as (t / 1 s)^2, on jerk in full from the first knot.
     inside = 1.0 - refiner30.margin * np.minimum(1.0, (np.arange(1, 31) * DT) ** 2)
-    over = np.maximum(np.abs(jerk_lon) - LIMITS.max_abs_lon_jerk * inside, 0).max(-1)
+    over = np.maximum(np.abs(jerk_lon) - LIMITS.max_abs_lon_jerk * (1.0 - refiner30.margin), 0).max(-1)
     np.testing.assert_allclose(out.model_violations["jerk_lon"], over, atol=1e-9)
     a_max = np.maximum(a_lon[:, 1:] - LIMITS.max_lon_accel * inside, LIMITS.min_lon_accel * inside - a_lon[:, 1:])
     np.testing.assert_allclose(out.model_violations["accel_lon"], np.maximum(a_max, 0).max(-1), atol=1e-9)
