@@ -2,9 +2,11 @@
 episodes on seeds never recorded for training, beside constant velocity and the expert.
 
     python bench/quality.py [--checkpoint runs/x/last.pt] [--config configs/train.toml] [--data ../shared/data]
+                            [--highway-episodes N] [--out runs/quality]
 
 Without --checkpoint it trains the recipe (`--config`, its [features] for the cache) on the training
-logs under --data and keeps it under runs/quality/. The held-out logs (HELD_OUT, whole scenes) are never
+logs under --data (with `--highway-episodes N`, also on N highway-env expert episodes per env, seeds 0
+up, as one data set) and keeps it under --out (runs/quality/). The held-out logs (HELD_OUT, whole scenes) are never
 cached for training; a --checkpoint must likewise have been trained without them. Log replay and
 highway-env drive the refined plan, as deployed. highway-env episodes use seeds from HIGHWAY_SEED on, past
 any `boxplan data cache` recording of this project (seeds 0 up); highway-env attributes no fault, so every
@@ -32,6 +34,9 @@ TRAINING = ("scenarionet/nuscenes_0", "scenarionet/nuscenes_1", "scenarionet/nus
             "av2/motion_forecasting/0a1e6f0a-1817-4a98-b02e-db8c9327d151")  # fmt: skip
 HIGHWAY = ("highway-v0", "merge-v0", "roundabout-v0", "intersection-v0")
 HIGHWAY_SEED = 5000
+HIGHWAY_TRAINING = 0
+"""highway-env expert episodes per env recorded for training (seeds 0 up) and trained on with the logs
+(`--highway-episodes`); the recipe trains on the logs alone."""
 
 
 def logs(data: Path, parts: tuple[str, ...]) -> list[Path]:
@@ -42,17 +47,27 @@ def logs(data: Path, parts: tuple[str, ...]) -> list[Path]:
     return paths
 
 
-def train_recipe(config: Path, data: Path) -> Path:
-    """Cache the training logs with the recipe's [features] and train it under `nice` (shared cores)."""
+def train_recipe(config: Path, data: Path, highway_episodes: int, out: Path) -> Path:
+    """Cache the training logs (and highway-env expert recordings, seeds from 0, `highway_episodes` per env)
+    with the recipe's [features], train on them together under `nice` (shared cores)."""
     from boxplan.scene.cache import build_cache
     from boxplan.scene.features import FeatureConfig
     from boxplan.scene.readers import read_scenarios
+    from boxplan.scene.sources import load_scenarios
 
-    cache, run = REPO / "runs" / "quality" / "cache", REPO / "runs" / "quality" / "train"
+    features = FeatureConfig.from_toml(config)
+    caches = [out / "cache"]
     scenarios = [s for path in logs(data, TRAINING) for s in read_scenarios(path)]
-    print(build_cache(scenarios, cache, FeatureConfig.from_toml(config), progress=False).text(), flush=True)
+    print(build_cache(scenarios, caches[0], features, progress=False).text(), flush=True)
+    if highway_episodes:
+        caches.append(out / "highway_cache")
+        recorded = [s for env in HIGHWAY for s in load_scenarios(f"highway-env:{env}:{highway_episodes}:0", progress=False)]
+        print(build_cache(recorded, caches[1], features, progress=False).text(), flush=True)
+    run = out / "train"
     cmd = ["nice", "-n", "10", sys.executable, "-m", "boxplan.cli", "train", "--config", str(config),
-           "--data", str(cache), "--out", str(run), "--quiet"]
+           "--out", str(run), "--quiet"]
+    for cache in caches:
+        cmd += ["--data", str(cache)]
     subprocess.run(cmd, check=True, cwd=REPO)
     return run / "last.pt"
 
@@ -95,11 +110,15 @@ def main() -> int:
     parser.add_argument("--checkpoint", help="a trained planner; default: train --config first")
     parser.add_argument("--config", default=str(REPO / "configs" / "train.toml"))
     parser.add_argument("--data", default=str(REPO.parent / "shared" / "data"))
-    parser.add_argument("--episodes", type=int, default=5, help="highway-env episodes per env")
+    parser.add_argument("--episodes", type=int, default=5, help="highway-env evaluation episodes per env")
+    parser.add_argument("--highway-episodes", type=int, default=HIGHWAY_TRAINING,
+                        help="highway-env expert episodes per env recorded for training (0: logs only)")
+    parser.add_argument("--out", default=str(REPO / "runs" / "quality"), help="where the caches and the run go")
     args = parser.parse_args()
     data = Path(args.data)
     work = Path(tempfile.mkdtemp(prefix="boxplan-quality-"))
-    checkpoint = Path(args.checkpoint) if args.checkpoint else train_recipe(Path(args.config), data)
+    checkpoint = (Path(args.checkpoint) if args.checkpoint
+                  else train_recipe(Path(args.config), data, args.highway_episodes, Path(args.out)))
     held_out = logs(data, HELD_OUT)
 
     ade, n = open_loop(str(checkpoint), held_out, work / "planner")
