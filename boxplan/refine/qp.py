@@ -30,6 +30,7 @@ from numba import njit
 
 from boxplan.kinematics import trajectory_derivatives
 from boxplan.kinematics.compiled import wrap
+from boxplan.kinematics.derivatives import DEFAULT_SPEED_EPS
 from boxplan.kinematics.params import Limits, VehicleParams
 from boxplan.refine import interior
 from boxplan.refine.backends import OSQP_TIME_LIMIT, PIQP_FAILED, PIQP_SOLVED, OsqpBackend, PiqpBackend
@@ -58,6 +59,12 @@ limit's own unit): the QP relaxed it."""
 
 SPEED_FOR_HEADING = 0.3
 """m/s. Below about this speed the output heading blends back to the reference heading."""
+CURVATURE_EPS = DEFAULT_SPEED_EPS
+"""m/s, the regulariser of the measured curvature (`boxplan.kinematics.derivatives.curvature_of`)."""
+SPEED_FOR_LIMITED_HEADING = 0.5
+"""m/s. Below this speed the output heading turns no faster than the steering lock and rate allow (`_driven`)."""
+HEADING_LIMIT_SHARE = 0.6
+"""The share of the steering lock and steering rate the output heading may use below SPEED_FOR_LIMITED_HEADING."""
 
 
 def _check_input(raw: np.ndarray, ego_state: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
@@ -332,7 +339,9 @@ class QPRefiner:
         sig = pb.knot_signals(pb.control_points(x, vals.points))
         pos, vel, acc = sig["positions"], sig["velocity"], sig["accel"]
         yaw, speed, accel_lon = (np.empty(vel.shape[:2]) for _ in range(3))
-        _driven(vel, acc, ego[:, 2].copy(), SPEED_FOR_HEADING, yaw, speed, accel_lon)
+        kappa_cap = HEADING_LIMIT_SHARE * self.params.kappa_max
+        kappa_step = HEADING_LIMIT_SHARE * self.limits.max_steering_rate * dt / self.params.wheelbase
+        _driven(vel, acc, ego[:, 2].copy(), SPEED_FOR_HEADING, SPEED_FOR_LIMITED_HEADING, HEADING_LIMIT_SHARE, kappa_cap, kappa_step, dt, yaw, speed, accel_lon)
         model, scaled = pb.worst_violations(pb.model_violations(vel, acc, x0, theta, bounds, coupling))  # [B, F], [B]
         relaxed = scaled > RELAXED_TOLERANCE
         statuses = [RefineStatus.SOLVED_RELAXED if relaxed[b] else RefineStatus.SOLVED for b in range(len(ok))]
@@ -376,32 +385,49 @@ class QPRefiner:
 
 
 @njit(cache=True)
-def _driven(velocity, accel, ego_yaw, hold_speed, yaw, speed, accel_lon) -> None:  # noqa: ANN001
+def _driven(velocity, accel, ego_yaw, hold_speed, limit_speed, share, kappa_cap, kappa_step, dt, yaw, speed, accel_lon) -> None:  # noqa: ANN001
     """Heading, speed and longitudinal acceleration [B, T] of knot velocities and
     accelerations [B, T, 2] (ego_yaw [B]: the heading before knot 1).
 
     The heading is the velocity's; below hold_speed it is held at the last knot that moved faster (or
     the ego's yaw), turned toward the velocity's own direction by (v / hold_speed)^2, so a stop does
     not turn the car on the spot and the heading is continuous where the speed crosses hold_speed (a
-    jump there is a steering-rate spike); wrapped to (-pi, pi]. Curvature (v x a) / (v^2 + 0.1^2)^1.5
-    is regularised to 0 at standstill.
+    jump there is a steering-rate spike); wrapped to (-pi, pi]. Below limit_speed the heading follows
+    that direction as a car would: turning per metre by at most kappa_cap, and changing that turn by at
+    most kappa_step per step (at walking pace the velocity's direction swings with millimetres of
+    sideways motion, and a heading that followed it turned several times faster than the steering lock).
     """
     B, T, _ = velocity.shape
     h2 = hold_speed * hold_speed
     for p in range(B):
         held = ego_yaw[p]
+        prev, turn_prev = ego_yaw[p], 0.0
         for k in range(T):
             vx, vy, ax, ay = velocity[p, k, 0], velocity[p, k, 1], accel[p, k, 0], accel[p, k, 1]
             v2 = vx * vx + vy * vy
+            v = np.sqrt(v2)
             own = np.arctan2(vy, vx)
             if v2 >= h2:
-                heading = own
-                held = own
+                target = own
             else:
-                turn = own - held
-                nudge = wrap(turn) * v2 / h2
-                heading = wrap(held + nudge)
+                target = wrap(held + wrap(own - held) * v2 / h2)
+            # the curvature as every metric measures it: yaw rate * v / (v^2 + eps^2)
+            per_turn = v / ((v2 + CURVATURE_EPS * CURVATURE_EPS) * dt)
+            if v >= 2.0 * limit_speed:
+                heading = target
+                kappa = wrap(target - prev) * per_turn
+            elif v > 0.0:
+                # the share of the limits grows from `share` below limit_speed to all of them at twice it
+                grow = 1.0 + (1.0 / share - 1.0) * min(max(v / limit_speed - 1.0, 0.0), 1.0)
+                kappa = wrap(target - prev) * per_turn
+                kappa = min(max(kappa, turn_prev - grow * kappa_step), turn_prev + grow * kappa_step)
+                kappa = min(max(kappa, -grow * kappa_cap), grow * kappa_cap)
+                heading = wrap(prev + kappa / per_turn)
+            else:
+                kappa, heading = 0.0, prev
+            if v2 >= h2:
+                held = heading
+            prev, turn_prev = heading, min(max(kappa, -kappa_cap), kappa_cap)
             yaw[p, k] = heading
-            speed[p, k] = np.sqrt(v2)
+            speed[p, k] = v
             accel_lon[p, k] = ax * np.cos(heading) + ay * np.sin(heading)
-
