@@ -118,10 +118,10 @@ def test_displacement_errors_known_answer():
 
 
 def test_training_is_deterministic_and_learns(tmp_path):
-    config, data = training_case(epochs=3)
+    config, data = training_case(epochs=4)  # max-pooling layers learn this case more slowly than sums
     a = train(config, data, tmp_path / "a", progress=False)
     b = train(config, data, tmp_path / "b", progress=False)
-    assert len(a.step_losses) == 3 * 4  # 18 training samples -> 4 steps of 4 per epoch
+    assert len(a.step_losses) == 4 * 4  # 18 training samples -> 4 steps of 4 per epoch
     assert a.step_losses == b.step_losses
     assert all(torch.equal(x, y) for x, y in zip(_params(a.model).values(), _params(b.model).values(),
                                                    strict=True))
