@@ -83,10 +83,10 @@ def data_cache(args: argparse.Namespace) -> int:
     from boxplan.scene.sources import load_scenarios
 
     config = feature_config_from(args)
-    scenarios = load_scenarios(args.source, progress=not args.quiet)
+    scenarios = [s for source in args.source for s in load_scenarios(source, progress=not args.quiet)]
     summary = build_cache(scenarios, args.out, config, shard_size=args.shard_size, progress=not args.quiet)
     cache = FeatureCache(args.out, expect=config)
-    print(f"cache: {args.out} ({args.source}, agents as {config.agent_repr})")
+    print(f"cache: {args.out} ({', '.join(args.source)}, agents as {config.agent_repr})")
     print(summary.text())
     if len(cache):
         batch = cache.get_batch(list(range(min(len(cache), 4))))
@@ -246,7 +246,8 @@ def build_parser() -> argparse.ArgumentParser:
     data = sub.add_parser("data", help="read driving logs and build feature caches")
     data_sub = data.add_subparsers(dest="data_command", required=True)
     cache = data_sub.add_parser("cache", help="write sharded features and a manifest")
-    cache.add_argument("--source", required=True, help="a log file or folder, or highway-env:<env>:<episodes>")
+    cache.add_argument("--source", required=True, action="append",
+                       help="a log file or folder, or highway-env:<env>:<episodes>[:<seed>]; repeat for several")
     cache.add_argument("--out", required=True, type=Path, help="the cache folder to write")
     cache.add_argument("--config", type=Path, help="TOML with a [features] table (and [features.sample])")
     cache.add_argument("--agent-repr", choices=("bev", "image_boxes"), help="agent representation")

@@ -80,6 +80,19 @@ def test_cache_cli_prints_summary(tmp_path, capsys, monkeypatch):
     assert "scenarios: 3" in out and "samples: 25" in out and "agents per sample:" in out
 
 
+def test_cache_cli_caches_every_source_given(tmp_path, capsys, monkeypatch):
+    from boxplan import cli
+    from boxplan.scene import sources
+
+    by_source = {"logs": scenarios()[:1], "highway-env:merge-v0:1": scenarios()[1:2]}
+    monkeypatch.setattr(sources, "load_scenarios", lambda source, progress=True: by_source[source])
+    argv = ["data", "cache", "--source", "logs", "--source", "highway-env:merge-v0:1", "--out", str(tmp_path / "c"),
+            "--quiet"]
+    assert cli.main(argv) == 0
+    assert "samples: 25" in capsys.readouterr().out
+    assert FeatureCache(tmp_path / "c").scenario_ids == [scenarios()[0].scenario_id, "other"]
+
+
 def test_a_cache_set_reads_several_caches_as_one(tmp_path):
     a, b, _ = scenarios()
     build_cache([a], tmp_path / "a", shard_size=4, progress=False)
