@@ -226,6 +226,21 @@ def test_resume_may_change_workers(tmp_path):
     assert resumed.step_losses == full.step_losses
 
 
+def test_a_run_written_before_stationary_keep_resumes(tmp_path):
+    from boxplan.model.checkpoint import read_checkpoint
+
+    config, data = training_case(epochs=2)
+    full = train(config, data, tmp_path / "full", progress=False)
+    state = read_checkpoint(tmp_path / "full" / "epoch_0001.pt")
+    del state["config"]["train"]["stationary_keep"]  # as checkpoints from before the field hold it
+    part = tmp_path / "part"
+    part.mkdir()
+    torch.save(state, part / "last.pt")
+    assert train(config, data, part, resume=True, progress=False).step_losses == full.step_losses
+    with pytest.raises(CheckpointError, match="train.stationary_keep"):
+        train(replace(config, stationary_keep=0.5), data, part, resume=True, progress=False)
+
+
 def test_a_feature_cache_for_another_model_is_refused(tmp_path):
     from boxplan.scene.features import FeatureConfig
     from boxplan.scene.samples import SampleConfig
