@@ -146,6 +146,19 @@ def _norm_relu_pool_serial(z, starts, position, elem, point, gamma, beta, eps, r
 
 
 @njit(cache=True)
+def _mark_valid(mask, valid):
+    """mask [N, L] bool -> (elements with a valid point, valid points); valid [N] set where an element has one."""
+    count = points = 0
+    for n in range(mask.shape[0]):
+        for i in range(mask.shape[1]):
+            if mask[n, i]:
+                valid[n] = True
+                points += 1
+        count += valid[n]
+    return count, points
+
+
+@njit(cache=True)
 def pack_indices(ego_mask, agents_mask, map_mask, agents_type, map_type, agent_offset, map_offset):
     """Where every valid point goes when packed (boxplan.model.network.pack_elements), in one pass.
 
@@ -166,22 +179,12 @@ def pack_indices(ego_mask, agents_mask, map_mask, agents_type, map_type, agent_o
     for b in range(b_count):
         for h in range(h_len):
             sizes[0] += ego_mask[b, h]
-        count = 0
-        for n in range(n_count):
-            for h in range(a_len):
-                if agents_mask[b, n, h]:
-                    agent_valid[b, n] = True
-                    sizes[1] += 1
-            count += agent_valid[b, n]
+        count, points = _mark_valid(agents_mask[b], agent_valid[b])
         ka = max(ka, count)
-        count = 0
-        for m in range(m_count):
-            for p in range(m_len):
-                if map_mask[b, m, p]:
-                    map_valid[b, m] = True
-                    sizes[2] += 1
-            count += map_valid[b, m]
+        sizes[1] += points
+        count, points = _mark_valid(map_mask[b], map_valid[b])
         km = max(km, count)
+        sizes[2] += points
     e_count = 1 + ka + km
     total = sizes[0] + sizes[1] + sizes[2]
     element = np.empty(total, dtype=np.int64)
