@@ -17,7 +17,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from boxplan.eval.policies import IDMParams, Policy, PolicyOutput, idm_accel
-from boxplan.kinematics import VehicleParams, center_from_rear_axle, rear_axle_from_center, steering_from_yaw_rate
+from boxplan.kinematics import (
+    VehicleParams,
+    center_from_rear_axle,
+    rear_axle_from_center,
+    steering_from_yaw_rate,
+)
 from boxplan.kinematics.bicycle import ACCEL, SPEED, STEER
 from boxplan.kinematics.bicycle import step as bicycle_step
 from boxplan.kinematics.control import LQRTracker

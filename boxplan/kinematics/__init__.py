@@ -7,7 +7,12 @@ Plans are at the ego's geometric centre; the bicycle model and the trackers work
 
 from boxplan.kinematics.bicycle import rollout, step
 from boxplan.kinematics.control import LQRTracker, PurePursuit, fit_speed_curvature_profiles, track
-from boxplan.kinematics.derivatives import Derivatives, steering_from_yaw_rate, steering_of, trajectory_derivatives
+from boxplan.kinematics.derivatives import (
+    Derivatives,
+    steering_from_yaw_rate,
+    steering_of,
+    trajectory_derivatives,
+)
 from boxplan.kinematics.geometry import center_from_rear_axle, rear_axle_from_center, wrap_angle
 from boxplan.kinematics.params import Limits, VehicleParams, load_toml
 
