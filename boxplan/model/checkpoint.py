@@ -19,7 +19,8 @@ finite, and, before any network is built, the model config against the stored sh
 
 Older configs are read as the network they were trained as: a model config without `aggregate`
 (written before that field, when a pooling GNN layer's aggregate was its `readout`) is read with
-aggregate = readout, where ModelConfig's default would be another network with the same weights.
+aggregate = readout, where ModelConfig's default would be another network with the same weights; a
+[train] table without a field added since (TRAIN_FIELDS_ADDED) gets the value those runs trained with.
 """
 
 from __future__ import annotations
@@ -167,7 +168,7 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     if state["format_version"] != FORMAT_VERSION:
         raise CheckpointError(f"{path}: checkpoint format_version {state['format_version']!r}, expected {FORMAT_VERSION}")
     _check_fields(state, path)
-    state["config"]["model"] = upgrade_model_config(state["config"]["model"])
+    state["config"] = upgrade_config(state["config"])
     if state["version"] != boxplan.__version__:
         warnings.warn(
             f"{path}: written by boxplan {state['version']}, loading with {boxplan.__version__}", stacklevel=2
@@ -240,6 +241,19 @@ def check_weight_shapes(model: torch.nn.Module, weights: dict[str, torch.Tensor]
     if missing or extra or wrong:
         parts = ([f"missing {missing[:5]}"] if missing else []) + ([f"unexpected {extra[:5]}"] if extra else [])
         raise CheckpointError(f"{path}: weights do not fit the model config: " + "; ".join(parts + wrong[:5]))
+
+
+TRAIN_FIELDS_ADDED = {"stationary_keep": 1.0}
+"""[train] fields added after checkpoints were written, with the value that gives those runs' behaviour."""
+
+
+def upgrade_config(config: dict[str, Any]) -> dict[str, Any]:
+    """A checkpoint's config as today's fields read it: the model's (`upgrade_model_config`) and, where
+    it has a [train] table, the train fields added since (TRAIN_FIELDS_ADDED) at their old behaviour."""
+    out = {**config, "model": upgrade_model_config(config["model"])}
+    if isinstance(config.get("train"), dict):
+        out["train"] = {**TRAIN_FIELDS_ADDED, **config["train"]}
+    return out
 
 
 def upgrade_model_config(model: dict[str, Any]) -> dict[str, Any]:

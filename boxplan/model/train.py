@@ -341,9 +341,6 @@ def _check_dataset(dataset: Dataset, config: TrainConfig) -> None:
         raise ValueError(f"the data set's step is {dt} s, [train] dt is {config.dt} s")
 
 
-# [train] fields added after checkpoints were written, with the value that gives those runs' behaviour.
-TRAIN_FIELDS_ADDED = {"stationary_keep": 1.0}
-
 # Fields a resumed run may change: they do not change what is computed.
 RESUME_MAY_DIFFER = frozenset({"train.num_workers", "train.device"})
 
@@ -532,8 +529,7 @@ def _restore(
     the run's epochs and the history, the weights' shapes, and the optimizer's and scheduler's state
     against the ones this run builds (same hyper-parameters, one step per batch so far, finite)."""
     state = read_checkpoint(path, map_location=ctx.device)
-    saved = {**state["config"], "train": {**TRAIN_FIELDS_ADDED, **state["config"].get("train", {})}}
-    diff = [d for d in _config_differences(saved, _checkpoint_config(config, features))
+    diff = [d for d in _config_differences(state["config"], _checkpoint_config(config, features))
             if d.split(":")[0] not in RESUME_MAY_DIFFER]
     if diff:
         raise CheckpointError(f"{path}: cannot resume with another config: " + "; ".join(diff))
