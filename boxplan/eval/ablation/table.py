@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from boxplan.eval.ablation.grid import DRIVE_MODES
 from boxplan.eval.ablation.stats import CONFIDENCE, Interval, paired_difference, t_interval
 from boxplan.eval.metrics.open_loop import HORIZONS
 from boxplan.scene.cache import write_bytes_atomic, write_json_atomic
@@ -36,7 +37,6 @@ _CL_LABELS = {
     "failed": "failed scenarios",
 }
 _LOWER_IS_BETTER_CL = frozenset({"at_fault", "crashed", "off_road", "failed"})
-_MODE_ORDER = ("raw", "refined")
 _OL_KEY = re.compile(r"^ol_(?P<kind>ade|fde|ahe|fhe|miss_rate)_(?P<h>[0-9.]+)s$")
 
 
@@ -85,7 +85,7 @@ def _order(key: str) -> tuple[int, int, float, str]:
     if base == "ol_ols":
         return (1, 0, 0.0, key)
     if base.startswith("cl_") and base[3:] in _CL_ORDER:
-        rank = _MODE_ORDER.index(mode) if mode in _MODE_ORDER else -1
+        rank = DRIVE_MODES.index(mode) if mode in DRIVE_MODES else -1
         return (2, _CL_ORDER.index(base[3:]), float(rank), key)
     return (3, 0, 0.0, key)
 
@@ -96,7 +96,7 @@ def headline_metrics(metrics: Iterable[str]) -> list[str]:
     longest = [h for h in sorted(HORIZONS, reverse=True) if f"ol_ade_{h:g}s" in present][:1]
     wanted = [f"ol_{k}_{h:g}s" for h in longest for k in ("ade", "fde", "miss_rate")] + ["ol_ols"]
     closed = ("score", "at_fault", "crashed", "off_road", "progress_m", "ego_is_comfortable", "kinematic_feasibility")
-    wanted += [f"cl_{k}{mode}" for k in closed for mode in ("", "@raw", "@refined")]
+    wanted += [f"cl_{k}{mode}" for k in closed for mode in ("", *(f"@{m}" for m in DRIVE_MODES))]
     return [k for k in wanted if k in present]
 
 
