@@ -29,7 +29,14 @@ import numpy as np
 import torch
 
 from boxplan.checks import float_field
-from boxplan.kinematics import Limits, LQRTracker, VehicleParams, rear_axle_from_center, steering_of
+from boxplan.kinematics import (
+    Limits,
+    LQRTracker,
+    VehicleParams,
+    curvature_of_steering,
+    rear_axle_from_center,
+    steering_of,
+)
 from boxplan.model import PlannerNet, load_checkpoint
 from boxplan.refine import QPRefiner, RefinedTrajectory
 from boxplan.refine.fallback import kinematic_clamp
@@ -242,7 +249,8 @@ class Planner:
         finite = np.isfinite(raw).all(axis=(1, 2))
         refined = None
         if self.refiner is not None and finite.any():  # only plans the network gave numbers for
-            refined = self.refiner.refine(raw[finite], refiner_state([s for s, ok in zip(starts, finite) if ok]))
+            ok_starts = [s for s, ok in zip(starts, finite) if ok]
+            refined = self.refiner.refine(raw[finite], refiner_state(ok_starts, self.params.wheelbase))
         fallback = self.stop_fallback([s for s, ok in zip(starts, finite) if not ok], raw.shape[1])
         row = np.cumsum(finite) - 1  # plan i's row among the finite plans
         t_refine = time.perf_counter()
@@ -304,7 +312,7 @@ class Planner:
             reference[b, :, 0] = braking_distances(start, horizon, self.dt, self.limits)
         if not starts:
             return reference
-        return kinematic_clamp(reference, refiner_state(starts), self.dt, self.params, self.limits)
+        return kinematic_clamp(reference, refiner_state(starts)[:, :5], self.dt, self.params, self.limits)
 
     def estimated_state(self, features_state: np.ndarray) -> EgoState:
         """The EgoState of the features' estimate [4] (speed, accel, yaw rate, curvature): the steering
@@ -344,11 +352,13 @@ def braking_distances(start: EgoState, horizon: int, dt: float, limits: Limits) 
     return out
 
 
-def refiner_state(starts: Sequence[EgoState]) -> np.ndarray:
-    """[B, 5] the refiner's ego states (x, y, yaw, speed, lon_accel) at the ego-frame origin."""
-    out = np.zeros((len(starts), 5))
+def refiner_state(starts: Sequence[EgoState], wheelbase: float = VehicleParams().wheelbase) -> np.ndarray:
+    """[B, 6] the refiner's ego states (x, y, yaw, speed, lon_accel, curvature) at the ego-frame origin:
+    the curvature the steering drives on `wheelbase`, so that a car in a turn plans from that turn."""
+    out = np.zeros((len(starts), 6))
     out[:, 3] = [s.speed for s in starts]
     out[:, 4] = [s.accel for s in starts]
+    out[:, 5] = curvature_of_steering(np.array([s.steering for s in starts], dtype=np.float64), wheelbase)
     return out
 
 

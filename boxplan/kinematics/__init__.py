@@ -9,6 +9,7 @@ from boxplan.kinematics.bicycle import rollout, step
 from boxplan.kinematics.control import LQRTracker, PurePursuit, fit_speed_curvature_profiles, track
 from boxplan.kinematics.derivatives import (
     Derivatives,
+    curvature_of_steering,
     steering_from_yaw_rate,
     steering_of,
     trajectory_derivatives,
@@ -23,6 +24,7 @@ __all__ = [
     "PurePursuit",
     "VehicleParams",
     "center_from_rear_axle",
+    "curvature_of_steering",
     "fit_speed_curvature_profiles",
     "load_toml",
     "rear_axle_from_center",

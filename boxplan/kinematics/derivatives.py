@@ -74,6 +74,14 @@ def steering_of(curvature: ArrayT, wheelbase: float) -> ArrayT:
     return np.arctan(wheelbase * np.asarray(curvature, dtype=np.float64))
 
 
+def curvature_of_steering(steering: ArrayT, wheelbase: float) -> ArrayT:
+    """1/m, tan(steering) / wheelbase: the path curvature a kinematic-bicycle steering angle drives
+    (the inverse of `steering_of`; numpy or torch; a float gives a numpy float)."""
+    if isinstance(steering, torch.Tensor):
+        return torch.tan(steering) / wheelbase
+    return np.tan(np.asarray(steering, dtype=np.float64)) / wheelbase
+
+
 def steering_from_yaw_rate(yaw_rate: ArrayT, speed: ArrayT, wheelbase: float, speed_eps: float = DEFAULT_SPEED_EPS) -> ArrayT:
     """rad, the steering angle of a yaw rate at a speed: `steering_of(curvature_of(...))`, 0 at standstill."""
     return steering_of(curvature_of(yaw_rate, speed, speed_eps), wheelbase)

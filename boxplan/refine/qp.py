@@ -67,8 +67,9 @@ HEADING_LIMIT_SHARE = 0.6
 """The share of the steering lock and steering rate the output heading may use below SPEED_FOR_LIMITED_HEADING."""
 
 
-def _check_input(raw: np.ndarray, ego_state: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
-    """Validate and batch the inputs: raw [T, 3] or [B, T, 3], ego_state [5] or [B, 5]."""
+def _check_input(raw: np.ndarray, ego_state: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Validate and batch the inputs: raw [T, 3] or [B, T, 3], ego_state [S] or [B, S] with S = 5 or 6.
+    Returns (raw [B, T, 3], ego [B, 5], curvature [B]: the sixth column, or zeros without one)."""
     raw = np.asarray(raw, dtype=np.float64)
     ego = np.asarray(ego_state, dtype=np.float64)
     if raw.ndim == 2:
@@ -77,36 +78,41 @@ def _check_input(raw: np.ndarray, ego_state: np.ndarray, horizon: int) -> tuple[
         raise ValueError(f"raw must have shape [T, 3] or [B, T, 3] with T = {horizon} (x, y, yaw), got {np.shape(raw)}")
     if ego.ndim == 1:
         ego = np.repeat(ego[None], raw.shape[0], axis=0)  # a copy: the caller's array is never aliased
-    if ego.shape != (raw.shape[0], 5):
+    if ego.ndim != 2 or ego.shape[0] != raw.shape[0] or ego.shape[1] not in (5, 6):
         raise ValueError(
-            f"ego_state must have shape [5] or [B, 5] = [{raw.shape[0]}, 5] (x, y, yaw, speed, lon_accel), got {np.shape(ego_state)}"
+            f"ego_state must have shape [5] or [B, 5] = [{raw.shape[0]}, 5] (x, y, yaw, speed, lon_accel), "
+            f"or 6 columns with curvature (1/m) last, got {np.shape(ego_state)}"
         )
     if not np.isfinite(raw).all():
         raise ValueError("raw contains non-finite values (NaN or inf); expected finite [B, T, 3] poses")
     if not np.isfinite(ego).all():
-        raise ValueError("ego_state contains non-finite values (NaN or inf); expected finite [B, 5]")
-    owned = ego is not ego_state and ego.base is None  # a new array (converted or repeated), not the caller's
-    return raw, ego if owned else ego.copy()
+        raise ValueError("ego_state contains non-finite values (NaN or inf); expected finite [B, 5] or [B, 6]")
+    curvature = ego[:, 5].copy() if ego.shape[1] == 6 else np.zeros(len(ego))
+    return raw, np.array(ego[:, :5]), curvature  # copies: the caller's array is never aliased
 
 
-def initial_state(ego: np.ndarray) -> np.ndarray:
-    """Ego state [B, 5] (x, y, yaw, speed, lon_accel) -> QP knot 0 [B, 6] (p, v, a).
+def initial_state(ego: np.ndarray, curvature: np.ndarray | None = None) -> np.ndarray:
+    """Ego state [B, 5] (x, y, yaw, speed, lon_accel) and its path's curvature [B] (1/m; None: 0)
+    -> QP knot 0 [B, 6] (p, v, a).
 
-    The ego state carries no lateral acceleration: a_0 points along the heading.
+    a_0 is lon_accel along the heading plus speed^2 curvature across it: a car that is steering
+    starts its plan on the turn it is in, not straight ahead.
     """
     out = np.empty((len(ego), 6))
-    _initial_state(np.ascontiguousarray(ego, dtype=np.float64), out)
+    kappa = np.zeros(len(ego)) if curvature is None else np.ascontiguousarray(curvature, dtype=np.float64)
+    _initial_state(np.ascontiguousarray(ego, dtype=np.float64), kappa, out)
     return out
 
 
 @njit(cache=True)
-def _initial_state(ego, out) -> None:  # noqa: ANN001
-    """out [B, 6] <- `initial_state` of ego [B, 5]."""
+def _initial_state(ego, curvature, out) -> None:  # noqa: ANN001
+    """out [B, 6] <- `initial_state` of ego [B, 5] and curvature [B]."""
     for p in range(ego.shape[0]):
         c, s = np.cos(ego[p, 2]), np.sin(ego[p, 2])
+        lateral = ego[p, 3] * ego[p, 3] * curvature[p]
         out[p, 0], out[p, 1] = ego[p, 0], ego[p, 1]
         out[p, 2], out[p, 3] = ego[p, 3] * c, ego[p, 3] * s
-        out[p, 4], out[p, 5] = ego[p, 4] * c, ego[p, 4] * s
+        out[p, 4], out[p, 5] = ego[p, 4] * c - lateral * s, ego[p, 4] * s + lateral * c
 
 
 class QPRefiner:
@@ -297,7 +303,7 @@ class QPRefiner:
     def reference(self, raw: np.ndarray, ego: np.ndarray) -> tuple[Tracking, np.ndarray, np.ndarray, np.ndarray]:
         """The first pass's QP data beyond (raw, x0): (tracking, theta [B, T+1], vref [B, T], coupling
         [B, COUPLING_ROWS, T+1]) (`passes.first_pass`)."""
-        raw, ego = _check_input(raw, ego, self.horizon)
+        raw, ego, _ = _check_input(raw, ego, self.horizon)
         _, _, tracking, theta, vref, coupling = first_pass(self.problem, raw, ego)
         return tracking, theta, vref, coupling
 
@@ -305,15 +311,17 @@ class QPRefiner:
         """Refine raw plans.
 
         raw: [T, 3] or [B, T, 3] (x, y, yaw) at dt..T*dt, ego frame, geometric centre.
-        ego_state: [5] or [B, 5] (x, y, yaw, speed, lon_accel) at t0 (a [5] is shared by all plans).
+        ego_state: [5] or [B, 5] (x, y, yaw, speed, lon_accel) at t0 (a [5] is shared by all plans), or
+        [6] / [B, 6] with the path's curvature at t0 last (1/m, tan(steering) / wheelbase: the plan then
+        starts on the turn the car is in; without it the car is taken to be steering straight).
         trace: if a list, each SQP pass's QP and solutions are appended to it (`passes.PassQP`: what
         a reference solver must solve to do the same work; bench/refine.py).
         Returns a RefinedTrajectory with batch dimension B (B = 1 for a [T, 3] input).
         """
-        raw, ego = _check_input(raw, ego_state, self.horizon)
+        raw, ego, curvature = _check_input(raw, ego_state, self.horizon)
         if raw.shape[0] == 0:
             return self._empty(ego)
-        x0 = initial_state(ego)
+        x0 = initial_state(ego, curvature)
         done = sqp(self.problem, raw, ego, x0, self._solve_many, self.sqp_passes, soft=self.soft, trace=trace)
         out = self._assemble(raw, ego, x0, done)
         if self.sqp_passes > 1:  # one pass is one QP: its status speaks of that QP's limits only
