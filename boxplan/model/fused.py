@@ -14,6 +14,11 @@ and the tests hold the two to float32 rounding.
 `pack_indices` is the packing's index work (which rows, which element, which point index) in one pass
 over the masks, for training and inference alike: in torch it was a few dozen small operations a
 forward.
+
+At inference two more passes stand in for chains of small torch operations whose fixed costs, not
+their arithmetic, dominated a batch-1 forward: `encode_packed`, the point encoders on the valid points
+read straight from the Batch, and `ego_attention`, the descriptor and the ego query's attention on
+weights composed once (PlannerNet.folded_attention).
 """
 
 from __future__ import annotations
@@ -233,3 +238,161 @@ def pack_indices(ego_mask, agents_mask, map_mask, agents_type, map_type, agent_o
     for r in range(total):
         counts[element[r]] += 1
     return (ego_src, agent_src, map_src), order, element, position, counts, types, valid
+
+
+def encode_packed(
+    data: tuple[np.ndarray, ...],
+    sources: tuple[np.ndarray, ...],
+    order: np.ndarray | None,
+    inv_scales: tuple[np.ndarray, ...],
+    weights: tuple[np.ndarray, ...],
+    classes: tuple[int, ...],
+) -> np.ndarray:
+    """The point encoders on the packed rows, at inference: relu(W [x * inv_scale, 1]) per kind.
+
+    Per kind (ego, agents, map): data [N, F] float32 every point of the Batch field, sources [n] int64
+    the valid points to read (pack_indices), inv_scales [F] float32, weights [F' + 1, D] float32 the
+    encoder's weight transposed with its bias as the last row, classes C (> 0: the first feature is
+    a class index and its C one-hot columns come first). order [P] int64 (pack_indices) or None where
+    the kinds' rows joined are already in element order. -> encoded [P, D] float32 in element order.
+
+    It stands in for the padded-free torch encoder (scale, one-hot, one block matmul, ReLU): only the
+    valid points' few features are read and each row costs F' x D multiply-adds, not the sum of every
+    kind's F' (the block matmul's zeros); sums in another order, within float32 rounding (tests)."""
+    total = sum(int(s.shape[0]) for s in sources)
+    out = np.empty((total, weights[0].shape[1]), dtype=np.float32)
+    if order is None:
+        rows = np.arange(total, dtype=np.int64)
+    else:
+        rows = np.empty(total, dtype=np.int64)
+        rows[order] = np.arange(total, dtype=np.int64)  # joined row -> packed row
+    start = 0
+    for x, src, inv, weight, c in zip(data, sources, inv_scales, weights, classes):
+        n = int(src.shape[0])
+        _encode_kind(x, src, rows[start : start + n], inv, weight, c, out)
+        start += n
+    return out
+
+
+@njit(cache=True, fastmath=True)
+def _encode_kind(data, src, rows, inv_scale, weight, classes, out):
+    """out[rows[i]] = relu(bias + sum_f feature_f * weight[f]) of data[src[i]] (see encode_packed)."""
+    width = out.shape[1]
+    features = data.shape[1]
+    bias = weight.shape[0] - 1
+    first = 1 if classes > 0 else 0
+    col = classes - first  # the weight row of feature f >= first is col + f
+    for i in range(src.shape[0]):
+        x = data[src[i]]
+        o = out[rows[i]]
+        for w in range(width):
+            o[w] = weight[bias, w]
+        if classes > 0:
+            c = np.rint(x[0] * inv_scale[0])
+            k = 0 if not c >= 0.0 else (classes - 1 if c > classes - 1 else int(c))
+            for w in range(width):
+                o[w] += weight[k, w]
+        for f in range(first, features):
+            v = x[f] * inv_scale[f]
+            row = weight[col + f]
+            for w in range(width):
+                o[w] += v * row[w]
+        for w in range(width):
+            o[w] = max(o[w], np.float32(0.0))
+
+
+def ego_attention(
+    agg: np.ndarray,
+    valid: np.ndarray,
+    types: np.ndarray,
+    folded: tuple[np.ndarray, ...],
+    heads: int,
+    eps: float,
+) -> np.ndarray:
+    """PlannerNet's descriptor and ego-query attention at inference, on the folded weights.
+
+    agg [B, E, W] float32 the elements' GNN readouts, valid [B, E] bool (the ego always), types [B, E]
+    int64; folded (PlannerNet.folded_attention): the query, key and value maps composed with the
+    descriptor, their constant terms, the output map and the LayerNorm -> context [B, C] float32.
+
+    With one query the descriptor's D-wide lift need not be computed per element: a head's score of
+    element j is q_h . (A_k agg_j + c_k[t_j])_h = (A_k,h^T q_h) . agg_j + q_h . c_k[t_j]_h, and since
+    its weights sum to 1 its output is A_v,h (sum_j a_hj agg_j) + c_v,h; so each element costs 2 x heads
+    x W multiply-adds instead of three D x C matmuls' rows (the same algebra, summed in another order)."""
+    out = np.empty((agg.shape[0], folded[6].shape[0]), dtype=np.float32)
+    _ego_attention(agg, valid, types, *folded, heads, np.float32(eps), out)
+    return out
+
+
+@njit(cache=True, fastmath=True)
+def _ego_attention(agg, valid, types, aq, cq, ak, ck, av, cv, wo, bo, gamma, beta, heads, eps, out):
+    """See ego_attention. aq, ak, av [C, W]; cq, cv [C]; ck [types, C]; wo [C, C]; bo, gamma, beta [C]."""
+    batch, elements, width = agg.shape
+    c_dim = aq.shape[0]
+    head = c_dim // heads
+    scale = np.float32(1.0 / np.sqrt(head))
+    zero = np.float32(0.0)
+    q = np.empty(c_dim, dtype=np.float32)
+    u = np.empty(width, dtype=np.float32)
+    scores = np.empty(elements, dtype=np.float32)
+    mixed = np.empty(width, dtype=np.float32)
+    attended = np.empty(c_dim, dtype=np.float32)
+    for b in range(batch):
+        ego = agg[b, 0]
+        for c in range(c_dim):
+            total = cq[c]
+            for w in range(width):
+                total += aq[c, w] * ego[w]
+            q[c] = total
+        for h in range(heads):
+            lo = h * head
+            u[:] = zero
+            for c in range(lo, lo + head):
+                for w in range(width):
+                    u[w] += q[c] * ak[c, w]
+            top = -np.inf
+            for j in range(elements):
+                if not valid[b, j]:
+                    continue
+                s = zero
+                row = agg[b, j]
+                for w in range(width):
+                    s += u[w] * row[w]
+                kt = ck[types[b, j]]
+                for c in range(lo, lo + head):
+                    s += q[c] * kt[c]
+                s *= scale
+                scores[j] = s
+                top = max(top, s)
+            norm = zero
+            for j in range(elements):
+                if valid[b, j]:
+                    scores[j] = np.exp(scores[j] - top)
+                    norm += scores[j]
+            mixed[:] = zero
+            for j in range(elements):
+                if valid[b, j]:
+                    a = scores[j] / norm
+                    row = agg[b, j]
+                    for w in range(width):
+                        mixed[w] += a * row[w]
+            for c in range(lo, lo + head):
+                total = cv[c]
+                for w in range(width):
+                    total += av[c, w] * mixed[w]
+                attended[c] = total
+        mean = zero
+        for c in range(c_dim):
+            total = bo[c] + q[c]
+            for k in range(c_dim):
+                total += wo[c, k] * attended[k]
+            out[b, c] = total
+            mean += total
+        mean /= c_dim
+        spread = zero
+        for c in range(c_dim):
+            d = out[b, c] - mean
+            spread += d * d
+        rstd = np.float32(1.0) / np.sqrt(spread / c_dim + eps)
+        for c in range(c_dim):
+            out[b, c] = (out[b, c] - mean) * rstd * gamma[c] + beta[c]

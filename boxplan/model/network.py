@@ -14,7 +14,8 @@ map element (P points). Data flow, with E = 1 + N + M elements and L = max(H, P)
 2. per-kind point encoder: fixed input scales (see config.py), Linear -> ReLU to `hidden`. The kinds
    have different feature sizes; `block_inputs` puts each kind's rows in its own columns of one
    [P, sum F] tensor (zeros elsewhere), so all three encoders are one matmul with their weights side
-   by side: [P, D].
+   by side: [P, D]. Without a gradient to record one compiled pass does the same from the valid
+   points' few features (boxplan.model.fused.encode_packed): no kind pays for the others' columns.
 3. a sinusoidal embedding of each point's index, added to the first layer's input.
 4. local GNN, `gnn_layers` layers over each element's points (VectorNet's polyline subgraph; Urban
    Driver's local subgraph is the same with a max readout). Each layer: node MLP (Linear -> LayerNorm
@@ -32,7 +33,10 @@ map element (P points). Data flow, with E = 1 + N + M elements and L = max(H, P)
    it), and `readout` is again the final readout.
 5. attention: the ego descriptor is the query; all valid element descriptors are values, and keys
    after adding a type embedding (ego / agent type / map type); multi-head; context = LayerNorm(query
-   projection + attention output), [B, C].
+   projection + attention output), [B, C]. Without a gradient to record, the descriptor's lift is
+   composed into the query, key and value maps (PlannerNet.folded_attention) and the one query's
+   attention is one compiled pass over the readouts (boxplan.model.fused.ego_attention): per element
+   2 x heads x D/2 multiply-adds instead of three D-wide matmul rows.
 6. head: MLP to T x 3 (its last layer initialised to zero), scaled by OUTPUT_SCALE: the plan
    [B, T, 3] (x, y, yaw) in the ego frame at t0, or, with a kinematic prior (ModelConfig.prior), the
    residual to the prior's rollout from Batch.ego_state: in x / y / yaw to the straight priors, along /
@@ -62,7 +66,7 @@ from boxplan.model.config import (
     PIXEL_SCALE,
     ModelConfig,
 )
-from boxplan.model.fused import fused_available, norm_relu_pool, pack_indices
+from boxplan.model.fused import ego_attention, encode_packed, fused_available, norm_relu_pool, pack_indices
 from boxplan.model.gnn import LearnedEdgeLayer, learned_edge_nodes
 from boxplan.model.prior import apply_prior
 from boxplan.scene.batch import EGO_FEATURES, Batch
@@ -176,6 +180,21 @@ def pack_elements(batch: Batch) -> tuple[list[Tensor], PackedPoints, Tensor, Ten
     values) in the padding never reaches the network. The indices come from one compiled pass over
     the masks (boxplan.model.fused.pack_indices), on the CPU.
     """
+    sources, points, types, valid = pack_sources(batch)
+    device = batch.agents.device
+    rows = [d.reshape(-1, d.shape[-1]).index_select(0, torch.from_numpy(s).to(device))
+            for d, s in zip(element_data(batch), sources)]
+    return rows, points, types, valid
+
+
+def element_data(batch: Batch) -> tuple[Tensor, Tensor, Tensor]:
+    """The per-point fields of each element kind: ego history, agents, map points."""
+    return batch.ego_history, batch.agents, batch.map_points
+
+
+def pack_sources(batch: Batch) -> tuple[tuple[np.ndarray, ...], PackedPoints, Tensor, Tensor]:
+    """`pack_elements` without the rows: per kind the flat indices [Pk] int64 of its valid points
+    into the field's [B * N * L] points (in packed order within the kind), then as pack_elements."""
     masks = [np.ascontiguousarray(m.detach().cpu().numpy())
              for m in (batch.ego_history_mask, batch.agents_mask, batch.map_mask)]
     types_in = [np.ascontiguousarray(t.detach().cpu().numpy()) for t in (batch.agents_type, batch.map_type)]
@@ -186,14 +205,12 @@ def pack_elements(batch: Batch) -> tuple[list[Tensor], PackedPoints, Tensor, Ten
     def tensor(a: np.ndarray) -> Tensor:
         return torch.from_numpy(a).to(device)
 
-    data = (batch.ego_history, batch.agents, batch.map_points)
-    rows = [d.reshape(-1, d.shape[-1]).index_select(0, tensor(s)) for d, s in zip(data, sources)]
     element_t, position_t, counts_t = tensor(element), tensor(position), tensor(counts)
     starts = F.pad(counts_t.cumsum(0), (1, 0))
     length = int(position.max()) + 1 if position.size else 0
     single = batch.agents.shape[0] == 1  # kind-major rows are in element order for one sample
     points = PackedPoints(element_t, position_t, counts_t, starts, length, None if single else tensor(order))
-    return rows, points, tensor(types), tensor(valid)
+    return sources, points, tensor(types), tensor(valid)
 
 
 class GNNLayer(nn.Module):
@@ -377,8 +394,16 @@ class PlannerNet(nn.Module):
     def forward(self, batch: Batch) -> Tensor:
         """Batch -> plan [B, T, 3]."""
         self.check_batch(batch)
-        desc, types, valid = self.encode_elements(batch)
-        context = self.attend(desc, types, valid)
+        agg, types, valid = self.readouts(batch)
+        if fused_available(agg) and not (self.training and self.config.dropout > 0):
+            folded = self.folded_attention()
+            context = torch.from_numpy(ego_attention(
+                np.ascontiguousarray(agg.numpy()), valid.numpy(), types.numpy(), folded, self.config.heads,
+                self.context_norm.eps))
+        else:
+            desc = self.descriptor(agg)
+            desc = torch.where(valid.unsqueeze(-1), desc, torch.zeros((), dtype=desc.dtype, device=desc.device))
+            context = self.attend(desc, types, valid)
         out = self.head(context).view(-1, self.config.horizon, 3) * self.output_scale
         cfg = self.config
         return apply_prior(out, batch.ego_state, cfg.dt, cfg.prior, batch.route_path, cfg.cruise_speed,
@@ -386,14 +411,15 @@ class PlannerNet(nn.Module):
 
     def encode_elements(self, batch: Batch) -> tuple[Tensor, Tensor, Tensor]:
         """Element descriptors [B, E, D], type ids [B, E] and validity [B, E] (the ego always valid)."""
-        rows, points, types, valid = pack_elements(batch)
-        encoders = (self.ego_encoder, self.agent_encoder, self.map_encoder)
-        x = block_inputs([enc.features(r) for enc, r in zip(encoders, rows)])
-        if points.order is not None:
-            x = x[points.order]
-        weight = torch.cat([enc.weight_with_bias() for enc in encoders], dim=1)
-        encoded = F.relu(F.linear(x, weight), inplace=True)  # [P, D]
-        pe = sinusoidal_embedding(points.length, self.config.hidden, x.device, x.dtype)
+        agg, types, valid = self.readouts(batch)
+        desc = self.descriptor(agg)
+        desc = torch.where(valid.unsqueeze(-1), desc, torch.zeros((), dtype=desc.dtype, device=desc.device))
+        return desc, types, valid
+
+    def readouts(self, batch: Batch) -> tuple[Tensor, Tensor, Tensor]:
+        """The local GNN's readout per element [B, E, D/2], type ids [B, E] and validity [B, E]."""
+        encoded, points, types, valid = self.encode_points(batch)
+        pe = sinusoidal_embedding(points.length, self.config.hidden, encoded.device, encoded.dtype)
         with self.gnn_matmul_precision():
             if self.config.gnn == "learned_edges":
                 dense, mask = points.to_dense(encoded)
@@ -401,9 +427,30 @@ class PlannerNet(nn.Module):
             else:
                 agg = self.pooling_gnn(encoded, pe, points)
         b, e = valid.shape
-        agg = agg.view(b, e, -1)
-        desc = torch.where(valid.unsqueeze(-1), self.descriptor(agg), torch.zeros((), dtype=x.dtype, device=x.device))
-        return desc, types, valid
+        return agg.view(b, e, -1), types, valid
+
+    def encode_points(self, batch: Batch) -> tuple[Tensor, PackedPoints, Tensor, Tensor]:
+        """The point encoders on the batch's valid points: encoded [P, D] packed rows, their
+        PackedPoints, the elements' type ids [B, E] and validity [B, E]. Without a gradient to record,
+        on float32 CPU tensors, one compiled pass reads each valid point's features straight from the
+        Batch (boxplan.model.fused.encode_packed); else the torch ops autograd follows."""
+        encoders = (self.ego_encoder, self.agent_encoder, self.map_encoder)
+        if fused_available(batch.agents):
+            sources, points, types, valid = pack_sources(batch)
+            data = [np.ascontiguousarray(d.detach().reshape(-1, d.shape[-1]).numpy()) for d in element_data(batch)]
+            order = None if points.order is None else points.order.numpy()
+            encoded = encode_packed(
+                tuple(data), sources, order, tuple(enc.inv_scale.numpy() for enc in encoders),
+                tuple(enc.weight_with_bias().detach().t().contiguous().numpy() for enc in encoders),
+                tuple(enc.one_hot_classes for enc in encoders),
+            )
+            return torch.from_numpy(encoded), points, types, valid
+        rows, points, types, valid = pack_elements(batch)
+        x = block_inputs([enc.features(r) for enc, r in zip(encoders, rows)])
+        if points.order is not None:
+            x = x[points.order]
+        weight = torch.cat([enc.weight_with_bias() for enc in encoders], dim=1)
+        return F.relu(F.linear(x, weight), inplace=True), points, types, valid  # [P, D]
 
     def pooling_gnn(self, encoded: Tensor, pe: Tensor, points: PackedPoints) -> Tensor:
         """The VectorNet-style GNN (`gnn = "pool"`): encoded [P, D] packed points, pe [L, D] -> the last
@@ -417,6 +464,28 @@ class PlannerNet(nn.Module):
         for layer, pool in zip(self.gnn[1:], pools[1:]):
             h, agg = layer(h, agg, points, pool)
         return agg
+
+    def folded_attention(self) -> tuple[np.ndarray, ...]:
+        """The descriptor composed into the attention's query, key and value maps, for
+        boxplan.model.fused.ego_attention: (A_q, c_q, A_k, c_k, A_v, c_v, W_o, b_o, LayerNorm weight,
+        bias) float32 arrays, A = W W_d [C, D/2] and c = W b_d (+ b) [C]; the key's c_k [types, C] =
+        W_k (b_d + type embedding). Composed in float64, so each is the rounding of the exact product.
+        Kept until a parameter changes (its version counter or storage), so a forward pays it once."""
+        params = (self.descriptor.weight, self.descriptor.bias, self.type_embedding.weight, self.query.weight,
+                  self.query.bias, self.key.weight, self.value.weight, self.value.bias, self.attn_out.weight,
+                  self.attn_out.bias, self.context_norm.weight, self.context_norm.bias)
+        inference = any(p.is_inference() for p in params)  # no version counter to watch: not kept
+        key = None if inference else tuple((p.data_ptr(), p._version) for p in params)
+        cached = getattr(self, "_folded", None)
+        if key is not None and cached is not None and cached[0] == key:
+            return cached[1]
+        with torch.no_grad():
+            wd, bd, emb, wq, bq, wk, wv, bv = (p.detach().double() for p in params[:8])
+            parts = (wq @ wd, wq @ bd + bq, wk @ wd, (emb + bd) @ wk.t(), wv @ wd, wv @ bd + bv, *params[8:])
+            folded = tuple(np.ascontiguousarray(t.detach().float().numpy()) for t in parts)
+        if key is not None:
+            self._folded = (key, folded)
+        return folded
 
     def attend(self, desc: Tensor, types: Tensor, valid: Tensor) -> Tensor:
         """Ego-query multi-head attention over elements: desc [B, E, D] -> context [B, C]."""

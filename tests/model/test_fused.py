@@ -173,3 +173,63 @@ def test_auto_precision_is_fp32_where_torch_lacks_the_bf16_setting_or_the_amx_pr
     monkeypatch.setattr(network, "bf16_matmul_supported", lambda: False)
     with pytest.raises(ValueError, match="needs oneDNN's fp32_precision setting"):
         PlannerNet(tiny_config()).set_inference_precision("bf16")
+
+
+def _image_box_net(seed: int, **kw) -> PlannerNet:
+    torch.manual_seed(seed)
+    net = PlannerNet(tiny_config(agent_repr="image_boxes", agent_features=5, box_classes=4, **kw)).eval()
+    torch.nn.init.normal_(net.head[-1].weight, std=0.1)  # every input path reaches the plan
+    return net
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**16), batch_size=st.integers(1, 3), classes=st.sampled_from([-2.0, 0.4, 2.5, 3.0, 9.0]))
+def test_compiled_encoder_equals_the_torch_encoders(seed, batch_size, classes):
+    """The compiled pass reads each valid point once and stands in for scale, one-hot (class indices
+    rounded half to even and clamped to the classes, as torch's) and the block matmul."""
+    net = _image_box_net(seed % 7)
+    batch = random_batch(batch_size=batch_size, agents=5, map_elements=6, history=9, points=7, horizon=20,
+                         agent_repr="image_boxes", seed=seed)
+    batch.agents[..., 0] = torch.where(torch.rand(batch.agents.shape[:-1]) < 0.5, classes, batch.agents[..., 0])
+    recorded, points, _, _ = net.encode_points(batch)  # gradient mode: the torch ops
+    with torch.inference_mode():
+        compiled, same_points, _, _ = net.encode_points(batch)
+    assert torch.equal(points.element, same_points.element)
+    torch.testing.assert_close(compiled, recorded.detach(), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("heads", [1, 2, 4])
+@pytest.mark.parametrize("gnn", ["pool", "learned_edges"])
+def test_folded_ego_attention_equals_the_descriptor_and_attention(heads, gnn):
+    """With invalid elements in the batch (fewer elements in one sample) and both GNN readings."""
+    net = _image_box_net(heads, heads=heads, gnn=gnn)
+    batch = random_batch(batch_size=3, agents=5, map_elements=6, history=9, points=7, horizon=20,
+                         agent_repr="image_boxes", seed=heads)
+    batch.map_mask[0, 3:] = False
+    batch.agents_mask[1, 2:] = False
+    recorded = net(batch).detach()
+    with torch.inference_mode():
+        folded = net(batch)
+    assert float(recorded.abs().max()) > 0.5
+    torch.testing.assert_close(folded, recorded, rtol=1e-5, atol=1e-5)
+
+
+def test_folded_attention_follows_weights_changed_in_place():
+    """An optimizer step or load_state_dict changes the weights in place: the next inference plans
+    with the new ones, not the composed weights of before."""
+    net = _image_box_net(0)
+    batch = random_batch(batch_size=2, agents=5, map_elements=6, history=9, points=7, horizon=20,
+                         agent_repr="image_boxes", seed=1)
+    with torch.inference_mode():
+        before = net(batch)
+    opt = torch.optim.SGD(net.parameters(), lr=0.5)
+    net(batch).square().sum().backward()
+    opt.step()
+    with torch.inference_mode():
+        stepped = net(batch)
+    torch.testing.assert_close(stepped, net(batch).detach(), rtol=1e-5, atol=1e-5)
+    assert not torch.allclose(stepped, before)
+    other = _image_box_net(1)
+    net.load_state_dict(other.state_dict())
+    with torch.inference_mode():
+        torch.testing.assert_close(net(batch), other(batch), rtol=0, atol=0)
