@@ -1,8 +1,9 @@
 """Lockstep log replay: K scenarios stepped together, their plans made in one `Planner.plan_batch` call.
 
 Each step, every run still going hands its observation to the planner; the plans come back in one
-batch (the features built one by one, the refiner solving them all at once) and each run drives its
-own for one step. A run that ends leaves the batch, so the batch shrinks at the end of a group.
+batch (the runs' t0 boxes projected in one call, `PlannerPolicy.observe_many`; the samples, detector
+draws, trackers and features each run's own; the refiner solving them all at once) and each run
+drives its own for one step. A run that ends leaves the batch, so the batch shrinks at the end of a group.
 
 network_batch (Planner.plan_batch): 0 puts the whole batch through the network at once, the fastest,
 but the network's float matmuls round differently with the batch size, so plans move by about 1e-5 m
@@ -25,7 +26,9 @@ def plan_together(policies: Sequence[Policy], runs: Sequence[LogReplay], network
     shared = next((p.planner for p in policies if isinstance(p, PlannerPolicy)), None)
     together = [i for i, p in enumerate(policies) if isinstance(p, PlannerPolicy) and p.planner is shared]
     if together:
-        asked = [policies[i].observe(runs[i].scene, runs[i].step) for i in together]  # type: ignore[union-attr]
+        asked = PlannerPolicy.observe_many(
+            [policies[i] for i in together], [runs[i].scene for i in together], [runs[i].step for i in together]
+        )  # type: ignore[arg-type]
         plans = shared.plan_batch(
             [o for o, _ in asked], controls=False, ego_states=[runs[i].now for i in together],
             agents=[a for _, a in asked], network_batch=network_batch,

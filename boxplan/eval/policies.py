@@ -16,7 +16,7 @@ from boxplan.kinematics.control import extend_reference
 from boxplan.planner import EgoState, Observation, Plan
 from boxplan.scene.features import AgentRows
 from boxplan.scene.frames import ego_from_world, transform_points, transform_poses, transform_vectors
-from boxplan.scene.image_boxes import ClosedLoopTracks
+from boxplan.scene.image_boxes import ClosedLoopTracks, rows_together
 from boxplan.scene.scenario import MapType, Scenario
 
 
@@ -69,6 +69,23 @@ class PlannerPolicy:
             return observation, None
         sample = self.planner.sample(observation)
         return sample, self.tracks.rows(sample)
+
+    @staticmethod
+    def observe_many(
+        policies: list[PlannerPolicy], scenes: list[Scenario], steps: list[int]
+    ) -> list[tuple[Observation, AgentRows | None]]:
+        """`policies[i].observe(scenes[i], steps[i])` for every run of a lockstep batch, the same
+        observations and rows, with the t0 frames of the tracked runs that go on projected in one
+        call (`scene.image_boxes.rows_together`)."""
+        out: list[tuple[Observation, AgentRows | None]] = [
+            ((scene, float(scene.timestamps[step])), None) for scene, step in zip(scenes, steps)
+        ]
+        tracked = [i for i, p in enumerate(policies) if p.tracks is not None]
+        samples = [policies[i].planner.sample(out[i][0]) for i in tracked]
+        rows = rows_together([policies[i].tracks for i in tracked], samples)  # type: ignore[misc]
+        for i, sample, agents in zip(tracked, samples, rows):
+            out[i] = (sample, agents)
+        return out
 
     @staticmethod
     def output(plan: Plan) -> PolicyOutput:

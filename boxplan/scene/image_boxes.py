@@ -6,7 +6,7 @@ the objects' own identities never reach the features. Scene calls perception, ne
 from __future__ import annotations
 
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -202,12 +202,22 @@ class ClosedLoopTracks:
         self.window: TrackWindow | None = None
         self._run: tuple[str, int] | None = None  # (scenario id, t0 index of the last step)
 
-    def rows(self, sample: PlanningSample) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Advance to `sample`'s t0 and return ([K, H, 5] float64 boxes, [K, H] visible, [K] AgentType)."""
-        if self.window is None or self._run != (sample.scenario_id, sample.t0_index - 1):
+    def continues(self, sample: PlanningSample) -> bool:
+        """Whether `sample` is the next step of this run (else `rows` starts a new run)."""
+        return self.window is not None and self._run == (sample.scenario_id, sample.t0_index - 1)
+
+    def rows(
+        self, sample: PlanningSample, projection: Projection | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Advance to `sample`'s t0 and return ([K, H, 5] float64 boxes, [K, H] visible, [K] AgentType).
+        projection: t0's frame of a continuing run already projected ([N, 1], `last_frames`)."""
+        if not self.continues(sample):
             self._warm_up(sample)
         else:
-            _, det = window_detections(sample, self.detector, self.seed, last_only=True)
+            if projection is None:
+                _, det = window_detections(sample, self.detector, self.seed, last_only=True)
+            else:
+                det = detect(projection, sample_rng(sample, self.seed), self.detector)
             self.window.push(det.features[det.visible[:, 0], 0], det.scores[det.visible[:, 0], 0])
         self._run = (sample.scenario_id, sample.t0_index)
         feats, vis, cls = keep_tracks(*rows_of_tracks(*self.window.rows()), self.max_tracks)
@@ -219,6 +229,38 @@ class ClosedLoopTracks:
         for t in range(det.visible.shape[1]):
             seen = det.visible[:, t]
             self.window.push(det.features[seen, t], det.scores[seen, t])
+
+
+def rows_together(
+    tracks: list[ClosedLoopTracks], samples: list[PlanningSample]
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """`tracks[i].rows(samples[i])` for every run at once: the t0 frames of the runs that go on are
+    projected in one call (`last_frames`), the same boxes as one by one."""
+    going = [i for i, (t, s) in enumerate(zip(tracks, samples)) if t.continues(s)]
+    projected = dict(zip(going, last_frames([samples[i] for i in going])))
+    return [t.rows(s, projected.get(i)) for i, (t, s) in enumerate(zip(tracks, samples))]
+
+
+def last_frames(samples: list[PlanningSample]) -> list[Projection]:
+    """Each sample's agents at t0 alone, projected ([N_i, 1] arrays, as `window_detections` with
+    last_only projects them), all samples in one `project_boxes_detailed` call: one frame per sample,
+    padded to the most agents, so that only a sample's own agents occlude each other."""
+    frames = []
+    for sample in samples:
+        valid = sample.agents_history_valid[:, -1] & sample.ego_history_valid[-1]
+        frames.append((boxes_in_step_frames(sample)[:, -1], valid))
+    most = max((len(v) for _, v in frames), default=0)
+    if most == 0:
+        return [project_boxes_detailed(np.zeros((0, 1, 8)), np.zeros((0, 1), dtype=bool)) for _ in samples]
+    boxes = np.zeros((len(samples), most, 8))
+    valid = np.zeros((len(samples), most), dtype=bool)
+    for k, (b, v) in enumerate(frames):
+        boxes[k, : len(v)], valid[k, : len(v)] = b, v
+    joint = project_boxes_detailed(boxes, valid, object_axis=1)
+    return [
+        Projection(**{f.name: getattr(joint, f.name)[k, : len(v), None] for f in fields(Projection)})
+        for k, (_, v) in enumerate(frames)
+    ]
 
 
 class PerceptionReport:

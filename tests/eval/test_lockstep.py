@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from boxplan import cli
@@ -83,3 +84,27 @@ def test_the_planner_indexes_each_map_of_a_lockstep_group_once(checkpoint, monke
     for t in (2.0, 2.1, 2.2):
         planner.plan_batch([(s, t) for s in scenes], controls=False)
     assert len(built) == 2
+
+
+def test_a_lockstep_batch_observes_what_each_run_observes_alone(checkpoint):  # noqa: F811
+    # The runs' t0 frames are projected in one call: each run's agents must occlude only each other
+    # (two runs of the same scene have their cars at the same places), and the detector's draws stay
+    # each run's own.
+    from boxplan.eval.policies import PlannerPolicy
+    from boxplan.planner import Planner
+    from tests.conftest import straight_scenario
+
+    planner = Planner.from_checkpoint(checkpoint)
+    scenes = [straight_scenario(agents=3), straight_scenario(agents=3), straight_scenario(yaw=0.5, agents=2),
+              straight_scenario(agents=0)]  # fmt: skip
+    alone = [PlannerPolicy(planner) for _ in scenes]
+    together = [PlannerPolicy(planner) for _ in scenes]
+    for step in range(25, 40):
+        going = [i for i in range(len(scenes)) if step >= 25 + 5 * (i == 3)]  # the last joins late
+        expected = [alone[i].observe(scenes[i], step) for i in going]
+        got = PlannerPolicy.observe_many([together[i] for i in going], [scenes[i] for i in going], [step] * len(going))
+        for (sample, rows), (want_sample, want_rows) in zip(got, expected):
+            assert sample.t0_index == want_sample.t0_index == step
+            for a, b in zip(rows, want_rows):
+                assert a.dtype == b.dtype and np.array_equal(a, b)
+    assert any(len(rows[0]) > 0 for _, rows in got)
