@@ -16,8 +16,8 @@ answers vectorised queries for many points at once:
   lane change from lane keeping, so lateral collisions are then never at fault).
 - `drivable_distance(points)`: distance to the union of the drivable polygons (0 inside). A map built
   `near` some points (`from_scenario`) holds only the drivable area around them, and answers exactly
-  all the same: a point whose answer could depend on what lies beyond is asked of the whole map's
-  area, built then.
+  all the same: a point whose answer could depend on what lies beyond is asked of an area built
+  around it, then, if need be, of the whole map's.
 - `in_intersection(points)`.
 
 The hot loops are over lanes (tens), never over points or time steps: each lane first keeps the
@@ -38,6 +38,8 @@ from boxplan.scene.scenario import MapType, Scenario
 _POINT_CHUNK = 16384
 DRIVABLE_REACH = 10.0
 """m: how far around the `near` points of `MetricMap.from_scenario` the drivable area is built."""
+REGION_TRIES = 2
+"""Areas built around the points a `near` map cannot answer, before the whole map's is built."""
 
 
 @dataclass(frozen=True)
@@ -341,18 +343,37 @@ class MetricMap:
 
         On a map built `near` some points, the area is the whole map's inside its region; a point
         whose answer d leaves a square of half-side d around it inside the region is answered there
-        (the nearest road point lies in it), any other from the whole map's area."""
+        (the nearest road point lies in it); the others from an area built around their own squares
+        (`_answer_near`, the same test), and what that cannot answer from the whole map's area."""
         if self._drivable is None:
             raise ValueError("the map has no drivable_polygons (nor lane polygons): drivable area is undefined")
         points = np.asarray(points, dtype=np.float64)
         flat = points.reshape(-1, 2)
         out = self._distance_to(self._drivable, flat)
         if self._region is not None:
-            lo, hi = self._region
-            beyond = np.flatnonzero(~np.all((flat - out[:, None] >= lo) & (flat + out[:, None] <= hi), axis=1))
+            beyond = np.flatnonzero(~_answered_in(self._region, flat, out))
+            for _ in range(REGION_TRIES):  # the area around those points' own squares, grown if need be
+                if not beyond.size:
+                    break
+                beyond = self._answer_near(flat, out, beyond)
             if beyond.size:
                 out[beyond] = self._whole_map().drivable_distance(flat[beyond])
         return out.reshape(points.shape[:-1])
+
+    def _answer_near(self, flat: np.ndarray, out: np.ndarray, beyond: np.ndarray) -> np.ndarray:
+        """Answer the points `beyond` [K] (indices into flat [M, 2]; out [M] their distances so far)
+        from the drivable area built within the box of their squares of half-side out (far cheaper
+        than the whole map when a run leaves the road by a few metres); the indices of those still
+        not answered exactly, their out grown to the larger of the two answers."""
+        pts, reach = flat[beyond], out[beyond]
+        region = ((pts - reach[:, None]).min(axis=0), (pts + reach[:, None]).max(axis=0))
+        area = drivable_area(self._whole[0], within=region)
+        if not area.polygons:
+            return beyond
+        found = self._distance_to(_union(area.polygons, area.holes), pts)
+        exact = _answered_in(region, pts, found)
+        out[beyond] = np.where(exact, found, np.maximum(found, reach))
+        return beyond[~exact]
 
     @staticmethod
     def _distance_to(area: shapely.Geometry, flat: np.ndarray) -> np.ndarray:
@@ -394,6 +415,14 @@ class MetricMap:
         if not rows.size:
             return rows
         return rows[shapely.contains_xy(shape, flat[rows, 0], flat[rows, 1])]
+
+
+def _answered_in(region: tuple[np.ndarray, np.ndarray], flat: np.ndarray, distance: np.ndarray) -> np.ndarray:
+    """[M] bool: the square of half-side distance [M] around each point [M, 2] lies in `region` (lo,
+    hi), so the nearest drivable point is inside it: an area that is the whole map's there answers
+    exactly."""
+    lo, hi = region
+    return np.all((flat - distance[:, None] >= lo) & (flat + distance[:, None] <= hi), axis=1)
 
 
 class _SortedPoints:

@@ -55,6 +55,26 @@ def test_drivable_needs_a_drivable_area() -> None:
         drivable_area_compliance(straight(1.0, 5), empty)
 
 
+def test_a_map_built_near_a_track_answers_far_points_without_the_whole_map(monkeypatch) -> None:
+    # Two centre-line lanes (half-width 1.75 m) along x in [0, 100] at y = 0 and y = 200, the map built
+    # near a track on the first: points far off it are answered from areas built around them, exactly.
+    import dataclasses
+
+    from boxplan.scene.scenario import MapFeature, MapType
+    from tests.conftest import straight_scenario
+
+    line = lambda y: np.column_stack([np.linspace(0.0, 100.0, 41), np.full(41, y)])  # noqa: E731
+    scene = dataclasses.replace(
+        straight_scenario(steps=20), drivable_areas=(),
+        map_features=(MapFeature("a", MapType.LANE, line(0.0)), MapFeature("b", MapType.LANE, line(200.0))),
+    )  # fmt: skip
+    near = MetricMap.from_scenario(scene, near=np.array([[10.0, 0.0], [30.0, 0.0]]))
+    assert len(near.drivable_polygons) == 1
+    monkeypatch.setattr(MetricMap, "_whole_map", lambda self: pytest.fail("built the whole map"))
+    points = np.array([[20.0, 1.0], [50.0, 40.0], [50.0, 190.0], [50.0, 205.0], [50.0, -30.0]])
+    np.testing.assert_allclose(near.drivable_distance(points), [0.0, 38.25, 8.25, 3.25, 28.25], atol=1e-9)
+
+
 # ------------------------------------------------------------------ driving direction
 
 
