@@ -27,6 +27,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from boxplan.checks import float_field
 from boxplan.perception.classes import NO_CLASS, agent_type_to_class
@@ -68,6 +69,9 @@ class ProjectionConfig:
             raise ValueError(f"ProjectionConfig.occlusion_iou must be in (0, 1], got {self.occlusion_iou}")
         if self.occlusion_cover is not None and not 0.0 < self.occlusion_cover <= 1.0:
             raise ValueError(f"ProjectionConfig.occlusion_cover must be in (0, 1] or None, got {self.occlusion_cover}")
+
+
+_DEFAULT_CONFIG = ProjectionConfig()
 
 
 @dataclass(frozen=True)
@@ -127,19 +131,20 @@ def project_boxes_detailed(
     Agent types without a detector class (UNKNOWN, STATIC_OBJECT) are never visible.
     """
     mosaic = mosaic or default_mosaic()
-    config = config or ProjectionConfig()
+    config = config or _DEFAULT_CONFIG
     boxes, valid = _check_inputs(boxes, valid)
     lead = valid.shape
-    # Frames x objects layout for the occlusion step.
+    # Frames x objects layout for the occlusion step: the object axis last (`order`), the rest flat.
     if valid.ndim == 0:
         v2, b2 = valid.reshape(1, 1), boxes.reshape(1, 1, 8)
     else:
         if not -valid.ndim <= object_axis < valid.ndim:
             raise ValueError(f"project_boxes: object_axis {object_axis} is out of range for valid of shape {list(lead)}")
         axis = object_axis % valid.ndim
-        n_frames = int(np.prod([d for i, d in enumerate(lead) if i != axis]))
-        v2 = np.moveaxis(valid, axis, -1).reshape(n_frames, lead[axis])
-        b2 = np.moveaxis(boxes, axis, -2).reshape(n_frames, lead[axis], 8)
+        order = [i for i in range(valid.ndim) if i != axis] + [axis]
+        n_frames = int(np.prod([lead[i] for i in order[:-1]]))
+        v2 = valid.transpose(order).reshape(n_frames, lead[axis])
+        b2 = boxes.transpose(order + [valid.ndim]).reshape(n_frames, lead[axis], 8)
     n_frames, n_obj = v2.shape
 
     flat_valid = v2.reshape(-1)
@@ -189,9 +194,8 @@ def project_boxes_detailed(
     def back(a: np.ndarray, tail: tuple[int, ...] = ()) -> np.ndarray:
         if valid.ndim == 0:
             return a.reshape(tail)
-        moved = list(lead)
-        moved.append(moved.pop(axis))
-        return np.moveaxis(a.reshape(*moved, *tail), valid.ndim - 1, axis)
+        inverse = list(np.argsort(order)) + list(range(valid.ndim, valid.ndim + len(tail)))
+        return a.reshape(*[lead[i] for i in order], *tail).transpose(inverse)
 
     return Projection(
         features=back(feats, (5,)),
@@ -224,113 +228,140 @@ def _best_camera_rects(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """For K boxes [K, 8]: (rect [K, 4] (x0, y0, x1, y1) mosaic px, cam [K] int64 or -1, dist [K] m) of
     the camera where each box shows largest, then the same three of the camera where it shows second
-    largest (cam -1 where only one camera sees it).
+    largest (cam -1 where only one camera sees it; equal areas: the lower camera first).
 
     The cameras are level, so the near plane is vertical and the clipped box is a prism: its footprint
     (a quadrilateral clipped in 2D) times the box's height range. The image box's u range comes from
     the clipped footprint's vertices; its v range from the top and bottom heights over the nearest and
-    farthest of those vertices.
+    farthest of those vertices. One compiled pass over the (box, camera) pairs (`_camera_views`): at
+    one sample's 64 boxes a few dozen numpy calls' fixed costs were most of a closed-loop step's
+    projection.
     """
     k = boxes.shape[0]
-    shown = np.flatnonzero(mosaic.rotation >= 0)  # cameras that have a mosaic cell
+    cameras, affine, shown = _camera_table(mosaic)
+    boxes = np.ascontiguousarray(boxes, dtype=np.float64)
+    rect = np.zeros((2, k, 4))
+    cam = np.full((2, k), -1, dtype=np.int64)
+    dist = np.full((2, k), np.nan)
+    _camera_views(boxes, np.cos(boxes[:, 3]), np.sin(boxes[:, 3]), cameras, affine, shown, float(config.near),
+                  _FOOT_SIGNS, rect, cam, dist)
+    return rect[0], cam[0], dist[0], rect[1], cam[1], dist[1]
+
+
+_CAMERA_TABLES: dict[int, tuple[Mosaic, tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
+
+
+def _camera_table(mosaic: Mosaic) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`_camera_views`'s cameras [C, 13] and affine [C, 6] of the cameras that have a mosaic cell, and
+    their rig indices shown [C]; kept per mosaic (the mosaic is kept too, so its id is not reused)."""
+    kept = _CAMERA_TABLES.get(id(mosaic))
+    if kept is not None and kept[0] is mosaic:
+        return kept[1]
+    shown = np.flatnonzero(mosaic.rotation >= 0).astype(np.int64)
     ra = mosaic.camera_arrays
-    cyaw, syaw = np.cos(ra.yaw[shown]), np.sin(ra.yaw[shown])
-    pos, focal, size = ra.position[shown], ra.focal[shown], ra.size[shown]
+    yaw = ra.yaw[shown]
     half_h, half_v = 0.5 * ra.hfov[shown], 0.5 * ra.vfov[shown]
-    n_cams = shown.size
-    near = config.near
-
-    # Sphere-against-frustum test on all (camera, box) pairs, [C, K].
-    dx = boxes[None, :, 0] - pos[:, 0, None]
-    dy = boxes[None, :, 1] - pos[:, 1, None]
-    down = pos[:, 2, None] - boxes[None, :, 2]
-    fwd = cyaw[:, None] * dx + syaw[:, None] * dy
-    right = syaw[:, None] * dx - cyaw[:, None] * dy
-    radius = 0.5 * np.sqrt(np.sum(boxes[:, 4:7] ** 2, axis=1))[None, :]
-    ch, sh = np.cos(half_h)[:, None], np.sin(half_h)[:, None]
-    cv, sv = np.cos(half_v)[:, None], np.sin(half_v)[:, None]
-    maybe = (
-        (fwd > near - radius)
-        & (np.abs(right) * ch - fwd * sh < radius)
-        & (np.abs(down) * cv - fwd * sv < radius)
-    )
-    ci, ki = np.nonzero(maybe)
-    # Gathers below use np.take with flat indices: several times faster than fancy indexing here.
-    take = np.take
-    lin = ci * k + ki  # into the [C, K] arrays
-
-    # Footprint corners (polygon order) in the ego frame, relative to the box centre, [4, K] each;
-    # corner-major so the reductions over corners run along the fast axis.
-    c, s = np.cos(boxes[:, 3]), np.sin(boxes[:, 3])
-    ox = (0.5 * boxes[:, 4]) * _FOOT_SIGNS[:, 0, None]
-    oy = (0.5 * boxes[:, 5]) * _FOOT_SIGNS[:, 1, None]
-    foot_x, foot_y = c * ox - s * oy, s * ox + c * oy
-    # The candidate pairs' corners in the camera's (right, forward) plane, [4, P].
-    cc, ss = take(cyaw, ci), take(syaw, ci)
-    ex = take(foot_x, ki, axis=1) + take(dx, lin)
-    ey = take(foot_y, ki, axis=1) + take(dy, lin)
-    x0 = ss * ex - cc * ey  # right
-    z0 = cc * ex + ss * ey  # forward (depth)
-    x1, z1 = np.concatenate([x0[1:], x0[:1]]), np.concatenate([z0[1:], z0[:1]])  # next corner
-    front = z0 >= near
-    cross = (z0 - near) * (z1 - near) < 0
-    # Where an edge crosses the near plane its point has depth `near`; a crossing implies a corner in front.
-    xc = x0 + (near - z0) / np.where(cross, z1 - z0, 1.0) * (x1 - x0)
-    r_front = x0 / np.where(front, z0, 1.0)
-    r_cross = xc / near
-    inf = np.inf
-    r0 = np.minimum(np.where(front, r_front, inf).min(axis=0), np.where(cross, r_cross, inf).min(axis=0))
-    r1 = np.maximum(np.where(front, r_front, -inf).max(axis=0), np.where(cross, r_cross, -inf).max(axis=0))
-    any_ok = front.any(axis=0)
-    zmin = np.where(cross.any(axis=0), near, np.where(front, z0, inf).min(axis=0))
-    zmax = np.where(front, z0, -inf).max(axis=0)
-    zmin, zmax = np.where(any_ok, zmin, 1.0), np.where(any_ok, zmax, 1.0)
-    y_top = take(down, lin) - take(0.5 * boxes[:, 6], ki)  # camera y points down
-    y_bot = y_top + take(boxes[:, 6], ki)
-    f, w, h = take(focal, ci), take(size[:, 0], ci), take(size[:, 1], ci)
-    u0 = np.clip(f * r0 + 0.5 * w, 0.0, w)
-    u1 = np.clip(f * r1 + 0.5 * w, 0.0, w)
-    v0 = np.clip(f * y_top / np.where(y_top >= 0, zmax, zmin) + 0.5 * h, 0.0, h)
-    v1 = np.clip(f * y_bot / np.where(y_bot >= 0, zmin, zmax) + 0.5 * h, 0.0, h)
-    affine = mosaic.mosaic_from_camera.reshape(-1, 6)[shown]  # [C, 6]: a00 a01 a02 a10 a11 a12
+    affine = np.ascontiguousarray(mosaic.mosaic_from_camera.reshape(-1, 6)[shown])  # a00 a01 a02 a10 a11 a12
     scale = np.abs(affine[:, 0] * affine[:, 4] - affine[:, 1] * affine[:, 3])  # mosaic px per camera px
-    area = np.maximum(u1 - u0, 0.0) * np.maximum(v1 - v0, 0.0) * any_ok * take(scale, ci)
+    cameras = np.ascontiguousarray(np.column_stack([
+        ra.position[shown], np.cos(yaw), np.sin(yaw), np.cos(half_h), np.sin(half_h), np.cos(half_v),
+        np.sin(half_v), ra.focal[shown], ra.size[shown], scale]), dtype=np.float64)
+    if len(_CAMERA_TABLES) >= 8:
+        _CAMERA_TABLES.clear()
+    _CAMERA_TABLES[id(mosaic)] = (mosaic, (cameras, affine, shown))
+    return cameras, affine, shown
 
-    # Best camera per box: the pair of largest area; the second largest is the other view of a box in
-    # the overlap of two cameras.
-    dense = np.zeros(k * n_cams)
-    lin_kc = ki * n_cams + ci
-    dense[lin_kc] = area
-    dense = dense.reshape(k, n_cams)
-    pair = np.zeros(k * n_cams, dtype=np.int64)
-    pair[lin_kc] = np.arange(ki.size)
-    rows = np.arange(k)
-    order = np.argsort(-dense, axis=1, kind="stable")
 
-    def view(rank: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(rect [K, 4], cam [K], dist [K]) of each box's camera of this area rank (-1 / NaN: none)."""
-        rect = np.zeros((k, 4))
-        cam = np.full(k, -1, dtype=np.int64)
-        dist = np.full(k, np.nan)
-        if rank >= n_cams:
-            return rect, cam, dist
-        chosen = rows * n_cams + order[:, rank]
-        has = take(dense, chosen) > 0
-        first = take(pair, chosen[has])
-        kb = take(ki, first)
-        cf = take(ci, first)
-        # Map the chosen camera boxes into the mosaic (quarter turns keep boxes axis-aligned).
-        af = affine[cf].T
-        ua, va, ub, vb = take(u0, first), take(v0, first), take(u1, first), take(v1, first)
-        xa, ya = af[0] * ua + af[1] * va + af[2], af[3] * ua + af[4] * va + af[5]
-        xb, yb = af[0] * ub + af[1] * vb + af[2], af[3] * ub + af[4] * vb + af[5]
-        rect[kb] = np.stack([np.minimum(xa, xb), np.minimum(ya, yb), np.maximum(xa, xb), np.maximum(ya, yb)], axis=1)
-        cam[kb] = take(shown, cf)
-        lf = take(lin, first)
-        dist[kb] = np.sqrt(take(fwd, lf) ** 2 + take(right, lf) ** 2 + take(down, lf) ** 2)
-        return rect, cam, dist
+# Columns of `_camera_views`'s camera table.
+_POS, _CYAW, _SYAW, _CH, _SH, _CV, _SV, _FOCAL, _WIDTH, _HEIGHT, _SCALE = 0, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12
 
-    return view(0) + view(1)
+
+@njit(cache=True)
+def _camera_views(boxes, cos_yaw, sin_yaw, cameras, affine, shown, near, signs, rect, cam, dist):
+    """boxes [K, 8], their yaw's cos and sin [K]; cameras [C, 13] (position xyz, yaw cos / sin, half
+    fields of view cos / sin horizontal then vertical, focal, width, height, mosaic px per camera px),
+    affine [C, 6], shown [C] the cameras' rig indices -> rect [2, K, 4], cam [2, K], dist [2, K] (filled
+    with 0, -1, NaN by the caller) of each box's largest and second largest view.
+
+    No fastmath: the arithmetic is IEEE float64 in a fixed order, so the boxes do not depend on how
+    the loop was compiled."""
+    n_cams = cameras.shape[0]
+    area = np.zeros(n_cams)
+    image = np.zeros((n_cams, 4))  # u0, v0, u1, v1
+    offset = np.zeros((n_cams, 3))  # forward, right, down from the camera to the box centre
+    xs, zs, fx, fy = np.zeros(4), np.zeros(4), np.zeros(4), np.zeros(4)
+    for k in range(boxes.shape[0]):
+        length, width, height = boxes[k, 4], boxes[k, 5], boxes[k, 6]
+        radius = 0.5 * np.sqrt(length * length + width * width + height * height)
+        for i in range(4):  # footprint corners relative to the centre, ego frame
+            ox, oy = (0.5 * length) * signs[i, 0], (0.5 * width) * signs[i, 1]
+            fx[i] = cos_yaw[k] * ox - sin_yaw[k] * oy
+            fy[i] = sin_yaw[k] * ox + cos_yaw[k] * oy
+        for j in range(n_cams):
+            area[j] = 0.0
+            c = cameras[j]
+            dx, dy = boxes[k, 0] - c[_POS], boxes[k, 1] - c[_POS + 1]
+            down = c[_POS + 2] - boxes[k, 2]
+            cc, ss = c[_CYAW], c[_SYAW]
+            fwd = cc * dx + ss * dy
+            right = ss * dx - cc * dy
+            offset[j, 0], offset[j, 1], offset[j, 2] = fwd, right, down
+            # Sphere against frustum: most pairs stop here.
+            if not (fwd > near - radius and abs(right) * c[_CH] - fwd * c[_SH] < radius
+                    and abs(down) * c[_CV] - fwd * c[_SV] < radius):
+                continue
+            for i in range(4):  # corners in the camera's (right, forward) plane
+                ex, ey = fx[i] + dx, fy[i] + dy
+                xs[i] = ss * ex - cc * ey
+                zs[i] = cc * ex + ss * ey
+            r0, r1 = np.inf, -np.inf
+            zmin, zmax = np.inf, -np.inf
+            any_front = any_cross = False
+            for i in range(4):
+                x0, z0 = xs[i], zs[i]
+                x1, z1 = xs[(i + 1) % 4], zs[(i + 1) % 4]
+                if z0 >= near:
+                    r = x0 / z0
+                    r0, r1 = min(r0, r), max(r1, r)
+                    zmin, zmax = min(zmin, z0), max(zmax, z0)
+                    any_front = True
+                if (z0 - near) * (z1 - near) < 0:  # the edge crosses the near plane at depth `near`
+                    r = (x0 + (near - z0) / (z1 - z0) * (x1 - x0)) / near
+                    r0, r1 = min(r0, r), max(r1, r)
+                    any_cross = True
+            if any_cross:
+                zmin = near
+            if not any_front:
+                zmin = zmax = 1.0
+            y_top = down - 0.5 * height  # camera y points down
+            y_bot = y_top + height
+            f, w, h = c[_FOCAL], c[_WIDTH], c[_HEIGHT]
+            u0 = min(max(f * r0 + 0.5 * w, 0.0), w)
+            u1 = min(max(f * r1 + 0.5 * w, 0.0), w)
+            v0 = min(max(f * y_top / (zmax if y_top >= 0 else zmin) + 0.5 * h, 0.0), h)
+            v1 = min(max(f * y_bot / (zmin if y_bot >= 0 else zmax) + 0.5 * h, 0.0), h)
+            image[j, 0], image[j, 1], image[j, 2], image[j, 3] = u0, v0, u1, v1
+            area[j] = max(u1 - u0, 0.0) * max(v1 - v0, 0.0) * (1.0 if any_front else 0.0) * c[_SCALE]
+        best = -1
+        for j in range(n_cams):
+            if area[j] > 0 and (best < 0 or area[j] > area[best]):
+                best = j
+        second = -1
+        for j in range(n_cams):
+            if j != best and area[j] > 0 and (second < 0 or area[j] > area[second]):
+                second = j
+        for rank, j in ((0, best), (1, second)):
+            if j < 0:
+                continue
+            a = affine[j]  # quarter turns keep the camera box axis-aligned in the mosaic
+            u0, v0, u1, v1 = image[j, 0], image[j, 1], image[j, 2], image[j, 3]
+            xa, ya = a[0] * u0 + a[1] * v0 + a[2], a[3] * u0 + a[4] * v0 + a[5]
+            xb, yb = a[0] * u1 + a[1] * v1 + a[2], a[3] * u1 + a[4] * v1 + a[5]
+            rect[rank, k, 0], rect[rank, k, 1] = min(xa, xb), min(ya, yb)
+            rect[rank, k, 2], rect[rank, k, 3] = max(xa, xb), max(ya, yb)
+            cam[rank, k] = shown[j]
+            fwd, right, down = offset[j, 0], offset[j, 1], offset[j, 2]
+            dist[rank, k] = np.sqrt(fwd * fwd + right * right + down * down)
 
 
 def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -369,24 +400,32 @@ def _occluded(
     if idx.size < 2:
         return out
     idx = idx[np.argsort(group[idx], kind="stable")]  # stable: ascending index within each group
-    g = group[idx]
-    starts = np.flatnonzero(np.r_[True, g[1:] != g[:-1]])
-    ends = np.repeat(np.r_[starts[1:], g.size], np.diff(np.r_[starts, g.size]))  # group end per element
-    # Unordered pairs (p, q), p < q, within each group, as positions into idx.
-    later = ends - np.arange(g.size) - 1
-    pp = np.repeat(np.arange(g.size), later)
-    pq = pp + 1 + np.arange(pp.size) - np.repeat(np.cumsum(later) - later, later)
-    r = np.ascontiguousarray(np.take(rect, idx, axis=0).T)  # [4, S]; np.take beats fancy indexing
-    inter, area_p, area_q = _intersection(np.take(r, pp, axis=1).T, np.take(r, pq, axis=1).T)
-    heavy = inter > iou_threshold * (area_p + area_q - inter)
-    cover_p = cover_q = heavy
-    if cover_threshold is not None:
-        cover_p = heavy | (inter >= cover_threshold * area_p)
-        cover_q = heavy | (inter >= cover_threshold * area_q)
-    d = np.take(dist, idx)
-    q_nearer = np.take(d, pq) < np.take(d, pp)  # on a tie p, the lower index, counts as nearer
-    hidden = np.zeros(g.size, dtype=bool)
-    hidden[pp[cover_p & q_nearer]] = True
-    hidden[pq[cover_q & ~q_nearer]] = True
-    out[idx[hidden]] = True
+    cover = -1.0 if cover_threshold is None else float(cover_threshold)
+    _hide_pairs(np.ascontiguousarray(rect, dtype=np.float64), np.asarray(dist, dtype=np.float64), idx,
+                np.asarray(group, dtype=np.int64), float(iou_threshold), cover, out)
     return out
+
+
+@njit(cache=True)
+def _hide_pairs(rect, dist, idx, group, iou_threshold, cover_threshold, out):
+    """Every pair (p, q), p before q in idx (sorted by group, then index), within a group: the farther
+    one (on a tie q) is hidden when the IoU exceeds iou_threshold or the nearer covers at least
+    cover_threshold (< 0: no such rule) of its area."""
+    n = idx.size
+    for a in range(n):
+        p = idx[a]
+        for b in range(a + 1, n):
+            q = idx[b]
+            if group[q] != group[p]:
+                break
+            iw = max(min(rect[p, 2], rect[q, 2]) - max(rect[p, 0], rect[q, 0]), 0.0)
+            ih = max(min(rect[p, 3], rect[q, 3]) - max(rect[p, 1], rect[q, 1]), 0.0)
+            inter = iw * ih
+            area_p = (rect[p, 2] - rect[p, 0]) * (rect[p, 3] - rect[p, 1])
+            area_q = (rect[q, 2] - rect[q, 0]) * (rect[q, 3] - rect[q, 1])
+            heavy = inter > iou_threshold * (area_p + area_q - inter)
+            if dist[q] < dist[p]:  # q nearer: may hide p
+                if heavy or (cover_threshold >= 0 and inter >= cover_threshold * area_p):
+                    out[p] = True
+            elif heavy or (cover_threshold >= 0 and inter >= cover_threshold * area_q):
+                out[q] = True
