@@ -28,6 +28,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from scipy.optimize import linear_sum_assignment
 
 from boxplan.checks import bool_field, float_field, int_field
@@ -93,13 +94,27 @@ def xywh_to_xyxy(b: np.ndarray) -> np.ndarray:
 
 
 def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """IoU of every pair: a [A, 4], b [B, 4] corner boxes (x0, y0, x1, y1) -> [A, B]."""
-    a, b = a[:, None, :], b[None, :, :]
-    iw = np.clip(np.minimum(a[..., 2], b[..., 2]) - np.maximum(a[..., 0], b[..., 0]), 0.0, None)
-    ih = np.clip(np.minimum(a[..., 3], b[..., 3]) - np.maximum(a[..., 1], b[..., 1]), 0.0, None)
-    inter = iw * ih
-    union = (a[..., 2] - a[..., 0]) * (a[..., 3] - a[..., 1]) + (b[..., 2] - b[..., 0]) * (b[..., 3] - b[..., 1]) - inter
-    return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
+    """IoU of every pair: a [A, 4], b [B, 4] corner boxes (x0, y0, x1, y1) -> [A, B] float64 (0 where
+    the union is empty). One compiled pass: a frame's ~100 tracks by ~60 detections, three times a
+    frame, were a dozen broadcast temporaries each in numpy."""
+    a = np.ascontiguousarray(a, dtype=np.float64).reshape(-1, 4)
+    b = np.ascontiguousarray(b, dtype=np.float64).reshape(-1, 4)
+    out = np.empty((a.shape[0], b.shape[0]))
+    _iou_pairs(a, b, out)
+    return out
+
+
+@njit(cache=True)
+def _iou_pairs(a, b, out):
+    """out[i, j] = IoU(a[i], b[j]), IEEE float64 in a fixed order (no fastmath)."""
+    for i in range(a.shape[0]):
+        area_a = (a[i, 2] - a[i, 0]) * (a[i, 3] - a[i, 1])
+        for j in range(b.shape[0]):
+            iw = max(min(a[i, 2], b[j, 2]) - max(a[i, 0], b[j, 0]), 0.0)
+            ih = max(min(a[i, 3], b[j, 3]) - max(a[i, 1], b[j, 1]), 0.0)
+            inter = iw * ih
+            union = area_a + (b[j, 2] - b[j, 0]) * (b[j, 3] - b[j, 1]) - inter
+            out[i, j] = inter / union if union > 0 else 0.0
 
 
 def match(iou: np.ndarray, min_iou: float, allowed: np.ndarray | None = None) -> np.ndarray:
