@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from boxplan.checks import float_field
+from boxplan.guard import OBJECT_FIELDS, GuardConfig, objects_in_view, objects_of, yield_plan
 from boxplan.kinematics import (
     Limits,
     LQRTracker,
@@ -114,14 +115,16 @@ class Plan:
     """One planning cycle's result.
 
     raw: [T, 3] the network's plan. refined: the refiner's output for this plan (None without a refiner).
-    trajectory: [T, 3] what the controls track (the refined poses; the raw plan without a refiner).
+    trajectory: [T, 3] what the controls track (the refined poses; the raw plan, re-timed by the yield
+    guard where it yielded, without a refiner). yielded: the yield guard re-timed the raw plan (`guard`)
+    before it was refined.
     controls: [2] (acceleration m/s^2, steering rate rad/s) for the next step, at the rear axle; None
     when the caller tracks the trajectory itself (`plan(..., controls=False)`, as the simulator does
     from its exact vehicle state).
     status: the refiner's status name, "raw", or NONFINITE_NETWORK (`raw` holds NaN or inf; `refined` is
     None and `trajectory` the braking fallback).
     start: the ego state at t0 the refiner and the tracker started from; start_source: GIVEN (the
-    caller's) or ESTIMATED (off the pose history). timings: seconds per stage (features, network,
+    caller's) or ESTIMATED (off the pose history). timings: seconds per stage (features, network, guard,
     refine, control, total).
     """
 
@@ -132,6 +135,7 @@ class Plan:
     status: str
     start: EgoState
     start_source: str
+    yielded: bool = False
     timings: dict[str, float] = field(default_factory=dict)
 
 
@@ -140,7 +144,11 @@ MAP_INDEXES = 64
 
 
 class Planner:
-    """A trained network plus an optional refiner and the LQR tracker that turns a plan into controls."""
+    """A trained network plus an optional refiner and the LQR tracker that turns a plan into controls.
+
+    guard: the yield guard (`boxplan.guard`) between the network and the refiner, which re-times a raw
+    plan along its own path to stay behind the objects it would meet (`plan_batch`'s objects); None plans
+    without it."""
 
     def __init__(
         self,
@@ -150,8 +158,10 @@ class Planner:
         params: VehicleParams = VehicleParams(),
         dt: float = 0.1,
         precision: str = "auto",
+        guard: GuardConfig | None = GuardConfig(),
     ):
         self.model = model.eval().set_inference_precision(precision)
+        self.guard = guard
         self.features = features
         self.refiner = refiner
         self.params = params
@@ -165,13 +175,14 @@ class Planner:
         refiner: QPRefiner | None = None,
         params: VehicleParams = VehicleParams(),
         precision: str = "auto",
+        guard: GuardConfig | None = GuardConfig(),
     ) -> Planner:
         """Rebuild the trained network and its feature config from a checkpoint (weights_only load)."""
         model, config = load_checkpoint(path)
         if "features" not in config:
             raise ValueError(f"{path}: checkpoint has no 'features' config (train it with `boxplan train`)")
         features = FeatureConfig.from_dict(config["features"], f"{path} features")
-        return Planner(model, features, refiner, params, precision=precision)
+        return Planner(model, features, refiner, params, precision=precision, guard=guard)
 
     def sample(self, observation: Observation) -> PlanningSample:
         """The PlanningSample of an observation (a sample already, checked field by field against the
@@ -208,10 +219,12 @@ class Planner:
         ego_state: EgoState | None = None,
         controls: bool = True,
         agents: AgentRows | None = None,
+        objects: np.ndarray | None = None,
     ) -> Plan:
         """Plan for one observation; `ego_state` is the vehicle's current state (None: estimate it);
-        `agents`: see `plan_batch`."""
-        return self.plan_batch([observation], controls, [ego_state], None if agents is None else [agents])[0]
+        `agents`, `objects`: see `plan_batch`."""
+        return self.plan_batch([observation], controls, [ego_state], None if agents is None else [agents],
+                               objects=None if objects is None else [objects])[0]
 
     def plan_batch(
         self,
@@ -220,6 +233,7 @@ class Planner:
         ego_states: Sequence[EgoState | None] | None = None,
         agents: Sequence[AgentRows | None] | None = None,
         network_batch: int = 0,
+        objects: Sequence[np.ndarray | None] | None = None,
     ) -> list[Plan]:
         """Plan for several observations at once (one network call, one refiner call); `controls`
         False skips the tracker (Plan.controls None). ego_states: one per observation, each an
@@ -228,7 +242,10 @@ class Planner:
         `scene.image_boxes.ClosedLoopTracks`), or None (built from the observation as the cache does).
         network_batch: observations per network call (0: all in one). The network's float matmuls
         round differently with the batch's size (plans move by about 1e-5 m), so 1 is what gives each
-        plan bit for bit what `plan` gives it; the refiner solves each plan alike in any batch."""
+        plan bit for bit what `plan` gives it; the refiner solves each plan alike in any batch.
+        objects: one per observation, the [N, 7] rows (x, y, yaw, vx, vy, length, width in the ego frame
+        at t0) the yield guard keeps the plan clear of, or None (the observation's own agents at t0: the
+        scenario's within `boxplan.guard.VIEW`, a sample's own)."""
         if not observations:
             return []
         given = self._given_states(len(observations), ego_states)
@@ -236,6 +253,7 @@ class Planner:
             raise ValueError(f"agents: expected one per observation ({len(observations)}), got {len(agents)}")
         start = time.perf_counter()
         samples = [self.sample(o) for o in observations]
+        seen = self._objects(observations, objects)
         rows = agents if agents is not None else [None] * len(samples)
         arrays = [sample_arrays(s, self.features, agents=a) for s, a in zip(samples, rows)]
         for s, a in zip(samples, arrays):
@@ -247,16 +265,18 @@ class Planner:
         estimated = batch.ego_state.double().numpy()  # [B, 4] speed, accel, yaw rate, curvature
         starts = [g if g is not None else self.estimated_state(e) for g, e in zip(given, estimated)]
         finite = np.isfinite(raw).all(axis=(1, 2))
+        guarded, yielded = self._yield(raw, samples, seen, starts, finite, batch.route_path.double().numpy())
+        t_guard = time.perf_counter()
         refined = None
         if self.refiner is not None and finite.any():  # only plans the network gave numbers for
             ok_starts = [s for s, ok in zip(starts, finite) if ok]
-            refined = self.refiner.refine(raw[finite], refiner_state(ok_starts, self.params.wheelbase))
+            refined = self.refiner.refine(guarded[finite], refiner_state(ok_starts, self.params.wheelbase))
         fallback = self.stop_fallback([s for s, ok in zip(starts, finite) if not ok], raw.shape[1])
         row = np.cumsum(finite) - 1  # plan i's row among the finite plans
         t_refine = time.perf_counter()
         plans = []
         for i in range(len(samples)):
-            trajectory, status, one = raw[i], RAW, None
+            trajectory, status, one = guarded[i], RAW, None
             if not finite[i]:
                 trajectory, status = fallback[i - row[i] - 1], NONFINITE_NETWORK
             elif refined is not None:
@@ -265,19 +285,61 @@ class Planner:
                 status = one.status[0].value if hasattr(one.status[0], "value") else str(one.status[0])
             command = self.controls(trajectory, starts[i]) if controls else None
             source = GIVEN if given[i] is not None else ESTIMATED
-            plans.append(Plan(raw[i], one, trajectory, command, status, starts[i], source))
+            plans.append(Plan(raw[i], one, trajectory, command, status, starts[i], source, bool(yielded[i])))
         t_control = time.perf_counter()
         n = len(plans)
         timings = {
             "features": (t_features - start) / n,
             "network": (t_network - t_features) / n,
-            "refine": (t_refine - t_network) / n,
+            "guard": (t_guard - t_network) / n,
+            "refine": (t_refine - t_guard) / n,
             "control": (t_control - t_refine) / n,
             "total": (t_control - start) / n,
         }
         for p in plans:
             p.timings = dict(timings)
         return plans
+
+    def _objects(
+        self, observations: Sequence[Observation], objects: Sequence[np.ndarray | None] | None
+    ) -> list[np.ndarray | None]:
+        """The guard's object rows per observation: the caller's ([N, 7], checked), else those of a
+        (Scenario, time) observation within VIEW; None: the sample's own agents (`_yield`)."""
+        if objects is None:
+            objects = [None] * len(observations)
+        if len(objects) != len(observations):
+            raise ValueError(f"objects: expected one per observation ({len(observations)}), got {len(objects)}")
+        out: list[np.ndarray | None] = []
+        for i, (o, rows) in enumerate(zip(observations, objects)):
+            if rows is None and isinstance(o, tuple) and len(o) == 2 and isinstance(o[0], Scenario):
+                rows = objects_in_view(o[0], o[0].index_at(float(o[1])))
+            if rows is not None:
+                rows = np.asarray(rows, dtype=np.float64)
+                if rows.ndim != 2 or rows.shape[1] != OBJECT_FIELDS or not np.isfinite(rows).all():
+                    raise ValueError(f"objects[{i}]: expected finite [N, {OBJECT_FIELDS}] rows (x, y, yaw, vx, vy, "
+                                     f"length, width), got shape {list(rows.shape)}")
+            out.append(rows)
+        return out
+
+    def _yield(
+        self, raw: np.ndarray, samples: list[PlanningSample], objects: list[np.ndarray | None],
+        starts: list[EgoState], finite: np.ndarray, roads: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(plans [B, T, 3] the yield guard re-timed where the objects bind, [B] bool where it did); the raw
+        plans themselves without a guard. objects: per plan, None for the sample's agents at t0; roads
+        [B, R, 2]: the route path ahead of each (Batch.route_path), where a followed lead drives on."""
+        yielded = np.zeros(len(raw), dtype=bool)
+        if self.guard is None:
+            return raw, yielded
+        out = raw.copy()
+        for i in np.nonzero(finite)[0]:
+            sample, rows = samples[i], objects[i]
+            if rows is None:
+                rows = objects_of(sample.agents_history, sample.agents_history_valid, sample.agents_size)
+            size = (float(sample.ego_size[0]), float(sample.ego_size[1]))
+            out[i], yielded[i] = yield_plan(raw[i], starts[i].speed, rows, size, self.dt, self.guard, self.limits,
+                                            roads[i])
+        return out, yielded
 
     def _network(self, batch: Batch, arrays: list[dict[str, np.ndarray]], network_batch: int) -> np.ndarray:
         """[B, T, 3] raw plans: `batch` in one call, or `arrays` `network_batch` at a time."""

@@ -31,7 +31,7 @@ def checkpoint(tmp_path_factory):
 def test_checkpoint_planner_matches_the_network(checkpoint):
     path, model = checkpoint
     scenario = straight_scenario(steps=150)
-    planner = Planner.from_checkpoint(path, precision="fp32")
+    planner = Planner.from_checkpoint(path, precision="fp32", guard=None)
     plan = planner.plan((scenario, 3.0))
     sample = build_sample(scenario, 30)
     with torch.no_grad():
@@ -43,7 +43,7 @@ def test_checkpoint_planner_matches_the_network(checkpoint):
     assert plan.status == RAW and plan.refined is None
     np.testing.assert_array_equal(plan.trajectory, plan.raw)
     assert plan.controls.shape == (2,) and np.all(np.isfinite(plan.controls))
-    assert set(plan.timings) == {"features", "network", "refine", "control", "total"}
+    assert set(plan.timings) == {"features", "network", "guard", "refine", "control", "total"}
 
 
 def test_sample_and_scenario_time_give_the_same_plan(checkpoint):
@@ -218,3 +218,26 @@ def test_a_failed_solve_from_a_given_state_never_raises():
     plan = planner.plan((straight_scenario(steps=150), 3.0), EgoState(25.0, -3.0, 0.3))
     assert plan.status == RefineStatus.FALLBACK_CLAMP.value and plan.start_source == GIVEN
     assert np.all(np.isfinite(plan.trajectory)) and np.all(np.isfinite(plan.controls))
+
+
+def test_the_yield_guard_stops_the_plan_behind_a_standing_car() -> None:
+    # A network planning straight on at the ego's 10 m/s (zero head, constant-velocity prior) and a car
+    # standing in the lane 30 m ahead: the guarded plan stops with its front 2 m (the guard's margin) short
+    # of the car's rear, on the raw plan's path; without the guard the plan drives through it.
+    config = replace(CONFIG, prior="constant_velocity")
+    scenario = straight_scenario(steps=150, agents=1, yaw=0.0)
+    t0 = 30
+    agents = scenario.agents.copy()
+    agents[0, :, :2] = scenario.ego[t0, :2] + [30.0, 0.0]
+    agents[0, :, 3:5] = 0.0
+    scenario = scenario.with_tracks(agents=agents)
+    planner = Planner(PlannerNet(config), FeatureConfig(agent_repr="bev"), precision="fp32")
+    plan = planner.plan((scenario, t0 * DT))
+    unguarded = Planner(PlannerNet(config), FeatureConfig(agent_repr="bev"), precision="fp32", guard=None)
+    unguarded = unguarded.plan((scenario, t0 * DT))
+    ego_length, car_length = scenario.ego_size[0], scenario.agents_size[0, 0]
+    assert unguarded.trajectory[-1, 0] > 70.0 and not unguarded.yielded
+    assert plan.yielded
+    assert plan.trajectory[-1, 0] == pytest.approx(30.0 - car_length / 2 - ego_length / 2 - 2.0, abs=0.2)
+    on_path = np.interp(plan.trajectory[:, 0], plan.raw[:, 0], plan.raw[:, 1])  # the raw path is straight ahead
+    np.testing.assert_allclose(plan.trajectory[:, 1], on_path, atol=1e-6)

@@ -17,6 +17,7 @@ from collections.abc import Sequence
 
 from boxplan.eval.policies import PlannerPolicy, Policy, PolicyOutput
 from boxplan.eval.simulate import LogReplay, Rollout
+from boxplan.guard import objects_in_view
 
 
 def plan_together(policies: Sequence[Policy], runs: Sequence[LogReplay], network_batch: int = 0) -> list[PolicyOutput]:
@@ -32,6 +33,7 @@ def plan_together(policies: Sequence[Policy], runs: Sequence[LogReplay], network
         plans = shared.plan_batch(
             [o for o, _ in asked], controls=False, ego_states=[runs[i].now for i in together],
             agents=[a for _, a in asked], network_batch=network_batch,
+            objects=[objects_in_view(runs[i].scene, runs[i].step) for i in together],
         )  # fmt: skip
         for i, plan in zip(together, plans):
             outputs[i] = PlannerPolicy.output(plan)

@@ -12,6 +12,7 @@ from typing import Protocol
 import numpy as np
 
 from boxplan.eval.metrics.measured import measured_track
+from boxplan.guard import objects_in_view
 from boxplan.kinematics.control import extend_reference
 from boxplan.planner import EgoState, Observation, Plan
 from boxplan.scene.features import AgentRows
@@ -58,8 +59,9 @@ class PlannerPolicy:
         """The refiner starts from `ego_state` when given, else from the planner's estimate."""
         observation, agents = self.observe(scene, step)
         # The simulator tracks the plan from its own exact vehicle state: the planner's controls
-        # would be thrown away.
-        return self.output(self.planner.plan(observation, ego_state, controls=False, agents=agents))
+        # would be thrown away. Its world's objects within the guard's view are what the stack sees.
+        return self.output(self.planner.plan(observation, ego_state, controls=False, agents=agents,
+                                             objects=objects_in_view(scene, step)))
 
     def observe(self, scene: Scenario, step: int) -> tuple[Observation, AgentRows | None]:
         """What the planner is handed at `step`: the observation, and the agent rows of this run's

@@ -1,4 +1,4 @@
-"""What a closed-loop run drives with, from one TOML file: `[vehicle]`, `[limits]` and `[refine]`.
+"""What a closed-loop run drives with, from one TOML file: `[vehicle]`, `[limits]`, `[refine]`, `[guard]`.
 
     [vehicle]          # boxplan.kinematics.VehicleParams fields (log replay's ego)
     wheelbase = 2.9
@@ -8,6 +8,8 @@
     sqp_passes = 2
     [refine.weights]   # boxplan.refine.RefineWeights fields
     jerk = 2.0
+    [guard]            # boxplan.guard.GuardConfig fields, and enabled = false to plan without the guard
+    headway = 1.5
 
 `simulate`, `report` and `demo` read it (`--config`); each run folder's run.json records the result
 in full (`RunConfig.record`), with the package version, so the run can be repeated from its folder.
@@ -24,9 +26,10 @@ from typing import Any
 
 import boxplan
 from boxplan.checks import read_toml
+from boxplan.guard import GuardConfig
 from boxplan.kinematics.params import Limits, VehicleParams, from_dict
 
-TABLES = ("vehicle", "limits", "refine")
+TABLES = ("vehicle", "limits", "refine", "guard")
 # QPRefiner arguments that the run sets itself: the vehicle and limits above, the plan's horizon and step.
 _FIXED = ("self", "params", "limits", "horizon", "dt")
 
@@ -34,11 +37,13 @@ _FIXED = ("self", "params", "limits", "horizon", "dt")
 @dataclass(frozen=True)
 class RunConfig:
     """vehicle: log replay's ego (None: nuPlan's default, VehicleParams()); limits: the refiner's and
-    the report's; refine: QPRefiner keyword settings, `weights` a dict of RefineWeights fields."""
+    the report's; refine: QPRefiner keyword settings, `weights` a dict of RefineWeights fields; guard:
+    the planner's yield guard (None: planned without it)."""
 
     vehicle: VehicleParams | None = None
     limits: Limits = Limits()
     refine: dict[str, Any] = field(default_factory=dict)
+    guard: GuardConfig | None = GuardConfig()
 
     def __post_init__(self) -> None:
         refine_settings(self.refine, "RunConfig.refine")  # refused by name before any run starts
@@ -56,7 +61,7 @@ class RunConfig:
         limits = from_dict(Limits, data.get("limits", {}), f"{path} [limits]")
         refine = dict(data.get("refine", {}))
         refine_settings(refine, f"{path} [refine]")
-        return cls(vehicle, limits, refine)
+        return cls(vehicle, limits, refine, guard_config(data.get("guard", {}), f"{path} [guard]"))
 
     def vehicle_for(self, highway: bool, default: VehicleParams) -> VehicleParams:
         """The ego's parameters: highway-env's own car (`default`) or log replay's (the config's)."""
@@ -78,7 +83,24 @@ class RunConfig:
             "vehicle": asdict(params),
             "limits": asdict(self.limits),
             "refine": full_refine_settings(self.refine) if refine else None,
+            "guard": None if self.guard is None else asdict(self.guard),
         }
+
+
+def guard_config(values: dict[str, Any], where: str) -> GuardConfig | None:
+    """The GuardConfig of a [guard] table (`enabled = false`: None); unknown keys refused by name."""
+    values = dict(values)
+    enabled = values.pop("enabled", True)
+    if not isinstance(enabled, bool):
+        raise ValueError(f"{where}: enabled must be true or false, got {enabled!r}")
+    known = {f.name for f in fields(GuardConfig)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ValueError(f"{where}: unknown guard setting(s) {unknown}; known: {sorted(known | {'enabled'})}")
+    try:
+        return GuardConfig(**values) if enabled else None
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{where}: {e}") from e
 
 
 def _refiner_parameters() -> dict[str, inspect.Parameter]:

@@ -80,7 +80,8 @@ def make_policy(
 
         params = run_vehicle(run_config, log is None)
         refiner = run_config.refiner(params) if spec.refine else None
-        planner_cache["planner"] = Planner.from_checkpoint(spec.name, refiner=refiner, params=params)
+        planner_cache["planner"] = Planner.from_checkpoint(spec.name, refiner=refiner, params=params,
+                                                           guard=run_config.guard)
     return PlannerPolicy(planner_cache["planner"])
 
 

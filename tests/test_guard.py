@@ -1,0 +1,189 @@
+"""The yield guard: hand-worked stops, crossings and followers, and properties over random scenes."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from boxplan.guard import OBJECT_FIELDS, GuardConfig, objects_in_view, objects_of, yield_plan
+from boxplan.kinematics import Limits
+
+DT, T = 0.1, 80
+EGO = (5.2, 2.3)  # length, width
+CAR = (4.5, 2.0)
+t = DT * np.arange(1, T + 1)
+
+
+def straight(speed: float) -> np.ndarray:
+    return np.column_stack([speed * t, np.zeros(T), np.zeros(T)])
+
+
+def car(x: float, y: float, yaw: float = 0.0, speed: float = 0.0) -> list[float]:
+    return [x, y, yaw, speed * math.cos(yaw), speed * math.sin(yaw), *CAR]
+
+
+def left_turn(speed: float, radius: float = 15.0) -> np.ndarray:
+    """10 m straight, then a quarter circle to the left, then straight on (+y), at `speed`."""
+    s = speed * t
+    on_arc = np.clip(s - 10.0, 0.0, 0.5 * math.pi * radius)
+    after = np.maximum(s - 10.0 - 0.5 * math.pi * radius, 0.0)
+    phi = on_arc / radius
+    x = np.minimum(s, 10.0) + radius * np.sin(phi)
+    y = radius * (1 - np.cos(phi)) + after
+    return np.column_stack([x, y, phi])
+
+
+def test_stops_behind_a_standing_car_at_the_margin() -> None:
+    # Front of the ego stops 2 m (longitudinal_margin) short of the car's rear: centre at
+    # 30 - 4.5/2 - 5.2/2 - 2 = 23.15 m. From 10 m/s that needs 3.3 m/s^2 over the 23 m: it brakes at once.
+    plan, yielded = yield_plan(straight(10.0), 10.0, np.array([car(30.0, 0.0)]), EGO, DT)
+    assert yielded
+    assert plan[-1, 0] == pytest.approx(30.0 - 2.25 - 2.6 - 2.0, abs=0.15)
+    assert np.all(np.diff(plan[:, 0]) >= -1e-9)
+    assert np.abs(plan[:, 1:]).max() == 0.0  # on the raw path, heading kept
+
+
+def test_a_car_in_the_next_lane_is_passed() -> None:
+    plan = straight(10.0)
+    out, yielded = yield_plan(plan, 10.0, np.array([car(30.0, 3.5)]), EGO, DT)  # 3.5 m lane spacing
+    assert not yielded and out is plan
+
+
+def test_waits_for_a_crossing_car_then_goes_on() -> None:
+    # A car from the left crosses the ego's path at x = 40 m at t = 4 s (10 m/s): the ego at 10 m/s
+    # would be there then; it holds back until the car has crossed, then takes up the raw speed again.
+    plan, yielded = yield_plan(straight(10.0), 10.0, np.array([car(40.0, 40.0, -math.pi / 2, 10.0)]), EGO, DT)
+    assert yielded
+    # While the car is within the ego's width plus margins of the path (|y| < 1.15 + 2.25 + 0.5 = 3.9 m,
+    # t in 3.61-4.39 s), the ego's front stays short of the car's near side: x + 2.6 + 2 <= 40 - 1.0.
+    during = (t > 3.62) & (t < 4.38)
+    assert np.all(plan[during, 0] <= 40.0 - 1.0 - 2.6 - 2.0 + 1e-6)
+    speed = np.diff(plan[:, 0]) / DT
+    assert speed[-1] == pytest.approx(10.0, abs=1e-6)  # back at the raw plan's speed
+
+
+def test_a_car_that_crosses_well_before_is_not_waited_for() -> None:
+    # It crosses x = 40 at t = 1 s; the ego gets there at 4 s.
+    out, yielded = yield_plan(straight(10.0), 10.0, np.array([car(40.0, 10.0, -math.pi / 2, 10.0)]), EGO, DT)
+    assert not yielded
+
+
+def test_a_faster_car_from_behind_is_left_to_keep_clear() -> None:
+    out, yielded = yield_plan(straight(10.0), 10.0, np.array([car(-10.0, 0.0, 0.0, 15.0)]), EGO, DT)
+    assert not yielded
+
+
+def test_follows_a_slower_lead_a_headway_behind() -> None:
+    lead = car(30.0, 0.0, 0.0, 5.0)
+    plan, yielded = yield_plan(straight(10.0), 10.0, np.array([lead]), EGO, DT)
+    assert yielded
+    lead_x = 30.0 + 5.0 * t
+    gap = lead_x - plan[:, 0]
+    # Centres at least half lengths + margin + 1 s of the lead's 5 m/s apart.
+    assert np.all(gap >= 2.25 + 2.6 + 2.0 + 5.0 - 1e-6)
+    assert np.diff(plan[-20:, 0]).mean() / DT == pytest.approx(5.0, abs=0.05)  # settles at its speed
+
+
+def test_yields_on_a_turn_to_an_oncoming_car() -> None:
+    # Turning left at 8 m/s, the ego's path meets the lane y = 15 at the end of its arc (x = 25, after
+    # 10 + 7.5 pi = 33.6 m: at 4.2 s); a car coming down that lane at 10 m/s gets there at 4.2 s too.
+    plan = left_turn(8.0)
+    oncoming = car(25.0 + 10.0 * 4.2, 15.0, math.pi, 10.0)
+    out, yielded = yield_plan(plan, 8.0, np.array([oncoming]), EGO, DT)
+    assert yielded
+    # Every guarded pose lies on the raw path (the path is kept; only the timing changes).
+    d = np.hypot(out[:, None, 0] - plan[None, :, 0], out[:, None, 1] - plan[None, :, 1]).min(axis=1)
+    assert d.max() < 8.0 * DT
+
+
+def test_follows_a_lead_that_drives_off_on_along_the_road() -> None:
+    # The network plans 2 m/s (16 m in 8 s); the car 15 m ahead drives off at 8 m/s. The plan speeds up
+    # at follow_accel toward the lead's speed, on along the road past its own end, never closer than the
+    # margins plus the headway, never faster than the lead.
+    lead = car(15.0, 0.0, 0.0, 8.0)
+    road = np.column_stack([np.arange(0.0, 100.0, 1.0), np.zeros(100)])
+    plan, changed = yield_plan(straight(2.0), 2.0, np.array([lead]), EGO, DT, ahead=road)
+    assert changed
+    speed = np.diff(np.concatenate([[0.0], plan[:, 0]])) / DT
+    assert np.diff(speed).max() <= GuardConfig().follow_accel * DT + 1e-9
+    assert speed.max() <= 8.0 + 1e-6
+    assert speed[59] == pytest.approx(2.0 + 6.0 * 1.0, abs=1e-6) and speed[-1] == pytest.approx(8.0)  # 6 s at 1 m/s^2
+    assert plan[-1, 0] > 16.0 + 20.0  # well past the raw plan's end
+    assert np.all(15.0 + 8.0 * t - plan[:, 0] >= 2.25 + 2.6 + 2.0 + 8.0 * 1.0 - 1e-6)
+    # Without the road ahead it follows only as far as the raw plan's own path; with follow off, not at all.
+    alone, _ = yield_plan(straight(2.0), 2.0, np.array([lead]), EGO, DT)
+    assert alone[-1, 0] == pytest.approx(16.0)
+    off, changed = yield_plan(straight(2.0), 2.0, np.array([lead]), EGO, DT, GuardConfig(follow=False), ahead=road)
+    assert not changed
+
+
+def test_braking_respects_the_limits_where_it_can() -> None:
+    plan, _ = yield_plan(straight(10.0), 10.0, np.array([car(45.0, 0.0)]), EGO, DT)
+    s = np.concatenate([[0.0], plan[:, 0]])
+    v = np.concatenate([[10.0], np.diff(s) / DT])
+    assert np.diff(v).min() / DT >= -GuardConfig().decel - 1e-6
+
+
+def test_objects_of_takes_the_agents_valid_now() -> None:
+    history = np.zeros((3, 4, 5))
+    history[:, -1] = [[1, 2, 0.1, 3, 4], [5, 6, 0.2, 7, 8], [9, 9, 0.3, 9, 9]]
+    valid = np.array([[True] * 4, [True, True, True, False], [False, False, False, True]])
+    sizes = np.array([[4.0, 2.0], [5.0, 2.5], [1.0, 1.0]])
+    rows = objects_of(history, valid, sizes)
+    np.testing.assert_array_equal(rows, [[1, 2, 0.1, 3, 4, 4.0, 2.0], [9, 9, 0.3, 9, 9, 1.0, 1.0]])
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    speed=st.floats(0.0, 20.0),
+    n=st.integers(1, 6),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_never_faster_than_the_raw_plan_and_mirror_symmetric(speed: float, n: int, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    plan = left_turn(max(speed, 0.5))
+    objects = np.column_stack([
+        rng.uniform(-10, 60, n), rng.uniform(-20, 40, n), rng.uniform(-math.pi, math.pi, n),
+        rng.uniform(-10, 10, n), rng.uniform(-10, 10, n), rng.uniform(0.5, 6, n), rng.uniform(0.5, 2.5, n),
+    ])
+    out, _ = yield_plan(plan, speed, objects, EGO, DT, limits=Limits())
+    raw_arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(np.vstack([[0, 0], plan[:, :2]]), axis=0).T))])
+    out_arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(np.vstack([[0, 0], out[:, :2]]), axis=0).T))])
+    assert np.all(out_arc <= raw_arc + 1e-6)
+    mirror = np.array([1.0, -1.0, -1.0])
+    flipped = objects * np.array([1, -1, -1, 1, -1, 1, 1])
+    out_m, _ = yield_plan(plan * mirror, speed, flipped, EGO, DT, limits=Limits())
+    np.testing.assert_allclose(out_m, out * mirror, atol=1e-9)
+
+
+def test_objects_in_view_are_the_valid_agents_near_the_ego_in_its_frame() -> None:
+    from tests.conftest import straight_scenario
+
+    scenario = straight_scenario(steps=50, agents=3, yaw=0.5)  # agents 12, 24, 36 m ahead at 10 m/s
+    valid = scenario.agents_valid.copy()
+    valid[1, 20] = False
+    scenario = scenario.with_tracks(agents_valid=valid)
+    rows = objects_in_view(scenario, 20, radius=30.0)  # the third is 36 m away
+    assert rows.shape == (1, OBJECT_FIELDS)
+    np.testing.assert_allclose(rows[0, :5], [12.0, 0.0, 0.0, 10.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(rows[0, 5:], scenario.agents_size[0, :2])
+
+
+def test_a_guard_table_configures_or_disables_the_guard(tmp_path) -> None:
+    from boxplan.eval.run_config import RunConfig
+
+    path = tmp_path / "run.toml"
+    path.write_text("[guard]\nheadway = 2.0\n")
+    assert RunConfig.from_toml(path).guard == GuardConfig(headway=2.0)
+    path.write_text("[guard]\nenabled = false\n")
+    assert RunConfig.from_toml(path).guard is None
+    path.write_text("[guard]\nheadwey = 2.0\n")
+    with pytest.raises(ValueError, match=r"\[guard\].*headwey"):
+        RunConfig.from_toml(path)
+    path.write_text("[guard]\ndecel = 9.0\n")
+    with pytest.raises(ValueError, match=r"\[guard\].*decel"):
+        RunConfig.from_toml(path)
