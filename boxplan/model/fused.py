@@ -96,40 +96,42 @@ def _rows_or_zeros(term: Tensor | None, shape: tuple[int, int]) -> np.ndarray:
     return np.ascontiguousarray(term.numpy())
 
 
-@njit(cache=True, fastmath=True)
-def _norm_relu_pool_element(x, position, e, point, gamma, beta, eps, readout, out):
-    """One element in place: x [n, W] (its valid points), position [n] their indices into point [L, W],
-    e [W] added to every point; out [W] its pool. fastmath lets the row sums vectorise (in another
-    order, within float32 rounding: the tests compare with the torch path)."""
-    count, width = x.shape
+@njit(cache=True, fastmath=True, inline="always")
+def _norm_relu_pool_element(z, a, b, position, e, point, gamma, beta, eps, readout, out):
+    """One element in place: its valid points z[a:b] [n, W], position[a:b] their indices into point
+    [L, W], e [W] added to every point; out [W] its pool. fastmath lets the row sums vectorise (in
+    another order, within float32 rounding: the tests compare with the torch path). Rows are indexed
+    in z itself, not through per-element views: that was a third of the pass's time."""
+    width = z.shape[1]
     inv_width = np.float32(1.0 / width)
     zero = np.float32(0.0)
     out[:] = zero
-    for i in range(count):
-        row = x[i]
+    for i in range(a, b):
         p = point[position[i]]
         total = zero
         for w in range(width):
-            v = row[w] + e[w] + p[w]
-            row[w] = v
+            v = z[i, w] + e[w] + p[w]
+            z[i, w] = v
             total += v
         mean = total * inv_width
         spread = zero
         for w in range(width):
-            d = row[w] - mean
+            d = z[i, w] - mean
             spread += d * d
         rstd = np.float32(1.0) / np.sqrt(spread * inv_width + eps)
-        for w in range(width):
-            row[w] = max((row[w] - mean) * rstd * gamma[w] + beta[w], zero)
-        if readout == 1:
+        if readout == 1:  # the pool in the same pass as the row's last write
             for w in range(width):
-                out[w] = max(out[w], row[w])
+                h = max((z[i, w] - mean) * rstd * gamma[w] + beta[w], zero)
+                z[i, w] = h
+                out[w] = max(out[w], h)
         else:
             for w in range(width):
-                out[w] += row[w]
-    if readout == 2 and count > 0:
+                h = max((z[i, w] - mean) * rstd * gamma[w] + beta[w], zero)
+                z[i, w] = h
+                out[w] += h
+    if readout == 2 and b > a:
         for w in range(width):
-            out[w] /= count
+            out[w] /= b - a
 
 
 @njit(cache=True, fastmath=True, parallel=True)
@@ -137,8 +139,7 @@ def _norm_relu_pool(z, starts, position, elem, point, gamma, beta, eps, readout,
     """In place on z [P, W]; elem [R, W] and point [L, W] added (zeros where the caller has none);
     agg [R, W] out. Elements split over numba's threads."""
     for r in prange(agg.shape[0]):
-        a, b = starts[r], starts[r + 1]
-        _norm_relu_pool_element(z[a:b], position[a:b], elem[r], point, gamma, beta, eps, readout, agg[r])
+        _norm_relu_pool_element(z, starts[r], starts[r + 1], position, elem[r], point, gamma, beta, eps, readout, agg[r])
 
 
 @njit(cache=True, fastmath=True)
@@ -146,8 +147,7 @@ def _norm_relu_pool_serial(z, starts, position, elem, point, gamma, beta, eps, r
     """`_norm_relu_pool` on the calling thread: it never starts numba's threading layer, whose OpenMP
     workers keep spinning after a parallel call and slow the torch work beside them."""
     for r in range(agg.shape[0]):
-        a, b = starts[r], starts[r + 1]
-        _norm_relu_pool_element(z[a:b], position[a:b], elem[r], point, gamma, beta, eps, readout, agg[r])
+        _norm_relu_pool_element(z, starts[r], starts[r + 1], position, elem[r], point, gamma, beta, eps, readout, agg[r])
 
 
 @njit(cache=True)
