@@ -59,8 +59,6 @@ class GuardConfig:
     behind), as a driver follows traffic: the network alone holds its own speed."""
     follow_accel: float = 1.0
     """m/s^2 at which the plan speeds up behind a lead."""
-    speed_steps: int = 24
-    """Candidate speeds per step of the re-timing (its resolution)."""
 
     def __post_init__(self) -> None:
         for name in ("lateral_margin", "longitudinal_margin", "headway", "pass_gap"):
@@ -70,8 +68,6 @@ class GuardConfig:
             raise ValueError(f"GuardConfig.follow_accel: expected m/s^2 > 0, got {self.follow_accel!r}")
         if not 0 < self.decel <= self.max_decel:
             raise ValueError(f"GuardConfig: expected 0 < decel <= max_decel, got {self.decel!r}, {self.max_decel!r}")
-        if self.speed_steps < 2:
-            raise ValueError(f"GuardConfig.speed_steps: expected >= 2, got {self.speed_steps!r}")
 
 
 def objects_of(history: np.ndarray, valid: np.ndarray, sizes: np.ndarray) -> np.ndarray:
@@ -228,22 +224,37 @@ def retime(
     steps = path.raw - 1
     end = path.arc[-1] if lead > 0 else None
     s, v, out = 0.0, max(float(speed), 0.0), np.empty(steps)
-    frac = np.linspace(0.0, 1.0, config.speed_steps)
     step = config.decel * dt
     for k in range(steps):
         low = max(0.0, v - config.max_decel * dt)
         want = raw_speed[k] if lead <= raw_speed[k] else max(raw_speed[k], min(lead, v + config.follow_accel * dt))
         high = max(low, min(want, float(np.interp(s, path.arc, cap))))
-        v1 = np.sort(np.append(low + (high - low) * frac, np.clip(v - step, low, high)))  # [C] candidates
-        s1 = np.minimum(s + v1 * dt, raw_arc[k + 1] if end is None else end)
-        # Braking on from each candidate, step by step as it would be driven: positions at steps k+1..T-1.
-        slower = np.maximum(v1[:, None] - step * np.arange(1, steps - k)[None, :], 0.0)  # [C, F-1]
-        ahead = s1[:, None] + dt * np.cumsum(slower, axis=1)
-        ok = (s1 <= bound[k] + 1e-6) & np.all(ahead <= bound[None, k + 1 :] + 1e-6, axis=1)
-        pick = int(np.nonzero(ok)[0][-1]) if ok.any() else 0
-        s, v = s1[pick], v1[pick]
+        v = min(max(fastest(bound[k:] - s, dt, step, high), low), high)
+        s = min(s + v * dt, raw_arc[k + 1] if end is None else end)
         out[k] = s
     return out
+
+
+def fastest(room: np.ndarray, dt: float, step: float, top: float) -> float:
+    """The fastest speed v for the next step from which braking by `step` m/s a step (decel * dt) keeps
+    the distance driven within room [F] (the bound ahead at this step and each later one, less where the
+    ego is): v dt + dt sum_{i=1..m} max(v - i step, 0) <= room[m] for every m. Exact (the left side is
+    piecewise linear in v), so that the re-timed plan moves continuously with its inputs; -inf where even
+    standing still breaks a bound. top: no speed above it is needed."""
+    if np.all(np.isinf(room)):
+        return top
+    m = np.arange(len(room))[:, None]  # [F, 1] later steps
+    j = np.arange(int(np.ceil(top / step)) + 2)[None, :]  # [1, J] breakpoints v = j step
+    n = np.minimum(j, m)
+    at = dt * step * (j + n * j - n * (n + 1) / 2)  # [F, J] distance driven from v = j step
+    within = at <= room[:, None]
+    if not within[:, 0].all():
+        return -np.inf
+    last = within.sum(axis=1) - 1  # [F] the highest breakpoint within each bound
+    nn = np.minimum(last, m[:, 0])
+    v = (room / dt + step * nn * (nn + 1) / 2) / (1 + nn)
+    v = np.minimum(v, (last + 1) * step)
+    return float(v.min())
 
 
 def yield_plan(

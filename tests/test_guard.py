@@ -143,21 +143,23 @@ def test_objects_of_takes_the_agents_valid_now() -> None:
     n=st.integers(1, 6),
     seed=st.integers(0, 2**31 - 1),
 )
-def test_never_faster_than_the_raw_plan_and_mirror_symmetric(speed: float, n: int, seed: int) -> None:
+def test_never_ahead_of_the_raw_plan_unless_following_and_mirror_symmetric(speed: float, n: int, seed: int) -> None:
     rng = np.random.default_rng(seed)
     plan = left_turn(max(speed, 0.5))
     objects = np.column_stack([
         rng.uniform(-10, 60, n), rng.uniform(-20, 40, n), rng.uniform(-math.pi, math.pi, n),
         rng.uniform(-10, 10, n), rng.uniform(-10, 10, n), rng.uniform(0.5, 6, n), rng.uniform(0.5, 2.5, n),
     ])
-    out, _ = yield_plan(plan, speed, objects, EGO, DT, limits=Limits())
+    out, _ = yield_plan(plan, speed, objects, EGO, DT, GuardConfig(follow=False), Limits())
     raw_arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(np.vstack([[0, 0], plan[:, :2]]), axis=0).T))])
     out_arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(np.vstack([[0, 0], out[:, :2]]), axis=0).T))])
     assert np.all(out_arc <= raw_arc + 1e-6)
     mirror = np.array([1.0, -1.0, -1.0])
     flipped = objects * np.array([1, -1, -1, 1, -1, 1, 1])
-    out_m, _ = yield_plan(plan * mirror, speed, flipped, EGO, DT, limits=Limits())
-    np.testing.assert_allclose(out_m, out * mirror, atol=1e-9)
+    for config in (GuardConfig(follow=False), GuardConfig()):
+        out, _ = yield_plan(plan, speed, objects, EGO, DT, config)
+        out_m, _ = yield_plan(plan * mirror, speed, flipped, EGO, DT, config)
+        np.testing.assert_allclose(out_m, out * mirror, atol=1e-9)
 
 
 def test_objects_in_view_are_the_valid_agents_near_the_ego_in_its_frame() -> None:
