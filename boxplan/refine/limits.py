@@ -41,6 +41,20 @@ def no_coupling(batch: int, horizon: int) -> np.ndarray:
     return out
 
 
+MEASURED_MARGIN: dict[str, float] = {"jerk_lon": 0.05, "jerk_lat": 0.10}
+"""Extra fraction pulled inside the limits measured through more finite differences than the QP's
+rows see: the metrics read a plan's jerk from its poses by three differences and its steering rate by
+four (yaw, yaw rate, curvature, steering), which the rows linearised at a reference motion match to a
+few percent (on plans re-refined from closed-loop states, a tenth of the relaxed-free plans broke the
+measured steering rate by 0.003-0.04 rad/s with the common margin alone)."""
+
+LATE_ACCEL_MARGIN = 0.08
+"""Extra fraction pulled inside the longitudinal-acceleration limits, growing linearly from 0 at t0 to
+this at the horizon's end: a raw plan that speeds up hard late in its horizon has the refined one ride
+the limit there, where its heading has drifted furthest from the one its rows were linearised at, and
+the measured acceleration came out up to 0.2 m/s^2 over (nuScenes logs). Near t0, which the car drives,
+the limit stays whole."""
+
 SECANT_MIN = 0.3
 """m/s. Below speed_floor the curvature and lateral-jerk bounds are secants of kappa v^2 through
 standstill and max(vref, SECANT_MIN): exact at the reference speed, and never below zero."""
@@ -130,10 +144,16 @@ class LimitValues:
         min(1, (k dt / margin_ramp)^2) for the families the initial state fixes (`RAMPED`: a car on
         its speed or acceleration limit must be able to stay there), in full from knot 1 for the others
         (nothing at t0 fixes a jerk or a lateral signal, and a jerk riding its limit in the first
-        knots came out of the measurement's finite differences a few thousandths over it)."""
+        knots came out of the measurement's finite differences a few thousandths over it). With a
+        margin, the jerks lose MEASURED_MARGIN more and the longitudinal acceleration LATE_ACCEL_MARGIN
+        by the horizon's end."""
         t = np.arange(1, horizon + 1) * dt
         out = np.full((len(FAMILIES), horizon), 1.0 - self.margin)
         out[list(RAMPED)] = 1.0 - self.margin * np.minimum(1.0, (t / self.margin_ramp) ** 2)
+        if self.margin > 0.0:  # margin 0: the bare limits, nothing pulled in
+            for name, extra in MEASURED_MARGIN.items():  # neither is fixed by the initial state
+                out[FAMILIES.index(name)] -= extra
+            out[FAMILIES.index("accel_lon")] -= LATE_ACCEL_MARGIN * t / t[-1]
         return out
 
     def bounds(self, vref: np.ndarray, inside: np.ndarray | None = None) -> Bounds:
