@@ -24,6 +24,7 @@ The SQP passes (default 3) and how each plan's pass is chosen: `passes.py`. The 
 from __future__ import annotations
 
 import time
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -65,6 +66,39 @@ SPEED_FOR_LIMITED_HEADING = 0.5
 """m/s. Below this speed the output heading turns no faster than the steering lock and rate allow (`_driven`)."""
 HEADING_LIMIT_SHARE = 0.6
 """The share of the steering lock and steering rate the output heading may use below SPEED_FOR_LIMITED_HEADING."""
+
+
+class HeadingRule(NamedTuple):
+    """How `_driven` turns the output heading (speeds m/s, curvatures 1/m, dt s): below hold_speed the
+    heading blends back to the last one that moved faster; below limit_speed it turns per metre by at
+    most kappa_cap and changes that turn by at most kappa_step a step, share of both growing to all of
+    them at twice limit_speed."""
+
+    hold_speed: float
+    limit_speed: float
+    share: float
+    kappa_cap: float
+    kappa_step: float
+    dt: float
+
+    @classmethod
+    def of(cls, params: VehicleParams, limits: Limits, dt: float) -> HeadingRule:
+        """The refiner's rule for this vehicle (module constants SPEED_FOR_HEADING and after)."""
+        share = HEADING_LIMIT_SHARE
+        step = share * limits.max_steering_rate * dt / params.wheelbase
+        return cls(SPEED_FOR_HEADING, SPEED_FOR_LIMITED_HEADING, share, share * params.kappa_max, step, dt)
+
+
+class DrivenSignals(NamedTuple):
+    """`_driven`'s outputs, each [B, T]: heading (rad), speed (m/s), longitudinal acceleration (m/s^2)."""
+
+    yaw: np.ndarray
+    speed: np.ndarray
+    accel_lon: np.ndarray
+
+    @classmethod
+    def empty(cls, batch: int, horizon: int) -> DrivenSignals:
+        return cls(np.empty((batch, horizon)), np.empty((batch, horizon)), np.empty((batch, horizon)))
 
 
 def _check_input(raw: np.ndarray, ego_state: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -346,10 +380,9 @@ class QPRefiner:
         x, ok, theta, bounds, coupling, vals = done.x, done.ok, done.theta, done.bounds, done.coupling, done.vals
         sig = pb.knot_signals(pb.control_points(x, vals.points))
         pos, vel, acc = sig["positions"], sig["velocity"], sig["accel"]
-        yaw, speed, accel_lon = (np.empty(vel.shape[:2]) for _ in range(3))
-        kappa_cap = HEADING_LIMIT_SHARE * self.params.kappa_max
-        kappa_step = HEADING_LIMIT_SHARE * self.limits.max_steering_rate * dt / self.params.wheelbase
-        _driven(vel, acc, ego[:, 2].copy(), SPEED_FOR_HEADING, SPEED_FOR_LIMITED_HEADING, HEADING_LIMIT_SHARE, kappa_cap, kappa_step, dt, yaw, speed, accel_lon)
+        driven = DrivenSignals.empty(*vel.shape[:2])
+        _driven(vel, acc, ego[:, 2].copy(), HeadingRule.of(self.params, self.limits, dt), driven)
+        yaw, speed, accel_lon = driven
         model, scaled = pb.worst_violations(pb.model_violations(vel, acc, x0, theta, bounds, coupling))  # [B, F], [B]
         relaxed = scaled > RELAXED_TOLERANCE
         statuses = [RefineStatus.SOLVED_RELAXED if relaxed[b] else RefineStatus.SOLVED for b in range(len(ok))]
@@ -393,9 +426,9 @@ class QPRefiner:
 
 
 @njit(cache=True)
-def _driven(velocity, accel, ego_yaw, hold_speed, limit_speed, share, kappa_cap, kappa_step, dt, yaw, speed, accel_lon) -> None:  # noqa: ANN001
-    """Heading, speed and longitudinal acceleration [B, T] of knot velocities and
-    accelerations [B, T, 2] (ego_yaw [B]: the heading before knot 1).
+def _driven(velocity, accel, ego_yaw, rule, out) -> None:  # noqa: ANN001
+    """out (`DrivenSignals`) <- heading, speed and longitudinal acceleration [B, T] of knot velocities and
+    accelerations [B, T, 2] (ego_yaw [B]: the heading before knot 1), turned by `rule` (`HeadingRule`).
 
     The heading is the velocity's; below hold_speed it is held at the last knot that moved faster (or
     the ego's yaw), turned toward the velocity's own direction by (v / hold_speed)^2, so a stop does
@@ -406,6 +439,8 @@ def _driven(velocity, accel, ego_yaw, hold_speed, limit_speed, share, kappa_cap,
     sideways motion, and a heading that followed it turned several times faster than the steering lock).
     """
     B, T, _ = velocity.shape
+    hold_speed, limit_speed, share, kappa_cap, kappa_step, dt = rule
+    yaw, speed, accel_lon = out
     h2 = hold_speed * hold_speed
     for p in range(B):
         held = ego_yaw[p]

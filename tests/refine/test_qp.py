@@ -335,15 +335,21 @@ def test_the_heading_at_walking_pace_turns_no_faster_than_the_steering_allows() 
     sideways motion): the output heading's curvature, as every metric measures it (yaw rate v / (v^2 +
     0.1^2)), stays within HEADING_LIMIT_SHARE of the lock and changes by at most that share of the
     steering rate's step; at 3 m/s the heading is the velocity's own."""
-    from boxplan.refine.qp import HEADING_LIMIT_SHARE, SPEED_FOR_HEADING, SPEED_FOR_LIMITED_HEADING, _driven
+    from boxplan.refine.qp import (
+        HEADING_LIMIT_SHARE,
+        SPEED_FOR_LIMITED_HEADING,
+        DrivenSignals,
+        HeadingRule,
+        _driven,
+    )
 
     T, kappa_max, step = 40, PARAMS.kappa_max, LIMITS.max_steering_rate * DT / PARAMS.wheelbase
     for v in (0.2, 3.0):
         angle = 0.5 * (-1.0) ** np.arange(T)
         vel = v * np.stack((np.cos(angle), np.sin(angle)), -1)[None]
-        yaw, speed, accel = (np.empty((1, T)) for _ in range(3))
-        _driven(vel, np.zeros_like(vel), np.zeros(1), SPEED_FOR_HEADING, SPEED_FOR_LIMITED_HEADING,
-                HEADING_LIMIT_SHARE, HEADING_LIMIT_SHARE * kappa_max, HEADING_LIMIT_SHARE * step, DT, yaw, speed, accel)
+        out = DrivenSignals.empty(1, T)
+        _driven(vel, np.zeros_like(vel), np.zeros(1), HeadingRule.of(PARAMS, LIMITS, DT), out)
+        yaw = out.yaw
         if v > 2.0 * SPEED_FOR_LIMITED_HEADING:
             np.testing.assert_allclose(yaw[0], angle, atol=1e-12)
             continue
