@@ -24,6 +24,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from boxplan.kinematics import Limits
 from boxplan.scene.frames import ego_from_world, transform_states
@@ -172,7 +173,7 @@ def occupied(
     steps = steps or path.raw - 1
     t = dt * np.arange(1, steps + 1)
     centre = objects[:, None, :2] + objects[:, None, 3:5] * t[None, :, None]  # [N, T, 2]
-    j = np.argmin(((centre[:, :, None, :] - path.points[None, None]) ** 2).sum(-1), axis=2)  # [N, T]
+    j = _nearest(centre, path.points)  # [N, T]
     cos, sin = np.cos(path.heading[j]), np.sin(path.heading[j])
     rel = centre - path.points[j]
     along = rel[..., 0] * cos + rel[..., 1] * sin
@@ -186,6 +187,21 @@ def occupied(
     middle = path.arc[j] + along
     speed_along = np.maximum(objects[:, 3:4] * cos + objects[:, 4:5] * sin, 0.0)
     return middle - reach - config.headway * speed_along, middle + reach, hit, speed_along
+
+
+@njit(cache=True)
+def _nearest(centre: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """[N, T] index of the point of points [P, 2] nearest each of centre [N, T, 2]."""
+    n, t = centre.shape[:2]
+    out = np.zeros((n, t), dtype=np.int64)
+    for a in range(n):
+        for b in range(t):
+            best = np.inf
+            for p in range(len(points)):
+                d = (centre[a, b, 0] - points[p, 0]) ** 2 + (centre[a, b, 1] - points[p, 1]) ** 2
+                if d < best:
+                    best, out[a, b] = d, p
+    return out
 
 
 def bend_speed(path: GuardPath, limits: Limits, decel: float, window: float = 2.0) -> np.ndarray:
@@ -218,43 +234,55 @@ def retime(
     lead's speed reached at `follow_accel`) and what the bends allow (`bend_speed`), from which braking at
     `decel` keeps within every later bound; where none does, braking at `max_decel`. Without a lead it
     is never ahead of the raw plan."""
-    raw_arc = path.arc[: path.raw]
-    raw_speed = np.diff(raw_arc) / dt  # [T]
     cap = bend_speed(path, limits, config.decel)
-    steps = path.raw - 1
-    end = path.arc[-1] if lead > 0 else None
-    s, v, out = 0.0, max(float(speed), 0.0), np.empty(steps)
-    step = config.decel * dt
+    end = path.arc[-1] if lead > 0 else -1.0
+    return _retime(path.arc[: path.raw], path.arc, cap, bound, dt, config.decel, config.max_decel,
+                   config.follow_accel, lead, max(float(speed), 0.0), end)
+
+
+@njit(cache=True)
+def _retime(
+    raw_arc: np.ndarray, arc: np.ndarray, cap: np.ndarray, bound: np.ndarray, dt: float, decel: float,
+    max_decel: float, follow_accel: float, lead: float, speed: float, end: float,
+) -> np.ndarray:
+    """`retime`'s steps: raw_arc [T+1] the raw plan's arc lengths, arc / cap [P] the path's arc lengths and
+    bend speeds, bound [T]; end < 0: never ahead of the raw plan, else the path's end."""
+    steps = len(raw_arc) - 1
+    out = np.empty(steps)
+    s, v, step = 0.0, speed, decel * dt
     for k in range(steps):
-        low = max(0.0, v - config.max_decel * dt)
-        want = raw_speed[k] if lead <= raw_speed[k] else max(raw_speed[k], min(lead, v + config.follow_accel * dt))
-        high = max(low, min(want, float(np.interp(s, path.arc, cap))))
-        v = min(max(fastest(bound[k:] - s, dt, step, high), low), high)
-        s = min(s + v * dt, raw_arc[k + 1] if end is None else end)
+        raw_v = (raw_arc[k + 1] - raw_arc[k]) / dt
+        low = max(0.0, v - max_decel * dt)
+        want = raw_v if lead <= raw_v else max(raw_v, min(lead, v + follow_accel * dt))
+        high = max(low, min(want, np.interp(s, arc, cap)))
+        best = high
+        for m in range(steps - k):
+            room = bound[k + m] - s
+            if room < np.inf:
+                best = min(best, _fastest_within(room, m, dt, step, high))
+        v = min(max(best, low), high)
+        s = min(s + v * dt, raw_arc[k + 1] if end < 0 else end)
         out[k] = s
     return out
 
 
-def fastest(room: np.ndarray, dt: float, step: float, top: float) -> float:
-    """The fastest speed v for the next step from which braking by `step` m/s a step (decel * dt) keeps
-    the distance driven within room [F] (the bound ahead at this step and each later one, less where the
-    ego is): v dt + dt sum_{i=1..m} max(v - i step, 0) <= room[m] for every m. Exact (the left side is
-    piecewise linear in v), so that the re-timed plan moves continuously with its inputs; -inf where even
-    standing still breaks a bound. top: no speed above it is needed."""
-    if np.all(np.isinf(room)):
-        return top
-    m = np.arange(len(room))[:, None]  # [F, 1] later steps
-    j = np.arange(int(np.ceil(top / step)) + 2)[None, :]  # [1, J] breakpoints v = j step
-    n = np.minimum(j, m)
-    at = dt * step * (j + n * j - n * (n + 1) / 2)  # [F, J] distance driven from v = j step
-    within = at <= room[:, None]
-    if not within[:, 0].all():
+@njit(cache=True)
+def _fastest_within(room: float, m: int, dt: float, step: float, top: float) -> float:
+    """The fastest speed v (at most `top`) for the next step from which braking by `step` m/s a step
+    keeps the distance driven over the next m + 1 steps within `room`: v dt + dt sum_{i=1..m} max(v - i
+    step, 0) <= room, exact (piecewise linear in v, breakpoints at j step); -inf where room < 0."""
+    if room < 0.0:
         return -np.inf
-    last = within.sum(axis=1) - 1  # [F] the highest breakpoint within each bound
-    nn = np.minimum(last, m[:, 0])
-    v = (room / dt + step * nn * (nn + 1) / 2) / (1 + nn)
-    v = np.minimum(v, (last + 1) * step)
-    return float(v.min())
+    j = 0
+    while (j + 1) * step < top:
+        up = j + 1
+        n = min(up, m)
+        if dt * step * (up + n * up - n * (n + 1) / 2) > room:
+            break
+        j = up
+    n = min(j, m)
+    v = (room / dt + step * n * (n + 1) / 2) / (1 + n)
+    return min(v, (j + 1) * step)
 
 
 def yield_plan(
