@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -59,16 +60,43 @@ class RefineWeights:
             raise ValueError(f"RefineWeights.slack_quadratic must be > 0, got {self.slack_quadratic}")
 
 
+class TrackingArrays(NamedTuple):
+    """What `_cost` tracks (`path.Tracking` as contiguous float64 arrays): target [B, T, 2], heading,
+    speed and lead [B, T]."""
+
+    target: np.ndarray
+    heading: np.ndarray
+    speed: np.ndarray
+    lead: np.ndarray
+
+
+class CostNumbers(NamedTuple):
+    """The weights as `_cost` takes them: w_pos [T] the cross-track position weight per knot, then
+    `RefineWeights`' progress, along, along_huber, accel, jerk and heading, and dt (s)."""
+
+    w_pos: np.ndarray
+    progress: float
+    along: float
+    huber: float
+    accel: float
+    jerk: float
+    heading: float
+    dt: float
+
+
 @njit(cache=True)
-def _cost(points, target, heading, speed, lead, w_pos, progress, along, huber, w_acc, w_jerk, w_head, dt, common, band, q) -> None:  # noqa: ANN001
+def _cost(points, tracking, numbers, common, band, q) -> None:  # noqa: ANN001
     """band [B, 2T, KD+1], q [B, 2T] <- each plan's cost Hessian band and gradient at its warm-start
-    points [B, T+3, 2] (module docstring: the tracking cost in the frames heading [B, T] toward the
-    targets [B, T, 2] and speeds [B, T], the along-track position weight reweighted by the lead
-    [B, T]); common [2T, KD+1] is the acceleration and jerk part of the band.
+    points [B, T+3, 2] (module docstring: the tracking cost in the frames tracking.heading toward the
+    targets at the speeds, the along-track position weight reweighted by the lead; `TrackingArrays`)
+    with the weights `numbers` (`CostNumbers`); common [2T, KD+1] is the acceleration and jerk part of
+    the band.
 
     Knot k (1..T) reads c_{k-1}, c_k, c_{k+1} (array indices k .. k+2) for position, velocity and
     acceleration, and c_{k-2} too for jerk; array index i >= 3 is free point i - 3.
     """
+    target, heading, speed, lead = tracking
+    w_pos, progress, along, huber, w_acc, w_jerk, w_head, dt = numbers
     B, T, _ = target.shape
     sp_ = (1.0 / 6.0, 4.0 / 6.0, 1.0 / 6.0)
     sv = (-0.5 / dt, 0.0, 0.5 / dt)

@@ -113,7 +113,7 @@ import scipy.sparse as sp
 
 from boxplan.kinematics.params import Limits, VehicleParams
 from boxplan.refine import interior
-from boxplan.refine.cost import RefineWeights, _cost
+from boxplan.refine.cost import CostNumbers, RefineWeights, TrackingArrays, _cost
 from boxplan.refine.limits import (  # noqa: F401  (SECANT_MIN, LATERAL, LimitNumbers: part of the problem's names)
     COUPLING_ROWS,
     FAMILIES,
@@ -275,12 +275,9 @@ class RefineProblem:
         B = points.shape[0]
         band, q = np.empty((B, self.n_x, interior.KD + 1)), np.empty((B, self.n_x))
         w = self.weights
-        _cost(
-            np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(tracking.target, dtype=np.float64),
-            np.ascontiguousarray(tracking.heading, dtype=np.float64), np.ascontiguousarray(tracking.speed, dtype=np.float64),
-            np.ascontiguousarray(tracking.lead, dtype=np.float64), self.w_pos, w.progress, w.along, w.along_huber, w.accel, w.jerk,
-            w.heading, self.dt, self.common_band, band, q,
-        )
+        arrays = TrackingArrays(*(np.ascontiguousarray(a, dtype=np.float64) for a in (tracking.target, tracking.heading, tracking.speed, tracking.lead)))
+        numbers = CostNumbers(self.w_pos, w.progress, w.along, w.along_huber, w.accel, w.jerk, w.heading, self.dt)
+        _cost(np.ascontiguousarray(points, dtype=np.float64), arrays, numbers, self.common_band, band, q)
         return band, q
 
     def straight_tracking(self, batch: int = 1) -> Tracking:
