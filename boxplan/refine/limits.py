@@ -80,6 +80,28 @@ class LimitNumbers(NamedTuple):
     v_cross: float
 
 
+class RowSettings(NamedTuple):
+    """What the compiled re-linearisation needs beyond the solution: the limits (`LimitNumbers`), the
+    margin factors inside [F, T] (`LimitValues.inside`), the lateral-jerk row's speed floor (m/s), the
+    wheelbase (m) and dt (s)."""
+
+    limits: LimitNumbers
+    inside: np.ndarray
+    jerk_floor: float
+    wheelbase: float
+    dt: float
+
+
+class Linearisation(NamedTuple):
+    """Where the limits are linearised: headings theta [B, T+1] (knot 0 first), speeds vref [B, T] and
+    the coupling [B, COUPLING_ROWS, T+1]; and excess [B, F], how far a solution breaks them there."""
+
+    theta: np.ndarray
+    vref: np.ndarray
+    coupling: np.ndarray
+    excess: np.ndarray
+
+
 @dataclass
 class Bounds:
     """Per family and knot: rows r_up - beta t.v <= hi and r_lo + beta t.v >= lo.  Each [B, F, T]."""
@@ -405,9 +427,12 @@ def _coupling(velocity, accel, moving, out) -> None:  # noqa: ANN001
 
 
 @njit(cache=True)
-def _relinearise(velocity, accel, x0, theta, vref, ok, moving_speed, tolerance, lim, inside, jerk_floor, wheelbase, dt, excess, new_theta, new_vref, coupling) -> None:  # noqa: ANN001
-    """`RefineProblem.relinearise`: the new linearisation, then the rows of `_limit_rows` at it against
-    the bounds of `_bounds` at its speeds."""
+def _relinearise(velocity, accel, x0, theta, vref, ok, moving_speed, tolerance, rows, out) -> None:  # noqa: ANN001
+    """`RefineProblem.relinearise`: out (`Linearisation`) <- the new linearisation of the solution
+    (velocity, accel [B, T, 2], x0 [B, 6]) around the previous one (theta, vref), then the rows of
+    `_limit_rows` at it against the bounds of `_bounds` at its speeds (`RowSettings` rows)."""
+    lim, inside, jerk_floor, wheelbase, dt = rows
+    new_theta, new_vref, coupling, excess = out
     B, T, _ = velocity.shape
     F = tolerance.shape[0]
     moving = np.empty((B, T), dtype=np.bool_)

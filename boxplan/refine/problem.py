@@ -123,6 +123,8 @@ from boxplan.refine.limits import (  # noqa: F401  (SECANT_MIN, LATERAL, LimitNu
     Bounds,
     LimitNumbers,
     LimitValues,
+    Linearisation,
+    RowSettings,
     _coupling,
     _excess_rows,
     _forms,
@@ -585,11 +587,13 @@ class RefineProblem:
         B, T = vref.shape
         new_theta, new_vref = np.empty((B, T + 1)), np.empty((B, T))
         coupling, excess = np.empty((B, COUPLING_ROWS, T + 1)), np.empty((B, len(FAMILIES)))
+        out = Linearisation(new_theta, new_vref, coupling, excess)
+        rows = RowSettings(self._limit_numbers, self.inside, JERK_SPEED_FLOOR, self.wheelbase, self.dt)
         _relinearise(
             np.ascontiguousarray(velocity, dtype=np.float64), np.ascontiguousarray(accel, dtype=np.float64),
             np.ascontiguousarray(x0, dtype=np.float64), np.ascontiguousarray(theta, dtype=np.float64),
             np.ascontiguousarray(vref, dtype=np.float64), ok, moving_speed, np.asarray(tolerance, dtype=np.float64),
-            self._limit_numbers, self.inside, JERK_SPEED_FLOOR, self.wheelbase, self.dt, excess, new_theta, new_vref, coupling,
+            rows, out,
         )
         return excess, new_theta, new_vref, coupling
 
