@@ -9,7 +9,7 @@ at every such step passes behind it, and one already level with or behind the eg
 behind; for every other object, the plan stays short of that stretch until the object has left it. The
 plan's path is kept and only its speed profile gives: it brakes at `decel` where that is early enough,
 harder (up to `max_decel`) where it is not, and never drives faster than the raw plan, except behind a
-lead (`follow`): a car ahead on the path that drives away faster than the plan is followed up to its
+lead (`follow`, off by default): a car ahead on the path that drives away faster than the plan is followed up to its
 speed, a headway behind, on along the road ahead past the plan's end where the caller gives that road.
 
 Objects are `[N, 7]` rows in the ego frame at t0 (ego centre at the origin, facing +x): x, y, yaw, vx, vy,
@@ -47,7 +47,8 @@ class GuardConfig:
     longitudinal_margin: float = 2.0
     """m the ego stays short of the stretch of path an object occupies."""
     headway: float = 1.0
-    """s of an object's speed along the path the ego keeps behind it (following distance)."""
+    """s of the ego's own speed it keeps short of an object's stretch on top of the margin (IDM's time
+    headway: the faster the ego, the longer its gap, so that time to collision stays above it)."""
     pass_gap: float = 1.5
     """s by which the plan must have cleared an object's stretch of path before the object reaches it,
     for the guard to let the plan go first."""
@@ -55,9 +56,10 @@ class GuardConfig:
     """m/s^2 of braking the guard plans with where it starts braking in time."""
     max_decel: float = 6.0
     """m/s^2 of braking it allows where `decel` comes too late."""
-    follow: bool = True
+    follow: bool = False
     """Go on behind a lead on the path that drives away faster than the plan (up to its speed, a headway
-    behind), as a driver follows traffic: the network alone holds its own speed."""
+    behind), as a driver follows traffic (the network alone holds its own speed). Off by default: on the
+    held-out logs it got the planner going but closer to what it then met (README)."""
     follow_accel: float = 1.0
     """m/s^2 at which the plan speeds up behind a lead."""
 
@@ -168,8 +170,7 @@ def occupied(
     """For objects [N, 7] predicted at constant velocity over the plan's steps: the stretch [s_lo, s_hi]
     ([N, T] each) of the path's arc lengths at which the ego's centre would put its box into the
     object's, whether the boxes meet at all ([N, T] bool), measured at the path point nearest the object,
-    and the object's speed along the path there ([N, T], >= 0). s_lo keeps `headway` seconds of that
-    speed short of the object."""
+    and the object's speed along the path there ([N, T], >= 0)."""
     steps = steps or path.raw - 1
     t = dt * np.arange(1, steps + 1)
     centre = objects[:, None, :2] + objects[:, None, 3:5] * t[None, :, None]  # [N, T, 2]
@@ -186,7 +187,7 @@ def occupied(
     reach = extent_along + 0.5 * ego_size[0] + config.longitudinal_margin
     middle = path.arc[j] + along
     speed_along = np.maximum(objects[:, 3:4] * cos + objects[:, 4:5] * sin, 0.0)
-    return middle - reach - config.headway * speed_along, middle + reach, hit, speed_along
+    return middle - reach, middle + reach, hit, speed_along
 
 
 @njit(cache=True)
@@ -237,16 +238,17 @@ def retime(
     cap = bend_speed(path, limits, config.decel)
     end = path.arc[-1] if lead > 0 else -1.0
     return _retime(path.arc[: path.raw], path.arc, cap, bound, dt, config.decel, config.max_decel,
-                   config.follow_accel, lead, max(float(speed), 0.0), end)
+                   config.follow_accel, lead, max(float(speed), 0.0), end, config.headway)
 
 
 @njit(cache=True)
 def _retime(
     raw_arc: np.ndarray, arc: np.ndarray, cap: np.ndarray, bound: np.ndarray, dt: float, decel: float,
-    max_decel: float, follow_accel: float, lead: float, speed: float, end: float,
+    max_decel: float, follow_accel: float, lead: float, speed: float, end: float, headway: float,
 ) -> np.ndarray:
     """`retime`'s steps: raw_arc [T+1] the raw plan's arc lengths, arc / cap [P] the path's arc lengths and
-    bend speeds, bound [T]; end < 0: never ahead of the raw plan, else the path's end."""
+    bend speeds, bound [T] (kept `headway` s of the speed then short of); end < 0: never ahead of the raw
+    plan, else the path's end."""
     steps = len(raw_arc) - 1
     out = np.empty(steps)
     s, v, step = 0.0, speed, decel * dt
@@ -259,7 +261,7 @@ def _retime(
         for m in range(steps - k):
             room = bound[k + m] - s
             if room < np.inf:
-                best = min(best, _fastest_within(room, m, dt, step, high))
+                best = min(best, _fastest_within(room, m, dt, step, high, headway))
         v = min(max(best, low), high)
         s = min(s + v * dt, raw_arc[k + 1] if end < 0 else end)
         out[k] = s
@@ -267,21 +269,23 @@ def _retime(
 
 
 @njit(cache=True)
-def _fastest_within(room: float, m: int, dt: float, step: float, top: float) -> float:
-    """The fastest speed v (at most `top`) for the next step from which braking by `step` m/s a step
-    keeps the distance driven over the next m + 1 steps within `room`: v dt + dt sum_{i=1..m} max(v - i
-    step, 0) <= room, exact (piecewise linear in v, breakpoints at j step); -inf where room < 0."""
+def _fastest_within(room: float, m: int, dt: float, step: float, top: float, headway: float) -> float:
+    """The fastest speed v (at most `top`) for the next step from which braking by `step` m/s a step keeps
+    the distance driven over the next m + 1 steps, plus `headway` s of the speed then, within `room`:
+    v dt + dt sum_{i=1..m} max(v - i step, 0) + headway max(v - m step, 0) <= room. Exact (piecewise
+    linear in v, breakpoints at j step); -inf where room < 0."""
     if room < 0.0:
         return -np.inf
     j = 0
     while (j + 1) * step < top:
         up = j + 1
         n = min(up, m)
-        if dt * step * (up + n * up - n * (n + 1) / 2) > room:
+        if dt * step * (up + n * up - n * (n + 1) / 2) + headway * step * max(up - m, 0) > room:
             break
         j = up
     n = min(j, m)
-    v = (room / dt + step * n * (n + 1) / 2) / (1 + n)
+    gap = headway if j >= m else 0.0  # the headway term grows with v on this piece
+    v = (room + dt * step * n * (n + 1) / 2 + gap * m * step) / (dt * (1 + n) + gap)
     return min(v, (j + 1) * step)
 
 

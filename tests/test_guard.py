@@ -83,9 +83,10 @@ def test_follows_a_slower_lead_a_headway_behind() -> None:
     assert yielded
     lead_x = 30.0 + 5.0 * t
     gap = lead_x - plan[:, 0]
-    # Centres at least half lengths + margin + 1 s of the lead's 5 m/s apart.
-    assert np.all(gap >= 2.25 + 2.6 + 2.0 + 5.0 - 1e-6)
-    assert np.diff(plan[-20:, 0]).mean() / DT == pytest.approx(5.0, abs=0.05)  # settles at its speed
+    speed = np.diff(np.concatenate([[0.0], plan[:, 0]])) / DT
+    # Centres at least half lengths + margin + 1 s (headway) of the ego's own speed apart, every step.
+    assert np.all(gap >= 2.25 + 2.6 + 2.0 + 1.0 * speed - 1e-6)
+    assert speed[-20:].mean() == pytest.approx(5.0, abs=0.1)  # settles at the lead's speed
 
 
 def test_yields_on_a_turn_to_an_oncoming_car() -> None:
@@ -106,18 +107,19 @@ def test_follows_a_lead_that_drives_off_on_along_the_road() -> None:
     # margins plus the headway, never faster than the lead.
     lead = car(15.0, 0.0, 0.0, 8.0)
     road = np.column_stack([np.arange(0.0, 100.0, 1.0), np.zeros(100)])
-    plan, changed = yield_plan(straight(2.0), 2.0, np.array([lead]), EGO, DT, ahead=road)
+    follow = GuardConfig(follow=True)
+    plan, changed = yield_plan(straight(2.0), 2.0, np.array([lead]), EGO, DT, follow, ahead=road)
     assert changed
     speed = np.diff(np.concatenate([[0.0], plan[:, 0]])) / DT
-    assert np.diff(speed).max() <= GuardConfig().follow_accel * DT + 1e-9
+    assert np.diff(speed).max() <= follow.follow_accel * DT + 1e-9
     assert speed.max() <= 8.0 + 1e-6
     assert speed[59] == pytest.approx(2.0 + 6.0 * 1.0, abs=1e-6) and speed[-1] == pytest.approx(8.0)  # 6 s at 1 m/s^2
     assert plan[-1, 0] > 16.0 + 20.0  # well past the raw plan's end
     assert np.all(15.0 + 8.0 * t - plan[:, 0] >= 2.25 + 2.6 + 2.0 + 8.0 * 1.0 - 1e-6)
     # Without the road ahead it follows only as far as the raw plan's own path; with follow off, not at all.
-    alone, _ = yield_plan(straight(2.0), 2.0, np.array([lead]), EGO, DT)
+    alone, _ = yield_plan(straight(2.0), 2.0, np.array([lead]), EGO, DT, follow)
     assert alone[-1, 0] == pytest.approx(16.0)
-    off, changed = yield_plan(straight(2.0), 2.0, np.array([lead]), EGO, DT, GuardConfig(follow=False), ahead=road)
+    off, changed = yield_plan(straight(2.0), 2.0, np.array([lead]), EGO, DT, ahead=road)  # the default: off
     assert not changed
 
 
@@ -156,7 +158,7 @@ def test_never_ahead_of_the_raw_plan_unless_following_and_mirror_symmetric(speed
     assert np.all(out_arc <= raw_arc + 1e-6)
     mirror = np.array([1.0, -1.0, -1.0])
     flipped = objects * np.array([1, -1, -1, 1, -1, 1, 1])
-    for config in (GuardConfig(follow=False), GuardConfig()):
+    for config in (GuardConfig(), GuardConfig(follow=True)):
         out, _ = yield_plan(plan, speed, objects, EGO, DT, config)
         out_m, _ = yield_plan(plan * mirror, speed, flipped, EGO, DT, config)
         np.testing.assert_allclose(out_m, out * mirror, atol=1e-9)
