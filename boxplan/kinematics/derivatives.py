@@ -147,14 +147,17 @@ def _validate(poses: torch.Tensor, dt: float, start: torch.Tensor | None) -> tor
         raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
     if start is None:
         return None
-    want = tuple(poses.shape[:-2]) + (5,)
-    if start.shape[-1:] != (5,):
-        raise ValueError(f"start must have shape {want} (x, y, yaw, speed, lon_accel), got {tuple(start.shape)}")
+    columns = start.shape[-1] if start.ndim else 0
+    want = tuple(poses.shape[:-2]) + (columns if columns in (5, 6) else 5,)
+    if columns not in (5, 6):
+        raise ValueError(
+            f"start must have shape {want} (x, y, yaw, speed, lon_accel[, curvature]), got {tuple(start.shape)}"
+        )
     try:
         return torch.broadcast_to(start.to(poses.dtype), want)
     except RuntimeError as err:
         raise ValueError(
-            f"start must have shape {want} (x, y, yaw, speed, lon_accel), got {tuple(start.shape)}"
+            f"start must have shape {want} (x, y, yaw, speed, lon_accel[, curvature]), got {tuple(start.shape)}"
         ) from err
 
 
@@ -172,6 +175,8 @@ def _derivatives_torch(
         accel = _replace_first(accel, start[..., 4])
     jerk = time_derivative(accel, dt)
     yaw_rate = time_derivative(yaw, dt)
+    if start is not None and start.shape[-1] == 6:  # the car's own turn at t0: speed * curvature
+        yaw_rate = _replace_first(yaw_rate, start[..., 3] * start[..., 5])
     yaw_accel = time_derivative(yaw_rate, dt)
     curvature = curvature_of(yaw_rate, speed, speed_eps)
     steering = steering_of(curvature, wheelbase)
@@ -206,7 +211,9 @@ def trajectory_derivatives(
         and float dtype) or numpy (then every field comes back as numpy).
     start: optional [..., 5] (x, y, yaw, speed, lon_accel), the state one step (dt) before
         poses[..., 0, :]. When given, the first steps' differences use it (a plan's acceleration and
-        jerk include the step from the current ego state) instead of one-sided differences.
+        jerk include the step from the current ego state) instead of one-sided differences. A sixth
+        column, the path curvature at the start (1/m, tan(steering) / wheelbase), sets its yaw rate
+        too, so the first steps' yaw acceleration and steering rate include the car's own steering.
     wheelbase: metres, for the implied steering angle atan(wheelbase * curvature).
     speed_eps: m/s, the curvature regulariser (see DEFAULT_SPEED_EPS).
     Returns Derivatives with every field [..., T].

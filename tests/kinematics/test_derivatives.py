@@ -98,6 +98,21 @@ def test_start_state_feeds_the_first_differences() -> None:
     np.testing.assert_allclose(d2.jerk_lon, 0.0, atol=1e-8)
 
 
+def test_a_start_with_its_curvature_measures_the_steering_it_had() -> None:
+    # On a 20 m circle at 5 m/s the steering is atan(L / 20) throughout. A start that says so (curvature
+    # 1 / 20) shows no steering rate at step 0; one that says it was steering straight shows the jump
+    # from 0 to atan(L / 20) as a central difference at step 0: atan(L / 20) / (2 dt).
+    radius, v = 20.0, 5.0
+    full = circle(radius, v, np.arange(21) * DT)
+    turning = trajectory_derivatives(full[1:], DT, start=np.array([*full[0], v, 0.0, 1.0 / radius]))
+    straight_start = trajectory_derivatives(full[1:], DT, start=np.array([*full[0], v, 0.0, 0.0]))
+    np.testing.assert_allclose(turning.steering_rate, 0.0, atol=1e-4)  # the chord against the arc
+    assert straight_start.steering_rate[0] == pytest.approx(math.atan(L / radius) / (2 * DT), rel=1e-3)
+    np.testing.assert_allclose(straight_start.steering_rate[1:], 0.0, atol=1e-4)
+    # without a curvature the start's yaw rate is extrapolated from the poses: the circle's own
+    np.testing.assert_allclose(trajectory_derivatives(full[1:], DT, start=np.array([*full[0], v, 0.0])).steering_rate, 0.0, atol=1e-4)
+
+
 def test_start_equals_slice_of_longer_trajectory_inside() -> None:
     rng = np.random.default_rng(0)
     poses = np.cumsum(rng.normal(size=(30, 3)) * [0.5, 0.5, 0.05], axis=0)

@@ -74,7 +74,9 @@ def kinematic_feasibility(
     tol: float = 1e-6,
 ) -> FeasibilityResult:
     """Feasibility of centre poses [B, T, 3] (or [T, 3]) at step dt; start: optional [B, 5] state
-    (x, y, yaw, speed, lon_accel) one step before the first pose."""
+    (x, y, yaw, speed, lon_accel) one step before the first pose, or [B, 6] with the path curvature
+    there last (1/m, tan(steering) / wheelbase: the first step's steering rate then starts from the
+    steering the car had, `trajectory_derivatives`)."""
     dt = check_dt(dt)
     poses = poses_batch(poses, "poses")
     params = params or VehicleParams()
