@@ -93,14 +93,7 @@ def guard_config(values: dict[str, Any], where: str) -> GuardConfig | None:
     enabled = values.pop("enabled", True)
     if not isinstance(enabled, bool):
         raise ValueError(f"{where}: enabled must be true or false, got {enabled!r}")
-    known = {f.name for f in fields(GuardConfig)}
-    unknown = sorted(set(values) - known)
-    if unknown:
-        raise ValueError(f"{where}: unknown guard setting(s) {unknown}; known: {sorted(known | {'enabled'})}")
-    try:
-        return GuardConfig(**values) if enabled else None
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"{where}: {e}") from e
+    return from_dict(GuardConfig, values, where) if enabled else None  # type: ignore[type-var]
 
 
 def _refiner_parameters() -> dict[str, inspect.Parameter]:
