@@ -435,7 +435,7 @@ class PlannerNet(nn.Module):
         on float32 CPU tensors, one compiled pass reads each valid point's features straight from the
         Batch (boxplan.model.fused.encode_packed); else the torch ops autograd follows."""
         encoders = (self.ego_encoder, self.agent_encoder, self.map_encoder)
-        if fused_available(batch.agents):
+        if fused_available(batch.agents) and self.ego_encoder.linear.weight.dtype == torch.float32:
             sources, points, types, valid = pack_sources(batch)
             data = [np.ascontiguousarray(d.detach().reshape(-1, d.shape[-1]).numpy()) for d in element_data(batch)]
             order = None if points.order is None else points.order.numpy()
