@@ -128,7 +128,7 @@ def deployed_qps(refiner: QPRefiner, raw: np.ndarray, ego: np.ndarray) -> list[l
     for b in range(len(raw)):
         trace: list[PassQP] = []
         refiner.refine(raw[b], ego[b], trace=trace)
-        x0 = initial_state(ego[b : b + 1])[0]
+        x0 = initial_state(refiner.planning_start(ego[b : b + 1]))[0]
         qps = []
         for p in trace:
             pos = pb.knot_signals(pb.control_points(p.x, p.points))["positions"][0] if p.ok[0] else None
@@ -174,7 +174,7 @@ def bench_horizon(T: int, n_plans: int, n_slow: int, batch: int, seed: int, head
     osqp_refiner = QPRefiner(horizon=T, backend="osqp", sqp_passes=1)
     piqp_refiner = QPRefiner(horizon=T, backend="piqp", sqp_passes=1)
     pb = refiner.problem
-    x0 = initial_state(ego)
+    x0 = initial_state(refiner.planning_start(ego))
     tracking, theta, vref, coupling = refiner.reference(raw, ego)
     vals = pb.values(raw[..., :2], x0, tracking, theta, vref, coupling=coupling)
     ref_qp = CvxpyRefineQP(pb)

@@ -338,7 +338,7 @@ class QPRefiner:
         """The first pass's QP data beyond (raw, x0): (tracking, theta [B, T+1], vref [B, T], coupling
         [B, COUPLING_ROWS, T+1]) (`passes.first_pass`)."""
         raw, ego, _ = _check_input(raw, ego, self.horizon)
-        _, _, tracking, theta, vref, coupling = first_pass(self.problem, raw, ego)
+        _, _, tracking, theta, vref, coupling = first_pass(self.problem, raw, self.planning_start(ego))
         return tracking, theta, vref, coupling
 
     def refine(self, raw: np.ndarray, ego_state: np.ndarray, trace: list[PassQP] | None = None) -> RefinedTrajectory:
@@ -355,13 +355,24 @@ class QPRefiner:
         raw, ego, curvature = _check_input(raw, ego_state, self.horizon)
         if raw.shape[0] == 0:
             return self._empty(ego)
-        x0 = initial_state(ego, curvature)
-        done = sqp(self.problem, raw, ego, x0, self._solve_many, self.sqp_passes, soft=self.soft, trace=trace)
+        start = self.planning_start(ego)
+        x0 = initial_state(start, curvature)
+        done = sqp(self.problem, raw, start, x0, self._solve_many, self.sqp_passes, soft=self.soft, trace=trace)
         out = self._assemble(raw, ego, x0, done)
         if self.sqp_passes > 1:  # one pass is one QP: its status speaks of that QP's limits only
             for b in np.flatnonzero(done.relaxed):
                 out.status[b] = RefineStatus.SOLVED_RELAXED  # holds its linearisation, not its own limits
         return out
+
+    def planning_start(self, ego: np.ndarray) -> np.ndarray:
+        """The ego states [B, 5] the QP plans from: `ego` with its acceleration clipped into the
+        longitudinal limits. From beyond them no plan is feasible at its first step anyway, and one
+        that unwinds a -6 m/s^2 brake (highway-env's expert hands over braking so) at the jerk limit
+        sheds 4 m/s more than one that starts at the limit; the measured violations still start from
+        `ego` itself."""
+        start = ego.copy()
+        start[:, 4] = np.clip(start[:, 4], self.limits.min_lon_accel, self.limits.max_lon_accel)
+        return start
 
     def _empty(self, ego: np.ndarray) -> RefinedTrajectory:
         """The result of an empty batch: every per-plan field of length 0."""

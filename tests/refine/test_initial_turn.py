@@ -48,3 +48,18 @@ def test_a_car_on_a_circle_that_says_so_stays_on_it(refiner80: QPRefiner) -> Non
     # its first knot's lateral acceleration is the circle's v^2 / R, not zero
     n = np.array([-np.sin(turning.yaw[0, 0]), np.cos(turning.yaw[0, 0])])
     assert abs(turning.accel_xy[0, 0] @ n - speed**2 / radius) < 0.1
+
+
+def test_a_car_braking_beyond_the_limit_is_planned_from_the_limit(refiner80: QPRefiner) -> None:
+    # 8 m/s, braking at -6 m/s^2 (beyond the -4.05 limit), a raw plan that goes on at 8 m/s: the plan
+    # starts at the limit and unwinds at the jerk limit, so it sheds about 4.05^2 / (2 * 4.13) = 2 m/s,
+    # not the 6^2 / (2 * 4.13) = 4.4 m/s that unwinding from -6 would; the measured violations still
+    # start from the car's own -6 m/s^2.
+    t = np.arange(1, 81) * DT
+    raw = np.stack((8.0 * t, np.zeros(80), np.zeros(80)), axis=-1)
+    braking = refiner80.refine(raw, np.array([0.0, 0.0, 0.0, 8.0, -6.0]))
+    at_limit = refiner80.refine(raw, np.array([0.0, 0.0, 0.0, 8.0, -4.05]))
+    assert braking.status[0].value == "solved"
+    np.testing.assert_allclose(braking.positions, at_limit.positions, atol=1e-9)
+    assert braking.speed[0].min() > 8.0 - 2.3
+    assert braking.ego_state[0, 4] == -6.0 and braking.violations["jerk_lon"][0] > 0.0

@@ -29,7 +29,7 @@ def test_a_primal_infeasible_solve_reports_3_and_falls_back_without_raising() ->
     hard = QPRefiner(horizon=30, dt=DT, soft=False, max_iter=20000, backend="osqp")  # detection takes a few thousand
     raw, ego = line(30, 5.0)
     ego = ego.copy()
-    ego[4] = -9.0  # brakes harder than min_lon_accel allows: the hard problem is infeasible
+    ego[3] = 40.0  # past max_speed, which one step of braking cannot undo: the hard problem is infeasible
     out = hard.refine(raw, ego)
     assert out.solver_status[0] == OSQP_PRIMAL_INFEASIBLE
     assert out.status == [RefineStatus.FALLBACK_CLAMP] and out.solver == ["clamp"]
