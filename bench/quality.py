@@ -8,7 +8,7 @@ Without --checkpoint it trains the recipe (`--config`, its [features] for the ca
 logs under --data (with `--highway-episodes N`, also on N highway-env expert episodes per env, seeds 0
 up, as one data set) and keeps it under --out (runs/quality/). The held-out logs (HELD_OUT, whole scenes) are never
 cached for training; a --checkpoint must likewise have been trained without them. Log replay and
-highway-env drive the refined plan, as deployed. highway-env episodes use seeds from HIGHWAY_SEED on, past
+highway-env drive the refined plan with the yield guard, as deployed. highway-env episodes use seeds from HIGHWAY_SEED on, past
 any `boxplan data cache` recording of this project (seeds 0 up); highway-env attributes no fault, so every
 ego crash there counts as at fault. The last line:
 
