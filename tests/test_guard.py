@@ -191,3 +191,29 @@ def test_a_guard_table_configures_or_disables_the_guard(tmp_path) -> None:
     path.write_text("[guard]\ndecel = 9.0\n")
     with pytest.raises(ValueError, match=r"\[guard\].*decel"):
         RunConfig.from_toml(path)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    plan=st.lists(st.tuples(st.floats(-5, 60), st.floats(-20, 20), st.floats(-3.2, 3.2)), min_size=T, max_size=T),
+    speed=st.floats(0.0, 30.0),
+    n=st.integers(0, 5),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_any_plan_comes_back_finite_on_its_own_path(plan: list, speed: float, n: int, seed: int) -> None:
+    # Arbitrary raw plans (standing, zigzagging, going backwards) against arbitrary objects: the control
+    # path gets a finite [T, 3] plan whose points lie on the raw plan's polyline from the origin.
+    raw = np.asarray(plan, dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    objects = np.column_stack([
+        rng.uniform(-10, 60, n), rng.uniform(-20, 20, n), rng.uniform(-math.pi, math.pi, n),
+        rng.uniform(-15, 15, n), rng.uniform(-15, 15, n), rng.uniform(0.3, 12, n), rng.uniform(0.3, 3, n),
+    ])
+    out, _ = yield_plan(raw, speed, objects, EGO, DT)
+    assert out.shape == (T, 3) and np.isfinite(out).all()
+    points = np.vstack([[0.0, 0.0], raw[:, :2]])
+    a, b = points[:-1], points[1:]
+    ab = b - a
+    u = np.clip(((out[:, None, :2] - a[None]) * ab[None]).sum(-1) / np.maximum((ab**2).sum(-1), 1e-12)[None], 0, 1)
+    distance = np.hypot(*(out[:, None, :2] - (a[None] + u[..., None] * ab[None])).transpose(2, 0, 1)).min(axis=1)
+    assert distance.max() < 1e-6
