@@ -61,10 +61,14 @@ class GuardConfig:
     behind), as a driver follows traffic (the network alone holds its own speed). Off by default: on the
     held-out logs it got the planner going but closer to what it then met (README)."""
     follow_accel: float = 1.0
-    """m/s^2 at which the plan speeds up behind a lead."""
+    """m/s^2 at which the plan speeds up behind a lead, or back to the speed it had (`resume_window`)."""
+    resume_window: float = 0.0
+    """s of the car's own speeds a simulator remembers (`boxplan.eval.policies.PlannerPolicy`): where
+    nothing binds, the plan may come back up to the fastest of them (the network plans the speed the
+    car has, so a plan the guard slowed stays slow, and one it stopped stays stopped); 0: off."""
 
     def __post_init__(self) -> None:
-        for name in ("lateral_margin", "longitudinal_margin", "headway", "pass_gap"):
+        for name in ("lateral_margin", "longitudinal_margin", "headway", "pass_gap", "resume_window"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"GuardConfig.{name}: expected >= 0, got {getattr(self, name)!r}")
         if not self.follow_accel > 0:
@@ -292,18 +296,20 @@ def _fastest_within(room: float, m: int, dt: float, step: float, top: float, hea
 def yield_plan(
     plan: np.ndarray, speed: float, objects: np.ndarray, ego_size: tuple[float, float], dt: float,
     config: GuardConfig = GuardConfig(), limits: Limits = Limits(), ahead: np.ndarray | None = None,
+    resume: float = 0.0,
 ) -> tuple[np.ndarray, bool]:
     """(plan [T, 3] re-timed to stay behind `objects` [N, 7] and, with `follow`, to go on behind a lead
     that drives away faster than the plan; whether it changed): the raw plan itself where nothing binds.
     speed: the ego's speed now (m/s); limits: those its bends are taken within (the timing the guard
-    judges who goes first by); ahead [R, 2]: the road on past the plan's end (`GuardPath.of`)."""
-    if len(objects) == 0 or len(plan) == 0:
+    judges who goes first by); ahead [R, 2]: the road on past the plan's end (`GuardPath.of`); resume:
+    a speed (m/s, the car's recent fastest) the plan may come back up to where nothing binds."""
+    if len(plan) == 0 or (len(objects) == 0 and resume <= 0):
         return plan, False
-    path = GuardPath.of(plan, ahead if config.follow else None)
+    path = GuardPath.of(plan, ahead if (config.follow or resume > 0) else None)
     no_bound = np.full(len(plan), np.inf)
     driven = retime(path, speed, no_bound, dt, config, limits)
     bound, lead = arc_bound(path, driven, objects, ego_size, dt, config)
-    lead = lead if config.follow else 0.0
+    lead = max(lead if config.follow else 0.0, resume)
     raw_speed = np.diff(path.arc[: path.raw]) / dt
     if np.all(driven <= bound) and not np.any(lead > raw_speed + 1e-6):
         return plan, False

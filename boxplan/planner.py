@@ -220,11 +220,12 @@ class Planner:
         controls: bool = True,
         agents: AgentRows | None = None,
         objects: np.ndarray | None = None,
+        resume: float = 0.0,
     ) -> Plan:
         """Plan for one observation; `ego_state` is the vehicle's current state (None: estimate it);
-        `agents`, `objects`: see `plan_batch`."""
+        `agents`, `objects`, `resume`: see `plan_batch`."""
         return self.plan_batch([observation], controls, [ego_state], None if agents is None else [agents],
-                               objects=None if objects is None else [objects])[0]
+                               objects=None if objects is None else [objects], resume=[resume])[0]
 
     def plan_batch(
         self,
@@ -234,6 +235,7 @@ class Planner:
         agents: Sequence[AgentRows | None] | None = None,
         network_batch: int = 0,
         objects: Sequence[np.ndarray | None] | None = None,
+        resume: Sequence[float] | None = None,
     ) -> list[Plan]:
         """Plan for several observations at once (one network call, one refiner call); `controls`
         False skips the tracker (Plan.controls None). ego_states: one per observation, each an
@@ -245,7 +247,8 @@ class Planner:
         plan bit for bit what `plan` gives it; the refiner solves each plan alike in any batch.
         objects: one per observation, the [N, 7] rows (x, y, yaw, vx, vy, length, width in the ego frame
         at t0) the yield guard keeps the plan clear of, or None (the observation's own agents at t0: the
-        scenario's within `boxplan.guard.VIEW`, a sample's own)."""
+        scenario's within `boxplan.guard.VIEW`, a sample's own). resume: one per observation, a speed (m/s)
+        the guard may bring a plan back up to where nothing binds (the car's recent fastest; 0: none)."""
         if not observations:
             return []
         given = self._given_states(len(observations), ego_states)
@@ -265,7 +268,10 @@ class Planner:
         estimated = batch.ego_state.double().numpy()  # [B, 4] speed, accel, yaw rate, curvature
         starts = [g if g is not None else self.estimated_state(e) for g, e in zip(given, estimated)]
         finite = np.isfinite(raw).all(axis=(1, 2))
-        guarded, yielded = self._yield(raw, samples, seen, starts, finite, batch.route_path.double().numpy())
+        ups = [0.0] * len(samples) if resume is None else [float(r) for r in resume]
+        if len(ups) != len(samples) or not all(math.isfinite(r) and r >= 0 for r in ups):
+            raise ValueError(f"resume: expected {len(samples)} finite speeds >= 0 (m/s), got {resume!r}")
+        guarded, yielded = self._yield(raw, samples, seen, starts, finite, batch.route_path.double().numpy(), ups)
         t_guard = time.perf_counter()
         refined = None
         if self.refiner is not None and finite.any():  # only plans the network gave numbers for
@@ -323,7 +329,7 @@ class Planner:
 
     def _yield(
         self, raw: np.ndarray, samples: list[PlanningSample], objects: list[np.ndarray | None],
-        starts: list[EgoState], finite: np.ndarray, roads: np.ndarray,
+        starts: list[EgoState], finite: np.ndarray, roads: np.ndarray, resume: list[float],
     ) -> tuple[np.ndarray, np.ndarray]:
         """(plans [B, T, 3] the yield guard re-timed where the objects bind, [B] bool where it did); the raw
         plans themselves without a guard. objects: per plan, None for the sample's agents at t0; roads
@@ -338,7 +344,7 @@ class Planner:
                 rows = objects_of(sample.agents_history, sample.agents_history_valid, sample.agents_size)
             size = (float(sample.ego_size[0]), float(sample.ego_size[1]))
             out[i], yielded[i] = yield_plan(raw[i], starts[i].speed, rows, size, self.dt, self.guard, self.limits,
-                                            roads[i])
+                                            roads[i], resume[i])
         return out, yielded
 
     def _network(self, batch: Batch, arrays: list[dict[str, np.ndarray]], network_batch: int) -> np.ndarray:

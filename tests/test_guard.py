@@ -217,3 +217,35 @@ def test_any_plan_comes_back_finite_on_its_own_path(plan: list, speed: float, n:
     u = np.clip(((out[:, None, :2] - a[None]) * ab[None]).sum(-1) / np.maximum((ab**2).sum(-1), 1e-12)[None], 0, 1)
     distance = np.hypot(*(out[:, None, :2] - (a[None] + u[..., None] * ab[None])).transpose(2, 0, 1)).min(axis=1)
     assert distance.max() < 1e-6
+
+
+def test_a_plan_it_stopped_comes_back_up_to_the_speed_the_car_had() -> None:
+    # The network plans standing (the car stood behind something that has gone); with the car's recent
+    # 6 m/s the guard brings the plan back up at follow_accel along the road ahead, and keeps it behind
+    # a car standing 40 m ahead; without `resume` it stays standing.
+    standing = np.zeros((T, 3))
+    road = np.column_stack([np.arange(0.0, 100.0, 1.0), np.zeros(100)])
+    plan, changed = yield_plan(standing, 0.0, np.zeros((0, OBJECT_FIELDS)), EGO, DT, ahead=road, resume=6.0)
+    assert changed
+    speed = np.diff(np.concatenate([[0.0], plan[:, 0]])) / DT
+    assert np.diff(speed).max() <= GuardConfig().follow_accel * DT + 1e-9
+    assert speed[-1] == pytest.approx(6.0, abs=1e-6) and speed.max() <= 6.0 + 1e-9
+    blocked, _ = yield_plan(standing, 0.0, np.array([car(40.0, 0.0)]), EGO, DT, ahead=road, resume=6.0)
+    assert blocked[-1, 0] <= 40.0 - 2.25 - 2.6 - 2.0 + 1e-6
+    still, changed = yield_plan(standing, 0.0, np.zeros((0, OBJECT_FIELDS)), EGO, DT, ahead=road)
+    assert not changed and np.all(still == 0.0)
+
+
+def test_the_simulators_policy_remembers_the_cars_fastest_recent_speed() -> None:
+    from types import SimpleNamespace
+
+    from boxplan.eval.policies import PlannerPolicy
+    from boxplan.planner import EgoState
+
+    features = SimpleNamespace(tracked=False)
+    planner = SimpleNamespace(features=features, refiner=None, dt=0.1, guard=GuardConfig(resume_window=0.3))
+    policy = PlannerPolicy(planner)
+    got = [policy.resume(EgoState(v, 0.0, 0.0)) for v in (5.0, 3.0, 1.0, 0.0, 0.0)]
+    assert got == [5.0, 5.0, 5.0, 3.0, 1.0]  # the last 0.3 s: three steps
+    planner.guard = GuardConfig()  # resume_window 0: off
+    assert policy.resume(EgoState(9.0, 0.0, 0.0)) == 0.0

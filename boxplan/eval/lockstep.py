@@ -34,6 +34,7 @@ def plan_together(policies: Sequence[Policy], runs: Sequence[LogReplay], network
             [o for o, _ in asked], controls=False, ego_states=[runs[i].now for i in together],
             agents=[a for _, a in asked], network_batch=network_batch,
             objects=[objects_in_view(runs[i].scene, runs[i].step) for i in together],
+            resume=[policies[i].resume(runs[i].now) for i in together],  # type: ignore[attr-defined]
         )  # fmt: skip
         for i, plan in zip(together, plans):
             outputs[i] = PlannerPolicy.output(plan)

@@ -54,6 +54,7 @@ class PlannerPolicy:
         self.name = name or ("planner" if planner.refiner is not None else "planner-raw")
         f = planner.features
         self.tracks = ClosedLoopTracks(f.detector, f.tracker, f.noise_seed, f.sample.max_agents) if f.tracked else None
+        self.speeds: list[float] = []  # the car's recent speeds (GuardConfig.resume_window)
 
     def plan(self, scene: Scenario, step: int, ego_state: EgoState | None = None) -> PolicyOutput:
         """The refiner starts from `ego_state` when given, else from the planner's estimate."""
@@ -61,7 +62,17 @@ class PlannerPolicy:
         # The simulator tracks the plan from its own exact vehicle state: the planner's controls
         # would be thrown away. Its world's objects within the guard's view are what the stack sees.
         return self.output(self.planner.plan(observation, ego_state, controls=False, agents=agents,
-                                             objects=objects_in_view(scene, step)))
+                                             objects=objects_in_view(scene, step), resume=self.resume(ego_state)))
+
+    def resume(self, ego_state: EgoState | None) -> float:
+        """The fastest of the car's speeds over the guard's resume_window (0 without one), this step's
+        included: what the guard may bring a plan it slowed back up to."""
+        guard = self.planner.guard
+        if guard is None or guard.resume_window <= 0 or ego_state is None:
+            return 0.0
+        self.speeds.append(max(ego_state.speed, 0.0))
+        del self.speeds[: max(0, len(self.speeds) - int(round(guard.resume_window / self.planner.dt)))]
+        return max(self.speeds)
 
     def observe(self, scene: Scenario, step: int) -> tuple[Observation, AgentRows | None]:
         """What the planner is handed at `step`: the observation, and the agent rows of this run's
