@@ -1,25 +1,26 @@
 """Scale of `boxplan simulate`: scenario-steps per second of log replay (the planner with its refiner),
 serial, on worker processes, and in lockstep batches in one process.
 
-    python bench/scale.py [--duration 15] [--copies 3] [--workers 2] [--checkpoint PATH] [--epochs 12]
+    python bench/scale.py [--duration 15] [--copies 3] [--workers 2] [--checkpoint PATH] [--epochs 12] [--turns 2]
 
 The shared ScenarioNet logs (copied `--copies` times into a temporary folder outside the checkout, so
 that a lockstep batch of 32 has 32 scenarios) are driven for `--duration` simulated seconds each by a
 network fitted to them (`_common.fitted_checkpoint`, `--epochs`; or `--checkpoint`). Every figure is a
 whole `run_simulations` call, start-up and row files included: 1 worker (in this process, one torch
 thread), `--workers` worker processes (one torch thread each: their start-up is timed, the numba
-cache on disk spares them the compiling), and lockstep batches of 1, 8 and 32 in
-this process with one network call a step (`--batch-network`), 32 with the network observation by
-observation (rows bit for bit the serial run's), and `--workers` processes each stepping lockstep
-groups of 16 (one network call a step). A one-log run first compiles what compiles on first use. Every
+cache on disk spares them the compiling), and lockstep batches of 1, 8 and 32 in this process with
+one network call a step (`--batch-network`), in `--turns` turns (1, 8, 32, 1, 8, 32, ...: each meets
+the machine's changing load alike; the medians are reported, in steps/s and in CPU time a step), 32
+with the network observation by observation (rows bit for bit the serial run's), and `--workers`
+processes each stepping lockstep groups of 16 (one network call a step). A one-log run first compiles what compiles on first use. Every
 process plans on numba's work-queue threading layer (`pool.one_core_process`). The cores are shared
 with other work on this machine: the load average is printed before and after, and figures vary from
 run to run; the CPU time a step (this process's, or the workers' own) is the steadier figure. Where
 the kernel shares CPU between sessions first (Linux's autogroup), this session's workers together get
 one session's share of a busy machine, so the workers' rate is also given as it would be on idle
-cores, from their CPU time a step. Then: lockstep 32 against lockstep 1, and the time 1,000 scenarios
-of `--duration` would take at the fastest rate and from the serial CPU time a step. Last line: the
-`--workers` rate against one worker.
+cores, from their CPU time a step. Then: lockstep 8 and 32 against lockstep 1, and the time 1,000
+scenarios of `--duration` would take at the fastest rate and from the serial and lockstep-32 CPU time
+a step. Last line: the `--workers` rate against one worker.
 """
 
 from __future__ import annotations
@@ -32,6 +33,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -40,6 +43,8 @@ from _common import FIT_EPOCHS, SHARED, bench_logs, fitted_checkpoint  # noqa: E
 from boxplan.eval.pool import one_core_process, run_index  # noqa: E402
 from boxplan.eval.runner import PolicySpec, run_simulations  # noqa: E402
 from boxplan.eval.simulate import SimConfig  # noqa: E402
+
+LOCKSTEP = (1, 8, 32)
 
 
 def timed_index(index: int, spec, out, config, run_config) -> dict:  # noqa: ANN001
@@ -93,6 +98,7 @@ def main() -> int:
     parser.add_argument("--workers", type=int, default=2, help="worker processes to compare with one")
     parser.add_argument("--checkpoint", default=None, help="a trained checkpoint (default: fit one to the logs)")
     parser.add_argument("--epochs", type=int, default=FIT_EPOCHS, help="epochs of that fit (cached per count)")
+    parser.add_argument("--turns", type=int, default=2, help="turns of lockstep 1, 8 and 32 (medians reported)")
     args = parser.parse_args()
     if not SHARED.exists():
         print(f"scale: needs the shared logs at {SHARED}")
@@ -113,10 +119,14 @@ def main() -> int:
         rate("warm-up (not a figure)", warm, checkpoint, config)
         one, one_cpu = rate("1 worker (serial)", every, checkpoint, config)
         many, many_cpu = rate(f"{args.workers} workers", every, checkpoint, config, workers=args.workers, task=timed_index)
-        lockstep = {
-            k: rate(f"lockstep {k}, one network call a step", every, checkpoint, config, lockstep=k, network_batch=0)[0]
-            for k in (1, 8, 32)
-        }
+        # In turns (1, 8, 32, 1, 8, 32, ...): the load moves, and each batch size meets it alike.
+        turns: dict[int, list[tuple[float, float]]] = {k: [] for k in LOCKSTEP}
+        for turn in range(args.turns):
+            for k in LOCKSTEP:
+                label = f"lockstep {k}, one network call a step (turn {turn + 1})"
+                turns[k].append(rate(label, every, checkpoint, config, lockstep=k, network_batch=0))
+        lockstep = {k: float(np.median([r for r, _ in v])) for k, v in turns.items()}
+        lockstep_cpu = {k: float(np.median([c for _, c in v])) for k, v in turns.items()}
         rate("lockstep 32, network per observation", every, checkpoint, config, lockstep=32, network_batch=1)
         both, _ = rate(
             f"{args.workers} workers x lockstep 16, one network call", every, checkpoint, config, workers=args.workers,
@@ -124,7 +134,11 @@ def main() -> int:
         )  # fmt: skip
     best = max(one, many, both, *lockstep.values())
     print(f"load average after: {os.getloadavg()[0]:.1f}")
-    print(f"lockstep 32: {lockstep[32] / lockstep[1]:.2f}x lockstep 1")
+    for k in LOCKSTEP[1:]:
+        print(
+            f"lockstep {k}: {lockstep[k] / lockstep[1]:.2f}x lockstep 1 in steps/s, {lockstep_cpu[1] / lockstep_cpu[k]:.2f}x "
+            f"in CPU time a step ({lockstep_cpu[k]:.1f} against {lockstep_cpu[1]:.1f} ms; medians of {args.turns} turns)"
+        )
     # On cores nobody else uses, N workers run N CPUs: their rate is N / (their CPU time a step).
     print(
         f"{args.workers} workers on idle cores, from the CPU time a step: {args.workers * one_cpu / many_cpu:.2f}x one worker "
@@ -135,10 +149,11 @@ def main() -> int:
     steps = 1000 * round(args.duration / config.dt)  # a scenario's steps, when its log is long enough
     print(f"1,000 scenarios of {args.duration:g} s ({steps:,} steps) at {best:.1f} steps/s: {steps / best / 60:.0f} min")
     cores = os.cpu_count() or 1
-    print(
-        f"1,000 scenarios of {args.duration:g} s at {one_cpu:.1f} CPU ms a step: {steps * one_cpu / 1e3 / 60:.0f} CPU-min, "
-        f"{steps * one_cpu / 1e3 / 60 / cores:.0f} min on {cores} idle cores"
-    )
+    for label, ms in (("serial", one_cpu), ("lockstep 32", lockstep_cpu[32])):
+        print(
+            f"1,000 scenarios of {args.duration:g} s at {ms:.1f} CPU ms a step ({label}): {steps * ms / 1e3 / 60:.0f} "
+            f"CPU-min, {steps * ms / 1e3 / 60 / cores:.1f} min on {cores} idle cores"
+        )
     print(f"scale: {many:.1f} scenario-steps/s on {args.workers} workers, {many / one:.2f}x one worker")
     return 0
 
