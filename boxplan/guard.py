@@ -8,9 +8,12 @@ the plan's path on which the ego's box would overlap the object's box. An object
 at every such step passes behind it, and one already level with or behind the ego is left to the driver
 behind; for every other object, the plan stays short of that stretch until the object has left it. The
 plan's path is kept and only its speed profile gives: it brakes at `decel` where that is early enough,
-harder (up to `max_decel`) where it is not, and never drives faster than the raw plan, except behind a
-lead (`follow`, off by default): a car ahead on the path that drives away faster than the plan is followed up to its
-speed, a headway behind, on along the road ahead past the plan's end where the caller gives that road.
+harder (up to `max_decel`) where it is not, and never drives faster than the raw plan, with two
+exceptions, each on along the road ahead past the plan's end where the caller gives that road: where
+nothing binds, a plan it slowed may come back up to the car's own recent fastest speed (`resume`: the
+network plans the speed the car has, so without it a plan stopped for a crossing car stays stopped);
+and behind a lead (`follow`, off by default), a car ahead on the path that drives away faster than the
+plan is followed up to its speed.
 
 Objects are `[N, 7]` rows in the ego frame at t0 (ego centre at the origin, facing +x): x, y, yaw, vx, vy,
 length, width: what the stack's 3D perception reports. A simulator hands the planner its world's objects
@@ -62,10 +65,10 @@ class GuardConfig:
     held-out logs it got the planner going but closer to what it then met (README)."""
     follow_accel: float = 1.0
     """m/s^2 at which the plan speeds up behind a lead, or back to the speed it had (`resume_window`)."""
-    resume_window: float = 0.0
+    resume_window: float = 10.0
     """s of the car's own speeds a simulator remembers (`boxplan.eval.policies.PlannerPolicy`): where
     nothing binds, the plan may come back up to the fastest of them (the network plans the speed the
-    car has, so a plan the guard slowed stays slow, and one it stopped stays stopped); 0: off."""
+    car has, so a plan the guard slowed would stay slow, and one it stopped would stay stopped); 0: off."""
 
     def __post_init__(self) -> None:
         for name in ("lateral_margin", "longitudinal_margin", "headway", "pass_gap", "resume_window"):

@@ -247,5 +247,5 @@ def test_the_simulators_policy_remembers_the_cars_fastest_recent_speed() -> None
     policy = PlannerPolicy(planner)
     got = [policy.resume(EgoState(v, 0.0, 0.0)) for v in (5.0, 3.0, 1.0, 0.0, 0.0)]
     assert got == [5.0, 5.0, 5.0, 3.0, 1.0]  # the last 0.3 s: three steps
-    planner.guard = GuardConfig()  # resume_window 0: off
+    planner.guard = GuardConfig(resume_window=0.0)  # off
     assert policy.resume(EgoState(9.0, 0.0, 0.0)) == 0.0
