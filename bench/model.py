@@ -156,7 +156,7 @@ def bench_plan_cycle(planner, logs: list, repeats: int) -> tuple[dict[str, float
     statuses: dict[str, int] = {}
     passes = []
     for _ in range(2):
-        stages: dict[str, list[float]] = {"features": [], "network": [], "refine": [], "control": [], "total": []}
+        stages: dict[str, list[float]] = {"features": [], "network": [], "guard": [], "refine": [], "control": [], "total": []}
         for t in times:
             plan = planner.plan((scenario, t))
             for key in stages:
@@ -235,7 +235,7 @@ def main() -> int:
     cycle, first, where = bench_plan_cycle(planner, logs, args.repeats)
     print(f"plan cycle on {where}")
     print(f"{'  first pass over the times (new shapes)':<44}{first['total']:8.2f} ms median (network {first['network']:.2f}); then warm:")
-    for key in ("features", "network", "refine", "control"):
+    for key in ("features", "network", "guard", "refine", "control"):
         print(f"  {key:<42}{cycle[key]:8.2f} ms median")
     print(f"{'  total':<44}{cycle['total']:8.2f} ms median   ({1000.0 / cycle['total']:.0f}x inside nuPlan's 1 s step)")
     loop = {}
