@@ -397,8 +397,11 @@ def run_identity(spec: PolicySpec, scenarios: str) -> dict[str, Any]:
 
 
 def _comparable(key: str, value: Any) -> Any:
-    """Paths compared resolved (runs/x and ./runs/x are one checkpoint); names and flags as they are."""
-    if key == "refine" or not isinstance(value, str) or value in BASELINES or value.startswith("highway-env:"):
+    """Paths compared resolved (runs/x and ./runs/x are one checkpoint); the refine flag as a flag (run.json
+    keeps the refiner's settings there, None without it); names as they are."""
+    if key == "refine":
+        return bool(value)
+    if not isinstance(value, str) or value in BASELINES or value.startswith("highway-env:"):
         return value
     return str(Path(value).resolve())
 

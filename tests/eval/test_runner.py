@@ -309,3 +309,19 @@ def test_a_run_config_refuses_unknown_tables_keys_and_a_vehicle_for_highway_env(
         run_simulations(PolicySpec("idm"), "highway-env:highway-v0:1", tmp_path / "hw", SIM, progress=False,
                         run_config=RunConfig(vehicle=VehicleParams(wheelbase=2.9)))
     assert not (tmp_path / "hw").exists()
+
+
+def test_a_planner_run_folder_is_cleared_for_the_same_run_and_refused_for_another(tmp_path) -> None:
+    # run.json keeps the refiner's settings under "refine" (None without the refiner): the same refined
+    # run may be run again into its folder, the raw one may not.
+    from boxplan.eval.runner import RUN_FILE, RunFolderError, prepare_out_folder
+
+    out = tmp_path / "run"
+    out.mkdir()
+    record = {"policy": "runs/x/last.pt", "refine": {"sqp_passes": 3}, "scenarios": "logs"}
+    (out / RUN_FILE).write_text(json.dumps(record))
+    with pytest.raises(RunFolderError, match=r"holds a run of runs/x/last.pt with the refiner on logs, not of "
+                                             r"runs/x/last.pt without the refiner on logs \(differs in refine\)"):
+        prepare_out_folder(out, {"policy": "runs/x/last.pt", "refine": False, "scenarios": "logs"})
+    prepare_out_folder(out, {"policy": "runs/x/last.pt", "refine": True, "scenarios": "logs"})
+    assert not (out / RUN_FILE).exists()  # cleared for the run again
