@@ -62,8 +62,11 @@ SPEED_FOR_HEADING = 0.3
 """m/s. Below about this speed the output heading blends back to the reference heading."""
 CURVATURE_EPS = DEFAULT_SPEED_EPS
 """m/s, the regulariser of the measured curvature (`boxplan.kinematics.derivatives.curvature_of`)."""
-SPEED_FOR_LIMITED_HEADING = 0.5
-"""m/s. Below this speed the output heading turns no faster than the steering lock and rate allow (`_driven`)."""
+SPEED_FOR_LIMITED_HEADING = 0.75
+"""m/s. Below this speed the output heading turns no faster than the steering lock and rate allow, a
+share of them growing to all at twice it (`_driven`). At 0.5 m/s, stops (the yield guard makes many)
+broke the measured steering rate at 0.7-1.1 m/s, where the velocity's direction still swings with
+centimetres of sideways motion; at 1.0 the heading jumped where the rule ends on a 2 m/s U-turn."""
 HEADING_LIMIT_SHARE = 0.6
 """The share of the steering lock and steering rate the output heading may use below SPEED_FOR_LIMITED_HEADING."""
 
