@@ -100,7 +100,8 @@ def test_inference_precision_names():
 
 @pytest.mark.parametrize("threads", [1, 2])
 def test_the_fused_tail_is_the_same_on_one_thread_and_on_two(threads):
-    """One torch thread runs the serial kernel, more the parallel one: the same arithmetic per element."""
+    """One torch thread runs the serial kernel, more the parallel one: the same results to float32 rounding
+    (fastmath lets numba vectorise the two compiled loops differently: numba 0.60, the floor, does)."""
     gen = torch.Generator().manual_seed(7)
     mask = torch.rand(10, 7, generator=gen) < 0.6
     z = torch.randn(int(mask.sum()), 16, generator=gen)
@@ -115,7 +116,8 @@ def test_the_fused_tail_is_the_same_on_one_thread_and_on_two(threads):
             other = norm_relu_pool(z.clone(), starts, position, norm, "sum")
     finally:
         torch.set_num_threads(before)
-    assert torch.equal(one[0], other[0]) and torch.equal(one[1], other[1])
+    torch.testing.assert_close(one[0], other[0], rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(one[1], other[1], rtol=1e-6, atol=1e-6)
 
 
 ONE_THREAD_PLAN = """
