@@ -172,14 +172,13 @@ def _may_meet(
 
 
 def occupied(
-    path: GuardPath, objects: np.ndarray, ego_size: tuple[float, float], dt: float, config: GuardConfig, steps: int = 0
+    path: GuardPath, objects: np.ndarray, ego_size: tuple[float, float], dt: float, config: GuardConfig
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """For objects [N, 7] predicted at constant velocity over the plan's steps: the stretch [s_lo, s_hi]
     ([N, T] each) of the path's arc lengths at which the ego's centre would put its box into the
     object's, whether the boxes meet at all ([N, T] bool), measured at the path point nearest the object,
     and the object's speed along the path there ([N, T], >= 0)."""
-    steps = steps or path.raw - 1
-    t = dt * np.arange(1, steps + 1)
+    t = dt * np.arange(1, path.raw)
     centre = objects[:, None, :2] + objects[:, None, 3:5] * t[None, :, None]  # [N, T, 2]
     j = _nearest(centre, path.points)  # [N, T]
     cos, sin = np.cos(path.heading[j]), np.sin(path.heading[j])
@@ -227,22 +226,21 @@ def bend_speed(path: GuardPath, limits: Limits, decel: float, window: float = 2.
     front = np.interp(np.minimum(arc + window, arc[-1]), mid, direction)
     span = np.minimum(arc + window, arc[-1]) - np.maximum(arc - window, 0.0)
     kappa = np.maximum(np.abs(front - back) / np.maximum(span, 1e-3), 1e-9)
-    allowed = np.minimum(np.sqrt(limits.max_abs_lat_accel / kappa), limits.max_abs_yaw_rate / kappa)
-    for i in range(len(arc) - 2, -1, -1):  # brake ahead of a bend
-        allowed[i] = min(allowed[i], np.sqrt(allowed[i + 1] ** 2 + 2 * decel * (arc[i + 1] - arc[i])))
-    return allowed
+    cap = np.minimum(np.sqrt(limits.max_abs_lat_accel / kappa), limits.max_abs_yaw_rate / kappa)
+    # Braking ahead of a bend: v_i^2 <= cap_j^2 + 2 decel (s_j - s_i) for every j >= i, a suffix minimum.
+    reach = cap**2 + 2 * decel * arc
+    return np.sqrt(np.minimum.accumulate(reach[::-1])[::-1] - 2 * decel * arc)
 
 
 def retime(
-    path: GuardPath, speed: float, bound: np.ndarray, dt: float, config: GuardConfig, limits: Limits = Limits(),
+    path: GuardPath, speed: float, bound: np.ndarray, dt: float, config: GuardConfig, cap: np.ndarray,
     lead: float = 0.0,
 ) -> np.ndarray:
     """[T] arc lengths along the path driven from `speed` (m/s, the ego's now), no further than bound [T]
     (inf: no bound): at each step the fastest speed, at most the raw plan's (or, following a lead, the
-    lead's speed reached at `follow_accel`) and what the bends allow (`bend_speed`), from which braking at
-    `decel` keeps within every later bound; where none does, braking at `max_decel`. Without a lead it
-    is never ahead of the raw plan."""
-    cap = bend_speed(path, limits, config.decel)
+    lead's speed reached at `follow_accel`) and cap [P] (what the bends allow, `bend_speed`), from which
+    braking at `decel` keeps within every later bound; where none does, braking at `max_decel`. Without
+    a lead it is never ahead of the raw plan."""
     end = path.arc[-1] if lead > 0 else -1.0
     return _retime(path.arc[: path.raw], path.arc, cap, bound, dt, config.decel, config.max_decel,
                    config.follow_accel, lead, max(float(speed), 0.0), end, config.headway)
@@ -309,11 +307,11 @@ def yield_plan(
     if len(plan) == 0 or (len(objects) == 0 and resume <= 0):
         return plan, False
     path = GuardPath.of(plan, ahead if (config.follow or resume > 0) else None)
-    no_bound = np.full(len(plan), np.inf)
-    driven = retime(path, speed, no_bound, dt, config, limits)
+    cap = bend_speed(path, limits, config.decel)
+    driven = retime(path, speed, np.full(len(plan), np.inf), dt, config, cap)
     bound, lead = arc_bound(path, driven, objects, ego_size, dt, config)
     lead = max(lead if config.follow else 0.0, resume)
     raw_speed = np.diff(path.arc[: path.raw]) / dt
     if np.all(driven <= bound) and not np.any(lead > raw_speed + 1e-6):
         return plan, False
-    return path.poses(retime(path, speed, bound, dt, config, limits, lead)), True
+    return path.poses(retime(path, speed, bound, dt, config, cap, lead)), True

@@ -189,7 +189,7 @@ class Planner:
         feature config, or a Scenario and a time)."""
         if isinstance(observation, PlanningSample):
             return check_sample(observation, self.features.sample)
-        if isinstance(observation, tuple) and len(observation) == 2 and isinstance(observation[0], Scenario):
+        if _is_scenario_time(observation):
             scenario, t = observation
             if not isinstance(t, (int, float)) or not math.isfinite(t):
                 raise ValueError(f"observation time must be a finite number of seconds, got {t!r}")
@@ -310,14 +310,15 @@ class Planner:
         self, observations: Sequence[Observation], objects: Sequence[np.ndarray | None] | None
     ) -> list[np.ndarray | None]:
         """The guard's object rows per observation: the caller's ([N, 7], checked), else those of a
-        (Scenario, time) observation within VIEW; None: the sample's own agents (`_yield`)."""
+        (Scenario, time) observation within VIEW (only with a guard to read them); None: the sample's own
+        agents (`_yield`)."""
         if objects is None:
             objects = [None] * len(observations)
         if len(objects) != len(observations):
             raise ValueError(f"objects: expected one per observation ({len(observations)}), got {len(objects)}")
         out: list[np.ndarray | None] = []
         for i, (o, rows) in enumerate(zip(observations, objects)):
-            if rows is None and isinstance(o, tuple) and len(o) == 2 and isinstance(o[0], Scenario):
+            if rows is None and self.guard is not None and _is_scenario_time(o):
                 rows = objects_in_view(o[0], o[0].index_at(float(o[1])))
             if rows is not None:
                 rows = np.asarray(rows, dtype=np.float64)
@@ -395,6 +396,11 @@ class Planner:
         reference = rear_axle_from_center(np.vstack([current, trajectory]), self.params)
         state = np.array([*reference[0], start.speed, start.steering, start.accel])
         return self.tracker.control(state, reference)
+
+
+def _is_scenario_time(observation: object) -> bool:
+    """The observation is a (Scenario, time) pair (its time is checked where it is read)."""
+    return isinstance(observation, tuple) and len(observation) == 2 and isinstance(observation[0], Scenario)
 
 
 def braking_distances(start: EgoState, horizon: int, dt: float, limits: Limits) -> np.ndarray:

@@ -66,7 +66,8 @@ class PlannerPolicy:
 
     def resume(self, ego_state: EgoState | None) -> float:
         """The fastest of the car's speeds over the guard's resume_window (0 without one), this step's
-        included: what the guard may bring a plan it slowed back up to."""
+        included: what the guard may bring a plan it slowed back up to. Call it once per step: it records
+        the speed."""
         guard = self.planner.guard
         if guard is None or guard.resume_window <= 0 or ego_state is None:
             return 0.0
