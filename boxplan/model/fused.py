@@ -66,15 +66,25 @@ def norm_relu_pool(
         position = torch.zeros_like(position)  # every row reads the one zero row
     agg = np.empty((elements, width), dtype=np.float32)
     gamma, beta = norm.weight.detach().numpy(), norm.bias.detach().numpy()
-    args = (rows, starts.contiguous().numpy(), position.contiguous().numpy(), elem, point, gamma, beta,
-            np.float32(norm.eps), READOUT_CODES[readout], agg)
+    norm_relu_pool_arrays(rows, starts.contiguous().numpy(), position.contiguous().numpy(), elem, point, gamma,
+                          beta, np.float32(norm.eps), READOUT_CODES[readout], agg)
+    return z, torch.from_numpy(agg)
+
+
+def norm_relu_pool_arrays(
+    rows: np.ndarray, starts: np.ndarray, position: np.ndarray, elem: np.ndarray, point: np.ndarray,
+    gamma: np.ndarray, beta: np.ndarray, eps: np.float32, readout: int, agg: np.ndarray,
+) -> None:
+    """`norm_relu_pool` on arrays: rows [P, W] float32 overwritten with h, elem [R, W] and point [L, W]
+    (zeros where there is no term), readout a READOUT_CODES value, agg [R, W] written. On one torch
+    thread the serial pass, else elements split over that many of numba's threads."""
+    args = (rows, starts, position, elem, point, gamma, beta, eps, readout, agg)
     threads = torch.get_num_threads()  # torch's knob, for this call only
     if threads == 1:
         _norm_relu_pool_serial(*args)
     else:
         with numba_threads(threads):
             _norm_relu_pool(*args)
-    return z, torch.from_numpy(agg)
 
 
 @contextlib.contextmanager
@@ -326,61 +336,67 @@ def ego_attention(
 
 @njit(cache=True, fastmath=True)
 def _ego_attention(agg, valid, types, aq, cq, ak, ck, av, cv, wo, bo, gamma, beta, heads, eps, out):
-    """See ego_attention. aq, ak, av [C, W]; cq, cv [C]; ck [types, C]; wo [C, C]; bo, gamma, beta [C]."""
+    """See ego_attention. aq, ak, av [C, W]; cq, cv [C]; ck [types, C]; wo [C, C]; bo, gamma, beta [C].
+    All heads are scored in one pass over the elements (each readout read once per pass, not once per
+    head), and the key's constant term q_h . c_k[t]_h is computed once per type."""
     batch, elements, width = agg.shape
     c_dim = aq.shape[0]
     head = c_dim // heads
     scale = np.float32(1.0 / np.sqrt(head))
     zero = np.float32(0.0)
     q = np.empty(c_dim, dtype=np.float32)
-    u = np.empty(width, dtype=np.float32)
-    scores = np.empty(elements, dtype=np.float32)
-    mixed = np.empty(width, dtype=np.float32)
+    u = np.empty((heads, width), dtype=np.float32)
+    kt = np.empty((ck.shape[0], heads), dtype=np.float32)
+    scores = np.empty((elements, heads), dtype=np.float32)
+    top = np.empty(heads, dtype=np.float32)
+    norm = np.empty(heads, dtype=np.float32)
+    mixed = np.empty((heads, width), dtype=np.float32)
     attended = np.empty(c_dim, dtype=np.float32)
     for b in range(batch):
-        ego = agg[b, 0]
         for c in range(c_dim):
             total = cq[c]
             for w in range(width):
-                total += aq[c, w] * ego[w]
+                total += aq[c, w] * agg[b, 0, w]
             q[c] = total
+        u[:] = zero
         for h in range(heads):
-            lo = h * head
-            u[:] = zero
-            for c in range(lo, lo + head):
+            for c in range(h * head, (h + 1) * head):
                 for w in range(width):
-                    u[w] += q[c] * ak[c, w]
-            top = -np.inf
-            for j in range(elements):
-                if not valid[b, j]:
-                    continue
+                    u[h, w] += q[c] * ak[c, w]
+        for t in range(ck.shape[0]):
+            for h in range(heads):
                 s = zero
-                row = agg[b, j]
+                for c in range(h * head, (h + 1) * head):
+                    s += q[c] * ck[t, c]
+                kt[t, h] = s
+        top[:] = -np.inf
+        for j in range(elements):
+            if not valid[b, j]:
+                continue
+            for h in range(heads):
+                s = zero
                 for w in range(width):
-                    s += u[w] * row[w]
-                kt = ck[types[b, j]]
-                for c in range(lo, lo + head):
-                    s += q[c] * kt[c]
-                s *= scale
-                scores[j] = s
-                top = max(top, s)
-            norm = zero
-            for j in range(elements):
-                if valid[b, j]:
-                    scores[j] = np.exp(scores[j] - top)
-                    norm += scores[j]
-            mixed[:] = zero
-            for j in range(elements):
-                if valid[b, j]:
-                    a = scores[j] / norm
-                    row = agg[b, j]
-                    for w in range(width):
-                        mixed[w] += a * row[w]
-            for c in range(lo, lo + head):
-                total = cv[c]
+                    s += u[h, w] * agg[b, j, w]
+                s = (s + kt[types[b, j], h]) * scale
+                scores[j, h] = s
+                top[h] = max(top[h], s)
+        norm[:] = zero
+        mixed[:] = zero
+        for j in range(elements):
+            if not valid[b, j]:
+                continue
+            for h in range(heads):
+                a = np.exp(scores[j, h] - top[h])
+                norm[h] += a
                 for w in range(width):
-                    total += av[c, w] * mixed[w]
-                attended[c] = total
+                    mixed[h, w] += a * agg[b, j, w]
+        for h in range(heads):  # the weights sum to 1: A_v (sum_j a_j agg_j) / norm + c_v
+            inv = np.float32(1.0) / norm[h]
+            for c in range(h * head, (h + 1) * head):
+                total = zero
+                for w in range(width):
+                    total += av[c, w] * mixed[h, w]
+                attended[c] = cv[c] + total * inv
         mean = zero
         for c in range(c_dim):
             total = bo[c] + q[c]
@@ -396,3 +412,119 @@ def _ego_attention(agg, valid, types, aq, cq, ak, ck, av, cv, wo, bo, gamma, bet
         rstd = np.float32(1.0) / np.sqrt(spread / c_dim + eps)
         for c in range(c_dim):
             out[b, c] = (out[b, c] - mean) * rstd * gamma[c] + beta[c]
+
+
+def head_plans(context: np.ndarray, head: tuple[np.ndarray, ...]) -> np.ndarray:
+    """PlannerNet's head at inference: context [B, C] float32 -> (W2 relu(W1 c + b1) + b2) * scale, the
+    [B, T * 3] raw outputs (x, y, yaw interleaved). head: W1 [D, C], b1 [D], W2 [T * 3, D], b2 [T * 3],
+    scale [3] float32 (PlannerNet's Linear weights and OUTPUT_SCALE; eval mode, so no dropout)."""
+    out = np.empty((context.shape[0], head[2].shape[0]), dtype=np.float32)
+    _head(context, *head, out)
+    return out
+
+
+@njit(cache=True, fastmath=True)
+def _head(context, w1, b1, w2, b2, scale, out):
+    """See head_plans."""
+    hidden = np.empty(w1.shape[0], dtype=np.float32)
+    for b in range(context.shape[0]):
+        c = context[b]
+        for d in range(w1.shape[0]):
+            total = b1[d]
+            row = w1[d]
+            for k in range(c.shape[0]):
+                total += row[k] * c[k]
+            hidden[d] = max(total, np.float32(0.0))
+        for j in range(w2.shape[0]):
+            total = b2[j]
+            row = w2[j]
+            for d in range(hidden.shape[0]):
+                total += row[d] * hidden[d]
+            out[b, j] = total * scale[j % 3]
+
+
+@njit(cache=True)
+def first_bad_type(mask, types, count):
+    """mask [B, N, L] bool, types [B, N] int64 -> True where an element with a valid point has a type
+    outside [0, count) (it would index past the type embedding)."""
+    for b in range(mask.shape[0]):
+        for n in range(mask.shape[1]):
+            t = types[b, n]
+            if 0 <= t < count:
+                continue
+            for i in range(mask.shape[2]):
+                if mask[b, n, i]:
+                    return True
+    return False
+
+
+def route_plans(residual: np.ndarray, ego_state: np.ndarray, path: np.ndarray, dt: float, cruise_speed: float,
+                cruise_accel: float) -> np.ndarray:
+    """boxplan.model.prior.apply_prior's `route` prior without bend limits, at inference: residual
+    [B, T, 3] float32 (along, across, heading), ego_state [B, >= 1] (speed first), path [B, R >= 2, 2]
+    -> plans [B, T, 3] float32. The same formulas (distance_profile, along_path), computed in float64
+    and rounded once: they agree with the torch ops to float32 rounding (tests), except for a point
+    within rounding of a path vertex, whose heading may be either segment's."""
+    out = np.empty(residual.shape, dtype=np.float32)
+    _route_plans(residual, np.ascontiguousarray(ego_state[:, 0], dtype=np.float64), path, float(dt),
+                 float(cruise_speed), float(cruise_accel), out)
+    return out
+
+
+@njit(cache=True)
+def _route_plans(residual, speed, path, dt, cruise_speed, cruise_accel, out):
+    """See route_plans: distance_profile's speed (eased up toward cruise_speed at cruise_accel where
+    slower, when cruise_speed > 0), then the point at s + along on the path (straight on past its
+    ends), moved `across` to its left, heading the segment's plus `heading`."""
+    batch, horizon = residual.shape[0], residual.shape[1]
+    points = path.shape[1]
+    arc = np.empty(points)
+    tx = np.empty(points - 1)
+    ty = np.empty(points - 1)
+    for b in range(batch):
+        arc[0] = 0.0
+        for k in range(points - 1):
+            dx = np.float64(path[b, k + 1, 0]) - np.float64(path[b, k, 0])
+            dy = np.float64(path[b, k + 1, 1]) - np.float64(path[b, k, 1])
+            length = max(np.sqrt(dx * dx + dy * dy), 1e-6)
+            tx[k], ty[k] = dx / length, dy / length
+            arc[k + 1] = arc[k] + length
+        v = max(speed[b], 0.0)
+        gap = max(cruise_speed - v, 0.0)
+        t_up = gap / cruise_accel
+        for t in range(horizon):
+            time = (t + 1) * dt
+            s = v * time
+            if cruise_speed > 0:
+                tu = min(time, t_up)
+                s += 0.5 * cruise_accel * tu * tu + gap * (time - tu)
+            s += residual[b, t, 0]
+            # The segment: how many of the inner vertices arc[1..R-2] lie at or before s (a
+            # right-sided search, as torch.searchsorted(..., right=True)).
+            lo, hi = 1, points - 1
+            while lo < hi:
+                mid = (lo + hi) // 2
+                if arc[mid] <= s:
+                    lo = mid + 1
+                else:
+                    hi = mid
+            i = lo - 1
+            along = s - arc[i]
+            across = np.float64(residual[b, t, 1])
+            out[b, t, 0] = path[b, i, 0] + along * tx[i] - across * ty[i]
+            out[b, t, 1] = path[b, i, 1] + along * ty[i] + across * tx[i]
+            out[b, t, 2] = np.arctan2(ty[i], tx[i]) + residual[b, t, 2]
+
+
+@njit(cache=True)
+def segment_starts(counts, position):
+    """counts [R] rows per element, position [P] -> (starts [R + 1], element r's rows starts[r]:starts[r + 1];
+    L, one past the largest point index, 0 without rows)."""
+    starts = np.empty(counts.shape[0] + 1, dtype=np.int64)
+    starts[0] = 0
+    for r in range(counts.shape[0]):
+        starts[r + 1] = starts[r] + counts[r]
+    length = 0
+    for i in range(position.shape[0]):
+        length = max(length, position[i] + 1)
+    return starts, length

@@ -68,6 +68,7 @@ from boxplan.model.config import (
 )
 from boxplan.model.fused import ego_attention, encode_packed, fused_available, norm_relu_pool, pack_indices
 from boxplan.model.gnn import LearnedEdgeLayer, learned_edge_nodes
+from boxplan.model.inference import packed_forward
 from boxplan.model.prior import apply_prior
 from boxplan.scene.batch import EGO_FEATURES, Batch
 from boxplan.scene.scenario import NUM_AGENT_TYPES, NUM_MAP_TYPES
@@ -370,6 +371,17 @@ class PlannerNet(nn.Module):
 
     def check_batch(self, batch: Batch) -> None:
         """Raise ValueError naming the field when `batch` does not fit this network."""
+        self.check_features(batch)
+        for name, types, mask, count in (
+            ("agents_type", batch.agents_type, batch.agents_mask, NUM_AGENT_TYPES),
+            ("map_type", batch.map_type, batch.map_mask, NUM_MAP_TYPES),
+        ):
+            bad = mask.any(dim=-1) & ((types < 0) | (types >= count))
+            if bool(bad.any()):
+                raise ValueError(f"Batch field '{name}' holds values outside [0, {count}) at valid elements")
+
+    def check_features(self, batch: Batch) -> None:
+        """check_batch's feature sizes (the types are checked where the batch is packed)."""
         fm = batch.map_points.shape[-1]
         if fm != self.config.map_features:
             raise ValueError(
@@ -383,16 +395,19 @@ class PlannerNet(nn.Module):
                 f"Batch field 'agents' has {fa} features per step, the model expects "
                 f"{self.config.agent_features} ({self.config.agent_repr!r} agents): shape [B, N, H, Fa]"
             )
-        for name, types, mask, count in (
-            ("agents_type", batch.agents_type, batch.agents_mask, NUM_AGENT_TYPES),
-            ("map_type", batch.map_type, batch.map_mask, NUM_MAP_TYPES),
-        ):
-            bad = mask.any(dim=-1) & ((types < 0) | (types >= count))
-            if bool(bad.any()):
-                raise ValueError(f"Batch field '{name}' holds values outside [0, {count}) at valid elements")
+
+    def packed_inference(self, batch: Batch) -> bool:
+        """True when forward runs boxplan.model.inference's chain: the pooling GNN, float32 weights and
+        batch on the CPU, no gradient to record, no dropout to draw."""
+        return (self.config.gnn == "pool" and fused_available(batch.agents)
+                and self.ego_encoder.linear.weight.dtype == torch.float32
+                and not (self.training and self.config.dropout > 0))
 
     def forward(self, batch: Batch) -> Tensor:
         """Batch -> plan [B, T, 3]."""
+        if self.packed_inference(batch):
+            self.check_features(batch)
+            return packed_forward(self, batch)
         self.check_batch(batch)
         agg, types, valid = self.readouts(batch)
         if fused_available(agg) and not (self.training and self.config.dropout > 0):
