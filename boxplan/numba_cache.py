@@ -22,7 +22,7 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parent
 # Folders holding `cache=True` kernels (grep -rn "cache=True" boxplan).
-KERNEL_FOLDERS = ("kinematics", "model", "perception", "refine")
+KERNEL_FOLDERS = ("kinematics", "model", "perception", "refine", "scene")
 LOCATOR = "boxplan._numba_locator.BoxplanCacheLocator"
 
 

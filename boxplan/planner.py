@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import time
+import weakref
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -168,6 +169,9 @@ class Planner:
         self.dt = dt
         self.tracker = LQRTracker(params, dt)
         self._map_index: OrderedDict[int, tuple[tuple, MapIndex]] = OrderedDict()
+        # The samples this planner built from (Scenario, time) observations, while the caller holds
+        # them: handed back (a closed loop's tracker reads the sample first), they need no checking.
+        self._built: weakref.WeakValueDictionary[int, PlanningSample] = weakref.WeakValueDictionary()
 
     @staticmethod
     def from_checkpoint(
@@ -188,13 +192,17 @@ class Planner:
         """The PlanningSample of an observation (a sample already, checked field by field against the
         feature config, or a Scenario and a time)."""
         if isinstance(observation, PlanningSample):
+            if self._built.get(id(observation)) is observation:
+                return observation
             return check_sample(observation, self.features.sample)
         if _is_scenario_time(observation):
             scenario, t = observation
             if not isinstance(t, (int, float)) or not math.isfinite(t):
                 raise ValueError(f"observation time must be a finite number of seconds, got {t!r}")
             index = scenario.index_at(float(t))
-            return build_sample(scenario, index, self.features.sample, self._index(scenario), futures=False)
+            sample = build_sample(scenario, index, self.features.sample, self._index(scenario), futures=False)
+            self._built[id(sample)] = sample
+            return sample
         raise ValueError(
             f"observation must be a PlanningSample or (Scenario, time in s), got {type(observation).__name__}"
         )

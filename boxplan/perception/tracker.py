@@ -308,29 +308,34 @@ class TrackWindow:
             del self._features[0], self._ids[0], self._tentative[0]
         return up
 
+    def _window_ids(self) -> np.ndarray:
+        """[sum D] int64 track id of every remembered detection, frame after frame (-1: none)."""
+        empty = [np.zeros(0, dtype=np.int64)]
+        ids, tentative = np.concatenate(self._ids + empty), np.concatenate(self._tentative + empty)
+        late = (tentative >= 0) & np.isin(tentative, ids[ids >= 0])  # one isin over the window, not per frame
+        return np.where(late, tentative, ids)
+
     def frame_ids(self) -> list[np.ndarray]:
         """Per remembered frame, oldest first, [D] int64 track id of each detection (-1: none)."""
         if not self._ids:
             return []
-        empty = [np.zeros(0, dtype=np.int64)]
-        ids, tentative = np.concatenate(self._ids + empty), np.concatenate(self._tentative + empty)
-        late = (tentative >= 0) & np.isin(tentative, ids[ids >= 0])  # one isin over the window, not per frame
-        ends = np.cumsum([len(f) for f in self._ids])[:-1]
-        return np.split(np.where(late, tentative, ids), ends)
+        return np.split(self._window_ids(), np.cumsum([len(f) for f in self._ids])[:-1])
 
     def rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The window as per-step detections, (features [D, F, 5], visible [D, F], ids [D, F]) with F the
         frames remembered and D the most detections of one frame: `track_sequence`'s layout."""
-        d = max((len(f) for f in self._features), default=0)
-        f = len(self._features)
+        counts = np.array([len(f) for f in self._features], dtype=np.int64)
+        d, f = int(counts.max(initial=0)), len(self._features)
         dtype = self._features[0].dtype if self._features else np.float64
         features = np.zeros((d, f, 5), dtype=dtype)
         visible = np.zeros((d, f), dtype=bool)
         ids = np.full((d, f), -1, dtype=np.int64)
-        for t, (feat, frame_ids) in enumerate(zip(self._features, self.frame_ids())):
-            features[: len(feat), t] = feat
-            visible[: len(feat), t] = True
-            ids[: len(feat), t] = frame_ids
+        if d:  # every detection at (its rank in its frame, its frame)
+            frame = np.repeat(np.arange(f), counts)
+            rank = np.arange(frame.shape[0]) - np.repeat(np.cumsum(counts) - counts, counts)
+            features[rank, frame] = np.concatenate(self._features)
+            visible[rank, frame] = True
+            ids[rank, frame] = self._window_ids()
         return features, visible, ids
 
 

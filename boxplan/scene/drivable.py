@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import shapely
+from numba import njit
 
 from boxplan.scene.scenario import MapFeature, MapType, Scenario
 
@@ -196,7 +197,7 @@ def _crossing_groups(lanes: list[MapFeature], near: _Near = _Near(None)) -> list
     (the crossing angles are measured only within the lanes that cross anything near it)."""
     if len(lanes) < 2:
         return []
-    lines = np.array([shapely.LineString(dedup_points(f.polyline[:, :2])) for f in lanes], dtype=object)
+    lines = np.array([shapely.LineString(p) for p in dedup_lines([f.polyline[:, :2] for f in lanes])], dtype=object)
     pairs = shapely.STRtree(lines).query(lines, predicate="crosses")
     pairs = pairs[:, pairs[0] < pairs[1]]
     if near.box is not None:  # a group lies within a component of all the crossings, whatever their angle
@@ -284,9 +285,14 @@ def _boundary_segments(features) -> np.ndarray:
     """[S, 2, 2] every segment (start, end) of the map's boundary lines (road edges, road lines, lane
     boundaries), repeated points dropped."""
     kinds = (MapType.ROAD_EDGE, MapType.ROAD_LINE, MapType.LANE_BOUNDARY)
-    lines = [dedup_points(f.polyline[:, :2]) for f in features if f.type in kinds and f.polyline.shape[0] >= 2]
-    segments = [np.stack([ln[:-1], ln[1:]], axis=1) for ln in lines if ln.shape[0] >= 2]
-    return np.concatenate(segments) if segments else np.zeros((0, 2, 2))
+    lines = [ln for ln in dedup_lines([f.polyline[:, :2] for f in features if f.type in kinds and f.polyline.shape[0] >= 2])
+             if ln.shape[0] >= 2]
+    if not lines:
+        return np.zeros((0, 2, 2))
+    points = np.concatenate(lines)
+    last = np.cumsum([ln.shape[0] for ln in lines]) - 1  # a line's last point starts no segment
+    start = np.delete(np.arange(points.shape[0] - 1), last[:-1])
+    return np.stack([points[start], points[start + 1]], axis=1)
 
 
 RAY_TOLERANCE = 1e-9
@@ -297,83 +303,119 @@ through the vertex two segments share, rounding must not let it slip between the
 def _ray_hits(origins: np.ndarray, ends: np.ndarray, segments: np.ndarray) -> np.ndarray:
     """[R] distance from each ray's origin to its nearest crossing with any segment (inf: none).
 
-    origins, ends: [R, 2] the rays' ends; segments: [S, 2, 2]. Candidate pairs come from an R-tree of
-    grid cells both boxes cover (`_box_pairs`); each pair is then solved exactly as two line segments
-    (a ray lying along a segment meets it at the overlap's nearest point)."""
-    nearest = np.full(origins.shape[0], np.inf)
+    origins, ends: [R, 2] the rays' ends; segments: [S, 2, 2]. Every ray-segment pair whose boxes
+    overlap is solved exactly as two line segments (a ray lying along a segment meets it at the
+    overlap's nearest point); the pairs are found through a grid of BOUNDARY_REACH cells that both
+    boxes cover (`_ray_hits_grid`)."""
+    origins = np.ascontiguousarray(origins, dtype=np.float64)
+    ends = np.ascontiguousarray(ends, dtype=np.float64)
+    segments = np.ascontiguousarray(segments, dtype=np.float64)
     if origins.shape[0] == 0 or segments.shape[0] == 0:
-        return nearest
-    ray, seg = _box_pairs(
-        np.minimum(origins, ends), np.maximum(origins, ends), segments.min(axis=1), segments.max(axis=1), BOUNDARY_REACH
-    )
-    if ray.size == 0:
-        return nearest
-    p, r = origins[ray], ends[ray] - origins[ray]
-    a, s = segments[seg, 0], segments[seg, 1] - segments[seg, 0]
-    q = a - p
-    denom = r[:, 0] * s[:, 1] - r[:, 1] * s[:, 0]
-    across = q[:, 0] * r[:, 1] - q[:, 1] * r[:, 0]  # q x r: 0 where a lies on the ray's line
-    scale = np.hypot(r[:, 0], r[:, 1]) * np.hypot(s[:, 0], s[:, 1])
-    parallel = np.abs(denom) <= 1e-12 * scale
-    safe = np.where(parallel, 1.0, denom)
-    t = (q[:, 0] * s[:, 1] - q[:, 1] * s[:, 0]) / safe  # along the ray, 0 .. 1
-    u = across / safe  # along the segment, 0 .. 1
-    lo, hi = -RAY_TOLERANCE, 1.0 + RAY_TOLERANCE
-    hit = ~parallel & (t >= lo) & (t <= hi) & (u >= lo) & (u <= hi)
-    # collinear: the segment's ends projected onto the ray, overlap clipped to the ray
-    length2 = np.maximum((r * r).sum(1), 1e-300)
-    ta, tb = (q * r).sum(1) / length2, ((q + s) * r).sum(1) / length2
-    first, last = np.maximum(np.minimum(ta, tb), 0.0), np.minimum(np.maximum(ta, tb), 1.0)
-    on_line = parallel & (np.abs(across) <= 1e-12 * scale) & (first <= last + RAY_TOLERANCE)
-    t = np.where(on_line, first, np.clip(t, 0.0, 1.0))
-    keep = hit | on_line
-    crossing = t[keep, None] * r[keep]
-    np.minimum.at(nearest, ray[keep], np.hypot(crossing[:, 0], crossing[:, 1]))
+        return np.full(origins.shape[0], np.inf)
+    return _ray_hits_grid(origins, ends, segments, BOUNDARY_REACH, RAY_TOLERANCE)
+
+
+@njit(cache=True)
+def _ray_hits_grid(origins, ends, segments, cell, tolerance):  # noqa: ANN001, ANN202
+    """`_ray_hits` for R >= 1 rays and S >= 1 segments: the segments' boxes binned into grid cells of
+    side `cell` (one key per covered cell, sorted), each ray's box looked up cell by cell, every pair
+    whose boxes overlap (closed intervals) solved. A pair met in several cells is solved again alike,
+    and the nearest crossing does not depend on the order, so this is every overlapping pair's answer.
+
+    No fastmath: each pair's arithmetic is IEEE float64 in numpy's order (the distances do not depend
+    on how the loop was compiled)."""
+    r_count, s_count = origins.shape[0], segments.shape[0]
+    nearest = np.full(r_count, np.inf)
+    s_lo, s_hi = np.empty((s_count, 2)), np.empty((s_count, 2))
+    for j in range(s_count):
+        for k in range(2):
+            s_lo[j, k] = min(segments[j, 0, k], segments[j, 1, k])
+            s_hi[j, k] = max(segments[j, 0, k], segments[j, 1, k])
+    ox, oy = s_lo[:, 0].min(), s_lo[:, 1].min()
+    for i in range(r_count):
+        ox, oy = min(ox, origins[i, 0], ends[i, 0]), min(oy, origins[i, 1], ends[i, 1])
+    first = np.empty((s_count, 2), dtype=np.int64)
+    span = np.empty((s_count, 2), dtype=np.int64)
+    total = 0
+    for j in range(s_count):
+        first[j, 0], first[j, 1] = int(np.floor((s_lo[j, 0] - ox) / cell)), int(np.floor((s_lo[j, 1] - oy) / cell))
+        span[j, 0] = int(np.floor((s_hi[j, 0] - ox) / cell)) - first[j, 0] + 1
+        span[j, 1] = int(np.floor((s_hi[j, 1] - oy) / cell)) - first[j, 1] + 1
+        total += span[j, 0] * span[j, 1]
+    keys = np.empty(total, dtype=np.int64)
+    owner = np.empty(total, dtype=np.int64)
+    n = 0
+    for j in range(s_count):
+        for a in range(span[j, 0]):
+            for b in range(span[j, 1]):
+                keys[n] = (first[j, 0] + a) * (1 << 31) + first[j, 1] + b
+                owner[n] = j
+                n += 1
+    order = np.argsort(keys)
+    keys, owner = keys[order], owner[order]
+    lo, hi = -tolerance, 1.0 + tolerance
+    for i in range(r_count):
+        px, py = origins[i, 0], origins[i, 1]
+        r0, r1 = ends[i, 0] - px, ends[i, 1] - py
+        lx, ly = min(px, ends[i, 0]), min(py, ends[i, 1])
+        hx, hy = max(px, ends[i, 0]), max(py, ends[i, 1])
+        cx0, cy0 = int(np.floor((lx - ox) / cell)), int(np.floor((ly - oy) / cell))
+        cx1, cy1 = int(np.floor((hx - ox) / cell)), int(np.floor((hy - oy) / cell))
+        length2 = max(r0 * r0 + r1 * r1, 1e-300)
+        r_norm = np.hypot(r0, r1)
+        for cx in range(cx0, cx1 + 1):
+            for cy in range(cy0, cy1 + 1):
+                key = cx * (1 << 31) + cy
+                m = np.searchsorted(keys, key)
+                while m < total and keys[m] == key:
+                    j = owner[m]
+                    m += 1
+                    if not (lx <= s_hi[j, 0] and ly <= s_hi[j, 1] and s_lo[j, 0] <= hx and s_lo[j, 1] <= hy):
+                        continue
+                    ax, ay = segments[j, 0, 0], segments[j, 0, 1]
+                    s0, s1 = segments[j, 1, 0] - ax, segments[j, 1, 1] - ay
+                    q0, q1 = ax - px, ay - py
+                    denom = r0 * s1 - r1 * s0
+                    across = q0 * r1 - q1 * r0  # q x r: 0 where a lies on the ray's line
+                    scale = r_norm * np.hypot(s0, s1)
+                    parallel = abs(denom) <= 1e-12 * scale
+                    safe = 1.0 if parallel else denom
+                    t = (q0 * s1 - q1 * s0) / safe  # along the ray, 0 .. 1
+                    u = across / safe  # along the segment, 0 .. 1
+                    hit = (not parallel) and t >= lo and t <= hi and u >= lo and u <= hi
+                    # collinear: the segment's ends projected onto the ray, overlap clipped to the ray
+                    ta = (q0 * r0 + q1 * r1) / length2
+                    tb = ((q0 + s0) * r0 + (q1 + s1) * r1) / length2
+                    start, stop = max(min(ta, tb), 0.0), min(max(ta, tb), 1.0)
+                    on_line = parallel and abs(across) <= 1e-12 * scale and start <= stop + tolerance
+                    if not (hit or on_line):
+                        continue
+                    t = start if on_line else min(max(t, 0.0), 1.0)
+                    d = np.hypot(t * r0, t * r1)
+                    if d < nearest[i]:
+                        nearest[i] = d
     return nearest
-
-
-def _box_cells(lo: np.ndarray, hi: np.ndarray, cell: float, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(box index, cell key) [C] for every grid cell of side `cell` that each box [lo, hi] ([M, 2]) touches."""
-    first = np.floor((lo - origin) / cell).astype(np.int64)
-    span = np.floor((hi - origin) / cell).astype(np.int64) - first + 1  # [M, 2] cells along x and y
-    count = span[:, 0] * span[:, 1]
-    box = np.repeat(np.arange(lo.shape[0]), count)
-    k = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)  # the cell's rank in its box
-    cx, cy = first[box, 0] + k % span[box, 0], first[box, 1] + k // span[box, 0]
-    return box, cx * (1 << 31) + cy
-
-
-def _box_pairs(lo_a: np.ndarray, hi_a: np.ndarray, lo_b: np.ndarray, hi_b: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
-    """Index pairs (a, b) of boxes [lo, hi] ([A, 2] and [B, 2]) that share a grid cell and overlap
-    (every overlapping pair is among them)."""
-    origin = np.minimum(lo_a.min(axis=0), lo_b.min(axis=0))
-    a, key_a = _box_cells(lo_a, hi_a, cell, origin)
-    b, key_b = _box_cells(lo_b, hi_b, cell, origin)
-    order = np.argsort(key_b, kind="stable")
-    key_b, b = key_b[order], b[order]
-    left, right = np.searchsorted(key_b, key_a, "left"), np.searchsorted(key_b, key_a, "right")
-    n = right - left
-    pa = np.repeat(a, n)
-    pb = b[np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n) + np.repeat(left, n)]
-    overlap = np.all((lo_a[pa] <= hi_b[pb]) & (lo_b[pb] <= hi_a[pa]), axis=1)
-    return pa[overlap], pb[overlap]
 
 
 def _boundary_half_widths(lines: list[np.ndarray], segments: np.ndarray) -> list[tuple[float | None, float | None]]:
     """Per centre line [P, 2]: the median distance to the nearest boundary segment on its left and on
     its right, within BOUNDARY_REACH (None for a side with no boundary in reach), clipped. All lines'
     rays are cast in one pass (`_ray_hits`)."""
-    points = [dedup_points(line[:, :2]) for line in lines]
+    points = dedup_lines([line[:, :2] for line in lines])
     usable = [k for k, pts in enumerate(points) if pts.shape[0] >= 2]
     out: list[tuple[float | None, float | None]] = [(None, None)] * len(lines)
     if not usable or segments.shape[0] == 0:
         return out
     pts = np.concatenate([points[k] for k in usable])
-    normal = np.concatenate([_normals(points[k]) for k in usable])
     bounds = np.cumsum([0] + [points[k].shape[0] for k in usable])
-    sides = [_ray_hits(pts, pts + side * BOUNDARY_REACH * normal, segments) for side in (1.0, -1.0)]
+    normal = _normals_of_lines(pts, bounds)
+    # both sides' rays in one pass (one grid of the segments); a ray's answer is its own either way
+    ends = np.concatenate([pts + side * BOUNDARY_REACH * normal for side in (1.0, -1.0)])
+    hits = _ray_hits(np.concatenate([pts, pts]), ends, segments)
+    sides = [hits[: len(pts)], hits[len(pts) :]]
+    widths = [_side_widths(nearest, bounds) for nearest in sides]
     for j, k in enumerate(usable):
-        out[k] = tuple(_side_width(nearest[bounds[j] : bounds[j + 1]]) for nearest in sides)  # type: ignore[assignment]
+        out[k] = (widths[0][j], widths[1][j])
     return out
 
 
@@ -382,6 +424,29 @@ def _side_width(nearest: np.ndarray) -> float | None:
     half of the line's points see a boundary (a side counts as bounded where most of the lane has one)."""
     found = nearest[np.isfinite(nearest) & (nearest > 0.1)]
     return float(np.clip(np.median(found), *HALF_WIDTH_RANGE)) if found.size >= 0.5 * nearest.shape[0] else None
+
+
+def _side_widths(nearest: np.ndarray, bounds: np.ndarray) -> list[float | None]:
+    """`_side_width` of every line at once: nearest [P] the crossing distances of all lines' points,
+    line j's at bounds[j]:bounds[j + 1]. The median of each line's found distances is taken as
+    np.median takes it (the middle one, or the mean of the middle two), so the widths are the same."""
+    counts = np.diff(bounds)
+    line = np.repeat(np.arange(counts.shape[0]), counts)
+    found = np.isfinite(nearest) & (nearest > 0.1)
+    values, owner = nearest[found], line[found]
+    order = np.lexsort((values, owner))  # by line, then by distance
+    values = values[order]
+    n = np.bincount(owner, minlength=counts.shape[0])
+    first = np.cumsum(n) - n
+    out: list[float | None] = []
+    for j in range(counts.shape[0]):
+        if n[j] == 0 or not n[j] >= 0.5 * counts[j]:
+            out.append(None)
+            continue
+        mid = first[j] + n[j] // 2
+        median = values[mid] if n[j] % 2 else np.mean(values[mid - 1 : mid + 1])
+        out.append(float(np.clip(median, *HALF_WIDTH_RANGE)))
+    return out
 
 
 def _offset_surface(line: np.ndarray, left: float, right: float) -> np.ndarray | None:
@@ -410,6 +475,19 @@ def _normals(pts: np.ndarray) -> np.ndarray:
     return np.column_stack([-tangent[:, 1], tangent[:, 0]])
 
 
+def _normals_of_lines(points: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+    """`_normals` of several polylines at once: points [P, 2] of the lines one after another, line j's
+    at bounds[j]:bounds[j + 1], each of 2 or more points; the same arithmetic as np.gradient's
+    (central differences / 2, one-sided at a line's ends)."""
+    tangent = np.empty_like(points)
+    tangent[1:-1] = (points[2:] - points[:-2]) / 2.0
+    first, last = bounds[:-1], bounds[1:] - 1
+    tangent[first] = points[first + 1] - points[first]
+    tangent[last] = points[last] - points[last - 1]
+    tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
+    return np.column_stack([-tangent[:, 1], tangent[:, 0]])
+
+
 def _crossing_angle(a: shapely.LineString, b: shapely.LineString) -> float:
     """The angle (rad, in [0, pi/2]) between two lines' directions where they cross."""
     where = shapely.intersection(a, b)
@@ -426,6 +504,18 @@ def _crossing_angle(a: shapely.LineString, b: shapely.LineString) -> float:
 
 def _length(line: np.ndarray) -> float:
     return float(np.hypot(*np.diff(line[:, :2], axis=0).T).sum()) if line.shape[0] > 1 else 0.0
+
+
+def dedup_lines(lines: list[np.ndarray]) -> list[np.ndarray]:
+    """`dedup_points` of every polyline [P_i, F] (P_i >= 1) in one pass."""
+    if not lines:
+        return []
+    counts = np.array([line.shape[0] for line in lines])
+    flat = np.concatenate(lines)
+    keep = np.concatenate(([True], np.any(np.abs(np.diff(flat, axis=0)) > 1e-9, axis=1)))
+    keep[np.cumsum(counts)[:-1]] = True  # each line's first point
+    kept = np.add.reduceat(keep.astype(np.int64), np.cumsum(counts) - counts)
+    return np.split(flat[keep], np.cumsum(kept)[:-1])
 
 
 def dedup_points(line: np.ndarray) -> np.ndarray:

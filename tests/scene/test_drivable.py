@@ -273,3 +273,23 @@ def test_the_drivable_area_near_a_log_track_is_the_whole_maps_there() -> None:
         np.testing.assert_allclose(near.drivable_distance(points), whole.drivable_distance(points), atol=1e-9, err_msg=log.scenario_id)
         poses = log.ego[log.ego_valid, :3]
         assert drivable_area_compliance(poses, near).passed[0] == drivable_area_compliance(poses, whole).passed[0]
+
+
+def test_lines_deduplicated_and_their_normals_in_one_pass_equal_line_by_line() -> None:
+    from boxplan.scene.drivable import _normals_of_lines, _side_widths, dedup_lines
+
+    rng = np.random.default_rng(3)
+    lines = []
+    for count in (1, 2, 2, 3, 7, 40):
+        line = rng.uniform(-50, 50, (count, 2))
+        line[rng.random(count) < 0.3] = line[0]  # some points repeated, the first ones at least
+        lines.append(np.repeat(line, rng.integers(1, 3, count), axis=0))
+    got = dedup_lines(lines)
+    for line, one in zip(lines, got):
+        np.testing.assert_array_equal(one, dedup_points(line))
+    usable = [p for p in got if p.shape[0] >= 2]
+    bounds = np.cumsum([0] + [p.shape[0] for p in usable])
+    np.testing.assert_array_equal(_normals_of_lines(np.concatenate(usable), bounds), np.concatenate([_normals(p) for p in usable]))
+    # the median of each line's crossings beyond 0.1 m, where at least half its points found one
+    nearest = np.array([1.5, 2.5, np.inf, 0.05, 2.0, 2.2, np.inf, np.inf, 9.0])
+    assert _side_widths(nearest, np.array([0, 4, 6, 9])) == [2.0, 2.1, None]

@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import shapely
 
-from boxplan.scene.drivable import dedup_points, drivable_area
+from boxplan.scene.drivable import dedup_lines, dedup_points, drivable_area
 from boxplan.scene.scenario import MapType, Scenario
 
 _POINT_CHUNK = 16384
@@ -59,8 +59,9 @@ class _Lane:
         return self.start[j] + t * self.delta[j]
 
 
-def _lane_geometry(line: np.ndarray) -> _Lane:
-    pts = dedup_points(line)
+def _lane_geometry(line: np.ndarray, deduped: bool = False) -> _Lane:
+    """The lane's segments; `deduped`: `line` [P, 2] has no repeated consecutive points already."""
+    pts = line if deduped else dedup_points(line)
     if pts.shape[0] == 1:  # a degenerate lane: one tiny segment
         pts = np.vstack([pts, pts + 1e-6])
     delta = np.diff(pts, axis=0)
@@ -152,7 +153,7 @@ class MetricMap:
         object.__setattr__(self, "intersection_polygons", inter)
         if not self.lane_match_distance > 0:
             raise ValueError(f"lane_match_distance must be positive metres, got {self.lane_match_distance}")
-        object.__setattr__(self, "_lanes", tuple(_lane_geometry(c) for c in lines))
+        object.__setattr__(self, "_lanes", tuple(_lane_geometry(c, deduped=True) for c in dedup_lines(list(lines))))
         shapes: tuple = ()
         if self.lane_polygons is not None:
             shapes = tuple(shapely.make_valid(shapely.Polygon(p)) for p in self.lane_polygons)
