@@ -16,7 +16,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from boxplan.scene.samples import densify
+from boxplan.scene.samples import densify_lines
 from boxplan.scene.scenario import MapType, Scenario
 
 ROUTE_RADIUS_M = 2.0
@@ -42,10 +42,8 @@ def logged_route(
         return ()
     heading = np.stack([np.cos(poses[:, 2]), np.sin(poses[:, 2])], axis=-1)
     out = []
-    for feature in scenario.map_features:
-        if feature.type != MapType.LANE or len(feature.polyline) < 2:
-            continue
-        line = densify(feature.polyline, COVER_SPACING_M)
+    lanes = [f for f in scenario.map_features if f.type == MapType.LANE and len(f.polyline) >= 2]
+    for feature, line in zip(lanes, densify_lines([f.polyline for f in lanes], COVER_SPACING_M)):
         covered = _covered(line, poses[:, :2], heading, radius, math.cos(max_angle))
         length = float(np.hypot(*np.diff(line, axis=0).T).sum())
         if covered > 0 and covered * COVER_SPACING_M >= min(min_cover, 0.5 * length):

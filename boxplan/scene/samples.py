@@ -134,9 +134,10 @@ class MapIndex:
                 line = feature.polyline
                 if feature.type == MapType.CROSSWALK and feature.polygon is not None:
                     line = np.vstack([feature.polygon, feature.polygon[:1]])
-                polylines.append(densify(line, spacing))
+                polylines.append(line)
                 kinds.append(int(feature.type))
                 on_route.append(feature.type == MapType.LANE and feature.id in route)
+        polylines = densify_lines(polylines, spacing)
         if not polylines:
             empty = np.zeros(0, dtype=np.int64)
             return MapIndex(np.zeros((0, 2)), empty, np.zeros(0), empty, empty, np.zeros((0, 2)), np.zeros(0),
@@ -165,6 +166,37 @@ def densify(line: np.ndarray, spacing: float) -> np.ndarray:
     first = np.repeat(np.cumsum(pieces) - pieces, pieces)
     frac = (np.arange(len(idx)) - first) / pieces[idx]
     return np.vstack([line[idx] + seg[idx] * frac[:, None], line[-1:]])
+
+
+def densify_lines(lines: list[np.ndarray], spacing: float) -> list[np.ndarray]:
+    """`densify(line, spacing)` of every line [P_i, 2] in one pass (the same points, bit for bit)."""
+    out: list[np.ndarray | None] = [None] * len(lines)
+    long = [k for k, line in enumerate(lines) if len(line) >= 2]
+    for k in range(len(lines)):
+        if len(lines[k]) < 2:
+            out[k] = lines[k].astype(np.float64)
+    if long:
+        counts = np.array([len(lines[k]) for k in long])
+        flat = np.concatenate([lines[k] for k in long])
+        last = np.cumsum(counts) - 1  # each line's last point, which starts no segment
+        begin = np.delete(np.arange(len(flat) - 1), last[:-1])
+        seg = flat[begin + 1] - flat[begin]
+        pieces = np.maximum(1, np.ceil(np.hypot(seg[:, 0], seg[:, 1]) / spacing).astype(np.int64))
+        idx = np.repeat(np.arange(len(seg)), pieces)
+        first = np.repeat(np.cumsum(pieces) - pieces, pieces)
+        frac = (np.arange(len(idx)) - first) / pieces[idx]
+        # a line's output: its segments' pieces, then its last point as it is
+        line_pieces = np.add.reduceat(pieces, np.cumsum(counts - 1) - (counts - 1))
+        sizes = line_pieces + 1
+        ends = np.cumsum(sizes) - 1
+        dense = np.empty((int(sizes.sum()), flat.shape[1]), dtype=np.result_type(flat, frac))
+        at_piece = np.ones(len(dense), dtype=bool)
+        at_piece[ends] = False
+        dense[at_piece] = flat[begin][idx] + seg[idx] * frac[:, None]
+        dense[ends] = flat[last]
+        for k, part in zip(long, np.split(dense, ends[:-1] + 1)):
+            out[k] = part
+    return out  # type: ignore[return-value]
 
 
 def resample(line: np.ndarray, n: int) -> np.ndarray:

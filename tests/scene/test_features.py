@@ -226,3 +226,17 @@ def test_a_sample_without_futures_has_the_same_past():
         np.testing.assert_array_equal(getattr(past, name), getattr(full, name))
     b = collate([past])
     assert b.target.shape == (1, 0, 3) and b.agents_future.shape[2] == 0
+
+
+def test_lines_densified_in_one_pass_equal_line_by_line() -> None:
+    from boxplan.scene.samples import densify, densify_lines
+
+    rng = np.random.default_rng(5)
+    lines = [rng.normal(size=(n, 2)) * rng.uniform(0.1, 20.0) for n in (1, 2, 5, 1, 30, 3)]
+    lines[2][2] = lines[2][1]  # a repeated point: one piece of zero length
+    for spacing in (0.5, 2.0):
+        got = densify_lines(lines, spacing)
+        assert len(got) == len(lines)
+        for line, dense in zip(lines, got):
+            np.testing.assert_array_equal(dense, densify(line, spacing))
+            assert np.all(np.hypot(*np.diff(dense, axis=0).T) <= spacing + 1e-9)
