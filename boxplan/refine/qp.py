@@ -40,6 +40,7 @@ from boxplan.refine.passes import Passes, PassQP, Solve, first_pass, sqp
 from boxplan.refine.path import Tracking
 from boxplan.refine.problem import FAMILIES, PlanValues, RefineProblem, RefineWeights
 from boxplan.refine.result import NOT_CALLED, RefinedTrajectory, RefineStatus
+from boxplan.refine.violations import measured_violations
 
 BACKENDS = ("interior", "osqp", "piqp")
 """The primary solvers `QPRefiner(backend=...)` takes; the restart after a failure is piqp (OSQP for piqp)."""
@@ -54,6 +55,9 @@ one that sets the position error: along the raw path the cost is soft (`RefineWe
 small gap still leaves the progress loosely pinned; bench/refine.py measures the error against a
 tight solve."""
 
+MEASURED_TOLERANCE = 1e-6
+"""The measured limit excess (each limit's unit) within which a plan holds its limits: the feasibility
+metric's own (`boxplan.eval.metrics.feasibility`)."""
 RELAXED_TOLERANCE = 1e-3
 """A linearised limit broken by more than this at the solution (compliance-scaled row units, about the
 limit's own unit): the QP relaxed it."""
@@ -69,6 +73,14 @@ broke the measured steering rate at 0.7-1.1 m/s, where the velocity's direction 
 centimetres of sideways motion; at 1.0 the heading jumped where the rule ends on a 2 m/s U-turn."""
 HEADING_LIMIT_SHARE = 0.6
 """The share of the steering lock and steering rate the output heading may use below SPEED_FOR_LIMITED_HEADING."""
+HEADING_RATE_SHARE = 0.89
+"""Above twice SPEED_FOR_LIMITED_HEADING the heading's turn changes by at most this share of the steering
+rate's step (the share the QP's lateral-jerk rows aim at: 1 - margin - MEASURED_MARGIN) while it closes
+an offset from the velocity's heading or while the velocity turns faster than that."""
+HEADING_LEASH = 0.3
+"""rad. The most the heading lags the velocity's where the velocity turns faster than the steering rate
+allows (a relaxed plan): beyond it the heading follows the velocity's turn, so it never drifts off the
+way the car moves."""
 
 
 class HeadingRule(NamedTuple):
@@ -82,14 +94,17 @@ class HeadingRule(NamedTuple):
     share: float
     kappa_cap: float
     kappa_step: float
+    turn_rate: float
+    leash: float
     dt: float
 
     @classmethod
     def of(cls, params: VehicleParams, limits: Limits, dt: float) -> HeadingRule:
         """The refiner's rule for this vehicle (module constants SPEED_FOR_HEADING and after)."""
         share = HEADING_LIMIT_SHARE
-        step = share * limits.max_steering_rate * dt / params.wheelbase
-        return cls(SPEED_FOR_HEADING, SPEED_FOR_LIMITED_HEADING, share, share * params.kappa_max, step, dt)
+        rate = limits.max_steering_rate * dt / params.wheelbase  # the turn's change a step at the steering rate
+        return cls(SPEED_FOR_HEADING, SPEED_FOR_LIMITED_HEADING, share, share * params.kappa_max, share * rate,
+                   HEADING_RATE_SHARE * rate, HEADING_LEASH, dt)
 
 
 class DrivenSignals(NamedTuple):
@@ -365,7 +380,23 @@ class QPRefiner:
         if self.sqp_passes > 1:  # one pass is one QP: its status speaks of that QP's limits only
             for b in np.flatnonzero(done.relaxed):
                 out.status[b] = RefineStatus.SOLVED_RELAXED  # holds its linearisation, not its own limits
+            self._solved_as_measured(out)
         return out
+
+    def _solved_as_measured(self, out: RefinedTrajectory) -> None:
+        """SOLVED_RELAXED plans whose limits, measured on their poses from the state they start in, all
+        hold (within MEASURED_TOLERANCE) are SOLVED after all: the rows are conservative where the
+        measurement is not (the lateral-jerk row's braking term, floored at JERK_SPEED_FLOOR, reads a
+        curving stop's shed lateral acceleration as steering)."""
+        relaxed = np.array([s == RefineStatus.SOLVED_RELAXED for s in out.status])
+        if not relaxed.any():
+            return
+        rows = np.flatnonzero(relaxed)
+        poses = np.concatenate((out.positions[rows], out.yaw[rows, :, None]), axis=-1)
+        worst = measured_violations(poses, out.ego_state[rows], self.dt, self.params, self.limits)
+        held = np.logical_and.reduce([v <= MEASURED_TOLERANCE for v in worst.values()])
+        for b in rows[held]:
+            out.status[b] = RefineStatus.SOLVED
 
     def planning_start(self, ego: np.ndarray) -> np.ndarray:
         """The ego states [B, 5] the QP plans from: `ego` with its acceleration clipped into the
@@ -440,25 +471,83 @@ class QPRefiner:
 
 
 @njit(cache=True)
+def _approach(error, turn_prev, step, cap, per_turn) -> float:  # noqa: ANN001
+    """The turn (1/m, as the metrics measure it) that closes a heading error (rad) without overshoot:
+    the fastest whose unwinding at `step` per step still stops on the target (the turn that remains
+    covers about turn^2 / (2 step per_turn) rad; half that is aimed at, since a car that speeds up
+    covers more of it per step), and no more than the error in one step; changed from turn_prev by at
+    most `step` and held within +-cap. per_turn: the metrics' turn per radian of heading change."""
+    need = abs(error) * per_turn
+    want = min(need, np.sqrt(abs(error) * step * per_turn))
+    want = want if error >= 0.0 else -want
+    turn = min(max(want, turn_prev - step), turn_prev + step)
+    return min(max(turn, -cap), cap)
+
+
+@njit(cache=True)
+def _knots_to_stop(velocity, out) -> None:  # noqa: ANN001
+    """out [T] <- for each knot of one plan's velocities [T, 2], how many knots on the next one slower
+    than CURVATURE_EPS is (0 at such a knot; 1e9 where none follows): the plan's stop, where the measured
+    curvature falls to 0 whatever the steering."""
+    ahead = 1e9
+    for k in range(velocity.shape[0] - 1, -1, -1):
+        still = velocity[k, 0] ** 2 + velocity[k, 1] ** 2 < CURVATURE_EPS * CURVATURE_EPS
+        ahead = 0.0 if still else ahead + 1.0
+        out[k] = ahead
+
+
+@njit(cache=True)
+def _rejoin(own, own_prev, prev, turn_prev, offset_turn, per_turn, to_stop, rule):  # noqa: ANN001, ANN202
+    """One knot above twice limit_speed: (heading, turn, offset_turn). The heading is the velocity's
+    direction `own` plus an offset (what the slow part left, wrap(prev - own_prev)), which is closed
+    by `_approach` on top of the velocity's own turn, the heading's turn changing by at most turn_rate
+    a step and unwinding before a stop `to_stop` knots ahead. Where the velocity turns faster than that
+    the offset may grow, up to the leash; beyond it the heading turns with the velocity."""
+    hold_speed, limit_speed, share, kappa_cap, kappa_step, turn_rate, leash, dt = rule
+    own_turn = wrap(own - own_prev) * per_turn
+    offset = wrap(prev - own_prev)
+    rate_ok = abs(own_turn - turn_prev) <= turn_rate and abs(own_turn) <= to_stop * turn_rate
+    if offset == 0.0 and (offset_turn == 0.0 or rate_ok):
+        return own, own_turn, 0.0
+    want = own_turn + _approach(-offset, offset_turn, kappa_step, kappa_cap, per_turn)
+    turn = min(max(want, turn_prev - turn_rate), turn_prev + turn_rate)
+    reach = min(kappa_cap / share, to_stop * turn_rate)
+    turn = min(max(turn, -reach), reach)
+    moved = offset + (turn - own_turn) / per_turn  # the offset after this knot
+    bound = max(leash, abs(offset))  # an offset never grows past the leash
+    if abs(moved) > bound:
+        moved = bound if moved > 0.0 else -bound
+        turn = own_turn + (moved - offset) * per_turn
+    if abs(moved) < 1e-6 and abs(turn - own_turn) <= kappa_step:
+        return own, turn, 0.0  # closed: the velocity's heading from here on
+    return wrap(own + moved), turn, turn - own_turn
+
+
+@njit(cache=True)
 def _driven(velocity, accel, ego_yaw, rule, out) -> None:  # noqa: ANN001
     """out (`DrivenSignals`) <- heading, speed and longitudinal acceleration [B, T] of knot velocities and
     accelerations [B, T, 2] (ego_yaw [B]: the heading before knot 1), turned by `rule` (`HeadingRule`).
 
-    The heading is the velocity's; below hold_speed it is held at the last knot that moved faster (or
-    the ego's yaw), turned toward the velocity's own direction by (v / hold_speed)^2, so a stop does
-    not turn the car on the spot and the heading is continuous where the speed crosses hold_speed (a
-    jump there is a steering-rate spike); wrapped to (-pi, pi]. Below limit_speed the heading follows
-    that direction as a car would: turning per metre by at most kappa_cap, and changing that turn by at
-    most kappa_step per step (at walking pace the velocity's direction swings with millimetres of
-    sideways motion, and a heading that followed it turned several times faster than the steering lock).
+    The heading is the velocity's; below hold_speed its target is held at the last knot that moved
+    faster (or the ego's yaw), turned toward the velocity's own direction by (v / hold_speed)^2, so a
+    stop does not turn the car on the spot; wrapped to (-pi, pi]. Below twice limit_speed the heading
+    follows that target as a car would (`_approach`): turning per metre by at most kappa_cap and changing
+    that turn by at most kappa_step per step (at walking pace the velocity's direction swings with
+    millimetres of sideways motion, and a heading that followed it turned several times faster than the
+    steering lock), easing its turn before it reaches the target so that it never overshoots, and
+    unwinding it before the plan stops. Above, the heading rejoins the velocity's (`_rejoin`): a heading
+    that jumped onto it where the slow rule ended broke the steering rate by several rad/s.
     """
     B, T, _ = velocity.shape
-    hold_speed, limit_speed, share, kappa_cap, kappa_step, dt = rule
+    hold_speed, limit_speed, share, kappa_cap, kappa_step, turn_rate, leash, dt = rule
     yaw, speed, accel_lon = out
     h2 = hold_speed * hold_speed
+    to_stop = np.empty(T)
     for p in range(B):
+        _knots_to_stop(velocity[p], to_stop)
         held = ego_yaw[p]
         prev, turn_prev = ego_yaw[p], 0.0
+        own_prev, offset_turn, slow = ego_yaw[p], 0.0, False
         for k in range(T):
             vx, vy, ax, ay = velocity[p, k, 0], velocity[p, k, 1], accel[p, k, 0], accel[p, k, 1]
             v2 = vx * vx + vy * vy
@@ -471,20 +560,22 @@ def _driven(velocity, accel, ego_yaw, rule, out) -> None:  # noqa: ANN001
             # the curvature as every metric measures it: yaw rate * v / (v^2 + eps^2)
             per_turn = v / ((v2 + CURVATURE_EPS * CURVATURE_EPS) * dt)
             if v >= 2.0 * limit_speed:
-                heading = target
-                kappa = wrap(target - prev) * per_turn
+                if slow:  # the turn stays continuous where the slow part ends
+                    offset_turn = turn_prev - wrap(own - own_prev) * per_turn
+                heading, kappa, offset_turn = _rejoin(own, own_prev, prev, turn_prev, offset_turn, per_turn, to_stop[k], rule)
             elif v > 0.0:
                 # the share of the limits grows from `share` below limit_speed to all of them at twice it
                 grow = 1.0 + (1.0 / share - 1.0) * min(max(v / limit_speed - 1.0, 0.0), 1.0)
-                kappa = wrap(target - prev) * per_turn
-                kappa = min(max(kappa, turn_prev - grow * kappa_step), turn_prev + grow * kappa_step)
-                kappa = min(max(kappa, -grow * kappa_cap), grow * kappa_cap)
+                reach = min(grow * kappa_cap, to_stop[k] * kappa_step)  # unwound before the stop
+                kappa = _approach(wrap(target - prev), turn_prev, grow * kappa_step, reach, per_turn)
                 heading = wrap(prev + kappa / per_turn)
             else:
                 kappa, heading = 0.0, prev
             if v2 >= h2:
                 held = heading
-            prev, turn_prev = heading, min(max(kappa, -kappa_cap), kappa_cap)
+            slow = v < 2.0 * limit_speed
+            lock = kappa_cap / share
+            prev, turn_prev, own_prev = heading, min(max(kappa, -lock), lock), own
             yaw[p, k] = heading
             speed[p, k] = v
             accel_lon[p, k] = ax * np.cos(heading) + ay * np.sin(heading)

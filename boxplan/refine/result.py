@@ -19,12 +19,15 @@ class RefineStatus(str, Enum):
     """What a refined plan is."""
 
     SOLVED = "solved"
-    """The QP solved and held every (linearised) limit."""
+    """The QP solved and held every (linearised) limit; with more than one SQP pass, also a plan whose
+    limits measured on its poses from its start state all hold (`qp.MEASURED_TOLERANCE`), whatever the
+    rows said."""
     SOLVED_RELAXED = "solved_relaxed"
     """The QP solved with some slacks active: the limits could not all be met (e.g. from the initial
     state); the violations left are as small as the L1 penalty makes them. Also a solution that holds
     its QP's limits but breaks them by more than `passes.SELF_TOLERANCE` linearised around its own heading
-    (the re-linearisation did not settle in `sqp_passes`; not checked with sqp_passes = 1)."""
+    (the re-linearisation did not settle in `sqp_passes`; not checked with sqp_passes = 1). Either way,
+    with more than one pass, its measured limits break somewhere."""
     FALLBACK_CLAMP = "fallback_clamp"
     """The QP failed twice (the primary back end, then its restart): the raw plan passed through the
     kinematic clamp."""
