@@ -99,24 +99,37 @@ def _array(t: Tensor) -> np.ndarray:
 WATCHED = (("ego_encoder", "linear"), ("agent_encoder", "linear"), ("map_encoder", "linear"), ("gnn",),
            ("descriptor",), ("type_embedding",), ("query",), ("key",), ("value",), ("attn_out",),
            ("context_norm",), ("head",))
-"""The submodules whose parameters the chain reads, as paths of names from the PlannerNet."""
+"""The submodules whose parameters the chain reads, as paths of names from the PlannerNet (the
+attention's are read by PlannerNet.folded_attention when the weights are prepared)."""
 
 
-def _parameters(model: PlannerNet) -> list[Tensor]:
-    """The parameters the chain reads, found through the modules' own dicts each call (so a module or
-    parameter replaced by another is seen): Module.__getattr__ and model.parameters() cost more than
-    the arithmetic of a batch-1 head."""
-    out = []
+def _watch(model: PlannerNet) -> tuple[list, list]:
+    """Where the chain's parameters live: (modules [(parent's _modules dict, name, module)], parameters
+    [(a module's _parameters dict, name)]) of the WATCHED submodules and everything below them. Read
+    through these plain dicts, a parameter or module replaced by another is seen at the cost of a dict
+    lookup (Module.__getattr__ and model.parameters() cost more than a batch-1 head's arithmetic)."""
+    modules, params = [], []
     for path in WATCHED:
         module = model
         for name in path:
+            modules.append((module._modules, name, module._modules[name]))
             module = module._modules[name]
         stack = [module]
         while stack:
             m = stack.pop()
-            out.extend(p for p in m._parameters.values() if p is not None)
+            params.extend((m._parameters, name) for name, p in m._parameters.items() if p is not None)
+            modules.extend((m._modules, name, child) for name, child in m._modules.items())
             stack.extend(m._modules.values())
-    return out
+    return modules, params
+
+
+def _parameters(model: PlannerNet) -> list[Tensor]:
+    """The chain's parameters as they are now (the watch list built again where a module was replaced)."""
+    watch = model.__dict__.get("_inference_watch")
+    if watch is None or any(d.get(name) is not m for d, name, m in watch[0]):
+        watch = _watch(model)
+        model.__dict__["_inference_watch"] = watch
+    return [d[name] for d, name in watch[1]]
 
 
 def inference_weights(model: PlannerNet) -> InferenceWeights:
