@@ -6,16 +6,20 @@ timings say little about a working planner. `fitted_checkpoint` trains the defau
 the logs (imitation, jerk and curvature; FIT_EPOCHS epochs, about 10 minutes on 2 cores; on the 8
 shared logs it reaches a training loss of 4 and a validation ADE of 13 m: it drives the logs it has
 seen, which is what the timings need), keeps the checkpoint under runs/bench/ and reuses it on later
-runs. `--checkpoint` in the benchmarks takes any other trained checkpoint instead.
+runs. `--checkpoint` in the benchmarks takes any other trained checkpoint instead. With `recipe`, the
+network and its features are those of a TOML config (the deployed recipe, configs/train.toml: its
+[features] and [model] tables), fitted the same way.
 """
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "scenarionet"
 FIT_DIR = Path(__file__).resolve().parents[1] / "runs" / "bench"
 FIT_EPOCHS = 12
+RECIPE = Path(__file__).resolve().parents[1] / "configs" / "train.toml"
 
 
 def bench_logs() -> tuple[list, str]:
@@ -29,8 +33,9 @@ def bench_logs() -> tuple[list, str]:
     return load_scenarios(source, progress=False), source
 
 
-def fitted_checkpoint(logs: list, name: str, epochs: int = FIT_EPOCHS) -> Path:
-    """A default-size network fitted to `logs` for `epochs` epochs (cached in runs/bench/<name>)."""
+def fitted_checkpoint(logs: list, name: str, epochs: int = FIT_EPOCHS, recipe: Path | None = None) -> Path:
+    """A default-size network (or `recipe`'s [model] on its [features]) fitted to `logs` for `epochs`
+    epochs (cached in runs/bench/<name>)."""
     from boxplan.losses import LossWeights
     from boxplan.model import ModelConfig, TrainConfig, train
     from boxplan.scene.cache import FeatureCache, build_cache
@@ -40,13 +45,14 @@ def fitted_checkpoint(logs: list, name: str, epochs: int = FIT_EPOCHS) -> Path:
     done = out / "train" / "fitted.txt"
     if done.exists() and Path(done.read_text().strip()).exists():
         return Path(done.read_text().strip())
-    features = FeatureConfig()
+    features = FeatureConfig.from_toml(recipe) if recipe else FeatureConfig()
     build_cache(logs, out / "cache", features, progress=False)
     config = TrainConfig(
         epochs=epochs,
         batch_size=32,
         lr=2e-3,
-        model=ModelConfig(agent_features=features.agent_features, map_features=features.map_features),
+        model=replace(TrainConfig.from_toml(recipe).model if recipe else ModelConfig(),
+                      agent_features=features.agent_features, map_features=features.map_features),
         loss=LossWeights(imitation=1.0, jerk=1e-5, curvature=1e-3, collision=0.0),
         device="cpu",
     )
@@ -57,11 +63,12 @@ def fitted_checkpoint(logs: list, name: str, epochs: int = FIT_EPOCHS) -> Path:
     return checkpoint
 
 
-def planner_for(checkpoint: str | Path | None, logs: list):  # noqa: ANN201
+def planner_for(checkpoint: str | Path | None, logs: list, recipe: Path | None = None):  # noqa: ANN201
     """Planner (with the default refiner) on `checkpoint`, or on a network fitted to `logs` (the
-    `bench_logs`, so cached under the name of their source)."""
+    `bench_logs`, so cached under the name of their source; with `recipe`, that config's network)."""
     from boxplan.planner import Planner
     from boxplan.refine import QPRefiner
 
-    path = Path(checkpoint) if checkpoint else fitted_checkpoint(logs, "scenarionet" if SHARED.exists() else "highway")
+    name = ("scenarionet" if SHARED.exists() else "highway") + ("-recipe" if recipe else "")
+    path = Path(checkpoint) if checkpoint else fitted_checkpoint(logs, name, recipe=recipe)
     return Planner.from_checkpoint(path, refiner=QPRefiner()), path

@@ -1,24 +1,33 @@
 """Planner network, losses and the whole planning cycle on CPU.
 
-    python bench/model.py [--repeats 50] [--threads 2]
+    python bench/model.py [--repeats 50] [--threads 1]
+
+On one torch thread by default, as simulate's workers plan (boxplan.eval.pool.one_core_process), and
+on numba's work-queue threading layer, as they do: on a 2-core machine shared with other work, two
+threads wait on each other at every parallel region of a batch-1 forward.
 
 1. batch-1 inference: 1 ego + 64 agents x 21 steps + 128 map elements x 20 points, every element valid,
-   with the fitted network (below) in float32 and with bf16 GNN matmuls (the Planner's default on CPUs
-   with AMX), timed in turns, and how far the bf16 plan is from the float32 one;
+   with the fitted network (below: the recipe's) in float32 and with bf16 GNN matmuls (the Planner's
+   default on CPUs with AMX), timed in turns, and how far the bf16 plan is from the float32 one;
 2. training throughput: batch 64, forward and backward with all four losses;
 3. collision loss forward and backward at B = 64, T = 80, 64 agents (its screened path against the dense
    evaluation of every circle-box pair, the baseline);
-4. the whole Planner.plan cycle on a real log (features, network, refiner, controls), against nuPlan's
-   1 s planning budget per step, with a network fitted to the logs (`_common.fitted_checkpoint`, or
-   `--checkpoint`): an untrained one plans impossible stops, which no working planner does. Timed on
+4. the whole Planner.plan cycle on a real log (features, network, yield guard, refiner, controls),
+   against nuPlan's 1 s planning budget per step, with the deployed network: configs/train.toml's
+   [model] on its [features] (hidden 128, the route prior, tracked image boxes), fitted to the logs
+   (`_common.fitted_checkpoint`, once; or `--checkpoint`): an untrained one plans
+   impossible stops, which no working planner does. Timed on
    a second pass over the log's times, after a first (printed too) in which oneDNN compiles its bf16
    kernels for each new element count.
 5. batch-1 float32 inference on each local-GNN reading (ModelConfig.gnn: pool, learned_edges), timed in
    turns;
-6. the closed loop's cycle with perception: each step the perception pipeline on that step's projected
-   boxes (detector model, one ByteTrack update, the tracks), then Planner.plan on those tracks, in
-   float32 and in the Planner's default precision; the stages in wall time, the whole step also in
-   CPU time (time.process_time: steadier on a shared machine), and the load average around it.
+6. the closed loop's cycle with perception, each step as the simulator's planner runs it: the sample
+   from the world, the perception pipeline on that step's projected boxes (detector model, one
+   ByteTrack update, the tracks), the guard's objects, then Planner.plan on the sample and its tracks,
+   in float32 and in the Planner's default precision; the stages in wall time, the whole step also in
+   CPU time (time.process_time: steadier on a shared machine), and the load average around it; then
+   the float32 network alone on the cycle's own batches, its inference chain against the
+   module-by-module no-grad forward it replaced, in turns (CPU time).
 Last line: `plan cycle: <ms> ms median (network <ms>, refine <ms>); with perception, fp32: <ms> ms median,
 CPU <ms> ms`.
 """
@@ -35,6 +44,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from boxplan.eval.pool import workqueue_numba
 from boxplan.kinematics import VehicleParams
 from boxplan.losses import LossWeights, PlanningLoss, collision_loss
 from boxplan.model import ModelConfig, PlannerNet, describe
@@ -43,7 +53,7 @@ from boxplan.model.network import fast_bf16_matmul
 from boxplan.model.perf import keep_freed_memory
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import SHARED, bench_logs, planner_for  # noqa: E402
+from _common import RECIPE, SHARED, bench_logs, planner_for  # noqa: E402
 
 
 def timed(fn, repeats: int, warmup: int = 3) -> list[float]:
@@ -63,18 +73,22 @@ def ms(values: list[float]) -> tuple[float, float]:
     return statistics.median(v) * 1e3, v[min(len(v) - 1, int(0.9 * len(v)))] * 1e3
 
 
-def full_batch(batch_size: int, agent_repr: str = "image_boxes") -> torch.Tensor:
+def full_batch(batch_size: int, agent_repr: str = "image_boxes", map_features: int = 4) -> torch.Tensor:
+    """Every slot valid; with map_features 5, a route flag on every other map element."""
     b = random_batch(batch_size=batch_size, agents=64, map_elements=128, agent_repr=agent_repr, seed=1)
     b.agents_mask[:] = True
     b.map_mask[:] = True
     b.ego_history_mask[:] = True
+    if map_features > b.map_points.shape[-1]:
+        flag = (torch.arange(b.map_points.shape[1]) % 2).float()[None, :, None, None].expand(*b.map_points.shape[:-1], 1)
+        b.map_points = torch.cat([b.map_points, flag], dim=-1)
     return b
 
 
 def bench_inference(model: PlannerNet, repeats: int) -> tuple[dict[str, tuple[float, float]], float]:
     """(median, p90) ms per inference precision, the two timed in turns; and the largest difference
     of the bf16 plan from the fp32 one, in m."""
-    batch = full_batch(1, model.config.agent_repr)
+    batch = full_batch(1, model.config.agent_repr, model.config.map_features)
     times: dict[str, list[float]] = {"fp32": [], "bf16": []}
     plans = {}
     with torch.inference_mode():
@@ -166,11 +180,15 @@ def bench_plan_cycle(planner, logs: list, repeats: int) -> tuple[dict[str, float
     return passes[1], passes[0], f"{where}; refiner status {statuses}"
 
 
-def bench_perception_cycle(planner, logs: list, repeats: int) -> tuple[dict[str, float], str]:  # noqa: ANN001
-    """Median stage times of the closed loop's cycle: each 0.1 s step, the perception pipeline
-    (`boxplan.perception.PerceptionPipeline`: that step's projected boxes, the detector model, one
-    ByteTrack update, the window's tracks) and then Planner.plan on its tracks, over consecutive steps
-    of a real log (a first pass untimed, as in `bench_plan_cycle`)."""
+def bench_perception_cycle(planner, logs: list, repeats: int) -> tuple[dict[str, float], str, list]:  # noqa: ANN001
+    """Median stage times of the closed loop's cycle, each 0.1 s step as the simulator's planner runs
+    it (boxplan.eval.policies.PlannerPolicy): the sample from the world (`sample`), the perception
+    pipeline (`boxplan.perception.PerceptionPipeline`: that step's projected boxes, the detector model,
+    one ByteTrack update, the window's tracks), the objects the yield guard watches, then Planner.plan
+    on the sample and its tracks (features, network, guard, refine, control); over consecutive steps of
+    a real log (a first pass untimed, as in `bench_plan_cycle`). Also the network's input batches of
+    the timed pass, for `bench_network`."""
+    from boxplan.guard import objects_in_view
     from boxplan.perception import PerceptionPipeline
     from boxplan.perception.classes import CLASS_TO_AGENT_TYPE
     from boxplan.scene.image_boxes import boxes_in_step_frames, keep_tracks
@@ -182,38 +200,79 @@ def bench_perception_cycle(planner, logs: list, repeats: int) -> tuple[dict[str,
     steps = max(1, min(repeats, int((scenario.timestamps[-1] - scenario.timestamps[0] - 10.0) / 0.1)))
     times = [float(start + 0.1 * k) for k in range(steps)]
     stages: dict[str, list[float]] = {}
+    batches: list = []
+    network = planner._network
+
+    def keep_batch(batch, arrays, network_batch):  # noqa: ANN001, ANN202
+        batches.append(batch)
+        return network(batch, arrays, network_batch)
+
     for timed_pass in (False, True):
         pipe = PerceptionPipeline(frames=f.sample.history_steps + 1, model=f.detector, tracker=f.tracker, seed=f.noise_seed)
+        planner._network = keep_batch if timed_pass else network
         for t in times:
-            sample = planner.sample((scenario, t))  # the step's 3D boxes (a car's would come from its cameras)
-            boxes = boxes_in_step_frames(sample)[:, -1]
-            valid = sample.agents_history_valid[:, -1] & sample.ego_history_valid[-1]
             t0, c0 = time.perf_counter(), time.process_time()
+            sample = planner.sample((scenario, t))  # what a car's stack holds of the world at t
+            t1 = time.perf_counter()
+            boxes = boxes_in_step_frames(sample)[:, -1]  # the step's 3D boxes (a car's would come from its cameras)
+            valid = sample.agents_history_valid[:, -1] & sample.ego_history_valid[-1]
             rows = pipe.step(boxes, valid)
             feats, vis, cls = keep_tracks(rows.features, rows.visible, rows.classes, f.sample.max_agents)
-            perception = time.perf_counter() - t0
-            plan = planner.plan((scenario, t), agents=(feats, vis, CLASS_TO_AGENT_TYPE[cls]))
+            t2 = time.perf_counter()
+            objects = objects_in_view(scenario, scenario.index_at(t))
+            plan = planner.plan(sample, agents=(feats, vis, CLASS_TO_AGENT_TYPE[cls]), objects=objects)
             cpu = time.process_time() - c0
             if timed_pass:
-                for key, value in {"perception": perception, **plan.timings}.items():
+                timings = {"sample": t1 - t0, "perception": t2 - t1, **plan.timings}
+                for key, value in timings.items():
                     stages.setdefault(key, []).append(value)
-                stages.setdefault("cycle", []).append(perception + plan.timings["total"])
+                stages.setdefault("cycle", []).append(time.perf_counter() - t0)
                 stages.setdefault("cycle_cpu", []).append(cpu)
+    planner._network = network
     medians = {k: statistics.median(v) * 1e3 for k, v in stages.items()}
-    return medians, f"{scenario.scenario_id}, {steps} consecutive steps"
+    return medians, f"{scenario.scenario_id}, {steps} consecutive steps", batches
+
+
+def bench_network(model: PlannerNet, batches: list, repeats: int) -> dict[str, float]:
+    """Median CPU ms of the network alone on the closed loop's batches: the inference chain
+    (boxplan.model.inference, what PlannerNet.forward runs without a gradient) and, as the baseline,
+    the module-by-module no-grad forward it replaced, timed in turns call by call; and the largest
+    difference of their plans (m)."""
+    times: dict[str, list[float]] = {"chain": [], "modules": []}
+
+    def modules(batch):  # noqa: ANN001, ANN202
+        model.packed_inference = lambda batch: False  # the instance's, for this call only
+        try:
+            return model(batch)
+        finally:
+            del model.packed_inference
+
+    runs = {"chain": model, "modules": modules}
+    with torch.inference_mode():
+        diff = max(float((model(b) - modules(b)).abs().max()) for b in batches)
+        for _ in range(max(1, repeats // len(batches) + 1)):
+            for b in batches:
+                for name, run in runs.items():
+                    c = time.process_time()
+                    run(b)
+                    times[name].append(time.process_time() - c)
+    out = {name: statistics.median(v) * 1e3 for name, v in times.items()}
+    out["diff"] = diff
+    return out
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=50)
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--checkpoint", default=None, help="trained checkpoint for the plan cycle (default: fit one)")
     args = parser.parse_args()
+    workqueue_numba()
     torch.set_num_threads(args.threads)
     keep_freed_memory()
     torch.manual_seed(0)
     logs, name = bench_logs()
-    planner, path = planner_for(args.checkpoint, logs)
+    planner, path = planner_for(args.checkpoint, logs, recipe=RECIPE)
     model = planner.model
     print(describe(model))
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, CPU; network {path}")
@@ -242,13 +301,19 @@ def main() -> int:
     load = os.getloadavg()[0]
     for precision in ("fp32", "auto"):
         planner.model.set_inference_precision(precision)
-        loop[precision], where = bench_perception_cycle(planner, logs, args.repeats)
-    print(f"closed-loop cycle with perception (pipeline on projected boxes -> tracks -> plan) on {where}; "
+        loop[precision], where, batches = bench_perception_cycle(planner, logs, args.repeats)
+        if precision == "fp32":
+            alone = bench_network(planner.model, batches, args.repeats)
+    print(f"closed-loop cycle with perception (sample -> pipeline on projected boxes -> tracks -> plan) on {where}; "
           f"load average {load:.2f} before, {os.getloadavg()[0]:.2f} after")
     for precision, c in loop.items():
         name = "fp32" if precision == "fp32" else planner.model.inference_precision + " GNN matmuls"
-        print(f"  {name:<42}{c['cycle']:8.2f} ms median, CPU {c['cycle_cpu']:.2f} ms (perception {c['perception']:.2f}, "
-              f"features {c['features']:.2f}, network {c['network']:.2f}, refine {c['refine']:.2f}, control {c['control']:.2f})")
+        print(f"  {name:<42}{c['cycle']:8.2f} ms median, CPU {c['cycle_cpu']:.2f} ms (sample {c['sample']:.2f}, "
+              f"perception {c['perception']:.2f}, features {c['features']:.2f}, network {c['network']:.2f}, "
+              f"guard {c['guard']:.2f}, refine {c['refine']:.2f}, control {c['control']:.2f})")
+    print(f"  {'network alone on those batches, fp32, CPU':<42}{alone['chain']:8.2f} ms median, against "
+          f"{alone['modules']:.2f} ms module by module ({alone['chain'] / alone['modules']:.2f}x; plans within "
+          f"{alone['diff'] * 1e6:.1f} um)")
     print(f"plan cycle: {cycle['total']:.2f} ms median (network {cycle['network']:.2f}, refine {cycle['refine']:.2f}); "
           f"with perception, fp32: {loop['fp32']['cycle']:.2f} ms median, CPU {loop['fp32']['cycle_cpu']:.2f} ms (target <= 10 ms)")
     return 0
