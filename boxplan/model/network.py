@@ -42,6 +42,11 @@ map element (P points). Data flow, with E = 1 + N + M elements and L = max(H, P)
    residual to the prior's rollout from Batch.ego_state: in x / y / yaw to the straight priors, along /
    across Batch.route_path to the route prior (boxplan.model.prior).
 
+Without a gradient to record, on float32 CPU tensors (`PlannerNet.packed_inference`), the pooling
+network's forward is boxplan.model.inference.packed_forward: steps 1-6 as one chain of the same
+compiled passes and matmuls on weights prepared once per change of the parameters, with the head and
+the route prior compiled too.
+
 `forward` returns the plan only; losses live in boxplan.losses.
 """
 
