@@ -6,6 +6,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from boxplan.checks import float_field, int_field
 from boxplan.scene.frames import ego_from_world, transform_points, transform_states
@@ -290,6 +291,64 @@ def build_sample(
     )
 
 
+@njit(cache=True)
+def _reach(d, begins, radius):  # noqa: ANN001, ANN202
+    """Per element (its points d[begins[e]:begins[e + 1]], the last to the end): the nearest point's
+    distance, and the first and last point within `radius` (len(d) and -1 where none is)."""
+    count = begins.shape[0]
+    nearest = np.empty(count)
+    first = np.full(count, d.shape[0], dtype=np.int64)
+    last = np.full(count, -1, dtype=np.int64)
+    for e in range(count):
+        stop = begins[e + 1] if e + 1 < count else d.shape[0]
+        best = d[begins[e]]
+        for k in range(begins[e], stop):
+            best = min(best, d[k])
+            if d[k] <= radius:
+                if first[e] == d.shape[0]:
+                    first[e] = k
+                last[e] = k
+        nearest[e] = best
+    return nearest, first, last
+
+
+@njit(cache=True)
+def _crop(local, arc, begins, chosen, first, last, frac, offset):  # noqa: ANN001, ANN202
+    """[C, P, 2] the chosen elements' stretches from point `first` to point `last` resampled at arc
+    fractions `frac` [P]. Each query is found on one increasing key over all points (arc + element
+    rank * offset) as np.searchsorted(side="right") finds it, and every value is numpy's IEEE float64
+    arithmetic in numpy's order (no fastmath): the points equal the vectorised code's bit for bit."""
+    n = arc.shape[0]
+    key = np.empty(n)
+    rank = 0
+    for k in range(n):
+        while rank + 1 < begins.shape[0] and k >= begins[rank + 1]:
+            rank += 1
+        key[k] = arc[k] + float(rank) * offset
+    out = np.empty((chosen.shape[0], frac.shape[0], 2))
+    for c in range(chosen.shape[0]):
+        a0, a1 = arc[first[c]], arc[last[c]]
+        shift = float(chosen[c]) * offset
+        top = max(last[c] - 1, first[c])
+        for j in range(frac.shape[0]):
+            q = a0 + frac[j] * (a1 - a0)
+            value = q + shift
+            lo, hi = 0, n  # the first key above value: np.searchsorted(key, value, side="right")
+            while lo < hi:
+                mid = (lo + hi) // 2
+                if key[mid] <= value:
+                    lo = mid + 1
+                else:
+                    hi = mid
+            seg = min(max(lo - 1, first[c]), top)
+            nxt = min(seg + 1, last[c])
+            span = arc[nxt] - arc[seg]
+            t = (q - arc[seg]) / span if span > 1e-12 else 0.0
+            for x in range(2):
+                out[c, j, x] = local[seg, x] + (local[nxt, x] - local[seg, x]) * t
+    return out
+
+
 def iter_samples(scenario: Scenario, config: SampleConfig = SampleConfig()) -> Iterator[PlanningSample]:
     """Sliding-window samples over every valid t0 of `scenario` (the map is indexed once)."""
     check_dt(scenario, config)
@@ -340,27 +399,16 @@ def _nearest_map(
     pts = np.repeat(index.starts[near] - begins, counts) + np.arange(ends[-1])
     local = transform_points(e_from_w, index.points[pts])
     d = np.hypot(local[:, 0], local[:, 1])
-    nearest = np.minimum.reduceat(d, begins)
+    nearest, first, last = _reach(d, begins, float(config.map_radius))
     ok = np.nonzero(nearest <= config.map_radius)[0]
     chosen = ok[np.argsort(nearest[ok], kind="stable")][: config.max_map_elements]  # among `near`
     if len(chosen) == 0:
         return empty
-    k = np.arange(len(d))
-    inside = d <= config.map_radius
-    first = np.minimum.reduceat(np.where(inside, k, len(d)), begins)[chosen]
-    last = np.maximum.reduceat(np.where(inside, k, -1), begins)[chosen]
+    first, last = first[chosen], last[chosen]
     # Query arc lengths along each cropped stretch; locate them on the flat, per-element arc axis.
     arc = index.arc[pts]
-    frac = np.linspace(0.0, 1.0, p)
-    q = arc[first, None] + frac[None, :] * (arc[last] - arc[first])[:, None]
     offset = arc.max() + 1.0  # elements one after another on one increasing key
-    key = arc + np.repeat(np.arange(len(near)), counts) * offset
-    seg = np.searchsorted(key, q + (chosen * offset)[:, None], side="right") - 1
-    seg = np.clip(seg, first[:, None], np.maximum(last - 1, first)[:, None])
-    nxt = np.minimum(seg + 1, last[:, None])
-    span = arc[nxt] - arc[seg]
-    t = np.divide(q - arc[seg], span, out=np.zeros_like(q), where=span > 1e-12)
-    polylines = local[seg] + (local[nxt] - local[seg]) * t[..., None]
+    polylines = _crop(local, arc, begins, chosen, first, last, np.linspace(0.0, 1.0, p), offset)
     valid = np.ones((len(chosen), p), dtype=bool)
     valid[last == first, 1:] = False  # a single point (a stop sign) is one valid point
     return polylines, valid, index.types[near[chosen]], index.on_route[near[chosen]]
