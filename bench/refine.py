@@ -122,17 +122,19 @@ def head_to_head(ours_on, theirs_on, n: int, rounds: int = 2, block: int = 10) -
 
 def deployed_qps(refiner: QPRefiner, raw: np.ndarray, ego: np.ndarray) -> list[list[tuple]]:
     """Per plan, the QPs the deployed refiner solves (every pass it takes, `refine(..., trace=...)`)
-    as (x0 [6], tracking, theta, vref, coupling, positions of our solution [T, 2] or None)."""
+    as (x0 [6], tracking, theta, vref, coupling, positions of our solution [T, 2] or None, hard: the
+    QP is the hard-braking refiner's, `QPRefiner.hard`)."""
     pb = refiner.problem
     out = []
     for b in range(len(raw)):
         trace: list[PassQP] = []
         refiner.refine(raw[b], ego[b], trace=trace)
-        x0 = initial_state(refiner.planning_start(ego[b : b + 1]))[0]
         qps = []
         for p in trace:
+            hard = p.problem is not None
+            x0 = initial_state((refiner.hard if hard else refiner).planning_start(ego[b : b + 1]))[0]
             pos = pb.knot_signals(pb.control_points(p.x, p.points))["positions"][0] if p.ok[0] else None
-            qps.append((x0, one_plan(p.tracking, 0), p.theta[0], p.vref[0], p.coupling[0], pos))
+            qps.append((x0, one_plan(p.tracking, 0), p.theta[0], p.vref[0], p.coupling[0], pos, hard))
         out.append(qps)
     return out
 
@@ -141,11 +143,14 @@ def deployed(T: int, raw: np.ndarray, ego: np.ndarray, ref_qp: CvxpyRefineQP, he
     """The deployed refiner against cvxpy DPP on the same QPs (every pass's): times, errors, passes."""
     refiner = QPRefiner(horizon=T)
     qps = deployed_qps(refiner, raw, ego)
+    # plans that brake harder than comfort are the hard-braking refiner's QPs: their own cvxpy twin
+    hard_qp = CvxpyRefineQP(refiner.hard.problem) if refiner.hard is not None and any(q[6] for p in qps for q in p) else None
     errs, cvx_errs = [], []
     for plan in qps:
-        for x0, tracking, theta, vref, coupling, pos in plan:
-            tight = ref_qp.solve(x0, tracking, theta, vref, coupling, solver="CLARABEL", **TIGHT).positions
-            same = ref_qp.solve(x0, tracking, theta, vref, coupling, solver="CLARABEL", **SAME_TOLERANCE).positions
+        for x0, tracking, theta, vref, coupling, pos, hard in plan:
+            qp = hard_qp if hard else ref_qp
+            tight = qp.solve(x0, tracking, theta, vref, coupling, solver="CLARABEL", **TIGHT).positions
+            same = qp.solve(x0, tracking, theta, vref, coupling, solver="CLARABEL", **SAME_TOLERANCE).positions
             errs.append(float(np.abs(pos - tight).max()) if pos is not None else float("inf"))
             cvx_errs.append(float(np.abs(same - tight).max()) if same is not None else float("inf"))
 
@@ -153,13 +158,14 @@ def deployed(T: int, raw: np.ndarray, ego: np.ndarray, ref_qp: CvxpyRefineQP, he
         refiner.refine(raw[b], ego[b])
 
     def dpp_on(b: int) -> None:
-        for x0, tracking, theta, vref, coupling, _ in qps[b]:
-            ref_qp.solve(x0, tracking, theta, vref, coupling, solver="CLARABEL", **SAME_TOLERANCE)
+        for x0, tracking, theta, vref, coupling, _, hard in qps[b]:
+            (hard_qp if hard else ref_qp).solve(x0, tracking, theta, vref, coupling, solver="CLARABEL", **SAME_TOLERANCE)
 
     times, _, outs = time_refine(refiner, raw, ego, None, len(raw))
     info = dict(
         table=(*stats(times), max(errs)), err=max(errs), cvx_err=max(cvx_errs),
         passes=Counter(len(p) for p in qps), statuses=Counter(o.status[0].value for o in outs),
+        hard=sum(any(q[6] for q in p) for p in qps),
     )
     info["in_turns"] = head_to_head(ours_on, dpp_on, len(raw)) if headline else None
     return info
@@ -284,7 +290,7 @@ def main() -> None:
     dpp_table = r["rows"]["cvxpy DPP re-solve (clarabel, same tol.)"][0]
     print(
         f"deployed refiner T=80: passes per plan {dict(sorted(dep['passes'].items()))}; statuses {dict(dep['statuses'])}; "
-        f"cvxpy at the same tolerance: max err {dep['cvx_err']:.2e} m"
+        f"{dep['hard']} of {sum(dep['passes'].values())} plans at the hard braking bounds; cvxpy at the same tolerance: max err {dep['cvx_err']:.2e} m"
     )
     for label, key in (("piqp back end", "piqp back end (ours, refine())"), ("OSQP back end", "osqp (ours, refine())")):
         med, _, e = r["rows"][key]

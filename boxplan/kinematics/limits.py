@@ -36,15 +36,23 @@ def limit_bounds(params: VehicleParams, limits: Limits) -> dict[str, tuple[float
 
 
 def limit_excess(
-    d: Derivatives, params: VehicleParams, limits: Limits, families: tuple[str, ...] = LIMIT_FAMILIES
+    d: Derivatives, params: VehicleParams, limits: Limits, families: tuple[str, ...] = LIMIT_FAMILIES,
+    hard_braking: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
-    """Family -> per-step excess [..., T] (>= 0, 0 where held) of the numpy signals `d` over the bounds."""
+    """Family -> per-step excess [..., T] (>= 0, 0 where held) of the numpy signals `d` over the bounds.
+
+    hard_braking: optional [...] bool, the plans held to the hard braking bounds (`Limits.hard_braking`:
+    their raw plans asked to brake harder than comfort allows); None: every plan to `limits`."""
     bounds = limit_bounds(params, limits)
+    hard = limit_bounds(params, limits.hard_braking()) if hard_braking is not None else bounds
     out = {}
     for name in families:
         if name not in bounds:
             raise ValueError(f"unknown limit family {name!r}; expected one of {LIMIT_FAMILIES}")
         low, high = bounds[name]
+        if hard[name] != bounds[name]:
+            flag = np.asarray(hard_braking, dtype=bool)[..., None]
+            low, high = np.where(flag, hard[name][0], low), np.where(flag, hard[name][1], high)
         value = np.asarray(getattr(d, name))
         if name == "speed":
             value = np.abs(value)

@@ -54,13 +54,33 @@ class Limits:
     max_abs_yaw_accel: float = 1.93
     max_steering_rate: float = 0.7
     """rad/s at the road wheels (nuPlan sets none; 0.7 rad/s is a typical passenger-car actuator cap)."""
+    hard_min_lon_accel: float = -8.0
+    """m/s^2, the hardest braking the vehicle can do (about 0.8 g, an emergency stop on a dry road). A
+    plan may brake past min_lon_accel (a comfort bound) down to this only where its raw plan itself
+    asks to brake harder than comfort allows: safety before comfort (`boxplan.kinematics.limits`)."""
+    hard_max_abs_lon_jerk: float = 20.0
+    """m/s^3, how fast such a plan's braking may build up or ease (brakes reach full force in a few
+    tenths of a second)."""
 
     def __post_init__(self) -> None:
         for f in fields(self):
-            if f.name == "min_lon_accel":
+            if f.name in ("min_lon_accel", "hard_min_lon_accel"):
                 float_field(self, f.name, below=0.0)  # a braking bound: negative
             else:
                 float_field(self, f.name, above=0.0)
+        if self.hard_min_lon_accel > self.min_lon_accel:
+            raise ValueError(
+                f"hard_min_lon_accel: expected <= min_lon_accel ({self.min_lon_accel}), got {self.hard_min_lon_accel}"
+            )
+        if self.hard_max_abs_lon_jerk < self.max_abs_lon_jerk:
+            raise ValueError(
+                f"hard_max_abs_lon_jerk: expected >= max_abs_lon_jerk ({self.max_abs_lon_jerk}), got {self.hard_max_abs_lon_jerk}"
+            )
+
+    def hard_braking(self) -> Limits:
+        """These limits with the braking ones (min_lon_accel, max_abs_lon_jerk) at the vehicle's hard
+        bounds: what a plan that must brake harder than comfort is held to."""
+        return replace(self, min_lon_accel=self.hard_min_lon_accel, max_abs_lon_jerk=self.hard_max_abs_lon_jerk)
 
 
 T = TypeVar("T", VehicleParams, Limits)

@@ -84,6 +84,9 @@ class PassQP:
     points: np.ndarray
     x: np.ndarray
     ok: np.ndarray
+    problem: RefineProblem | None = None
+    """The problem these QPs are of when it is not the refiner's own (`QPRefiner.hard`'s: plans that
+    brake harder than comfort)."""
 
 
 @dataclass

@@ -363,10 +363,16 @@ def stopping_progress(path: RawPath, ego: np.ndarray, a_min: float, jerk: float,
     limits allow (acceleration and jerk), down to rest. The tracking never targets less: a raw plan
     that stays behind it cannot be met, and pulling toward it asks the car to reverse, or, since it
     cannot, to loop back (a car at walking pace circled)."""
-    B, T = path.progress.shape
-    s, v, a = np.empty((B, T)), np.empty((B, T)), np.empty((B, T))
-    zero = np.zeros((B, T))
-    _predict(zero, zero, np.ascontiguousarray(ego, dtype=np.float64), path.dt, a_min, 0.0, jerk, v_max, 1.0, 0.0, s, v, a)
+    return braking_progress(ego, path.progress.shape[1], path.dt, a_min, jerk, v_max)
+
+
+def braking_progress(ego: np.ndarray, horizon: int, dt: float, a_min: float, jerk: float, v_max: float) -> np.ndarray:
+    """[B, T] the progress (m) of a car braking from its state ego [B, 5] as hard as a_min and jerk
+    allow, down to rest, at the T knots dt..T dt."""
+    B = len(ego)
+    s, v, a = np.empty((B, horizon)), np.empty((B, horizon)), np.empty((B, horizon))
+    zero = np.zeros((B, horizon))
+    _predict(zero, zero, np.ascontiguousarray(ego, dtype=np.float64), dt, a_min, 0.0, jerk, v_max, 1.0, 0.0, s, v, a)
     return s
 
 

@@ -37,7 +37,7 @@ from boxplan.refine import interior
 from boxplan.refine.backends import OSQP_TIME_LIMIT, PIQP_FAILED, PIQP_SOLVED, OsqpBackend, PiqpBackend
 from boxplan.refine.fallback import kinematic_clamp
 from boxplan.refine.passes import Passes, PassQP, Solve, first_pass, sqp
-from boxplan.refine.path import Tracking
+from boxplan.refine.path import Tracking, braking_progress
 from boxplan.refine.problem import FAMILIES, PlanValues, RefineProblem, RefineWeights
 from boxplan.refine.result import NOT_CALLED, RefinedTrajectory, RefineStatus
 from boxplan.refine.violations import measured_violations
@@ -61,6 +61,14 @@ metric's own (`boxplan.eval.metrics.feasibility`)."""
 RELAXED_TOLERANCE = 1e-3
 """A linearised limit broken by more than this at the solution (compliance-scaled row units, about the
 limit's own unit): the QP relaxed it."""
+
+HARD_BRAKING_GAP = 1.0
+"""m. A raw plan whose progress falls this far behind the car braking at the comfort bounds asks to brake
+harder than comfort allows (`QPRefiner.brakes_beyond_comfort`): it is refined at the vehicle's hard
+braking bounds. Less would let a raw plan's jitter at a stop call for hard braking."""
+HARD_BRAKING_SPEED = 1.0
+"""m/s. Below this the car is all but stopped: no plan from there needs hard braking (a raw plan that
+backs up from rest is refined to a stop anyway)."""
 
 SPEED_FOR_HEADING = 0.3
 """m/s. Below about this speed the output heading blends back to the reference heading."""
@@ -203,6 +211,7 @@ class QPRefiner:
         backend: str = "interior",
         soft: bool = True,
         margin: float = 0.01,
+        hard_braking: bool = True,
     ) -> None:
         if not 0.0 <= margin < 0.5:
             raise ValueError(f"margin must be in [0, 0.5), got {margin}")
@@ -249,8 +258,16 @@ class QPRefiner:
         self._interior = interior.Settings(
             w.slack, w.slack_quadratic, self.interior_max_iter, **INTERIOR_TOLERANCES, margin=INTERIOR_SCREEN_MARGIN
         )
+        # Plans whose raw plan brakes harder than comfort: the same refiner at the hard braking bounds.
+        self.hard: QPRefiner | None = None
         if backend == "interior":
             self._warm_up(vals)
+        if hard_braking:
+            self.hard = QPRefiner(
+                params, limits.hard_braking(), horizon, dt, weights, sqp_passes, time_limit, rho=rho, eps=eps,
+                max_iter=max_iter, interior_max_iter=interior_max_iter, backend=backend, soft=soft, margin=margin,
+                hard_braking=False,
+            )  # fmt: skip
 
     # ----------------------------------------------------------------- solver plumbing
     def _setup_values(self) -> PlanValues:
@@ -373,6 +390,36 @@ class QPRefiner:
         raw, ego, curvature = _check_input(raw, ego_state, self.horizon)
         if raw.shape[0] == 0:
             return self._empty(ego)
+        hard = self.brakes_beyond_comfort(raw, ego)
+        if self.hard is None or not hard.any():
+            return self._refine(raw, ego, curvature, trace)
+        # safety before comfort: these plans may brake down to the vehicle's hard bounds
+        rows, comfort = np.flatnonzero(hard), np.flatnonzero(~hard)
+        first = len(trace) if trace is not None else 0
+        parts = [(rows, self.hard._refine(raw[rows], ego[rows], curvature[rows], trace))]
+        for p in trace[first:] if trace is not None else []:
+            p.problem = self.hard.problem
+        if len(comfort):
+            parts.append((comfort, self._refine(raw[comfort], ego[comfort], curvature[comfort], trace)))
+        parts[0][1].hard_braking = np.ones(len(rows), dtype=bool)
+        return RefinedTrajectory.combine(parts, len(raw), self.limits)
+
+    def brakes_beyond_comfort(self, raw: np.ndarray, ego: np.ndarray) -> np.ndarray:
+        """[B] bool: raw plans [B, T, 3] that ask the car (ego [B, 5], moving at HARD_BRAKING_SPEED or
+        more) to brake harder than comfort allows: somewhere their progress (the length of their
+        polyline from the car, an upper bound of the progress along them) is HARD_BRAKING_GAP or more
+        behind the progress of the car braking at the comfort bounds. None without hard braking."""
+        if self.hard is None:
+            return np.zeros(len(raw), dtype=bool)
+        start = self.planning_start(ego)
+        steps = np.diff(np.concatenate((start[:, None, :2], raw[..., :2]), axis=1), axis=1)
+        progress = np.cumsum(np.sqrt((steps * steps).sum(-1)), axis=1)
+        lim = self.problem.limits
+        comfort = braking_progress(start, self.horizon, self.dt, lim.a_min, lim.j_lon, lim.v_max)
+        return (ego[:, 3] >= HARD_BRAKING_SPEED) & (progress < comfort - HARD_BRAKING_GAP).any(axis=1)
+
+    def _refine(self, raw: np.ndarray, ego: np.ndarray, curvature: np.ndarray, trace: list[PassQP] | None) -> RefinedTrajectory:
+        """`refine` of checked inputs raw [B, T, 3], ego [B, 5], curvature [B], B >= 1, at this refiner's limits."""
         start = self.planning_start(ego)
         x0 = initial_state(start, curvature)
         done = sqp(self.problem, raw, start, x0, self._solve_many, self.sqp_passes, soft=self.soft, trace=trace)

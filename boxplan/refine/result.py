@@ -77,6 +77,9 @@ class RefinedTrajectory:
     dt: float
     params: VehicleParams
     limits: Limits
+    hard_braking: np.ndarray | None = None
+    """[B] bool: the plans whose raw plan asked to brake harder than comfort allows, refined (and
+    measured) with the vehicle's hard braking bounds (`Limits.hard_braking`); None: none of them"""
     _derivatives: Derivatives | None = field(default=None, repr=False)
     _violations: dict[str, np.ndarray] | None = field(default=None, repr=False)
 
@@ -96,7 +99,7 @@ class RefinedTrajectory:
     def violations(self) -> dict[str, np.ndarray]:
         """Measured family -> [B] (see the class docstring); computed on first use."""
         if self._violations is None:
-            self._violations = violations_of(self.derivatives, self.params, self.limits)
+            self._violations = violations_of(self.derivatives, self.params, self.limits, self.hard_braking)
         return self._violations
 
     def poses(self) -> np.ndarray:
@@ -127,3 +130,36 @@ class RefinedTrajectory:
             else:
                 picked[f.name] = value
         return RefinedTrajectory(**picked)
+
+    @staticmethod
+    def combine(parts: list[tuple[np.ndarray, RefinedTrajectory]], batch: int, limits: Limits) -> RefinedTrajectory:
+        """One batch of `batch` plans from parts (rows [P] of the batch, their RefinedTrajectory), each
+        row in exactly one part; `limits` are the batch's (the parts' dt and params are alike)."""
+        first = parts[0][1]
+        out: dict = {"dt": first.dt, "params": first.params, "limits": limits, "_derivatives": None, "_violations": None}
+        for f in fields(RefinedTrajectory):
+            if f.name in out:
+                continue
+            values = [getattr(p, f.name) for _, p in parts]
+            if f.name == "hard_braking":
+                values = [np.zeros(len(p), dtype=bool) if v is None else v for v, (_, p) in zip(values, parts)]
+            if f.name in ("status", "solver"):
+                merged: list = [None] * batch
+                for (rows, _), v in zip(parts, values):
+                    for r, item in zip(rows, v):
+                        merged[r] = item
+                out[f.name] = merged
+            elif isinstance(values[0], dict):
+                out[f.name] = {k: _scatter([(rows, v[k]) for (rows, _), v in zip(parts, values)], batch) for k in values[0]}
+            else:
+                out[f.name] = _scatter([(rows, v) for (rows, _), v in zip(parts, values)], batch)
+        return RefinedTrajectory(**out)
+
+
+def _scatter(parts: list[tuple[np.ndarray, np.ndarray]], batch: int) -> np.ndarray:
+    """[batch, ...] with each part's rows [P] set to its values [P, ...]."""
+    first = parts[0][1]
+    out = np.empty((batch,) + first.shape[1:], dtype=first.dtype)
+    for rows, values in parts:
+        out[rows] = values
+    return out

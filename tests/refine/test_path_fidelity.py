@@ -122,12 +122,13 @@ def test_a_drivable_path_is_kept_whatever_the_speed_gap(refiner: QPRefiner, case
     assert far < FIDELITY, (case, far)
 
 
-def test_a_curving_stop_overshot_ends_in_the_plans_own_yaw(refiner: QPRefiner) -> None:
-    """A 3 m path that curves to 0.07 rad and stops, from a car 1 m/s faster that overshoots it by metres:
-    past the stop the car goes on in the raw plan's yaw there (hypothesis found 0.32 m off when the end
-    tangent was fitted to the jittered positions alone)."""
+def test_a_curving_stop_overshot_ends_in_the_plans_own_yaw() -> None:
+    """A 3 m path that curves to 0.07 rad and stops, from a car 1 m/s faster that overshoots it by metres
+    (braking at the comfort bounds only: hard_braking=False): past the stop the car goes on in the raw
+    plan's yaw there (hypothesis found 0.32 m off when the end tangent was fitted to the jittered
+    positions alone)."""
     raw, ego, end = drivable_plan(6.0, 5.0, 4.0, 1.0, 0.0, 2)
-    out = refiner.refine(raw, ego)
+    out = QPRefiner(horizon=T, dt=DT, hard_braking=False).refine(raw, ego)
     assert out.status == [RefineStatus.SOLVED]
     assert np.hypot(*(out.positions[0, -1] - raw[-1, :2])) > 3.0  # it does overshoot
     assert distance_to_path(out.positions[0], raw, end).max() < 0.1

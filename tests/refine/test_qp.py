@@ -281,8 +281,10 @@ def test_bad_settings_are_refused_by_name() -> None:
         QPRefiner(horizon=10, sqp_passes=4)
 
 
-def test_hard_braking_comes_back_strictly_inside_the_comfort_bound() -> None:
-    """nuPlan's comfort checks are strict (-4.05 < a): a refined plan must not ride the bound."""
+def test_hard_braking_comes_back_strictly_inside_its_bound() -> None:
+    """nuPlan's comfort checks are strict (-4.05 < a): a refined plan must not ride the bound. A raw
+    plan braking at 6 m/s^2: with comfort braking only it brakes near -4.05 and strictly inside it; by
+    default (it asks to brake harder than comfort) past -4.05, strictly inside the hard bound."""
     from boxplan.kinematics import trajectory_derivatives
 
     t = np.arange(1, 81) * 0.1
@@ -290,11 +292,13 @@ def test_hard_braking_comes_back_strictly_inside_the_comfort_bound() -> None:
     x = np.cumsum(v) * 0.1
     raw = np.column_stack([x, np.zeros(80), np.zeros(80)])
     ego = np.array([0.0, 0.0, 0.0, 20.0, 0.0])
-    out = QPRefiner().refine(raw, ego)
-    poses = np.column_stack([out.positions[0], out.yaw[0]])
-    accel = trajectory_derivatives(poses, 0.1, start=ego).accel_lon
-    assert accel.min() > LIMITS.min_lon_accel
-    assert accel.min() < 0.9 * LIMITS.min_lon_accel  # it does brake near the bound
+    for refiner, bound in ((QPRefiner(hard_braking=False), LIMITS.min_lon_accel), (QPRefiner(), LIMITS.hard_min_lon_accel)):
+        out = refiner.refine(raw, ego)
+        poses = np.column_stack([out.positions[0], out.yaw[0]])
+        accel = trajectory_derivatives(poses, 0.1, start=ego).accel_lon
+        assert accel.min() > bound
+        assert accel.min() < 0.9 * LIMITS.min_lon_accel  # it does brake near the comfort bound, or past it
+    assert out.hard_braking is not None and out.hard_braking[0] and accel.min() < LIMITS.min_lon_accel
 
 
 def test_a_raw_plan_that_backs_up_is_refined_to_a_stop_not_a_reversal(refiner80: QPRefiner) -> None:

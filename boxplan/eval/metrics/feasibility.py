@@ -6,7 +6,8 @@ speed |v| - max_speed; longitudinal acceleration above max_lon_accel or below mi
 - max_abs_lon_jerk; |speed^2 curvature| - max_abs_lat_accel; |curvature| - kappa_max (the tightest
 turn the steering allows, tan(max_steering_angle) / wheelbase); |steering rate| - max_steering_rate.
 Limits are inclusive: a signal exactly at its limit (within `tol`) is feasible. The families and
-their bounds are declared in `boxplan.kinematics.limits`, which the refiner's measured violations use too.
+their bounds are declared in `boxplan.kinematics.limits`, which the refiner's measured violations use too;
+plans flagged `hard_braking` are held to the vehicle's hard braking bounds instead of comfort's.
 """
 
 from __future__ import annotations
@@ -53,11 +54,13 @@ class FeasibilityResult:
 
 
 def feasibility_from_derivatives(
-    d: Derivatives, params: VehicleParams | None = None, limits: Limits | None = None, tol: float = 1e-6
+    d: Derivatives, params: VehicleParams | None = None, limits: Limits | None = None, tol: float = 1e-6,
+    hard_braking: np.ndarray | None = None,
 ) -> FeasibilityResult:
-    """Check already computed derivatives (numpy, fields [B, T])."""
+    """Check already computed derivatives (numpy, fields [B, T]); hard_braking: optional [B] bool, the
+    plans held to the vehicle's hard braking bounds instead of comfort's (`Limits.hard_braking`)."""
     params, limits = params or VehicleParams(), limits or Limits()
-    excess = limit_excess(d.numpy(), params, limits, tuple(FAMILY_OF.values()))
+    excess = limit_excess(d.numpy(), params, limits, tuple(FAMILY_OF.values()), hard_braking)
     over = {signal: excess[family] for signal, family in FAMILY_OF.items()}
     feasible = np.logical_and.reduce([v <= tol for v in over.values()])
     passed = feasible.all(axis=-1)
@@ -72,13 +75,16 @@ def kinematic_feasibility(
     params: VehicleParams | None = None,
     limits: Limits | None = None,
     tol: float = 1e-6,
+    hard_braking: np.ndarray | None = None,
 ) -> FeasibilityResult:
     """Feasibility of centre poses [B, T, 3] (or [T, 3]) at step dt; start: optional [B, 5] state
     (x, y, yaw, speed, lon_accel) one step before the first pose, or [B, 6] with the path curvature
     there last (1/m, tan(steering) / wheelbase: the first step's steering rate then starts from the
-    steering the car had, `trajectory_derivatives`)."""
+    steering the car had, `trajectory_derivatives`). hard_braking: optional [B] bool, the plans that
+    may brake down to the vehicle's hard bounds (the refiner's `RefinedTrajectory.hard_braking`);
+    None holds every plan to the comfort bounds."""
     dt = check_dt(dt)
     poses = poses_batch(poses, "poses")
     params = params or VehicleParams()
     d = trajectory_derivatives(poses, dt, params.wheelbase, start=None if start is None else np.asarray(start, float))
-    return feasibility_from_derivatives(d, params, limits, tol)
+    return feasibility_from_derivatives(d, params, limits, tol, hard_braking)
