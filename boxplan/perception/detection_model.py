@@ -207,9 +207,13 @@ def rows_of_tracks(
     """`tracked_rows` of per-step detections features [R, T, 5], visible [R, T], track_ids [R, T] (as
     `TrackWindow.rows` gives them)."""
     feats, vis, _ = tracks_to_rows(features, visible & (track_ids >= 0), track_ids)
-    last = np.where(vis.any(axis=1), vis.shape[1] - 1 - np.argmax(vis[:, ::-1], axis=1), 0)
-    cls = feats[np.arange(len(feats)), last, 0].astype(np.int64)
-    return feats, vis, cls
+    return feats, vis, track_classes(feats, vis)
+
+
+def track_classes(features: np.ndarray, visible: np.ndarray) -> np.ndarray:
+    """[K] int64 each track row's most recent detected class (features [K, T, 5], visible [K, T])."""
+    last = np.where(visible.any(axis=1), visible.shape[1] - 1 - np.argmax(visible[:, ::-1], axis=1), 0)
+    return features[np.arange(len(features)), last, 0].astype(np.int64)
 
 
 def identity_switches(track_ids: np.ndarray, objects: int) -> int:

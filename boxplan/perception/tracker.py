@@ -338,6 +338,24 @@ class TrackWindow:
             ids[rank, frame] = self._window_ids()
         return features, visible, ids
 
+    def track_rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`tracks_to_rows(*rows())` with the detections that have a track, without the per-frame
+        layout in between: (features [K, F, 5], visible [K, F], ids [K]) for the K track ids of the
+        window, ascending; a row is zero where its track was not seen. A frame holds each id once."""
+        counts = np.array([len(f) for f in self._features], dtype=np.int64)
+        f = len(self._features)
+        dtype = self._features[0].dtype if self._features else np.float64
+        ids = self._window_ids() if f else np.zeros(0, dtype=np.int64)
+        use = ids >= 0
+        unique, inverse = np.unique(ids[use], return_inverse=True)
+        features = np.zeros((unique.size, f, 5), dtype=dtype)
+        visible = np.zeros((unique.size, f), dtype=bool)
+        if unique.size:
+            frame = np.repeat(np.arange(f), counts)[use]
+            features[inverse, frame] = np.concatenate(self._features)[use]
+            visible[inverse, frame] = True
+        return features, visible, unique
+
 
 def track_sequence(
     features: np.ndarray, visible: np.ndarray, scores: np.ndarray | None = None, config: TrackerConfig | None = None

@@ -18,7 +18,7 @@ from boxplan.perception.detection_model import (
     detect,
     identity_switches,
     miss_counts,
-    rows_of_tracks,
+    track_classes,
     track_detections,
     tracked_rows,
 )
@@ -178,8 +178,8 @@ class ClosedLoopTracks:
 
     A step's detections are the detector model applied to that step's projected boxes, drawn from
     `sample_rng` of the sample at that step (seeded by seed, scenario and step). The rows are each
-    track's boxes over the last H frames, built by the cache's own functions (`rows_of_tracks`,
-    `keep_tracks`).
+    track's boxes over the last H frames, grouped as the cache's `rows_of_tracks` groups them
+    (`TrackWindow.track_rows`) and kept by its `keep_tracks`.
 
     The first step of a run warms the tracker up over that sample's history window exactly as the cache
     builds a sample (the same detections, a fresh tracker at the window's first frame), so the first
@@ -220,7 +220,8 @@ class ClosedLoopTracks:
                 det = detect(projection, sample_rng(sample, self.seed), self.detector)
             self.window.push(det.features[det.visible[:, 0], 0], det.scores[det.visible[:, 0], 0])
         self._run = (sample.scenario_id, sample.t0_index)
-        feats, vis, cls = keep_tracks(*rows_of_tracks(*self.window.rows()), self.max_tracks)
+        feats, vis, _ = self.window.track_rows()  # rows_of_tracks(*self.window.rows()), directly
+        feats, vis, cls = keep_tracks(feats, vis, track_classes(feats, vis), self.max_tracks)
         return np.where(vis[..., None], feats, 0.0).astype(np.float64), vis, _agent_types(cls)
 
     def _warm_up(self, sample: PlanningSample) -> None:

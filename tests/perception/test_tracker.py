@@ -175,3 +175,22 @@ def test_a_tentative_first_detection_is_reported_once_confirmed():
     window.push(box + [0, 301.0, 0, 0, 0])  # matched: confirmed, and its first box joins the track
     ids = window.rows()[2]
     assert ids[0].tolist() == [0, -1, 1, 1]
+
+
+def test_a_window_read_as_track_rows_is_its_frames_regrouped() -> None:
+    # track_rows is rows() regrouped by track id (tracks_to_rows), without the per-frame layout
+    from boxplan.perception.tracker import TrackWindow, tracks_to_rows
+
+    rng = np.random.default_rng(2)
+    window = TrackWindow(4)
+    objects = rng.uniform(0, 800, (6, 2))
+    for _ in range(9):
+        objects = objects + rng.normal(size=objects.shape) * 2.0
+        seen = rng.random(len(objects)) < 0.8
+        boxes = np.column_stack([np.zeros(seen.sum()), objects[seen], np.full((seen.sum(), 2), 40.0)])
+        window.push(boxes.astype(np.float32), rng.uniform(0.3, 1.0, seen.sum()))
+        features, visible, ids = window.rows()
+        expected = tracks_to_rows(features, visible & (ids >= 0), ids)
+        for got, want in zip(window.track_rows(), expected):
+            assert got.dtype == want.dtype
+            np.testing.assert_array_equal(got, want)
