@@ -185,7 +185,8 @@ def bench_perception_cycle(planner, logs: list, repeats: int) -> tuple[dict[str,
     it (boxplan.eval.policies.PlannerPolicy): the sample from the world (`sample`), the perception
     pipeline (`boxplan.perception.PerceptionPipeline`: that step's projected boxes, the detector model,
     one ByteTrack update, the window's tracks), the objects the yield guard watches, then Planner.plan
-    on the sample and its tracks (features, network, guard, refine, control); over consecutive steps of
+    on the sample and its tracks (features, network, guard with the log's speeds to resume to, refine,
+    control; the start state estimated from the poses); over consecutive steps of
     a real log (a first pass untimed, as in `bench_plan_cycle`). Also the network's input batches of
     the timed pass, for `bench_network`."""
     from boxplan.guard import objects_in_view
@@ -213,24 +214,35 @@ def bench_perception_cycle(planner, logs: list, repeats: int) -> tuple[dict[str,
         for t in times:
             t0, c0 = time.perf_counter(), time.process_time()
             sample = planner.sample((scenario, t))  # what a car's stack holds of the world at t
-            t1 = time.perf_counter()
+            t1, c1 = time.perf_counter(), time.process_time()
             boxes = boxes_in_step_frames(sample)[:, -1]  # the step's 3D boxes (a car's would come from its cameras)
             valid = sample.agents_history_valid[:, -1] & sample.ego_history_valid[-1]
             rows = pipe.step(boxes, valid)
             feats, vis, cls = keep_tracks(rows.features, rows.visible, rows.classes, f.sample.max_agents)
-            t2 = time.perf_counter()
-            objects = objects_in_view(scenario, scenario.index_at(t))
-            plan = planner.plan(sample, agents=(feats, vis, CLASS_TO_AGENT_TYPE[cls]), objects=objects)
-            cpu = time.process_time() - c0
+            t2, c2 = time.perf_counter(), time.process_time()
+            step = scenario.index_at(t)
+            objects = objects_in_view(scenario, step)
+            plan = planner.plan(sample, agents=(feats, vis, CLASS_TO_AGENT_TYPE[cls]), objects=objects,
+                                resume=resume_speed(planner, scenario, step))
+            c3 = time.process_time()
             if timed_pass:
-                timings = {"sample": t1 - t0, "perception": t2 - t1, **plan.timings}
+                timings = {"sample": t1 - t0, "perception": t2 - t1, **plan.timings, "cycle": time.perf_counter() - t0,
+                           "cycle_cpu": c3 - c0, "sample_cpu": c1 - c0, "perception_cpu": c2 - c1, "plan_cpu": c3 - c2}
                 for key, value in timings.items():
                     stages.setdefault(key, []).append(value)
-                stages.setdefault("cycle", []).append(time.perf_counter() - t0)
-                stages.setdefault("cycle_cpu", []).append(cpu)
     planner._network = network
     medians = {k: statistics.median(v) * 1e3 for k, v in stages.items()}
     return medians, f"{scenario.scenario_id}, {steps} consecutive steps", batches
+
+
+def resume_speed(planner, scenario, step: int) -> float:  # noqa: ANN001
+    """The logged ego's fastest speed over the guard's resume window up to `step` (what
+    PlannerPolicy.resume hands the guard from the car's own speeds)."""
+    guard = planner.guard
+    if guard is None or guard.resume_window <= 0:
+        return 0.0
+    first = max(0, step + 1 - int(round(guard.resume_window / planner.dt)))
+    return float(np.hypot(*scenario.ego[first : step + 1, 3:5].T).max())
 
 
 def bench_network(model: PlannerNet, batches: list, repeats: int) -> dict[str, float]:
@@ -308,9 +320,10 @@ def main() -> int:
           f"load average {load:.2f} before, {os.getloadavg()[0]:.2f} after")
     for precision, c in loop.items():
         name = "fp32" if precision == "fp32" else planner.model.inference_precision + " GNN matmuls"
-        print(f"  {name:<42}{c['cycle']:8.2f} ms median, CPU {c['cycle_cpu']:.2f} ms (sample {c['sample']:.2f}, "
-              f"perception {c['perception']:.2f}, features {c['features']:.2f}, network {c['network']:.2f}, "
-              f"guard {c['guard']:.2f}, refine {c['refine']:.2f}, control {c['control']:.2f})")
+        print(f"  {name:<42}{c['cycle']:8.2f} ms median (sample {c['sample']:.2f}, perception {c['perception']:.2f}, "
+              f"features {c['features']:.2f}, network {c['network']:.2f}, guard {c['guard']:.2f}, refine {c['refine']:.2f}, "
+              f"control {c['control']:.2f}); CPU {c['cycle_cpu']:.2f} ms (sample {c['sample_cpu']:.2f}, perception "
+              f"{c['perception_cpu']:.2f}, plan {c['plan_cpu']:.2f})")
     print(f"  {'network alone on those batches, fp32, CPU':<42}{alone['chain']:8.2f} ms median, against "
           f"{alone['modules']:.2f} ms module by module ({alone['chain'] / alone['modules']:.2f}x; plans within "
           f"{alone['diff'] * 1e6:.1f} um)")
