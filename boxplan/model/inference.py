@@ -195,7 +195,7 @@ def packed_forward(model: PlannerNet, batch: Batch) -> Tensor:
     with model.gnn_matmul_precision():
         agg = _pooling_gnn(w, torch.from_numpy(encoded), starts, position, length, cfg, model.inference_precision)
     b, e = valid.shape
-    context = ego_attention(agg.reshape(b, e, -1), valid, types, w.folded, cfg.heads, w.eps)
+    context = ego_attention(agg.reshape(b, e, agg.shape[1]), valid, types, w.folded, cfg.heads, w.eps)
     out = head_plans(context, w.head).reshape(b, cfg.horizon, 3)
     if cfg.prior == "route" and cfg.max_lateral_accel <= 0 and batch.route_path is not None:
         return torch.from_numpy(route_plans(out, batch.ego_state.numpy(), np.ascontiguousarray(batch.route_path.numpy()),

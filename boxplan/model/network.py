@@ -447,7 +447,7 @@ class PlannerNet(nn.Module):
             else:
                 agg = self.pooling_gnn(encoded, pe, points)
         b, e = valid.shape
-        return agg.view(b, e, -1), types, valid
+        return agg.view(b, e, agg.shape[-1]), types, valid
 
     def encode_points(self, batch: Batch) -> tuple[Tensor, PackedPoints, Tensor, Tensor]:
         """The point encoders on the batch's valid points: encoded [P, D] packed rows, their

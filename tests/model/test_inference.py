@@ -148,3 +148,15 @@ def test_a_network_made_under_inference_mode_plans_alike():
         made.load_state_dict(reference.state_dict())
         torch.testing.assert_close(made(batch), reference(batch), rtol=0, atol=0)
         assert made.__dict__.get("_inference_weights") is None
+
+
+@pytest.mark.parametrize("prior", ["none", "route"])
+def test_an_empty_batch_plans_no_plans_in_both_paths(prior):
+    from dataclasses import fields
+
+    net = _net(0, prior=prior)
+    full = random_batch(batch_size=2, agents=5, map_elements=6, history=9, points=7, horizon=20, seed=0)
+    empty = Batch(**{f.name: getattr(full, f.name)[:0] for f in fields(full)})
+    assert net(empty).shape == (0, 20, 3)
+    with torch.inference_mode():
+        assert net(empty).shape == (0, 20, 3)
