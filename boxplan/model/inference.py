@@ -7,8 +7,8 @@ batch 1 the arithmetic is small (a few thousand packed points), so the fixed cos
 weighed about as much as the passes: each kind's encoder weights joined and transposed again every
 call, the positional embedding's map, the type checks as a dozen small torch operations, the head's
 modules, the route prior's small tensor operations. Here every weight is prepared once
-(`InferenceWeights`, rebuilt when a parameter changes in place: an optimizer step, load_state_dict),
-and the head and the route prior are compiled passes too.
+(`InferenceWeights`, rebuilt when a parameter changes in place, as an optimizer step or load_state_dict
+does, or is replaced), and the head and the route prior are compiled passes too.
 
 The matmuls and the compiled passes are the ones the module-by-module no-grad forward runs, in the same
 order, so up to the head the outputs are the same bit for bit; the head and the route prior sum in
@@ -54,11 +54,12 @@ class InferenceWeights:
     weight transposed with the bias as the last row [F' + 1, D], its class count (encode_packed).
     node, aggregate: per GNN layer the node map's weight [W, Fin] and the aggregate map's [W, W] (None
     for the first layer), torch tensors for F.linear; bias: the node map's bias [W] (a tensor).
-    norms: per layer its LayerNorm's (weight [W], bias [W], eps). folded: PlannerNet.folded_attention,
-    eps: the context LayerNorm's. head: (W1 [D, C], b1 [D], W2 [T * 3, D], b2 [T * 3], OUTPUT_SCALE [3]). point_terms: per point
-    count L and inference precision, the positional embedding through the first layer's map with its
-    bias, [L, W] (filled on first use, in that precision's matmul); zeros: [n, W] zeros by row count,
-    the element term of the first layer and the point term of the later ones.
+    norms: per layer its LayerNorm's (weight [W], bias [W], eps). folded: PlannerNet.folded_attention;
+    eps: the context LayerNorm's. head: (W1 [D, C], b1 [D], W2 [T * 3, D], b2 [T * 3], OUTPUT_SCALE
+    [3]). point_terms: per point count L and inference precision, the positional embedding through the
+    first layer's map with its bias, [L, W] (filled on first use, in that precision's matmul). zeros:
+    [n, W] zeros, the element term of the first layer and the point term of the later ones (grown to
+    the most rows asked for; each call reads its first rows).
     """
 
     inv_scales: tuple[np.ndarray, ...]
@@ -72,7 +73,7 @@ class InferenceWeights:
     eps: float
     head: tuple[np.ndarray, ...]
     point_terms: dict[tuple[int, str], np.ndarray] = field(default_factory=dict)
-    zeros: dict[int, np.ndarray] = field(default_factory=dict)
+    zeros: np.ndarray | None = None
 
     def point_term(self, length: int, hidden: int, precision: str) -> np.ndarray:
         """[L, W]: node(pe) = W_node pe + b of the first layer, for L point indices (called inside the
@@ -85,11 +86,12 @@ class InferenceWeights:
             self.point_terms[key] = np.ascontiguousarray(F.linear(pe, self.node[0], self.bias[0]).numpy())
         return self.point_terms[key]
 
-    def zero_term(self, length: int) -> np.ndarray:
-        """[max(L, 1), W] zeros."""
-        if length not in self.zeros:
-            self.zeros[length] = np.zeros((max(length, 1), self.node[0].shape[0]), dtype=np.float32)
-        return self.zeros[length]
+    def zero_term(self, rows: int) -> np.ndarray:
+        """[max(rows, 1), W] zeros (a view of one array kept for all row counts)."""
+        rows = max(rows, 1)
+        if self.zeros is None or self.zeros.shape[0] < rows:
+            self.zeros = np.zeros((rows, self.node[0].shape[0]), dtype=np.float32)
+        return self.zeros[:rows]
 
 
 def _array(t: Tensor) -> np.ndarray:
