@@ -26,7 +26,7 @@ def refiner80() -> QPRefiner:
 
 @pytest.fixture(scope="session")
 def refiner30() -> QPRefiner:
-    return QPRefiner(horizon=30, dt=DT, sqp_passes=1)  # one QP: the tests compare it with cvxpy
+    return QPRefiner(horizon=30, dt=DT, sqp_passes=1, hard_braking=False)  # one QP: the tests compare it with cvxpy
 
 
 @pytest.fixture(scope="session")

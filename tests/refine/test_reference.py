@@ -68,7 +68,7 @@ def test_rebuilt_and_dpp_references_agree() -> None:
 def test_solvers_and_cvxpy_agree_within_1cm_over_many_plans(backend: str) -> None:
     # one QP, as the cvxpy reference; accuracy, not the control period's deadline: OSQP's per-solve time
     # limit (0.1 s by default) cut solves short by metres on a loaded machine
-    refiner = QPRefiner(horizon=80, dt=DT, sqp_passes=1, backend=backend, time_limit=10.0)
+    refiner = QPRefiner(horizon=80, dt=DT, sqp_passes=1, backend=backend, time_limit=10.0, hard_braking=False)
     reference = CvxpyRefineQP(refiner.problem)
     rng = np.random.default_rng(22)
     errors = []
