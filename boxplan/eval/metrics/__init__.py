@@ -36,7 +36,7 @@ from boxplan.eval.metrics.progress import (
     ego_progress_along_expert_route,
     progress_ratio,
 )
-from boxplan.eval.metrics.score import MULTIPLIERS, WEIGHTS, closed_loop_score, mean_score
+from boxplan.eval.metrics.score import MULTIPLIERS, WEIGHTS, closed_loop_score, highway_score, mean_score
 from boxplan.eval.metrics.speed_limit import SpeedLimitResult, speed_limit_compliance
 from boxplan.eval.metrics.ttc import TTCResult, time_to_collision_within_bound
 
@@ -60,6 +60,7 @@ __all__ = [
     "SpeedLimitResult",
     "TTCResult",
     "closed_loop_score",
+    "highway_score",
     "collision_score",
     "comfort_from_signals",
     "drivable_area_compliance",

@@ -2,12 +2,15 @@
 
 CLS = prod(multipliers: no at-fault collisions, drivable area, making progress, driving direction)
       * (5 progress + 5 TTC + 4 speed limit + 2 comfortable) / 16.
-The aggregate over scenarios is the plain mean.
+The aggregate over scenarios is the plain mean. `highway_score` is the same arithmetic over what a
+highway-env episode shows.
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from boxplan.eval.metrics.progress import ego_is_making_progress, progress_ratio
 
 MULTIPLIERS = ("no_at_fault_collisions", "drivable_area", "making_progress", "driving_direction")
 WEIGHTS = {"progress": 5.0, "ttc": 5.0, "speed_limit": 4.0, "comfort": 2.0}
@@ -50,3 +53,24 @@ def mean_score(scores: np.ndarray | list[float]) -> float:
     if s.size == 0:
         raise ValueError("mean_score needs at least one scenario score")
     return float(s.mean())
+
+
+def highway_score(
+    crashed: np.ndarray | float, off_road: np.ndarray | float, progress_m: np.ndarray | float,
+    expert_progress_m: np.ndarray | float, comfortable: np.ndarray | float,
+) -> np.ndarray:
+    """CLS of highway-env episodes ([B] each, or floats) -> [B]: a crash is an at-fault collision
+    (highway-env attributes no fault), leaving the road breaks drivable area, progress is the distance
+    driven against the expert's on the same seed (nuPlan's ratio, its making-progress multiplier too);
+    time to collision, speed limit and driving direction are not measured there and count as met."""
+    ratio = progress_ratio(np.asarray(progress_m, dtype=np.float64), np.asarray(expert_progress_m, dtype=np.float64))
+    return closed_loop_score(
+        no_at_fault_collisions=1.0 - np.asarray(crashed, dtype=np.float64),
+        drivable_area=1.0 - np.asarray(off_road, dtype=np.float64),
+        making_progress=ego_is_making_progress(ratio).astype(np.float64),
+        driving_direction=1.0,
+        progress=ratio,
+        ttc=1.0,
+        speed_limit=1.0,
+        comfort=comfortable,
+    )

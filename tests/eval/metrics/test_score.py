@@ -120,3 +120,13 @@ def test_the_random_scenes_exercise_the_metrics() -> None:
     for name in ("no_ego_at_fault_collisions", "drivable_area_compliance", "time_to_collision_within_bound",
                  "ego_is_comfortable", "speed_limit_compliance"):  # fmt: skip
         assert len(seen[name]) > 1, name
+
+
+def test_highway_score_is_the_cls_of_what_an_episode_shows() -> None:
+    from boxplan.eval.metrics import highway_score
+
+    got = highway_score([0, 0, 1, 0, 0], [0, 0, 0, 1, 0], [50.0, 120.0, 100.0, 100.0, 15.0], [100.0] * 5,
+                        [1.0, 0.0, 1.0, 1.0, 1.0])
+    # half the expert's progress, comfortable: (5 * 0.5 + 5 + 4 + 2) / 16; past the expert, not
+    # comfortable: (5 + 5 + 4) / 16; a crash or leaving the road: 0; under 0.2 of its progress: 0.
+    np.testing.assert_allclose(got, [13.5 / 16, 14.0 / 16, 0.0, 0.0, 0.0])
