@@ -174,11 +174,12 @@ def deployed(T: int, raw: np.ndarray, ego: np.ndarray, ref_qp: CvxpyRefineQP, he
 def bench_horizon(T: int, n_plans: int, n_slow: int, batch: int, seed: int, headline: bool = False) -> dict:
     rng = np.random.default_rng(seed)
     raw, ego = random_plans(rng, n_plans, T, 0.1, harsh=True)
-    # One QP (sqp_passes=1) for every solver, the problem cvxpy and qpsolvers solve too; the deployed
-    # refiner (default passes) against cvxpy on all of its QPs in `deployed`.
-    refiner = QPRefiner(horizon=T, sqp_passes=1)  # the hot path: backend="interior"
-    osqp_refiner = QPRefiner(horizon=T, backend="osqp", sqp_passes=1)
-    piqp_refiner = QPRefiner(horizon=T, backend="piqp", sqp_passes=1)
+    # One QP (sqp_passes=1) for every solver, the problem cvxpy and qpsolvers solve too, at the comfort
+    # bounds for every plan (hard braking would hand some to another problem, `QPRefiner.hard`); the
+    # deployed refiner (default passes, hard braking) against cvxpy on all of its QPs in `deployed`.
+    refiner = QPRefiner(horizon=T, sqp_passes=1, hard_braking=False)  # the hot path: backend="interior"
+    osqp_refiner = QPRefiner(horizon=T, backend="osqp", sqp_passes=1, hard_braking=False)
+    piqp_refiner = QPRefiner(horizon=T, backend="piqp", sqp_passes=1, hard_braking=False)
     pb = refiner.problem
     x0 = initial_state(refiner.planning_start(ego))
     tracking, theta, vref, coupling = refiner.reference(raw, ego)

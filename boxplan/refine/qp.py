@@ -392,7 +392,8 @@ class QPRefiner:
         [6] / [B, 6] with the path's curvature at t0 last (1/m, tan(steering) / wheelbase: the plan then
         starts on the turn the car is in; without it the car is taken to be steering straight).
         trace: if a list, each SQP pass's QP and solutions are appended to it (`passes.PassQP`: what
-        a reference solver must solve to do the same work; bench/refine.py).
+        a reference solver must solve to do the same work; bench/refine.py), a re-tracking round's too
+        (its `plans` index the plans of that round).
         Returns a RefinedTrajectory with batch dimension B (B = 1 for a [T, 3] input).
         """
         raw, ego, curvature = _check_input(raw, ego_state, self.horizon)
@@ -438,7 +439,7 @@ class QPRefiner:
         for _ in range(RETRACK_ROUNDS):
             if not len(rows):
                 break
-            again = self._refine_once(out.poses()[rows], ego[rows], curvature[rows], None)
+            again = self._refine_once(out.poses()[rows], ego[rows], curvature[rows], trace)
             now = self._measured_excess(again, np.arange(len(rows)))
             solved = np.array([st == RefineStatus.SOLVED for st in again.status])
             keep = (now < excess) | solved
