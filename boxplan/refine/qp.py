@@ -417,7 +417,9 @@ class QPRefiner:
         """[B] bool: raw plans [B, T, 3] that ask the car (ego [B, 5], moving at HARD_BRAKING_SPEED or
         more) to brake harder than comfort allows: somewhere their progress (the length of their
         polyline from the car, an upper bound of the progress along them) is HARD_BRAKING_GAP or more
-        behind the progress of the car braking at the comfort bounds. None without hard braking."""
+        behind the progress of the car braking at the comfort bounds; and plans from a car that is
+        braking harder than comfort (after such a plan): it releases its brakes at the hard jerk too,
+        where comfort's would keep it braking for a second more. None without hard braking."""
         if self.hard is None:
             return np.zeros(len(raw), dtype=bool)
         start = self.planning_start(ego)
@@ -425,7 +427,9 @@ class QPRefiner:
         progress = np.cumsum(np.sqrt((steps * steps).sum(-1)), axis=1)
         lim = self.problem.limits
         comfort = braking_progress(start, self.horizon, self.dt, lim.a_min, lim.j_lon, lim.v_max)
-        return (ego[:, 3] >= HARD_BRAKING_SPEED) & (progress < comfort - HARD_BRAKING_GAP).any(axis=1)
+        behind = (progress < comfort - HARD_BRAKING_GAP).any(axis=1)
+        braking = ego[:, 4] < self.limits.min_lon_accel
+        return (ego[:, 3] >= HARD_BRAKING_SPEED) & (behind | braking)
 
     def _refine(self, raw: np.ndarray, ego: np.ndarray, curvature: np.ndarray, trace: list[PassQP] | None) -> RefinedTrajectory:
         """`refine` of checked inputs raw [B, T, 3], ego [B, 5], curvature [B], B >= 1, at this refiner's

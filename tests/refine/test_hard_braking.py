@@ -99,3 +99,19 @@ def test_hard_bounds_looser_than_comfort_are_refused_by_name() -> None:
     with pytest.raises(ValueError, match="hard_max_abs_lon_jerk"):
         Limits(hard_max_abs_lon_jerk=2.0)
     assert LIMITS.hard_braking().min_lon_accel == LIMITS.hard_min_lon_accel
+
+
+def test_a_car_braking_harder_than_comfort_releases_its_brakes_at_the_hard_jerk(
+    refiner80: QPRefiner, comfort_only: QPRefiner
+) -> None:
+    """A car at 8 m/s braking at -6 m/s^2 (after a hard stop was asked for) whose raw plan now goes on at
+    8 m/s: flagged, and after 1 s it is faster than the same plan held to comfort, which unwinds -6 at
+    4.13 m/s^3 and keeps braking for a second more; it holds the hard bounds from that state."""
+    t = np.arange(1, T + 1) * DT
+    raw = np.stack((8.0 * t, np.zeros(T), np.zeros(T)), -1)
+    ego = np.array([0.0, 0.0, 0.0, 8.0, -6.0])
+    out, comfort = refiner80.refine(raw, ego), comfort_only.refine(raw, ego)
+    assert out.hard_braking is not None and out.hard_braking[0]
+    assert out.speed[0, 9] > comfort.speed[0, 9] + 0.5
+    poses = np.concatenate((out.positions, out.yaw[..., None]), -1)
+    assert kinematic_feasibility(poses, DT, start=ego[None], hard_braking=out.hard_braking).passed[0]

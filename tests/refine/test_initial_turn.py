@@ -50,11 +50,13 @@ def test_a_car_on_a_circle_that_says_so_stays_on_it(refiner80: QPRefiner) -> Non
     assert abs(turning.accel_xy[0, 0] @ n - speed**2 / radius) < 0.1
 
 
-def test_a_car_braking_beyond_the_limit_is_planned_from_the_limit(refiner80: QPRefiner) -> None:
-    # 8 m/s, braking at -6 m/s^2 (beyond the -4.05 limit), a raw plan that goes on at 8 m/s: the plan
-    # starts at the limit and unwinds at the jerk limit, so it sheds about 4.05^2 / (2 * 4.13) = 2 m/s,
-    # not the 6^2 / (2 * 4.13) = 4.4 m/s that unwinding from -6 would; the measured violations still
-    # start from the car's own -6 m/s^2.
+def test_a_car_braking_beyond_the_limit_is_planned_from_the_limit() -> None:
+    # 8 m/s, braking at -6 m/s^2 (beyond the -4.05 limit), a raw plan that goes on at 8 m/s, held to the
+    # comfort bounds (hard_braking=False; by default the car releases at the hard jerk instead,
+    # test_hard_braking.py): the plan starts at the limit and unwinds at the jerk limit, so it sheds
+    # about 4.05^2 / (2 * 4.13) = 2 m/s, not the 6^2 / (2 * 4.13) = 4.4 m/s that unwinding from -6
+    # would; the measured violations still start from the car's own -6 m/s^2.
+    refiner80 = QPRefiner(horizon=80, dt=DT, hard_braking=False)
     t = np.arange(1, 81) * DT
     raw = np.stack((8.0 * t, np.zeros(80), np.zeros(80)), axis=-1)
     braking = refiner80.refine(raw, np.array([0.0, 0.0, 0.0, 8.0, -6.0]))
