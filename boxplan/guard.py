@@ -65,13 +65,17 @@ class GuardConfig:
     held-out logs it got the planner going but closer to what it then met (README)."""
     follow_accel: float = 1.0
     """m/s^2 at which the plan speeds up behind a lead, or back to the speed it had (`resume_window`)."""
+    first_come: float = 0.0
+    """s: where the other road users react to the ego (highway-env's traffic, reactive log replay), an
+    object whose stretch of path the plan enters at least this long before the object reaches it is left
+    to give way; 0: off (logged traffic does not react, so the plan waits for every object it would meet)."""
     resume_window: float = 10.0
     """s of the car's own speeds a simulator remembers (`boxplan.eval.policies.PlannerPolicy`): where
     nothing binds, the plan may come back up to the fastest of them (the network plans the speed the
     car has, so a plan the guard slowed would stay slow, and one it stopped would stay stopped); 0: off."""
 
     def __post_init__(self) -> None:
-        for name in ("lateral_margin", "longitudinal_margin", "headway", "pass_gap", "resume_window"):
+        for name in ("lateral_margin", "longitudinal_margin", "headway", "pass_gap", "first_come", "resume_window"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"GuardConfig.{name}: expected >= 0, got {getattr(self, name)!r}")
         if not self.follow_accel > 0:
@@ -140,18 +144,22 @@ def arc_bound(
     steps = len(driven)
     gap = int(round(config.pass_gap / dt))
     early = np.concatenate([np.zeros(gap), driven])[:steps]  # where the plan is pass_gap earlier
+    first = int(round(config.first_come / dt))
     bound, lead, lead_at = np.full(steps, np.inf), 0.0, np.inf
     objects = objects[_may_meet(objects, path.points, ego_size, steps * dt, config)]
     s_lo, s_hi, hit, along = occupied(path, objects, ego_size, dt, config)  # [N, T] each
     for obj, lo, hi, on, speed in zip(objects, s_lo, s_hi, hit, along):
         if not on.any():
             continue
-        if lo[np.argmax(on)] <= 0.0:
+        k0 = int(np.argmax(on))
+        if lo[k0] <= 0.0:
             continue  # level with or behind the ego: it is the one to keep clear
         if on[0] and lo[0] < lead_at and speed[0] > LEAD_ALIGNMENT * np.hypot(obj[3], obj[4]):
             lead, lead_at = speed[0], lo[0]  # on the path ahead now, driving along it
         if np.all(early[on] >= hi[on]):
             continue  # the plan has cleared the stretch pass_gap before the object is on it
+        if first > 0 and k0 >= first and driven[k0 - first] >= lo[k0]:
+            continue  # reactive traffic: the plan is on the stretch `first` s before the object comes
         lows = np.where(on, lo, np.inf)
         bound = np.minimum(bound, np.minimum.accumulate(lows[::-1])[::-1])
     return bound, lead
@@ -308,7 +316,9 @@ def yield_plan(
         return plan, False
     path = GuardPath.of(plan, ahead if (config.follow or resume > 0) else None)
     cap = bend_speed(path, limits, config.decel)
-    driven = retime(path, speed, np.full(len(plan), np.inf), dt, config, cap)
+    # Who goes first is judged on the timing the plan would be driven with where nothing binds: with
+    # resume, a stopped plan starts up, so a stream of crossing traffic leaves it gaps to take.
+    driven = retime(path, speed, np.full(len(plan), np.inf), dt, config, cap, resume)
     bound, lead = arc_bound(path, driven, objects, ego_size, dt, config)
     lead = max(lead if config.follow else 0.0, resume)
     raw_speed = np.diff(path.arc[: path.raw]) / dt

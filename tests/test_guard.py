@@ -72,9 +72,36 @@ def test_a_car_that_crosses_well_before_is_not_waited_for() -> None:
     assert not yielded
 
 
+def test_first_come_leaves_a_later_crossing_car_to_give_way() -> None:
+    # A car from the left comes within 3.9 m of the path at x = 40 m at t = 5.11 s; the ego at 10 m/s
+    # clears the stretch's far end (40 + 5.6 m) at 4.56 s, less than pass_gap ahead, so by default it
+    # waits. Where traffic reacts (first_come = 1 s) it is on the stretch (from 34.4 m, at 3.44 s) more
+    # than 1 s before the car comes, and the car is left to give way.
+    crossing = np.array([car(40.0, 55.0, -math.pi / 2, 10.0)])
+    _, waits = yield_plan(straight(10.0), 10.0, crossing, EGO, DT)
+    plan, yielded = yield_plan(straight(10.0), 10.0, crossing, EGO, DT, GuardConfig(first_come=1.0))
+    assert waits and not yielded and np.array_equal(plan, straight(10.0))
+    _, late = yield_plan(straight(10.0), 10.0, np.array([car(40.0, 45.0, -math.pi / 2, 10.0)]), EGO, DT,
+                         GuardConfig(first_come=1.0))
+    assert late  # it comes at 4.11 s: the ego is on the stretch only 0.67 s before
+
+
 def test_a_faster_car_from_behind_is_left_to_keep_clear() -> None:
     out, yielded = yield_plan(straight(10.0), 10.0, np.array([car(-10.0, 0.0, 0.0, 15.0)]), EGO, DT)
     assert not yielded
+
+
+def test_a_stopped_plan_that_would_clear_a_later_crossing_is_not_held() -> None:
+    # The plan stands; with resume it starts up at follow_accel (s = t^2 / 2). A car crossing 7 m ahead
+    # is within its width of the path from t = 7.02 s: the started plan is past the stretch's far end
+    # (7 + 5.6 m) by 5.02 s, more than pass_gap (1.5 s) before, so the car does not hold it.
+    standing = np.zeros((T, 3))
+    road = np.column_stack([np.arange(0.0, 100.0, 1.0), np.zeros(100)])
+    free, _ = yield_plan(standing, 0.0, np.zeros((0, OBJECT_FIELDS)), EGO, DT, ahead=road, resume=6.0)
+    late = np.array([car(7.0, 39.0, -math.pi / 2, 5.0)])
+    plan, _ = yield_plan(standing, 0.0, late, EGO, DT, ahead=road, resume=6.0)
+    np.testing.assert_allclose(plan, free, atol=1e-9)
+    assert plan[-1, 0] == pytest.approx(0.5 * 6.0**2 + 6.0 * 2.0, abs=0.5)  # 6 m/s from 6 s on
 
 
 def test_follows_a_slower_lead_a_headway_behind() -> None:
