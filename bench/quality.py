@@ -10,7 +10,9 @@ up, as one data set) and keeps it under --out (runs/quality/). The held-out logs
 cached for training; a --checkpoint must likewise have been trained without them. Log replay and
 highway-env drive the refined plan with the yield guard, as deployed. highway-env episodes use seeds from HIGHWAY_SEED on, past
 any `boxplan data cache` recording of this project (seeds 0 up); highway-env attributes no fault, so every
-ego crash there counts as at fault. The last line:
+ego crash there counts as at fault. Each env's table has the planner beside highway-env's expert, constant
+velocity and IDM on the same seeds, scored by `boxplan.eval.metrics.highway_score` (nuPlan's arithmetic
+on a crash, leaving the road, progress against the expert's on the seed, comfort). The last line:
 
     quality: open-loop ADE@8s <m> m (<r>x constant velocity), log replay <s> (<q>x expert), highway-env at-fault <n> of <N> episodes
 """
@@ -34,6 +36,8 @@ TRAINING = ("scenarionet/nuscenes_0", "scenarionet/nuscenes_1", "scenarionet/nus
             "av2/motion_forecasting/0a1e6f0a-1817-4a98-b02e-db8c9327d151")  # fmt: skip
 HIGHWAY = ("highway-v0", "merge-v0", "roundabout-v0", "intersection-v0")
 HIGHWAY_SEED = 5000
+BASELINES = (("expert", "expert"), ("constant velocity", "constant-velocity"), ("idm", "idm"))
+"""What the planner is measured beside, in log replay and in highway-env (the same seeds)."""
 HIGHWAY_TRAINING = 0
 """highway-env expert episodes per env recorded for training (seeds 0 up) and trained on with the logs
 (`--highway-episodes`); the recipe trains on the logs alone."""
@@ -101,6 +105,14 @@ def mean(values: list[float]) -> float:
     return sum(values) / len(values) if values else math.nan
 
 
+def episode_score(row: dict, expert_progress: float) -> float:
+    """A highway-env row's closed-loop score against the expert's progress on its seed."""
+    from boxplan.eval.metrics import highway_score
+
+    return float(highway_score(row.get("crashed", 0), row.get("off_road", 0), row["progress_m"], expert_progress,
+                               row.get("ego_is_comfortable", 0.0)))
+
+
 def at_fault(row: dict) -> bool:
     return row.get("no_ego_at_fault_collisions", 1.0) < 1.0
 
@@ -126,8 +138,7 @@ def main() -> int:
     print(f"open loop on {n} held-out samples: ADE@8s planner {ade:.3f} m, constant velocity {cv_ade:.3f} m")
 
     scores = {}
-    for name, policy in (("planner", str(checkpoint)), ("expert", "expert"), ("constant velocity", "constant-velocity"),
-                         ("idm", "idm")):
+    for name, policy in (("planner", str(checkpoint)), *BASELINES):
         rows = closed_loop(policy, [str(p) for p in held_out], work / name.replace(" ", "_"))
         scores[name] = mean([r["score"] for r in rows])
         print(f"log replay {name:<18} score {scores[name]:.3f}  progress {mean([r['progress_m'] for r in rows]):6.1f} m"
@@ -136,13 +147,18 @@ def main() -> int:
 
     faults = episodes = 0
     for env in HIGHWAY:
-        rows = closed_loop(str(checkpoint), [f"highway-env:{env}:{args.episodes}:{HIGHWAY_SEED}"], work / env)
-        crashes = sum(int(r.get("crashed", 0)) for r in rows)
-        faults += crashes
-        episodes += len(rows)
-        off = sum(int(r.get("off_road", 0)) for r in rows)
-        print(f"highway-env {env:<16} crashed {crashes}  off road {off} of {len(rows)}  progress "
-              f"{mean([r['progress_m'] for r in rows]):6.1f} m")
+        source = f"highway-env:{env}:{args.episodes}:{HIGHWAY_SEED}"
+        runs = {name: closed_loop(policy, [source], work / f"{env}_{name.replace(' ', '_')}") for name, policy in
+                (("planner", str(checkpoint)), *BASELINES)}
+        expert_progress = {r["scenario_id"]: r["progress_m"] for r in runs["expert"]}
+        for name, rows in runs.items():
+            crashes = sum(int(r.get("crashed", 0)) for r in rows)
+            env_score = mean([episode_score(r, expert_progress[r["scenario_id"]]) for r in rows
+                              if r["scenario_id"] in expert_progress])
+            print(f"highway-env {env:<16} {name:<18} crashed {crashes}  off road {sum(int(r.get('off_road', 0)) for r in rows)} "
+                  f"of {len(rows)}  progress {mean([r['progress_m'] for r in rows]):6.1f} m  score {env_score:.3f}")
+        faults += sum(int(r.get("crashed", 0)) for r in runs["planner"])
+        episodes += len(runs["planner"])
     ratio = ade / cv_ade if cv_ade else math.nan
     q = score / expert if expert else math.nan
     print(f"quality: open-loop ADE@8s {ade:.3f} m ({ratio:.2f}x constant velocity), log replay {score:.3f} "
