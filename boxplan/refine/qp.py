@@ -199,7 +199,9 @@ class QPRefiner:
     on a near-degenerate plan; each costs far less than the piqp restart); backend: "interior" (the hot
     path), "osqp" or "piqp"; soft: False makes every limit hard (diagnostics only, OSQP or piqp: the QP
     can then be infeasible, and the refiner falls back); margin: the fraction every bound is pulled
-    inside its limit (grown in from t0, `problem.LimitValues.inside`).
+    inside its limit (grown in from t0, `problem.LimitValues.inside`); hard_braking: plans whose raw plan
+    brakes harder than comfort are refined at the vehicle's hard braking bounds (`QPRefiner.hard`; off by
+    default, see DESIGN.md).
     """
 
     def __init__(
@@ -219,7 +221,7 @@ class QPRefiner:
         backend: str = "interior",
         soft: bool = True,
         margin: float = 0.01,
-        hard_braking: bool = True,
+        hard_braking: bool = False,
     ) -> None:
         if not 0.0 <= margin < 0.5:
             raise ValueError(f"margin must be in [0, 0.5), got {margin}")

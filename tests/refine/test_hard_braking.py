@@ -34,6 +34,11 @@ def braking_plan(v0: float, decel: float, delay: float, seed: int, jerk: float =
 
 
 @pytest.fixture(scope="module")
+def hard_refiner() -> QPRefiner:
+    return QPRefiner(horizon=T, dt=DT, hard_braking=True)
+
+
+@pytest.fixture(scope="module")
 def comfort_only() -> QPRefiner:
     return QPRefiner(horizon=T, dt=DT, hard_braking=False)
 
@@ -41,13 +46,13 @@ def comfort_only() -> QPRefiner:
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.floats(6.0, 25.0), st.floats(6.0, 8.0), st.floats(0.0, 0.3), st.integers(0, 2**31 - 1))
 def test_a_plan_braking_harder_than_comfort_brakes_hard_within_the_vehicles_bounds(
-    refiner80: QPRefiner, comfort_only: QPRefiner, v0: float, decel: float, delay: float, seed: int
+    hard_refiner: QPRefiner, comfort_only: QPRefiner, v0: float, decel: float, delay: float, seed: int
 ) -> None:
     """Braking at once at 6-8 m/s^2 from 6-25 m/s: the refined plan is flagged, brakes past comfort, holds
     every limit measured with the hard braking bounds from its state, and stops shorter than the same
     plan refined at the comfort bounds."""
     raw, ego = braking_plan(v0, decel, delay, seed)
-    out = refiner80.refine(raw, ego)
+    out = hard_refiner.refine(raw, ego)
     assert out.hard_braking is not None and out.hard_braking[0]
     poses = np.concatenate((out.positions, out.yaw[..., None]), -1)
     hard = kinematic_feasibility(poses, DT, start=ego[None], hard_braking=out.hard_braking)
@@ -60,25 +65,25 @@ def test_a_plan_braking_harder_than_comfort_brakes_hard_within_the_vehicles_boun
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.floats(1.0, 25.0), st.floats(0.0, 3.5), st.floats(0.0, 2.0), st.floats(0.5, 3.5), st.integers(0, 2**31 - 1))
 def test_a_plan_within_comfort_braking_is_refined_as_without_hard_braking(
-    refiner80: QPRefiner, comfort_only: QPRefiner, v0: float, decel: float, delay: float, jerk: float, seed: int
+    hard_refiner: QPRefiner, comfort_only: QPRefiner, v0: float, decel: float, delay: float, jerk: float, seed: int
 ) -> None:
     """Braking within the comfort bounds (3.5 m/s^2 reached at 3.5 m/s^3 or less): not flagged, and bit
     for bit what a refiner without hard braking gives."""
     raw, ego = braking_plan(v0, decel, delay, seed, jerk)
-    out, same = refiner80.refine(raw, ego), comfort_only.refine(raw, ego)
+    out, same = hard_refiner.refine(raw, ego), comfort_only.refine(raw, ego)
     assert out.hard_braking is None or not out.hard_braking.any()
     np.testing.assert_array_equal(out.positions, same.positions)
     np.testing.assert_array_equal(out.yaw, same.yaw)
 
 
-def test_a_batch_mixes_hard_and_comfort_plans_in_its_own_order(refiner80: QPRefiner, comfort_only: QPRefiner) -> None:
+def test_a_batch_mixes_hard_and_comfort_plans_in_its_own_order(hard_refiner: QPRefiner, comfort_only: QPRefiner) -> None:
     """Hard and comfort plans in one batch come back in the batch's order, each as refined alone."""
     plans = [braking_plan(15.0, 7.0, 0.2, 1), braking_plan(10.0, 1.0, 0.0, 2, 1.0), braking_plan(20.0, 6.5, 0.0, 3)]
     raw, ego = np.stack([p[0] for p in plans]), np.stack([p[1] for p in plans])
-    out = refiner80.refine(raw, ego)
+    out = hard_refiner.refine(raw, ego)
     assert out.hard_braking is not None and out.hard_braking.tolist() == [True, False, True]
     for b in range(3):
-        alone = refiner80.refine(raw[b], ego[b])
+        alone = hard_refiner.refine(raw[b], ego[b])
         np.testing.assert_allclose(out.positions[b], alone.positions[0], atol=1e-9)
         assert out.status[b] == alone.status[0]
     assert out.limits == LIMITS and out.violations["accel_lon"][0] == 0.0
@@ -102,7 +107,7 @@ def test_hard_bounds_looser_than_comfort_are_refused_by_name() -> None:
 
 
 def test_a_car_braking_harder_than_comfort_releases_its_brakes_at_the_hard_jerk(
-    refiner80: QPRefiner, comfort_only: QPRefiner
+    hard_refiner: QPRefiner, comfort_only: QPRefiner
 ) -> None:
     """A car at 8 m/s braking at -6 m/s^2 (after a hard stop was asked for) whose raw plan now goes on at
     8 m/s: flagged, and after 1 s it is faster than the same plan held to comfort, which unwinds -6 at
@@ -110,7 +115,7 @@ def test_a_car_braking_harder_than_comfort_releases_its_brakes_at_the_hard_jerk(
     t = np.arange(1, T + 1) * DT
     raw = np.stack((8.0 * t, np.zeros(T), np.zeros(T)), -1)
     ego = np.array([0.0, 0.0, 0.0, 8.0, -6.0])
-    out, comfort = refiner80.refine(raw, ego), comfort_only.refine(raw, ego)
+    out, comfort = hard_refiner.refine(raw, ego), comfort_only.refine(raw, ego)
     assert out.hard_braking is not None and out.hard_braking[0]
     assert out.speed[0, 9] > comfort.speed[0, 9] + 0.5
     poses = np.concatenate((out.positions, out.yaw[..., None]), -1)

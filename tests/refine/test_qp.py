@@ -283,8 +283,9 @@ def test_bad_settings_are_refused_by_name() -> None:
 
 def test_hard_braking_comes_back_strictly_inside_its_bound() -> None:
     """nuPlan's comfort checks are strict (-4.05 < a): a refined plan must not ride the bound. A raw
-    plan braking at 6 m/s^2: with comfort braking only it brakes near -4.05 and strictly inside it; by
-    default (it asks to brake harder than comfort) past -4.05, strictly inside the hard bound."""
+    plan braking at 6 m/s^2: with comfort braking only (the default) it brakes near -4.05 and strictly
+    inside it; with hard braking (it asks to brake harder than comfort) past -4.05, strictly inside the
+    hard bound."""
     from boxplan.kinematics import trajectory_derivatives
 
     t = np.arange(1, 81) * 0.1
@@ -292,7 +293,7 @@ def test_hard_braking_comes_back_strictly_inside_its_bound() -> None:
     x = np.cumsum(v) * 0.1
     raw = np.column_stack([x, np.zeros(80), np.zeros(80)])
     ego = np.array([0.0, 0.0, 0.0, 20.0, 0.0])
-    for refiner, bound in ((QPRefiner(hard_braking=False), LIMITS.min_lon_accel), (QPRefiner(), LIMITS.hard_min_lon_accel)):
+    for refiner, bound in ((QPRefiner(), LIMITS.min_lon_accel), (QPRefiner(hard_braking=True), LIMITS.hard_min_lon_accel)):
         out = refiner.refine(raw, ego)
         poses = np.column_stack([out.positions[0], out.yaw[0]])
         accel = trajectory_derivatives(poses, 0.1, start=ego).accel_lon
