@@ -499,16 +499,9 @@ def _route_plans(residual, speed, path, dt, cruise_speed, cruise_accel, out):
                 tu = min(time, t_up)
                 s += 0.5 * cruise_accel * tu * tu + gap * (time - tu)
             s += residual[b, t, 0]
-            # The segment: how many of the inner vertices arc[1..R-2] lie at or before s (a
-            # right-sided search, as torch.searchsorted(..., right=True)).
-            lo, hi = 1, points - 1
-            while lo < hi:
-                mid = (lo + hi) // 2
-                if arc[mid] <= s:
-                    lo = mid + 1
-                else:
-                    hi = mid
-            i = lo - 1
+            # The segment: how many of the inner vertices arc[1..R-2] lie at or before s (as
+            # torch.searchsorted(..., right=True)).
+            i = np.searchsorted(arc[1 : points - 1], s, side="right")
             along = s - arc[i]
             across = np.float64(residual[b, t, 1])
             out[b, t, 0] = path[b, i, 0] + along * tx[i] - across * ty[i]

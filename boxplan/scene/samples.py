@@ -333,13 +333,7 @@ def _crop(local, arc, begins, chosen, first, last, frac, offset):  # noqa: ANN00
         for j in range(frac.shape[0]):
             q = a0 + frac[j] * (a1 - a0)
             value = q + shift
-            lo, hi = 0, n  # the first key above value: np.searchsorted(key, value, side="right")
-            while lo < hi:
-                mid = (lo + hi) // 2
-                if key[mid] <= value:
-                    lo = mid + 1
-                else:
-                    hi = mid
+            lo = np.searchsorted(key, value, side="right")  # the first key above value
             seg = min(max(lo - 1, first[c]), top)
             nxt = min(seg + 1, last[c])
             span = arc[nxt] - arc[seg]
