@@ -77,14 +77,15 @@ def test_a_plan_within_comfort_braking_is_refined_as_without_hard_braking(
 
 
 def test_a_batch_mixes_hard_and_comfort_plans_in_its_own_order(hard_refiner: QPRefiner, comfort_only: QPRefiner) -> None:
-    """Hard and comfort plans in one batch come back in the batch's order, each as refined alone."""
+    """Hard and comfort plans in one batch come back in the batch's order, each as refined alone (to
+    1e-8 m: a fresh build's batched passes over the hard sub-batch round differently in the last bits)."""
     plans = [braking_plan(15.0, 7.0, 0.2, 1), braking_plan(10.0, 1.0, 0.0, 2, 1.0), braking_plan(20.0, 6.5, 0.0, 3)]
     raw, ego = np.stack([p[0] for p in plans]), np.stack([p[1] for p in plans])
     out = hard_refiner.refine(raw, ego)
     assert out.hard_braking is not None and out.hard_braking.tolist() == [True, False, True]
     for b in range(3):
         alone = hard_refiner.refine(raw[b], ego[b])
-        np.testing.assert_allclose(out.positions[b], alone.positions[0], atol=1e-9)
+        np.testing.assert_allclose(out.positions[b], alone.positions[0], rtol=0.0, atol=1e-8)
         assert out.status[b] == alone.status[0]
     assert out.limits == LIMITS and out.violations["accel_lon"][0] == 0.0
 
