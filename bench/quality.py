@@ -157,8 +157,8 @@ def main() -> int:
                               if r["scenario_id"] in expert_progress])
             print(f"highway-env {env:<16} {name:<18} crashed {crashes}  off road {sum(int(r.get('off_road', 0)) for r in rows)} "
                   f"of {len(rows)}  progress {mean([r['progress_m'] for r in rows]):6.1f} m  score {env_score:.3f}")
-        faults += sum(int(r.get("crashed", 0)) for r in runs["planner"])
-        episodes += len(runs["planner"])
+            if name == "planner":
+                faults, episodes = faults + crashes, episodes + len(rows)
     ratio = ade / cv_ade if cv_ade else math.nan
     q = score / expert if expert else math.nan
     print(f"quality: open-loop ADE@8s {ade:.3f} m ({ratio:.2f}x constant velocity), log replay {score:.3f} "

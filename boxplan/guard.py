@@ -324,4 +324,6 @@ def yield_plan(
     raw_speed = np.diff(path.arc[: path.raw]) / dt
     if np.all(driven <= bound) and not np.any(lead > raw_speed + 1e-6):
         return plan, False
+    if lead == resume and np.isinf(bound).all():
+        return path.poses(driven), True  # nothing binds: driven is that re-timing already
     return path.poses(retime(path, speed, bound, dt, config, cap, lead)), True

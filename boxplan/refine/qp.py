@@ -421,7 +421,7 @@ class QPRefiner:
         polyline from the car, an upper bound of the progress along them) is HARD_BRAKING_GAP or more
         behind the progress of the car braking at the comfort bounds; and plans from a car that is
         braking harder than comfort (after such a plan): it releases its brakes at the hard jerk too,
-        where comfort's would keep it braking for a second more. None without hard braking."""
+        where comfort's would keep it braking for a second more. All False without hard braking."""
         if self.hard is None:
             return np.zeros(len(raw), dtype=bool)
         start = self.planning_start(ego)
